@@ -1,0 +1,46 @@
+//! The traits a robot and a camera implement: the simulated rig now, Lite6 arms and UVC cameras
+//! later. Both are driven from the control loop's thread, hence `Send`.
+
+use crate::camera::CameraFrame;
+use crate::description::{CameraDescription, RigDescription};
+use crate::safety::SafeCommand;
+use crate::state::RigState;
+
+/// Why hardware could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error("{device} is not connected: {detail}")]
+    Disconnected { device: String, detail: String },
+    #[error("{device} did not answer within {timeout_ms} ms")]
+    Timeout { device: String, timeout_ms: u64 },
+    #[error("{device} reported a fault: {detail}")]
+    Fault { device: String, detail: String },
+    #[error("{device}: I/O error: {source}")]
+    Io {
+        device: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The arms of a rig, commanded together so bimanual actions stay synchronised.
+pub trait Robot: Send {
+    /// What this rig is.
+    fn description(&self) -> &RigDescription;
+
+    /// The latest measured state of both arms.
+    fn read_state(&mut self) -> Result<RigState, RigError>;
+
+    /// Sends targets to both arms. Only the safety filter makes a [`SafeCommand`], so nothing
+    /// unfiltered can reach an arm.
+    fn send(&mut self, command: &SafeCommand) -> Result<(), RigError>;
+}
+
+/// One camera.
+pub trait Camera: Send {
+    /// What this camera is.
+    fn description(&self) -> &CameraDescription;
+
+    /// The next frame, with its capture time.
+    fn capture(&mut self) -> Result<CameraFrame, RigError>;
+}
