@@ -1,7 +1,16 @@
 //! The `crease` binary: one window for demonstrators, operators and annotators, and the command
 //! line that scripts, tests and benchmarks use. Each subcommand lives in its own module.
 
+mod dataset_cli;
+mod eval_cli;
+mod gui;
+mod record_cli;
+mod rollout_cli;
+mod policy_cli;
+mod quest_sim_cli;
 mod sim_cli;
+mod teleop_cli;
+mod train_cli;
 
 use std::process::ExitCode;
 
@@ -10,21 +19,53 @@ use clap::{Parser, Subcommand};
 #[derive(Parser)]
 #[command(name = "crease", version, about = "Teach a bimanual robot to fold garments the way you like them folded.")]
 struct Cli {
+    /// Without a subcommand, crease opens its window on the simulated rig.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// Open the window (what `crease` alone does), with options.
+    Gui(gui::GuiArgs),
     /// Run, render and benchmark the simulated cloth-folding rig.
     #[command(subcommand)]
     Sim(sim_cli::SimCommand),
+    /// Train a policy with DDPM or a preference loss on a dataset's catalog.
+    Train(train_cli::TrainArgs),
+    /// Roll a checkpoint out in the simulated rig and report the paper's score.
+    Eval(eval_cli::EvalArgs),
+    /// Policy presets and the policy benchmark.
+    #[command(subcommand)]
+    Policy(policy_cli::PolicyCommand),
+    /// Record episodes into a dataset (simulated expert demonstrations), or benchmark recording.
+    #[command(subcommand)]
+    Record(record_cli::RecordCommand),
+    /// List, inspect, label and recover the episodes of a dataset.
+    #[command(subcommand)]
+    Dataset(dataset_cli::DatasetCommand),
+    /// Headless teleop of the simulated rig from a Quest2ROS headset; `teleop bench` measures it.
+    Teleop(teleop_cli::TeleopArgs),
+    /// A stand-in Quest headset that plays a controller script into a teleop endpoint.
+    QuestSim(quest_sim_cli::QuestSimArgs),
+    /// Headless policy rollouts on the simulated rig, recorded and scored, with auto-takeover.
+    Rollout(rollout_cli::RolloutArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Sim(command) => sim_cli::run(command),
+        None => gui::run(gui::GuiArgs::default()),
+        Some(Command::Gui(args)) => gui::run(args),
+        Some(Command::Sim(command)) => sim_cli::run(command),
+        Some(Command::Train(args)) => train_cli::run(args),
+        Some(Command::Eval(args)) => eval_cli::run(args),
+        Some(Command::Policy(command)) => policy_cli::run(command),
+        Some(Command::Record(command)) => record_cli::run(command),
+        Some(Command::Dataset(command)) => dataset_cli::run(command),
+        Some(Command::Teleop(args)) => teleop_cli::run(args),
+        Some(Command::QuestSim(args)) => quest_sim_cli::run(args),
+        Some(Command::Rollout(args)) => rollout_cli::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,9 +1,298 @@
-//! `crease sim ...`: placeholder until the sim crate lands (replaced by the sim work).
-use clap::Subcommand;
+//! `crease sim ...`: run one scripted episode of the simulated rig and write what its cameras saw,
+//! or benchmark the simulator and its experts over every task.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use serde::Serialize;
+use sim::{CAMERA_NAMES, SimOptions, TaskLibrary, run_expert_episode};
 
 #[derive(Subcommand)]
-pub enum SimCommand {}
+pub enum SimCommand {
+    /// Run the scripted expert for one episode; write PNG frames per camera and summary.json.
+    Run(RunArgs),
+    /// Measure the simulator's speed and the experts' scores over every task.
+    Bench(BenchArgs),
+}
 
-pub fn run(command: SimCommand) -> anyhow::Result<()> {
-    match command {}
+#[derive(Args)]
+pub struct AssetArgs {
+    /// Folder with the garment files (`garments/*.toml`). Default: $CREASE_ASSETS, else
+    /// ./assets (or the source tree's) when it exists, else the garments built into the binary.
+    #[arg(long)]
+    assets: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct RunArgs {
+    /// Garment: trousers, sleeves or tshirt.
+    #[arg(long)]
+    garment: String,
+    /// Preference: pref_1, pref_2 or pref_3.
+    #[arg(long)]
+    pref: String,
+    /// Seed of the episode (initial pose, grasp chances, the expert's style).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output folder (created): one folder of PNG frames per camera, and summary.json.
+    #[arg(long)]
+    out: PathBuf,
+    /// Width and height of the camera images, pixels.
+    #[arg(long, default_value_t = sim::DEFAULT_IMAGE_SIZE)]
+    image_size: u32,
+    #[command(flatten)]
+    assets: AssetArgs,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Episodes per task (seeds 0..N).
+    #[arg(long, default_value_t = 20)]
+    seeds: u64,
+    #[command(flatten)]
+    assets: AssetArgs,
+}
+
+pub fn run(command: SimCommand) -> Result<()> {
+    match command {
+        SimCommand::Run(args) => run_episode(args),
+        SimCommand::Bench(args) => bench(args),
+    }
+}
+
+fn load_assets(args: &AssetArgs) -> Result<TaskLibrary> {
+    match &args.assets {
+        Some(dir) => TaskLibrary::load_dir(dir)
+            .with_context(|| format!("loading garments from {}", dir.display())),
+        None => TaskLibrary::load_default().context("loading the garments"),
+    }
+}
+
+#[derive(Serialize)]
+struct Summary<'a> {
+    task: String,
+    garment: &'a str,
+    pref: &'a str,
+    preference: &'a str,
+    seed: u64,
+    score: f64,
+    end_reason: Option<sim::EndReason>,
+    end_detail: Option<&'a str>,
+    steps: &'a [sim::StepResult],
+    events: &'a [String],
+    sim_seconds: f64,
+    ticks: u64,
+    image_size: u32,
+    /// Frames written per camera.
+    frames: std::collections::BTreeMap<String, usize>,
+    grasp: sim::GraspStats,
+}
+
+fn run_episode(args: RunArgs) -> Result<()> {
+    if args.image_size == 0 || args.image_size > 4096 {
+        bail!(
+            "--image-size must be between 1 and 4096, not {}",
+            args.image_size
+        );
+    }
+    let assets = load_assets(&args.assets)?;
+    let task = assets.task(&args.garment, &args.pref)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    for camera in &task.garment.cameras {
+        let dir = args.out.join(camera);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let options = SimOptions {
+        image_width: args.image_size,
+        image_height: args.image_size,
+    };
+    let mut frames = std::collections::BTreeMap::<String, usize>::new();
+    let mut error: Option<anyhow::Error> = None;
+    let outcome = run_expert_episode(&task, args.seed, options, &mut |rig, _| {
+        if error.is_some() {
+            return;
+        }
+        let tick = rig.tick();
+        for frame in rig.render_all() {
+            let path = args.out.join(&frame.camera).join(format!("{tick:05}.png"));
+            let rig::FramePixels::Rgb8(rgb) = &frame.pixels else {
+                unreachable!("the sim renders RGB")
+            };
+            if let Err(e) = write_png(&path, frame.width, frame.height, rgb) {
+                error = Some(e);
+                return;
+            }
+            *frames.entry(frame.camera.clone()).or_default() += 1;
+        }
+    });
+    if let Some(e) = error {
+        return Err(e);
+    }
+    let report = &outcome.score;
+    let summary = Summary {
+        task: task.key(),
+        garment: &task.garment.name,
+        pref: &task.pref().name,
+        preference: &task.pref().description,
+        seed: args.seed,
+        score: report.score,
+        end_reason: report.end,
+        end_detail: report.end_detail.as_deref(),
+        steps: &report.steps,
+        events: &report.events,
+        sim_seconds: outcome.duration_s,
+        ticks: outcome.ticks,
+        image_size: args.image_size,
+        frames,
+        grasp: outcome.grasp,
+    };
+    let path = args.out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    let end = report
+        .end_detail
+        .clone()
+        .unwrap_or_else(|| "not ended".into());
+    println!(
+        "score {:.3} for {} (\"{}\"), seed {}: {} after {:.1} s; frames and summary.json in {}",
+        report.score,
+        task.key(),
+        task.pref().description,
+        args.seed,
+        end,
+        outcome.duration_s,
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder
+        .write_header()
+        .with_context(|| format!("writing {}", path.display()))?;
+    writer
+        .write_image_data(rgb)
+        .with_context(|| format!("writing {}", path.display()))?;
+    writer
+        .finish()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct BenchReport {
+    /// Simulated seconds per wall-clock second: physics, grasping, scoring and three 96x96
+    /// cameras rendered at 10 Hz, on one thread.
+    realtime_factor: f64,
+    episodes: u64,
+    seeds_per_task: u64,
+    sim_seconds: f64,
+    wall_seconds: f64,
+    mean_expert_score: std::collections::BTreeMap<String, f64>,
+    min_expert_score: std::collections::BTreeMap<String, f64>,
+    /// Fraction of episodes per task that completed the whole sequence.
+    completed: std::collections::BTreeMap<String, f64>,
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    if args.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let assets = load_assets(&args.assets)?;
+    let tasks = assets.tasks();
+    let total = tasks.len() as u64 * args.seeds;
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {msg:18} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ~{eta} left",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let options = SimOptions::default();
+    let (mut sim_seconds, mut wall_seconds) = (0.0, 0.0);
+    let mut report = BenchReport {
+        realtime_factor: 0.0,
+        episodes: 0,
+        seeds_per_task: args.seeds,
+        sim_seconds: 0.0,
+        wall_seconds: 0.0,
+        mean_expert_score: Default::default(),
+        min_expert_score: Default::default(),
+        completed: Default::default(),
+    };
+    let mut checksum = 0u64;
+    for task in &tasks {
+        bar.set_message(task.key());
+        let (mut sum, mut min, mut done) = (0.0, f64::INFINITY, 0u64);
+        for seed in 0..args.seeds {
+            let start = Instant::now();
+            let outcome = run_expert_episode(task, seed, options, &mut |rig, _| {
+                // Every episode renders the rig's three cameras, whether or not the task uses them.
+                for name in CAMERA_NAMES {
+                    let rgb = rig.render(name, 96, 96).expect("render");
+                    checksum = checksum.wrapping_add(rgb[rgb.len() / 2] as u64);
+                }
+            });
+            wall_seconds += start.elapsed().as_secs_f64();
+            sim_seconds += outcome.duration_s;
+            sum += outcome.score.score;
+            min = min.min(outcome.score.score);
+            done += matches!(outcome.score.end, Some(sim::EndReason::Completed)) as u64;
+            report.episodes += 1;
+            bar.inc(1);
+        }
+        report
+            .mean_expert_score
+            .insert(task.key(), round(sum / args.seeds as f64));
+        report.min_expert_score.insert(task.key(), round(min));
+        report
+            .completed
+            .insert(task.key(), round(done as f64 / args.seeds as f64));
+    }
+    bar.finish_and_clear();
+    std::hint::black_box(checksum);
+    report.sim_seconds = round(sim_seconds);
+    report.wall_seconds = round(wall_seconds);
+    report.realtime_factor = round(sim_seconds / wall_seconds.max(1e-9));
+    let mut out = std::io::stdout().lock();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+    } else {
+        writeln!(
+            out,
+            "{} episodes ({} seeds per task), {:.0} s simulated in {:.1} s: {:.0}x real time (three 96x96 cameras at 10 Hz, one thread)",
+            report.episodes, args.seeds, sim_seconds, wall_seconds, report.realtime_factor
+        )?;
+        writeln!(
+            out,
+            "{:<18} {:>6} {:>6} {:>9}",
+            "task", "mean", "min", "complete"
+        )?;
+        for (key, mean) in &report.mean_expert_score {
+            writeln!(
+                out,
+                "{key:<18} {mean:>6.3} {:>6.3} {:>8.0}%",
+                report.min_expert_score[key],
+                report.completed[key] * 100.0
+            )?;
+        }
+    }
+    Ok(())
+}
+
+fn round(v: f64) -> f64 {
+    (v * 1e4).round() / 1e4
 }

@@ -1,1 +1,58 @@
-//! The simulated rig.
+//! The simulated cloth-folding rig: the embedded default whenever no hardware is attached.
+//!
+//! Modelled on the paper's rig: two arms (left, right) reaching over a table from its sides, each
+//! with an end-effector position, yaw and a parallel gripper; three cameras (`birdseye` above the
+//! table centre looking down, `left_wrist` and `right_wrist` on the end effectors looking down past
+//! the gripper). Units and frames are `rig`'s: metres, radians, table frame with x to the right
+//! seen from the bird's-eye camera, y away from the operator, z up, origin at the table centre.
+//!
+//! # API
+//! ```text
+//! sim::TaskLibrary::load_default() -> Result<TaskLibrary, SimError>  // $CREASE_ASSETS, ./assets, or built in
+//! library.task("trousers", "pref_1") -> Result<Task, SimError>       // trousers, sleeves, tshirt x pref_1..3
+//! task.garment_name(), task.preference_name(), task.is_bimanual(), task.cameras() -> &[String]
+//! sim::SimOptions { image_width: u32, image_height: u32 }             // Default: 96x96
+//! sim::SimRig::new(&task, seed, options) -> SimRig                    // impl rig::Robot
+//! rig.advance(dt_s)               // physics towards the targets last sent; sim clock starts at 0 ns
+//! rig.time_ns() -> u64
+//! rig.render_all() -> Vec<rig::CameraFrame>  // the task's cameras, RGB, capture_ns = sim time
+//! rig.render(camera, width, height)          // any camera at any size (512x512 for people)
+//! rig.landmarks() -> Vec<(String, [f64; 3])> // named landmarks, fixed (name) order
+//! rig.score() -> ScoreReport                 // { score, steps, end, end_detail, events, .. }
+//! rig.end_reason() -> Option<EndReason>      // Completed, TableCollision{arm}, Singularity{arm}, Unrecoverable, Timeout
+//! sim::Expert::new(&task, seed); expert.act(&rig) -> RigCommand; expert.is_done(&rig)
+//! sim::run_episode(&task, seed, options, &mut controller, &mut on_tick) -> EpisodeResult
+//! ```
+//! - [`TaskLibrary`]: garments and preferences from `assets/garments/*.toml`
+//!   ([`TaskLibrary::load_dir`]) or compiled in ([`TaskLibrary::builtin`]), validated on load with
+//!   [`SimError`]s that name file, garment, preference and field.
+//! - [`SimRig`]: one episode of one task from a seed. As a [`rig::Robot`], commands arrive only as
+//!   [`rig::SafeCommand`]s ([`rig::Robot::send`] sets the targets) and [`SimRig::advance`] runs the
+//!   physics; [`SimRig::drive`] does filter, send and one 10 Hz advance for scripted drivers.
+//! - [`Expert`]: the scripted, closed-loop expert: [`Expert::act`] reads the rig (cloth, arms,
+//!   scorer progress) every tick, so it can take over from any state. [`run_episode`] runs any
+//!   controller for one episode; [`run_expert_episode`] the expert.
+//! - [`score`]: the paper's step-wise score ([`Scorer`], [`ScoreReport`], [`EndReason`]).
+//! - [`cloth`]: the XPBD particle cloth; [`arm`]: arm kinematics and limits; [`render`]: the CPU
+//!   rasteriser behind the cameras.
+//!
+//! Everything random (initial pose, wrinkles, grasp misses and slips, the expert's style) is drawn
+//! from the episode's seed: one seed, one episode, bit for bit.
+
+pub mod arm;
+pub mod assets;
+pub mod cloth;
+pub mod expert;
+pub mod geometry;
+pub mod render;
+pub mod rng;
+pub mod score;
+pub mod simrig;
+
+pub use assets::{Garment, Preference, SimError, Target, Task, TaskLibrary};
+pub use expert::{Expert, run_expert_episode};
+pub use score::{ArmStepResult, EndReason, ScoreReport, Scorer, StepResult};
+pub use simrig::{
+    CAMERA_NAMES, CONTROL_RATE_HZ, DEFAULT_IMAGE_SIZE, EpisodeResult, GraspChances, GraspStats,
+    SimOptions, SimRig, run_episode,
+};

@@ -1,0 +1,319 @@
+//! `crease dataset ...`: list, inspect, label and recover the episodes of a dataset.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clap::{Args, Subcommand};
+use recorder::{Dataset, EpisodeReader, LabelOutcome};
+use serde::Serialize;
+
+use crate::record_cli::report_recovered;
+
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// List the episodes of a dataset.
+    Ls {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Show one episode: catalog row, segments, labels and what its file holds.
+    Show {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Episode id.
+        id: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Counts and durations by status, source, garment and label.
+    Stats {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Label an episode a win or a loss for a preference of its garment.
+    Label(LabelArgs),
+    /// Check every episode file; salvage unfinished ones and report what was kept.
+    Recover {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+pub struct LabelArgs {
+    /// Dataset directory.
+    dir: PathBuf,
+    /// Episode id.
+    id: String,
+    /// Preference name, e.g. pref_1.
+    #[arg(long)]
+    pref: String,
+    /// The episode folds the garment the preferred way.
+    #[arg(long, conflicts_with = "lose")]
+    win: bool,
+    /// The episode does not.
+    #[arg(long)]
+    lose: bool,
+    /// Who gives the label. Default: $USER.
+    #[arg(long)]
+    annotator: Option<String>,
+}
+
+pub fn run(command: DatasetCommand) -> Result<()> {
+    match command {
+        DatasetCommand::Ls { dir, json } => ls(dir, json),
+        DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
+        DatasetCommand::Stats { dir, json } => stats(dir, json),
+        DatasetCommand::Label(args) => label(args),
+        DatasetCommand::Recover { dir, json } => recover(dir, json),
+    }
+}
+
+fn open(dir: &PathBuf) -> Result<Dataset> {
+    let dataset = Dataset::open(dir)?;
+    report_recovered(&dataset);
+    Ok(dataset)
+}
+
+fn ls(dir: PathBuf, json: bool) -> Result<()> {
+    let dataset = open(&dir)?;
+    let episodes = dataset.catalog().episodes()?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&episodes)?);
+        return Ok(());
+    }
+    println!(
+        "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9} {:>9}",
+        "id", "garment", "preference", "source", "status", "seconds", "takeovers"
+    );
+    for e in &episodes {
+        println!(
+            "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9.1} {:>9}",
+            e.id,
+            e.garment,
+            e.preference.as_deref().unwrap_or("-"),
+            if e.source == "demonstration" {
+                "demo"
+            } else {
+                "rollout"
+            },
+            format!("{:?}", e.status).to_lowercase(),
+            e.duration_s.unwrap_or(0.0),
+            e.takeovers
+        );
+    }
+    println!("{} episodes", episodes.len());
+    Ok(())
+}
+
+/// A channel of an episode file as `show` describes it.
+#[derive(Serialize)]
+struct ChannelInfo {
+    topic: String,
+    messages: usize,
+    rate_hz: f64,
+}
+
+fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
+    let dataset = open(&dir)?;
+    let row = dataset.catalog().episode(id)?;
+    let segments = dataset.catalog().segments(id)?;
+    let labels = dataset.catalog().label_history(id)?;
+    let reader = EpisodeReader::open(dataset.episode_path(&row));
+    let (channels, metadata, file_error) = match &reader {
+        Ok(reader) => {
+            let duration = reader.duration_s().max(f64::MIN_POSITIVE);
+            let channels: Vec<ChannelInfo> = reader
+                .message_counts()
+                .iter()
+                .map(|(topic, &messages)| ChannelInfo {
+                    topic: topic.clone(),
+                    messages,
+                    rate_hz: messages.saturating_sub(1) as f64 / duration,
+                })
+                .collect();
+            (channels, Some(reader.meta().to_record()), None)
+        }
+        Err(e) => (Vec::new(), None, Some(e.to_string())),
+    };
+    if json {
+        let takeovers: Vec<_> = segments
+            .iter()
+            .map(|s| serde_json::json!({"start_ns": s.start_ns, "end_ns": s.end_ns, "start_reason": s.start_reason, "end_reason": s.end_reason}))
+            .collect();
+        let out = serde_json::json!({
+            "episode": row,
+            "takeovers": takeovers,
+            "labels": labels,
+            "channels": channels,
+            "metadata": metadata,
+            "outcome": reader.as_ref().ok().map(|r| r.outcome().clone()),
+            "file_error": file_error,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!(
+        "episode {} ({})",
+        row.id,
+        dataset.episode_path(&row).display()
+    );
+    println!(
+        "  garment {}, task {}, preference {}",
+        row.garment,
+        row.task,
+        row.preference.as_deref().unwrap_or("-")
+    );
+    println!(
+        "  {} by {}, started {}, status {:?}",
+        row.source, row.operator, row.started_at, row.status
+    );
+    println!(
+        "  duration {:.1} s, {} takeovers",
+        row.duration_s.unwrap_or(0.0),
+        row.takeovers
+    );
+    if let Some(problem) = &row.problem {
+        println!("  problem: {problem}");
+    }
+    for (i, s) in segments.iter().enumerate() {
+        println!(
+            "  takeover {i}: {} ns .. {:?} ns ({} / {:?})",
+            s.start_ns, s.end_ns, s.start_reason, s.end_reason
+        );
+    }
+    for label in &labels {
+        println!(
+            "  label {}: {:?} by {} at {}",
+            label.preference, label.outcome, label.annotator, label.labelled_at
+        );
+    }
+    if let Some(error) = file_error {
+        println!("  file: {error}");
+    }
+    for c in &channels {
+        println!(
+            "  {:<24} {:>7} messages {:>7.1} Hz",
+            c.topic, c.messages, c.rate_hz
+        );
+    }
+    if let Ok(reader) = &reader {
+        for (key, value) in reader.outcome() {
+            println!("  outcome {key}: {value}");
+        }
+    }
+    Ok(())
+}
+
+#[derive(Serialize, Default)]
+struct Stats {
+    episodes: usize,
+    total_duration_s: f64,
+    by_status: BTreeMap<String, usize>,
+    by_source: BTreeMap<String, usize>,
+    by_garment: BTreeMap<String, usize>,
+    takeovers: i64,
+    /// Current labels per `garment/preference`: wins and losses.
+    labels: BTreeMap<String, BTreeMap<String, usize>>,
+}
+
+fn stats(dir: PathBuf, json: bool) -> Result<()> {
+    let dataset = open(&dir)?;
+    let mut stats = Stats::default();
+    for e in dataset.catalog().episodes()? {
+        stats.episodes += 1;
+        stats.total_duration_s += e.duration_s.unwrap_or(0.0);
+        *stats
+            .by_status
+            .entry(format!("{:?}", e.status).to_lowercase())
+            .or_default() += 1;
+        *stats.by_source.entry(e.source.clone()).or_default() += 1;
+        *stats.by_garment.entry(e.garment.clone()).or_default() += 1;
+        stats.takeovers += e.takeovers;
+    }
+    for label in dataset.catalog().current_labels()? {
+        let outcome = match label.outcome {
+            LabelOutcome::Win => "win",
+            LabelOutcome::Lose => "lose",
+        };
+        *stats
+            .labels
+            .entry(format!("{}/{}", label.garment, label.preference))
+            .or_default()
+            .entry(outcome.into())
+            .or_default() += 1;
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&stats)?);
+    } else {
+        println!(
+            "{} episodes, {:.1} s in all, {} takeovers",
+            stats.episodes, stats.total_duration_s, stats.takeovers
+        );
+        println!("by status: {:?}", stats.by_status);
+        println!("by source: {:?}", stats.by_source);
+        println!("by garment: {:?}", stats.by_garment);
+        println!("labels: {:?}", stats.labels);
+    }
+    Ok(())
+}
+
+fn label(args: LabelArgs) -> Result<()> {
+    let outcome = match (args.win, args.lose) {
+        (true, false) => LabelOutcome::Win,
+        (false, true) => LabelOutcome::Lose,
+        _ => bail!("give exactly one of --win and --lose"),
+    };
+    let annotator = args
+        .annotator
+        .or_else(|| std::env::var("USER").ok())
+        .unwrap_or_else(|| "unknown".into());
+    let dataset = open(&args.dir)?;
+    let label = dataset
+        .catalog()
+        .label(&args.id, &args.pref, outcome, &annotator)?;
+    println!(
+        "labelled {} a {:?} for {}/{} (by {}, {})",
+        label.episode_id,
+        label.outcome,
+        label.garment,
+        label.preference,
+        label.annotator,
+        label.labelled_at
+    );
+    Ok(())
+}
+
+fn recover(dir: PathBuf, json: bool) -> Result<()> {
+    let mut dataset = Dataset::open(&dir)?;
+    let reports = dataset.recover_all()?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&reports)?);
+        return Ok(());
+    }
+    for report in &reports {
+        println!(
+            "{} ({}): {:?}",
+            report.id,
+            report.file.display(),
+            report.action
+        );
+    }
+    let total = dataset.catalog().episodes()?.len();
+    println!(
+        "checked {total} episodes: {} needed attention",
+        reports.len()
+    );
+    Ok(())
+}

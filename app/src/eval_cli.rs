@@ -1,0 +1,233 @@
+//! `crease eval`: rolls a checkpoint out in the simulated rig and reports the paper's step-wise
+//! score (mean and standard deviation over runs) with the end reason of every run.
+//!
+//! The loop runs at the policy rate (10 Hz, the sim's control rate): observe, and when the
+//! executed slice of the last chunk is used up, sample a new chunk. Simulated time stands still
+//! while the policy thinks, so results do not depend on the machine's speed.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, checkpoint};
+use rig::{ACTION_DIM, RigCommand, Robot, SafetyFilter};
+use serde::Serialize;
+use sim::{SimOptions, SimRig, Task, TaskLibrary};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Checkpoint folder.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Garment: trousers, sleeves or tshirt.
+    #[arg(long)]
+    garment: String,
+    /// Preference whose folding sequence is scored.
+    #[arg(long)]
+    pref: String,
+    /// Number of evaluation episodes (seeds SEED, SEED+1, ...).
+    #[arg(long, default_value_t = 10)]
+    runs: u64,
+    /// First seed; the default keeps clear of the seeds demonstrations are recorded with.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Folder with garment files. Default: $CREASE_ASSETS, else ./assets, else built in.
+    #[arg(long)]
+    assets: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct Run {
+    seed: u64,
+    score: f64,
+    end_reason: String,
+    /// The end in words, with its details.
+    end_detail: Option<String>,
+    sim_seconds: f64,
+}
+
+#[derive(Serialize)]
+struct Report {
+    checkpoint: String,
+    task: String,
+    runs: Vec<Run>,
+    score_mean: f64,
+    score_std: f64,
+    /// Fraction of runs with score >= 0.75 (the paper's success threshold).
+    success_rate: f64,
+    end_reasons: BTreeMap<String, usize>,
+    device: String,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let device = policy::device::select_device();
+    let (policy, _) = checkpoint::load(&args.checkpoint, device)?;
+    let library = match &args.assets {
+        Some(dir) => TaskLibrary::load_dir(dir),
+        None => TaskLibrary::load_default(),
+    }
+    .context("loading the garments")?;
+    let task = library
+        .task(&args.garment, &args.pref)
+        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
+    let image_size = match &policy.config.observation {
+        ObservationConfig::Images {
+            image_size: [h, w],
+            cameras,
+            ..
+        } => {
+            if h != w {
+                bail!(
+                    "{}: the simulator renders square images, the policy reads {w}x{h}",
+                    args.checkpoint.display()
+                );
+            }
+            for camera in cameras {
+                if !task.cameras().contains(camera) {
+                    bail!(
+                        "the policy reads camera {camera}, task {} has {}",
+                        task.key(),
+                        task.cameras().join(", ")
+                    );
+                }
+            }
+            *h as u32
+        }
+        ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
+    };
+    let bar = ProgressBar::new(args.runs);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "evaluating {bar:30} {pos}/{len} runs [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let mut runs = Vec::new();
+    for k in 0..args.runs {
+        let seed = args.seed + k;
+        let run = rollout(&policy, &task, seed, image_size)?;
+        bar.set_message(format!("last score {:.2}", run.score));
+        bar.inc(1);
+        runs.push(run);
+    }
+    bar.finish_and_clear();
+    let n = runs.len() as f64;
+    let mean = runs.iter().map(|r| r.score).sum::<f64>() / n;
+    let std = (runs.iter().map(|r| (r.score - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let mut end_reasons = BTreeMap::new();
+    for run in &runs {
+        *end_reasons.entry(run.end_reason.clone()).or_insert(0) += 1;
+    }
+    let report = Report {
+        checkpoint: args.checkpoint.display().to_string(),
+        task: task.key(),
+        success_rate: runs.iter().filter(|r| r.score >= 0.75).count() as f64 / n,
+        runs,
+        score_mean: mean,
+        score_std: std,
+        end_reasons,
+        device: policy::device::describe(device),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for run in &report.runs {
+            println!(
+                "seed {:>8}  score {:.3}  {:>6.1} s  {}",
+                run.seed, run.score, run.sim_seconds, run.end_reason
+            );
+        }
+        println!(
+            "{}: score {:.3} +- {:.3} over {} runs, success rate {:.2}",
+            report.task,
+            report.score_mean,
+            report.score_std,
+            report.runs.len(),
+            report.success_rate
+        );
+        for (reason, count) in &report.end_reasons {
+            println!("  {count} x {reason}");
+        }
+    }
+    Ok(())
+}
+
+/// One episode driven by the policy.
+fn rollout(policy: &DiffusionPolicy, task: &Task, seed: u64, image_size: u32) -> Result<Run> {
+    let options = SimOptions {
+        image_width: image_size,
+        image_height: image_size,
+    };
+    let mut rig = SimRig::new(task, seed, options);
+    let mut filter = SafetyFilter::new(rig.description());
+    let to = policy.config.n_obs_steps;
+    let mut history: VecDeque<ObservationStep> = VecDeque::with_capacity(to);
+    let mut queue: VecDeque<Vec<f64>> = VecDeque::new();
+    loop {
+        let observation = observe(&rig, policy)?;
+        if history.is_empty() {
+            // The first window repeats the first observation, as in training.
+            history.extend(std::iter::repeat_n(observation.clone(), to - 1));
+        }
+        history.push_back(observation);
+        while history.len() > to {
+            history.pop_front();
+        }
+        if rig.is_done() {
+            break;
+        }
+        if queue.is_empty() {
+            let window: Vec<ObservationStep> = history.iter().cloned().collect();
+            queue.extend(policy.act(&window)?);
+        }
+        let action = queue.pop_front().expect("a chunk has at least one action");
+        let mut v = [0.0; ACTION_DIM];
+        v.copy_from_slice(&action[..ACTION_DIM]);
+        rig.drive(&mut filter, &RigCommand::from_vector(&v));
+    }
+    let report = rig.score();
+    Ok(Run {
+        seed,
+        score: report.score,
+        end_reason: report.end.map_or("none".into(), |r| r.to_string()),
+        end_detail: report.end_detail.clone(),
+        sim_seconds: rig.time_s(),
+    })
+}
+
+/// The policy's view of the rig now: state (plus landmarks for low-dimensional policies) and
+/// the images of its cameras.
+fn observe(rig: &SimRig, policy: &DiffusionPolicy) -> Result<ObservationStep> {
+    let mut state: Vec<f64> = rig.state().to_vector().to_vec();
+    let images = match &policy.config.observation {
+        ObservationConfig::LowDim { .. } => {
+            state.extend(rig.landmarks().iter().flat_map(|(_, p)| *p));
+            Vec::new()
+        }
+        ObservationConfig::Images { cameras, .. } => {
+            let size = rig.options().image_width;
+            cameras
+                .iter()
+                .map(|name| {
+                    let rgb = rig
+                        .render(name, size, size)
+                        .with_context(|| format!("rendering camera {name}"))?;
+                    Ok(Image {
+                        width: size as usize,
+                        height: size as usize,
+                        rgb,
+                    })
+                })
+                .collect::<Result<_>>()?
+        }
+    };
+    Ok(ObservationStep { state, images })
+}

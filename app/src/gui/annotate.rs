@@ -1,0 +1,809 @@
+//! The annotator's tab: the episode browser, playback of an episode from its MCAP file with the
+//! takeover segments on the timeline, win / lose labels for the active preference with undo and
+//! history, and the preference manager. Everything goes through the recorder's catalog and
+//! reader; files are read on worker threads, never on the GUI thread.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::time::{Duration, Instant};
+
+use eframe::egui::{self, Color32, Key, RichText, Sense, Stroke, TextureHandle, Vec2};
+use recorder::{
+    Catalog, ControlSource, EpisodeReader, EpisodeRow, EpisodeStatus, Label, LabelOutcome,
+    Preference,
+};
+use rig::{CameraFrame, FramePixels};
+
+use super::app::CreaseApp;
+use super::service::DISCARDED;
+use super::views::{self, CameraTextures};
+
+/// Label keys, shown on the buttons.
+pub const WIN_KEY: Key = Key::W;
+pub const LOSE_KEY: Key = Key::L;
+pub const UNDO_KEY: Key = Key::U;
+pub const PLAY_KEY: Key = Key::P;
+
+/// How often the episode list is re-read from the catalog (other recorders write to it too).
+const REFRESH_EVERY: Duration = Duration::from_secs(2);
+
+/// How the episode list is ordered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SortOrder {
+    #[default]
+    NewestFirst,
+    OldestFirst,
+    LongestFirst,
+}
+
+/// The Annotate tab's own state.
+#[derive(Default)]
+pub struct AnnotateTab {
+    catalog: Option<(PathBuf, Catalog)>,
+    rows: Vec<EpisodeRow>,
+    labels: Vec<Label>,
+    refreshed: Option<Instant>,
+    /// The preference labels are given for, per garment.
+    active_preference: HashMap<String, String>,
+    pub search: String,
+    pub unlabelled_first: bool,
+    pub sort: SortOrder,
+    selected: Option<String>,
+    playback: Option<Playback>,
+    loading: Option<(String, Receiver<Result<EpisodeReader, String>>)>,
+    thumbnails: Thumbnails,
+    /// Labels given in this session, newest last, with the label they replaced.
+    undo: Vec<(Label, Option<Label>)>,
+    new_preference: (String, String),
+    error: Option<String>,
+    textures: CameraTextures,
+}
+
+struct Playback {
+    reader: Arc<EpisodeReader>,
+    time_ns: u64,
+    playing: bool,
+    last_frame: Instant,
+    /// The frames shown, kept so their textures are not re-uploaded while time stands still.
+    shown: Vec<(u64, Arc<CameraFrame>)>,
+}
+
+/// Draws the tab.
+pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let dataset = app.settings.dataset.clone();
+    let tab = &mut app.annotate;
+    tab.refresh(&dataset);
+    tab.poll_loading();
+    tab.thumbnails.poll(ui.ctx());
+    let annotator = app.settings.operator.clone();
+    label_keys(tab, ui.ctx(), &annotator);
+
+    // An annotator opening the tab wants the next episode to label: the first unlabelled one.
+    if tab.selected.is_none() {
+        let first = tab
+            .rows
+            .iter()
+            .find(|r| tab.label_of(r).is_none() && r.status != EpisodeStatus::Corrupt)
+            .map(|r| r.id.clone());
+        if let Some(id) = first {
+            tab.select(&id, &dataset);
+        }
+    }
+    egui::Panel::left("episode_browser")
+        .resizable(true)
+        .default_size(470.0)
+        .show(ui, |ui| browser(tab, ui, &dataset));
+    egui::Panel::right("labels")
+        .resizable(true)
+        .default_size(300.0)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| {
+                label_panel(tab, ui, &annotator);
+                ui.separator();
+                preference_manager(tab, ui);
+            })
+        });
+    egui::CentralPanel::default_margins().show(ui, |ui| playback(tab, ui));
+}
+
+impl AnnotateTab {
+    /// Opens the catalog of `dataset` (again, when the folder changed) and re-reads the list now
+    /// and then.
+    fn refresh(&mut self, dataset: &Path) {
+        let stale = self.refreshed.is_none_or(|t| t.elapsed() > REFRESH_EVERY);
+        if self
+            .catalog
+            .as_ref()
+            .is_none_or(|(root, _)| root != dataset)
+        {
+            self.catalog = None;
+            self.rows.clear();
+            let file = dataset.join(recorder::dataset::CATALOG_FILE);
+            if !file.is_file() {
+                self.error = Some(format!(
+                    "{} has no dataset yet: record an episode in the Record tab, or choose another \
+                     dataset folder there.",
+                    dataset.display()
+                ));
+                return;
+            }
+            match Catalog::open(&file) {
+                Ok(catalog) => {
+                    self.catalog = Some((dataset.to_path_buf(), catalog));
+                    self.error = None;
+                }
+                Err(error) => {
+                    self.error = Some(format!(
+                        "{error}. Check the dataset folder in the Record tab."
+                    ));
+                    return;
+                }
+            }
+        } else if !stale {
+            return;
+        }
+        self.reload();
+    }
+
+    fn reload(&mut self) {
+        let Some((root, catalog)) = &self.catalog else {
+            return;
+        };
+        match catalog
+            .episodes()
+            .and_then(|rows| Ok((rows, catalog.current_labels()?)))
+        {
+            Ok((rows, labels)) => {
+                self.rows = rows
+                    .into_iter()
+                    .filter(|r| r.problem.as_deref() != Some(DISCARDED))
+                    .collect();
+                self.labels = labels;
+                for row in &self.rows {
+                    if matches!(
+                        row.status,
+                        EpisodeStatus::Complete | EpisodeStatus::Recovered
+                    ) {
+                        self.thumbnails.want(&row.id, root.join(&row.file));
+                    }
+                }
+            }
+            Err(error) => self.error = Some(format!("{error}")),
+        }
+        self.refreshed = Some(Instant::now());
+    }
+
+    fn active_preference(&self, garment: &str) -> Option<String> {
+        self.active_preference.get(garment).cloned().or_else(|| {
+            let (_, catalog) = self.catalog.as_ref()?;
+            catalog
+                .preferences(garment)
+                .ok()?
+                .first()
+                .map(|p| p.name.clone())
+        })
+    }
+
+    /// The current label of `id` for the active preference of its garment.
+    fn label_of(&self, row: &EpisodeRow) -> Option<&Label> {
+        let preference = self.active_preference(&row.garment)?;
+        self.labels
+            .iter()
+            .find(|l| l.episode_id == row.id && l.preference == preference)
+    }
+
+    fn select(&mut self, id: &str, dataset: &Path) {
+        if self.selected.as_deref() == Some(id) {
+            return;
+        }
+        self.selected = Some(id.to_string());
+        self.playback = None;
+        let Some(row) = self.rows.iter().find(|r| r.id == id) else {
+            return;
+        };
+        let path = dataset.join(&row.file);
+        let (done, result) = channel();
+        std::thread::spawn(move || {
+            let _ = done.send(EpisodeReader::open(&path).map_err(|e| e.to_string()));
+        });
+        self.loading = Some((id.to_string(), result));
+    }
+
+    fn poll_loading(&mut self) {
+        let Some((id, result)) = &self.loading else {
+            return;
+        };
+        match result.try_recv() {
+            Ok(Ok(reader)) => {
+                if self.selected.as_ref() == Some(id) {
+                    let start = reader.time_range().0;
+                    self.playback = Some(Playback {
+                        reader: Arc::new(reader),
+                        time_ns: start,
+                        playing: false,
+                        last_frame: Instant::now(),
+                        shown: Vec::new(),
+                    });
+                }
+                self.loading = None;
+            }
+            Ok(Err(error)) => {
+                self.error = Some(format!(
+                    "cannot play episode {id}: {error}. Run `crease dataset recover DIR` on the \
+                     dataset, then select it again."
+                ));
+                self.loading = None;
+            }
+            Err(_) => {}
+        }
+    }
+
+    /// Labels the selected episode for the active preference and remembers it for undo.
+    fn give_label(&mut self, outcome: LabelOutcome, annotator: &str) {
+        let Some(row) = self.selected_row().cloned() else {
+            self.error = Some("Select an episode in the list first.".into());
+            return;
+        };
+        let Some(preference) = self.active_preference(&row.garment) else {
+            self.error = Some(format!(
+                "{} has no preferences yet: create one in the preference manager on the right.",
+                row.garment
+            ));
+            return;
+        };
+        let previous = self.label_of(&row).cloned();
+        let Some((_, catalog)) = &self.catalog else {
+            return;
+        };
+        match catalog.label(&row.id, &preference, outcome, annotator) {
+            Ok(label) => {
+                self.undo.push((label, previous));
+                self.error = None;
+            }
+            Err(error) => self.error = Some(error.to_string()),
+        }
+        self.reload();
+    }
+
+    /// Undoes the newest label of this session by restoring the one it replaced.
+    fn undo_label(&mut self, annotator: &str) {
+        let Some((label, previous)) = self.undo.pop() else {
+            self.error = Some("Nothing to undo in this session.".into());
+            return;
+        };
+        let Some((_, catalog)) = &self.catalog else {
+            return;
+        };
+        match previous {
+            Some(previous) => {
+                if let Err(error) = catalog.label(
+                    &previous.episode_id,
+                    &previous.preference,
+                    previous.outcome,
+                    annotator,
+                ) {
+                    self.error = Some(error.to_string());
+                }
+            }
+            None => {
+                // The catalog keeps every label and has no way to retract one; flipping it is
+                // the closest, and the history shows what happened.
+                self.error = Some(format!(
+                    "Episode {} had no label for {} before; the catalog cannot retract a label, \
+                     so it stays {}. Relabel it if that is wrong.",
+                    label.episode_id,
+                    label.preference,
+                    outcome_name(label.outcome)
+                ));
+            }
+        }
+        self.reload();
+    }
+
+    /// Whether an episode is loaded for playback.
+    #[cfg(test)]
+    pub fn is_playing_back(&self) -> bool {
+        self.playback.is_some()
+    }
+
+    fn selected_row(&self) -> Option<&EpisodeRow> {
+        let id = self.selected.as_ref()?;
+        self.rows.iter().find(|r| &r.id == id)
+    }
+
+    /// The rows as filtered and sorted by the controls.
+    pub fn visible_rows(&self) -> Vec<&EpisodeRow> {
+        let needle = self.search.to_lowercase();
+        let mut rows: Vec<&EpisodeRow> = self
+            .rows
+            .iter()
+            .filter(|r| {
+                needle.is_empty()
+                    || [&r.id, &r.garment, &r.operator, &r.source]
+                        .iter()
+                        .any(|f| f.to_lowercase().contains(&needle))
+                    || r.preference
+                        .as_ref()
+                        .is_some_and(|p| p.to_lowercase().contains(&needle))
+            })
+            .collect();
+        match self.sort {
+            SortOrder::NewestFirst => rows.sort_by(|a, b| b.id.cmp(&a.id)),
+            SortOrder::OldestFirst => rows.sort_by(|a, b| a.id.cmp(&b.id)),
+            SortOrder::LongestFirst => rows.sort_by(|a, b| {
+                b.duration_s
+                    .unwrap_or(0.0)
+                    .total_cmp(&a.duration_s.unwrap_or(0.0))
+            }),
+        }
+        if self.unlabelled_first {
+            // A stable sort keeps the chosen order within each group.
+            rows.sort_by_key(|r| self.label_of(r).is_some());
+        }
+        rows
+    }
+}
+
+fn outcome_name(outcome: LabelOutcome) -> &'static str {
+    match outcome {
+        LabelOutcome::Win => "win",
+        LabelOutcome::Lose => "lose",
+    }
+}
+
+fn label_keys(tab: &mut AnnotateTab, ctx: &egui::Context, annotator: &str) {
+    if ctx.egui_wants_keyboard_input() {
+        return;
+    }
+    let (win, lose, undo) = ctx.input(|i| {
+        (
+            i.key_pressed(WIN_KEY),
+            i.key_pressed(LOSE_KEY),
+            i.key_pressed(UNDO_KEY) || (i.modifiers.command && i.key_pressed(Key::Z)),
+        )
+    });
+    if win {
+        tab.give_label(LabelOutcome::Win, annotator);
+    } else if lose {
+        tab.give_label(LabelOutcome::Lose, annotator);
+    } else if undo {
+        tab.undo_label(annotator);
+    }
+}
+
+fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
+    ui.heading("Episodes");
+    views::text_field(ui, "Search", &mut tab.search);
+    ui.horizontal(|ui| {
+        ui.checkbox(&mut tab.unlabelled_first, "Unlabelled first");
+        egui::ComboBox::from_id_salt("sort")
+            .selected_text(match tab.sort {
+                SortOrder::NewestFirst => "newest first",
+                SortOrder::OldestFirst => "oldest first",
+                SortOrder::LongestFirst => "longest first",
+            })
+            .show_ui(ui, |ui| {
+                ui.selectable_value(&mut tab.sort, SortOrder::NewestFirst, "newest first");
+                ui.selectable_value(&mut tab.sort, SortOrder::OldestFirst, "oldest first");
+                ui.selectable_value(&mut tab.sort, SortOrder::LongestFirst, "longest first");
+            });
+    });
+    if let Some(error) = &tab.error {
+        ui.label(RichText::new(error).color(Color32::LIGHT_RED));
+    }
+    let mut clicked = None;
+    let rows: Vec<EpisodeRow> = tab.visible_rows().into_iter().cloned().collect();
+    ui.label(format!("{} episodes", rows.len()));
+    egui::ScrollArea::vertical().show(ui, |ui| {
+        for row in &rows {
+            let selected = tab.selected.as_ref() == Some(&row.id);
+            let label = tab.label_of(row).map(|l| l.outcome);
+            let frame = egui::Frame::new()
+                .fill(if selected {
+                    Color32::from_rgb(40, 60, 90)
+                } else {
+                    Color32::from_gray(32)
+                })
+                .inner_margin(4.0)
+                .corner_radius(4.0);
+            let response = frame
+                .show(ui, |ui| {
+                    ui.horizontal(|ui| {
+                        match tab.thumbnails.get(&row.id) {
+                            Some(texture) => {
+                                ui.add(egui::Image::new((texture.id(), Vec2::splat(56.0))));
+                            }
+                            None => views::no_image(ui, Vec2::splat(56.0), "…"),
+                        }
+                        ui.vertical(|ui| {
+                            if ui
+                                .selectable_label(selected, RichText::new(&row.id).monospace())
+                                .clicked()
+                            {
+                                clicked = Some(row.id.clone());
+                            }
+                            ui.label(format!(
+                                "{} · {} · {} · {}",
+                                row.garment,
+                                row.preference.as_deref().unwrap_or("no preference"),
+                                row.source,
+                                row.duration_s
+                                    .map(|d| format!("{d:.1} s"))
+                                    .unwrap_or_else(|| "recording".into()),
+                            ));
+                            ui.horizontal(|ui| {
+                                if row.takeovers > 0 {
+                                    ui.label(
+                                        RichText::new(format!("{} takeovers", row.takeovers))
+                                            .color(Color32::from_rgb(255, 170, 60)),
+                                    );
+                                }
+                                if row.status != EpisodeStatus::Complete {
+                                    ui.label(
+                                        RichText::new(format!("{:?}", row.status).to_lowercase())
+                                            .color(Color32::YELLOW),
+                                    );
+                                }
+                                match label {
+                                    Some(LabelOutcome::Win) => ui
+                                        .label(RichText::new("WIN").strong().color(Color32::GREEN)),
+                                    Some(LabelOutcome::Lose) => ui.label(
+                                        RichText::new("LOSE")
+                                            .strong()
+                                            .color(Color32::from_rgb(255, 90, 90)),
+                                    ),
+                                    None => ui.label(RichText::new("unlabelled").weak()),
+                                };
+                            });
+                        });
+                    });
+                })
+                .response
+                .interact(Sense::click());
+            if response.clicked() {
+                clicked = Some(row.id.clone());
+            }
+        }
+    });
+    if let Some(id) = clicked {
+        tab.select(&id, dataset);
+    }
+}
+
+fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
+    ui.heading("Label");
+    let Some(row) = tab.selected_row().cloned() else {
+        ui.label("Select an episode on the left.");
+        return;
+    };
+    let preferences = tab
+        .catalog
+        .as_ref()
+        .and_then(|(_, c)| c.preferences(&row.garment).ok())
+        .unwrap_or_default();
+    let active = tab.active_preference(&row.garment);
+    ui.label(format!("Active preference for {}:", row.garment));
+    egui::ComboBox::from_id_salt("active_preference")
+        .selected_text(active.clone().unwrap_or_else(|| "none yet".into()))
+        .show_ui(ui, |ui| {
+            for p in &preferences {
+                if ui
+                    .selectable_label(
+                        active.as_deref() == Some(&p.name),
+                        format!("{}: {}", p.name, p.description),
+                    )
+                    .clicked()
+                {
+                    tab.active_preference
+                        .insert(row.garment.clone(), p.name.clone());
+                }
+            }
+        });
+    if let Some(p) = preferences
+        .iter()
+        .find(|p| Some(&p.name) == active.as_ref())
+    {
+        ui.label(RichText::new(&p.description).italics());
+    }
+    ui.horizontal(|ui| {
+        let win = egui::Button::new(
+            RichText::new(format!("WIN  ({})", WIN_KEY.name()))
+                .strong()
+                .size(18.0),
+        )
+        .fill(Color32::from_rgb(30, 110, 50));
+        if ui.add(win).clicked() {
+            tab.give_label(LabelOutcome::Win, annotator);
+        }
+        let lose = egui::Button::new(
+            RichText::new(format!("LOSE  ({})", LOSE_KEY.name()))
+                .strong()
+                .size(18.0),
+        )
+        .fill(Color32::from_rgb(130, 30, 30));
+        if ui.add(lose).clicked() {
+            tab.give_label(LabelOutcome::Lose, annotator);
+        }
+        if ui
+            .add_enabled(
+                !tab.undo.is_empty(),
+                egui::Button::new(format!("Undo  ({})", UNDO_KEY.name())),
+            )
+            .clicked()
+        {
+            tab.undo_label(annotator);
+        }
+    });
+    ui.label(RichText::new("History").strong());
+    let history = tab
+        .catalog
+        .as_ref()
+        .and_then(|(_, c)| c.label_history(&row.id).ok())
+        .unwrap_or_default();
+    if history.is_empty() {
+        ui.label(RichText::new("never labelled").weak());
+    }
+    for label in history.iter().rev() {
+        ui.label(format!(
+            "{} · {}: {} · {}",
+            label.labelled_at,
+            label.preference,
+            outcome_name(label.outcome),
+            label.annotator
+        ));
+    }
+}
+
+fn preference_manager(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
+    ui.heading("Preferences");
+    let Some(garment) = tab.selected_row().map(|r| r.garment.clone()) else {
+        ui.label("Select an episode to manage its garment's preferences.");
+        return;
+    };
+    let Some((_, catalog)) = &tab.catalog else {
+        return;
+    };
+    for p in catalog.preferences(&garment).unwrap_or_default() {
+        ui.label(format!("{}: {}", p.name, p.description));
+    }
+    ui.label(format!("New preference for {garment}:"));
+    views::text_field(ui, "name", &mut tab.new_preference.0);
+    views::text_field(ui, "description", &mut tab.new_preference.1);
+    let (name, description) = (
+        tab.new_preference.0.trim().to_string(),
+        tab.new_preference.1.trim().to_string(),
+    );
+    if ui
+        .add_enabled(!name.is_empty(), egui::Button::new("Create preference"))
+        .clicked()
+    {
+        let preference = Preference {
+            garment: garment.clone(),
+            name: name.clone(),
+            description,
+        };
+        match catalog.upsert_preference(&preference) {
+            Ok(()) => {
+                tab.active_preference.insert(garment, name);
+                tab.new_preference = Default::default();
+            }
+            Err(error) => tab.error = Some(error.to_string()),
+        }
+    }
+}
+
+fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
+    if let Some((id, _)) = &tab.loading {
+        ui.label(format!("Loading episode {id}…"));
+        ui.spinner();
+        return;
+    }
+    let Some(play) = &mut tab.playback else {
+        ui.label("Select an episode to play it back.");
+        return;
+    };
+    let reader = play.reader.clone();
+    let (start, end) = reader.time_range();
+    if play.playing {
+        let step = play.last_frame.elapsed().as_nanos() as u64;
+        play.time_ns = (play.time_ns + step).min(end);
+        if play.time_ns >= end {
+            play.playing = false;
+        }
+        ui.ctx().request_repaint();
+    }
+    play.last_frame = Instant::now();
+    ui.horizontal(|ui| {
+        let toggle = !ui.ctx().egui_wants_keyboard_input() && ui.input(|i| i.key_pressed(PLAY_KEY));
+        let text = format!(
+            "{}  ({})",
+            if play.playing { "Pause" } else { "Play" },
+            PLAY_KEY.name()
+        );
+        if ui.button(text).clicked() || toggle {
+            if play.time_ns >= end {
+                play.time_ns = start;
+            }
+            play.playing = !play.playing;
+        }
+        let mut t = (play.time_ns - start) as f64 * 1e-9;
+        let length = (end - start) as f64 * 1e-9;
+        let slider = egui::Slider::new(&mut t, 0.0..=length.max(1e-3))
+            .suffix(" s")
+            .show_value(true);
+        if ui
+            .add_sized([ui.available_width() - 20.0, 20.0], slider)
+            .changed()
+        {
+            play.time_ns = start + (t * 1e9) as u64;
+            play.playing = false;
+        }
+    });
+    timeline(ui, &reader, play.time_ns);
+    ui.label(format!(
+        "{} · {} · operator {} · seed {}",
+        reader.meta().garment,
+        reader
+            .meta()
+            .preference
+            .as_deref()
+            .unwrap_or("no preference"),
+        reader.meta().operator,
+        reader
+            .meta()
+            .seed
+            .map(|s| s.to_string())
+            .unwrap_or_else(|| "-".into()),
+    ));
+    // The frames at the scrubber's time, one per camera.
+    let cameras = reader.cameras();
+    let mut shown = Vec::new();
+    for camera in &cameras {
+        if let Some(stored) = reader.frame_at(camera, play.time_ns) {
+            let frame = match play
+                .shown
+                .iter()
+                .find(|(t, f)| *t == stored.capture_ns && f.camera == *camera)
+            {
+                Some((_, frame)) => frame.clone(),
+                None => Arc::new(CameraFrame {
+                    camera: camera.clone(),
+                    capture_ns: stored.capture_ns,
+                    width: 0,
+                    height: 0,
+                    pixels: FramePixels::Jpeg(stored.jpeg.clone()),
+                }),
+            };
+            shown.push((stored.capture_ns, frame));
+        }
+    }
+    play.shown = shown;
+    let size = Vec2::splat(
+        ((ui.available_width() - 16.0) / cameras.len().max(1) as f32).min(ui.available_height()),
+    );
+    let ctx = ui.ctx().clone();
+    ui.horizontal(|ui| {
+        for (_, frame) in &play.shown {
+            match tab
+                .textures
+                .texture(&ctx, &format!("playback/{}", frame.camera), frame)
+            {
+                Some(texture) => {
+                    views::show_image(ui, &texture, size, &frame.camera);
+                }
+                None => views::no_image(ui, size, "undecodable frame"),
+            }
+        }
+    });
+}
+
+/// The episode's timeline: who was in control (operator green, policy blue, hold yellow), the
+/// takeover segments in orange above, and the playhead.
+fn timeline(ui: &mut egui::Ui, reader: &EpisodeReader, now_ns: u64) {
+    let (start, end) = reader.time_range();
+    let (rect, _) = ui.allocate_exact_size(Vec2::new(ui.available_width(), 30.0), Sense::hover());
+    let painter = ui.painter();
+    painter.rect_filled(rect, 2.0, Color32::from_gray(25));
+    let span = (end - start).max(1) as f32;
+    let x = |t: u64| rect.left() + rect.width() * (t.saturating_sub(start) as f32 / span).min(1.0);
+    let sources = reader.control_sources();
+    for (k, (t, source)) in sources.iter().enumerate() {
+        let next = sources.get(k + 1).map(|s| s.0).unwrap_or(end);
+        let color = match source {
+            ControlSource::Operator => Color32::from_rgb(60, 150, 80),
+            ControlSource::Policy => Color32::from_rgb(60, 110, 200),
+            ControlSource::Hold => Color32::from_rgb(170, 150, 50),
+        };
+        let band = egui::Rect::from_x_y_ranges(x(*t)..=x(next), rect.center().y..=rect.bottom());
+        painter.rect_filled(band, 0.0, color);
+    }
+    for segment in reader.takeovers() {
+        let band = egui::Rect::from_x_y_ranges(
+            x(segment.start_ns)..=x(segment.end_ns.unwrap_or(end)),
+            rect.top()..=rect.center().y,
+        );
+        painter.rect_filled(band, 0.0, Color32::from_rgb(255, 150, 40));
+    }
+    let head = x(now_ns);
+    painter.line_segment(
+        [
+            egui::pos2(head, rect.top()),
+            egui::pos2(head, rect.bottom()),
+        ],
+        Stroke::new(2.0, Color32::WHITE),
+    );
+}
+
+/// First bird's-eye frames of episodes, decoded on a worker thread for the browser.
+struct Thumbnails {
+    requests: Sender<(String, PathBuf)>,
+    results: Receiver<(String, Option<egui::ColorImage>)>,
+    asked: std::collections::HashSet<String>,
+    textures: HashMap<String, TextureHandle>,
+}
+
+impl Default for Thumbnails {
+    fn default() -> Self {
+        let (requests, inbox) = channel::<(String, PathBuf)>();
+        let (outbox, results) = channel();
+        std::thread::Builder::new()
+            .name("thumbnails".into())
+            .spawn(move || {
+                for (id, path) in inbox {
+                    let image = thumbnail(&path);
+                    if outbox.send((id, image)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("starting the thumbnail thread");
+        Thumbnails {
+            requests,
+            results,
+            asked: Default::default(),
+            textures: HashMap::new(),
+        }
+    }
+}
+
+impl Thumbnails {
+    fn want(&mut self, id: &str, path: PathBuf) {
+        if self.asked.insert(id.to_string()) {
+            let _ = self.requests.send((id.to_string(), path));
+        }
+    }
+
+    fn poll(&mut self, ctx: &egui::Context) {
+        while let Ok((id, image)) = self.results.try_recv() {
+            if let Some(image) = image {
+                let texture =
+                    ctx.load_texture(format!("thumb/{id}"), image, egui::TextureOptions::LINEAR);
+                self.textures.insert(id, texture);
+            }
+        }
+    }
+
+    fn get(&self, id: &str) -> Option<&TextureHandle> {
+        self.textures.get(id)
+    }
+}
+
+/// The first frame of the episode's first camera (bird's eye when it has one).
+fn thumbnail(path: &Path) -> Option<egui::ColorImage> {
+    let reader = EpisodeReader::open(path).ok()?;
+    let cameras = reader.cameras();
+    let camera = cameras
+        .iter()
+        .find(|c| c.as_str() == "birdseye")
+        .or(cameras.first())?;
+    let stored = reader.frames(camera).first()?;
+    views::color_image(&CameraFrame {
+        camera: camera.clone(),
+        capture_ns: stored.capture_ns,
+        width: 0,
+        height: 0,
+        pixels: FramePixels::Jpeg(stored.jpeg.clone()),
+    })
+}

@@ -1,0 +1,425 @@
+//! The window: tabs for the four jobs, the always-visible e-stop, the status bar, and the glue
+//! between the GUI and the rig service.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use eframe::egui::{self, Color32, Key, RichText};
+
+use super::GuiArgs;
+use super::annotate::AnnotateTab;
+use super::live_rig::{self, RigChoice};
+use super::operate::OperateTab;
+use super::record::RecordTab;
+use super::service::{InControl, Request, RigService, Snapshot};
+use super::settings::{Settings, Tab};
+use super::views::CameraTextures;
+
+/// The e-stop key, shown on the button.
+pub const ESTOP_KEY: Key = Key::Escape;
+/// Clears a latched e-stop (the teleop crate's keyboard binding too).
+pub const CLEAR_ESTOP_KEY: Key = Key::Enter;
+
+/// The crease window's state.
+pub struct CreaseApp {
+    pub(super) settings: Settings,
+    pub(super) service: Option<RigService>,
+    /// Why the rig service could not start, with what to do.
+    pub(super) service_error: Option<String>,
+    pub(super) snapshot: Arc<Snapshot>,
+    pub(super) textures: CameraTextures,
+    pub(super) record: RecordTab,
+    pub(super) annotate: AnnotateTab,
+    pub(super) operate: OperateTab,
+    /// Garments and preferences offered by the simulator, for the selectors.
+    pub(super) tasks: Vec<(String, Vec<(String, String)>)>,
+    fps: FpsMeter,
+    args: GuiArgs,
+    started: Instant,
+    screenshot: Option<ScreenshotState>,
+}
+
+struct ScreenshotState {
+    path: PathBuf,
+    requested: bool,
+    done: Arc<AtomicBool>,
+}
+
+impl CreaseApp {
+    /// The window's state, with the rig service started on the remembered (or given) rig.
+    pub fn new(cc: &eframe::CreationContext<'_>, args: GuiArgs, tab: Option<Tab>) -> Self {
+        let mut settings = Settings::load(cc.storage);
+        if let Some(tab) = tab {
+            settings.tab = tab;
+        }
+        if let Some(dataset) = &args.dataset {
+            settings.dataset = dataset.clone();
+        }
+        if let (Some(garment), Some(preference)) = (&args.garment, &args.pref) {
+            settings.rig = RigChoice::Simulated {
+                garment: garment.clone(),
+                preference: preference.clone(),
+                seed: 0,
+            };
+        }
+        if let Some(config) = &args.rig {
+            settings.rig = RigChoice::Hardware {
+                config: config.clone(),
+            };
+        }
+        let (tasks, tasks_error) = match live_rig::simulated_tasks() {
+            Ok(tasks) => (tasks, None),
+            Err(error) => (Vec::new(), Some(format!("{error:#}"))),
+        };
+        let ctx = cc.egui_ctx.clone();
+        let (service, service_error) =
+            match RigService::start(settings.rig.clone(), move || ctx.request_repaint()) {
+                Ok(service) => (Some(service), tasks_error),
+                Err(error) => (
+                    None,
+                    Some(format!(
+                        "{error:#}. Restart crease; if it happens again, report it."
+                    )),
+                ),
+            };
+        let screenshot = args.screenshot.clone().map(|path| ScreenshotState {
+            path,
+            requested: false,
+            done: Arc::new(AtomicBool::new(false)),
+        });
+        let mut operate = OperateTab::default();
+        if let Some(dir) = &args.checkpoints {
+            operate.folder = dir.display().to_string();
+        }
+        CreaseApp {
+            settings,
+            service,
+            service_error,
+            snapshot: Arc::new(Snapshot::empty()),
+            textures: CameraTextures::default(),
+            record: RecordTab::default(),
+            annotate: AnnotateTab::default(),
+            operate,
+            tasks,
+            fps: FpsMeter::new(),
+            args,
+            started: Instant::now(),
+            screenshot,
+        }
+    }
+
+    /// Sends a request to the rig service, if it runs.
+    pub(super) fn request(&self, request: Request) {
+        if let Some(service) = &self.service {
+            service.send(request);
+        }
+    }
+
+    /// The newest snapshot shown.
+    #[cfg(test)]
+    pub fn snapshot(&self) -> &Snapshot {
+        &self.snapshot
+    }
+
+    fn top_bar(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal(|ui| {
+            ui.heading("crease");
+            ui.separator();
+            for tab in Tab::ALL {
+                let text = format!("{}  ({})", tab.title(), tab.role());
+                if ui
+                    .selectable_label(self.settings.tab == tab, RichText::new(text).size(16.0))
+                    .clicked()
+                {
+                    self.settings.tab = tab;
+                }
+            }
+            ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                self.estop_button(ui);
+            });
+        });
+    }
+
+    fn estop_button(&mut self, ui: &mut egui::Ui) {
+        let latched = self.snapshot.estop.is_some();
+        if latched {
+            if ui.button("Clear e-stop  (Enter)").clicked() {
+                self.request(Request::ClearEStop);
+            }
+        }
+        let text = RichText::new(if latched {
+            "E-STOPPED"
+        } else {
+            "E-STOP  (Esc)"
+        })
+        .size(18.0)
+        .strong()
+        .color(Color32::WHITE);
+        let button = egui::Button::new(text)
+            .fill(Color32::from_rgb(200, 30, 30))
+            .min_size(egui::vec2(150.0, 34.0));
+        if ui.add(button).clicked() {
+            self.request(Request::EStop("e-stop button".into()));
+        }
+    }
+
+    fn status_bar(&mut self, ui: &mut egui::Ui) {
+        let snapshot = self.snapshot.clone();
+        ui.horizontal(|ui| {
+            let (text, color) = control_badge(&snapshot);
+            ui.label(
+                RichText::new(text)
+                    .strong()
+                    .color(Color32::BLACK)
+                    .background_color(color),
+            );
+            ui.separator();
+            match (&snapshot.rig, &snapshot.task) {
+                (Some(rig), Some(task)) => {
+                    ui.label(format!(
+                        "rig: {} · {}/{}",
+                        rig.name, task.garment, task.preference
+                    ));
+                }
+                _ => {
+                    ui.label("no rig open");
+                }
+            }
+            ui.separator();
+            ui.label(format!(
+                "rig clock {:.1} s · control {:.1} Hz",
+                snapshot.time_ns as f64 * 1e-9,
+                snapshot.loop_hz
+            ));
+            if let Some(score) = snapshot.score {
+                ui.separator();
+                ui.label(format!("sim score {score:.2}"));
+            }
+            ui.separator();
+            ui.label(format!("window {:.0} fps", self.fps.fps));
+            if let Some(recording) = &snapshot.recording {
+                ui.separator();
+                ui.label(
+                    RichText::new(format!(
+                        "REC {}",
+                        format_duration(recording.started.elapsed())
+                    ))
+                    .color(Color32::RED)
+                    .strong(),
+                );
+            }
+            ui.separator();
+            ui.label(format!("dataset: {}", self.settings.dataset.display()));
+        });
+    }
+
+    /// An error banner where the user looks, with what to do next.
+    fn error_banner(&mut self, ui: &mut egui::Ui) {
+        let errors: Vec<String> = [self.service_error.clone(), self.snapshot.error.clone()]
+            .into_iter()
+            .flatten()
+            .collect();
+        for error in errors {
+            egui::Frame::new()
+                .fill(Color32::from_rgb(90, 20, 20))
+                .inner_margin(6.0)
+                .corner_radius(4.0)
+                .show(ui, |ui| {
+                    ui.label(RichText::new(error).color(Color32::WHITE));
+                });
+        }
+        if let Some(reason) = &self.snapshot.estop {
+            egui::Frame::new()
+                .fill(Color32::from_rgb(200, 30, 30))
+                .inner_margin(6.0)
+                .show(ui, |ui| {
+                    ui.label(
+                        RichText::new(format!(
+                            "E-STOP latched ({reason}): the arms hold. Make the workspace safe, then press \"Clear e-stop\" (Enter)."
+                        ))
+                        .color(Color32::WHITE)
+                        .strong(),
+                    );
+                });
+        }
+    }
+
+    fn global_keys(&mut self, ctx: &egui::Context) {
+        // The e-stop works even while a text field has focus.
+        if ctx.input(|i| i.key_pressed(ESTOP_KEY)) {
+            self.request(Request::EStop("e-stop key (Esc)".into()));
+        } else if self.snapshot.estop.is_some()
+            && !ctx.egui_wants_keyboard_input()
+            && ctx.input(|i| i.key_pressed(CLEAR_ESTOP_KEY))
+        {
+            self.request(Request::ClearEStop);
+        }
+    }
+
+    fn screenshot_and_exit(&mut self, ctx: &egui::Context) {
+        if let Some(after) = self.args.exit_after {
+            if self.started.elapsed().as_secs_f64() >= after {
+                ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+            }
+        }
+        let cameras_live = !self.snapshot.frames.is_empty() || self.snapshot.rig.is_none();
+        let Some(shot) = &mut self.screenshot else {
+            return;
+        };
+        if shot.done.load(Ordering::SeqCst) {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+            return;
+        }
+        // Give the cameras and the layout a few seconds to settle before the picture.
+        if !shot.requested && cameras_live && self.started.elapsed() > Duration::from_secs(4) {
+            shot.requested = true;
+            let path = shot.path.clone();
+            let done = shot.done.clone();
+            let repaint = ctx.clone();
+            ctx.request_screenshot(move |image| {
+                if let Err(error) = save_png(&path, &image) {
+                    eprintln!("error: cannot save the screenshot: {error:#}");
+                } else {
+                    eprintln!("screenshot saved to {}", path.display());
+                }
+                done.store(true, Ordering::SeqCst);
+                repaint.request_repaint();
+            });
+        }
+        ctx.request_repaint();
+    }
+}
+
+impl eframe::App for CreaseApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        let ctx = ui.ctx().clone();
+        if let Some(service) = &self.service {
+            self.snapshot = service.latest().0;
+        }
+        self.global_keys(&ctx);
+        egui::Panel::top("tabs").show(ui, |ui| self.top_bar(ui));
+        egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
+        egui::CentralPanel::default_margins().show(ui, |ui| {
+            self.error_banner(ui);
+            match self.settings.tab {
+                Tab::Record => super::record::show(self, ui),
+                Tab::Annotate => super::annotate::show(self, ui),
+                Tab::Operate => super::operate::show(self, ui),
+                Tab::Retrain => {
+                    ui.label("This tab is being built.");
+                }
+            }
+        });
+        if self.fps.frame() && self.args.log_fps {
+            eprintln!(
+                "gui: {:.1} fps, {} cameras live at {} Hz, control {:.1} Hz, {} texture uploads",
+                self.fps.fps,
+                self.snapshot.frames.len(),
+                self.snapshot
+                    .camera_fps
+                    .iter()
+                    .map(|f| format!("{f:.1}"))
+                    .collect::<Vec<_>>()
+                    .join("/"),
+                self.snapshot.loop_hz,
+                self.textures.uploads,
+            );
+        }
+        if self.args.log_fps {
+            ctx.request_repaint();
+        }
+        self.screenshot_and_exit(&ctx);
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        if self.screenshot.is_none() {
+            self.settings.save(storage);
+        }
+    }
+
+    fn on_exit(&mut self, _gl: Option<&eframe::glow::Context>) {
+        // Joins the service thread, which finishes an episode being recorded.
+        self.service = None;
+    }
+}
+
+/// Who is in control, as a colour-coded badge.
+pub fn control_badge(snapshot: &Snapshot) -> (String, Color32) {
+    if snapshot.estop.is_some() {
+        return ("  E-STOP: HOLD  ".into(), Color32::from_rgb(230, 60, 60));
+    }
+    match snapshot.in_control {
+        InControl::Operator => (
+            format!("  OPERATOR ({})  ", snapshot.mode.label()),
+            Color32::from_rgb(90, 200, 110),
+        ),
+        InControl::Policy => ("  POLICY  ".into(), Color32::from_rgb(90, 160, 255)),
+        InControl::Hold => ("  HOLD  ".into(), Color32::from_rgb(230, 200, 70)),
+    }
+}
+
+/// `mm:ss.s`.
+pub fn format_duration(d: Duration) -> String {
+    let s = d.as_secs_f64();
+    format!("{:02}:{:04.1}", (s / 60.0) as u64, s % 60.0)
+}
+
+/// Frames per second of the window, measured over each second.
+struct FpsMeter {
+    window_start: Instant,
+    frames: u32,
+    fps: f64,
+}
+
+impl FpsMeter {
+    fn new() -> Self {
+        FpsMeter {
+            window_start: Instant::now(),
+            frames: 0,
+            fps: 0.0,
+        }
+    }
+
+    /// Counts a frame; true when a new figure is ready.
+    fn frame(&mut self) -> bool {
+        self.frames += 1;
+        let elapsed = self.window_start.elapsed().as_secs_f64();
+        if elapsed >= 1.0 {
+            self.fps = self.frames as f64 / elapsed;
+            self.frames = 0;
+            self.window_start = Instant::now();
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Writes an egui image as an RGBA PNG.
+fn save_png(path: &std::path::Path, image: &egui::ColorImage) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut encoder = png::Encoder::new(
+        std::io::BufWriter::new(file),
+        image.size[0] as u32,
+        image.size[1] as u32,
+    );
+    encoder.set_color(png::ColorType::Rgba);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().context("writing the PNG header")?;
+    let bytes: Vec<u8> = image
+        .pixels
+        .iter()
+        .flat_map(|c| c.to_srgba_unmultiplied())
+        .collect();
+    writer
+        .write_image_data(&bytes)
+        .context("writing the PNG pixels")?;
+    Ok(())
+}

@@ -1,0 +1,82 @@
+//! The crease window: one place for demonstrators (Record), operators (Operate), annotators
+//! (Annotate) and whoever retrains (Retrain). `crease` with no subcommand opens it on the
+//! simulated rig.
+//!
+//! Nothing heavy runs on the GUI thread: the [`service::RigService`] thread runs the control loop,
+//! renders the cameras and writes recordings; the window reads its newest snapshot each frame and
+//! uploads a camera texture only when a new frame arrived.
+
+mod annotate;
+mod app;
+mod live_rig;
+mod operate;
+mod record;
+mod service;
+mod settings;
+#[cfg(test)]
+mod tests;
+mod views;
+
+use std::path::PathBuf;
+
+use anyhow::anyhow;
+
+pub use app::CreaseApp;
+
+/// `crease gui`: how to open the window.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct GuiArgs {
+    /// Open on the real rig described by this configuration file instead of the simulated rig.
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Garment on the simulated rig (e.g. `tshirt`, which has three cameras).
+    #[arg(long, requires = "pref")]
+    pub garment: Option<String>,
+    /// Folding preference of the simulated task, e.g. `pref_1`.
+    #[arg(long, requires = "garment")]
+    pub pref: Option<String>,
+    /// Dataset folder to record into and annotate (remembered from the last run otherwise).
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Folder of trained checkpoints (with `checkpoints.json`) for the Operate tab.
+    #[arg(long)]
+    pub checkpoints: Option<PathBuf>,
+    /// Tab to open: record, operate, annotate or retrain.
+    #[arg(long)]
+    pub tab: Option<String>,
+    /// Print the window's measured frames per second, once a second, to stderr.
+    #[arg(long)]
+    pub log_fps: bool,
+    /// Save a PNG of the window here once the cameras are live, then close (for docs/).
+    #[arg(long)]
+    pub screenshot: Option<PathBuf>,
+    /// Close the window after this many seconds (for measurements).
+    #[arg(long)]
+    pub exit_after: Option<f64>,
+}
+
+/// Opens the window and returns when it is closed.
+pub fn run(args: GuiArgs) -> anyhow::Result<()> {
+    let tab = match &args.tab {
+        Some(name) => Some(settings::Tab::parse(name).ok_or_else(|| {
+            anyhow!("--tab {name:?}: expected record, operate, annotate or retrain")
+        })?),
+        None => None,
+    };
+    let options = eframe::NativeOptions {
+        viewport: eframe::egui::ViewportBuilder::default()
+            .with_title("crease")
+            .with_inner_size([1280.0, 800.0])
+            .with_min_inner_size([900.0, 600.0]),
+        renderer: eframe::Renderer::Glow,
+        // A run that only takes a screenshot must not overwrite the user's remembered layout.
+        persist_window: args.screenshot.is_none(),
+        ..Default::default()
+    };
+    eframe::run_native(
+        "crease",
+        options,
+        Box::new(move |cc| Ok(Box::new(CreaseApp::new(cc, args, tab)))),
+    )
+    .map_err(|e| anyhow!("cannot open the window: {e}. Is a display available (DISPLAY or WAYLAND_DISPLAY)? Under a headless session run it inside `xvfb-run`."))
+}

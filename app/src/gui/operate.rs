@@ -1,0 +1,274 @@
+//! The operator's tab: pick a checkpoint, start and stop a recorded rollout, see at a glance who
+//! is in control, take over by holding a teleop key (Space, or a foot pedal mapped to it), and
+//! deploy another checkpoint into the running policy without stopping the rig. Checkpoints are
+//! loaded on a worker thread; inference runs on the policy runner's thread.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, channel};
+
+use eframe::egui::{self, Color32, RichText};
+use policy::DiffusionPolicy;
+use policy::runner::{PolicyRunner, RunnerOptions};
+use recorder::EpisodeSource;
+use serde::Deserialize;
+
+use super::app::{CreaseApp, control_badge};
+use super::record;
+use super::service::{RecordingPlan, Request};
+
+/// The file `crease train` keeps in its output folder, listing the checkpoints it wrote.
+const CHECKPOINT_INDEX: &str = "checkpoints.json";
+
+/// One entry of the checkpoint index.
+#[derive(Debug, Clone, Deserialize)]
+pub struct CheckpointEntry {
+    pub path: PathBuf,
+    pub method: String,
+    pub preference: Option<String>,
+    pub step: usize,
+    pub validation_loss: Option<f64>,
+    pub validation_reward_margin: Option<f64>,
+    pub episodes: usize,
+}
+
+/// What the operator asked to do with a loaded checkpoint.
+enum Purpose {
+    Rollout,
+    Deploy,
+}
+
+/// The Operate tab's own state.
+#[derive(Default)]
+pub struct OperateTab {
+    pub folder: String,
+    selected: Option<PathBuf>,
+    loading: Option<(String, Receiver<Result<(DiffusionPolicy, Purpose), String>>)>,
+    pub error: Option<String>,
+}
+
+/// Draws the tab.
+pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    if app.operate.folder.is_empty() {
+        app.operate.folder = "checkpoints".into();
+    }
+    record::keyboard_teleop(app, ui.ctx());
+    poll_loading(app);
+    egui::Panel::left("operate_side")
+        .resizable(true)
+        .default_size(360.0)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| {
+                control_panel(app, ui);
+                ui.separator();
+                checkpoint_list(app, ui);
+            })
+        });
+    egui::CentralPanel::default_margins().show(ui, |ui| record::camera_grid(app, ui));
+}
+
+fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let snapshot = app.snapshot.clone();
+    let (text, color) = control_badge(&snapshot);
+    egui::Frame::new()
+        .fill(color)
+        .inner_margin(10.0)
+        .corner_radius(6.0)
+        .show(ui, |ui| {
+            ui.label(
+                RichText::new(text)
+                    .size(26.0)
+                    .strong()
+                    .color(Color32::BLACK),
+            );
+        });
+    match &snapshot.rollout {
+        Some(rollout) => {
+            ui.label(RichText::new(format!("takeovers: {}", rollout.takeovers)).size(20.0));
+            ui.label(format!(
+                "running {} · {} chunks · {} actions queued",
+                rollout.checkpoint, rollout.chunks, rollout.queued
+            ));
+            if let Some(recording) = &snapshot.recording {
+                ui.label(
+                    RichText::new(format!("recording rollout {}", recording.id))
+                        .color(Color32::LIGHT_RED),
+                );
+            }
+            if ui
+                .button(RichText::new("Stop rollout").size(16.0))
+                .clicked()
+            {
+                app.request(Request::StopRollout);
+            }
+        }
+        None => {
+            ui.label("No rollout running.");
+        }
+    }
+    ui.label(
+        RichText::new(
+            "Take over: hold Space (or a pedal mapped to it), or drive with W/A/S/D, R/F, Q/E, \
+             hold G to grip. Release to hand back: the policy restarts from fresh observations.",
+        )
+        .weak(),
+    );
+}
+
+fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    ui.heading("Checkpoints");
+    super::views::text_field(ui, "Folder", &mut app.operate.folder);
+    let index = Path::new(&app.operate.folder).join(CHECKPOINT_INDEX);
+    let entries: Vec<CheckpointEntry> = match std::fs::read_to_string(&index) {
+        Ok(text) => match serde_json::from_str(&text) {
+            Ok(entries) => entries,
+            Err(error) => {
+                ui.label(
+                    RichText::new(format!("{}: {error}", index.display()))
+                        .color(Color32::LIGHT_RED),
+                );
+                Vec::new()
+            }
+        },
+        Err(_) => {
+            ui.label(format!(
+                "No checkpoints in {} yet: train one with `crease train --dataset DIR --out {}` \
+                 or in the Retrain tab.",
+                app.operate.folder, app.operate.folder
+            ));
+            Vec::new()
+        }
+    };
+    egui::Grid::new("checkpoints").striped(true).show(ui, |ui| {
+        for heading in ["checkpoint", "method", "data", "held-out"] {
+            ui.label(RichText::new(heading).strong());
+        }
+        ui.end_row();
+        for entry in &entries {
+            let name = entry
+                .path
+                .components()
+                .rev()
+                .take(2)
+                .collect::<Vec<_>>()
+                .into_iter()
+                .rev()
+                .collect::<PathBuf>()
+                .display()
+                .to_string();
+            let selected = app.operate.selected.as_ref() == Some(&entry.path);
+            if ui.selectable_label(selected, name).clicked() {
+                app.operate.selected = Some(entry.path.clone());
+            }
+            ui.label(format!("{} · step {}", entry.method, entry.step));
+            ui.label(format!(
+                "{} episodes{}",
+                entry.episodes,
+                entry
+                    .preference
+                    .as_ref()
+                    .map(|p| format!(" · {p}"))
+                    .unwrap_or_default()
+            ));
+            ui.label(
+                match (entry.validation_loss, entry.validation_reward_margin) {
+                    (_, Some(margin)) => format!("margin {margin:+.3}"),
+                    (Some(loss), None) => format!("loss {loss:.4}"),
+                    (None, None) => "not measured".into(),
+                },
+            );
+            ui.end_row();
+        }
+    });
+    let running = app.snapshot.rollout.is_some();
+    ui.horizontal(|ui| {
+        let chosen = app.operate.selected.clone();
+        if ui
+            .add_enabled(
+                chosen.is_some() && !running && app.operate.loading.is_none(),
+                egui::Button::new("Start rollout"),
+            )
+            .clicked()
+        {
+            load(
+                app,
+                chosen.clone().expect("enabled only with a choice"),
+                Purpose::Rollout,
+            );
+        }
+        if ui
+            .add_enabled(
+                chosen.is_some() && running && app.operate.loading.is_none(),
+                egui::Button::new("Deploy to the running policy"),
+            )
+            .clicked()
+        {
+            load(
+                app,
+                chosen.expect("enabled only with a choice"),
+                Purpose::Deploy,
+            );
+        }
+    });
+    if let Some((name, _)) = &app.operate.loading {
+        ui.horizontal(|ui| {
+            ui.spinner();
+            ui.label(format!("loading {name}…"));
+        });
+    }
+    if let Some(error) = &app.operate.error {
+        ui.label(RichText::new(error).color(Color32::LIGHT_RED));
+    }
+}
+
+/// Loads a checkpoint on a worker thread.
+fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
+    let (done, result) = channel();
+    let name = dir.display().to_string();
+    std::thread::spawn(move || {
+        let device = policy::device::select_device();
+        let loaded = policy::checkpoint::load(&dir, device)
+            .map(|(policy, _)| (policy, purpose))
+            .map_err(|e| format!("{e:#}"));
+        let _ = done.send(loaded);
+    });
+    app.operate.loading = Some((name, result));
+    app.operate.error = None;
+}
+
+fn poll_loading(app: &mut CreaseApp) {
+    let Some((name, result)) = &app.operate.loading else {
+        return;
+    };
+    let Ok(loaded) = result.try_recv() else {
+        return;
+    };
+    let name = name.clone();
+    app.operate.loading = None;
+    match loaded {
+        Ok((policy, Purpose::Rollout)) => {
+            let cameras = policy.config.cameras().to_vec();
+            let state_dim = policy.config.state_dim();
+            let runner = PolicyRunner::start(policy, RunnerOptions::default(), false);
+            app.request(Request::StartRollout {
+                runner: Box::new(runner),
+                checkpoint: name,
+                cameras,
+                state_dim,
+                plan: RecordingPlan {
+                    dataset: app.settings.dataset.clone(),
+                    operator: app.settings.operator.clone(),
+                    source: EpisodeSource::Rollout,
+                },
+            });
+        }
+        Ok((policy, Purpose::Deploy)) => app.request(Request::Deploy {
+            policy: Box::new(policy),
+            checkpoint: name,
+        }),
+        Err(error) => {
+            app.operate.error = Some(format!(
+                "cannot load {name}: {error}. Pick another checkpoint or retrain."
+            ))
+        }
+    }
+}

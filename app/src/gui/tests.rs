@@ -1,0 +1,305 @@
+//! Click-through tests of the window on the simulated rig, with egui_kittest: no display needed.
+//! They drive the real rig service, recorder and catalog, and check the files that result.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use eframe::egui;
+use egui_kittest::Harness;
+use egui_kittest::kittest::Queryable;
+use recorder::{Catalog, EpisodeReader, EpisodeStatus, LabelOutcome};
+
+use super::settings::Tab;
+use super::{CreaseApp, GuiArgs};
+
+/// A window on the simulated rig recording into `dataset`, opened on `tab`.
+fn window(dataset: &Path, tab: Tab) -> Harness<'static, CreaseApp> {
+    window_with(
+        GuiArgs {
+            dataset: Some(dataset.to_path_buf()),
+            ..GuiArgs::default()
+        },
+        tab,
+    )
+}
+
+fn window_with(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
+    let mut harness = Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(tab)));
+    step_until(&mut harness, "every camera delivers frames", |app| {
+        let snapshot = app.snapshot();
+        snapshot.rig.as_ref().is_some_and(|rig| {
+            !rig.cameras.is_empty() && snapshot.frames.len() == rig.cameras.len()
+        })
+    });
+    harness
+}
+
+/// Steps the window until `done` holds, failing after 20 s with `what`.
+fn step_until(harness: &mut Harness<'_, CreaseApp>, what: &str, done: impl Fn(&CreaseApp) -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        harness.step();
+        if done(harness.state()) {
+            return;
+        }
+        let state = harness.state();
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting until {what}; the window shows: {:?} {:?} {:?}",
+            state.snapshot().error,
+            state.operate.error,
+            state.snapshot().rollout
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Steps the window for `seconds` of wall time (the rig runs in real time).
+fn run_for(harness: &mut Harness<'_, CreaseApp>, seconds: f64) {
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    while Instant::now() < end {
+        harness.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+
+    harness.get_by_label("Scripted expert").click();
+    step_until(&mut harness, "the expert drives", |app| {
+        app.snapshot().mode == super::service::ControlMode::ScriptedExpert
+    });
+    harness.get_by_label("Start recording  (B)").click();
+    step_until(&mut harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    run_for(&mut harness, 1.5);
+    harness.get_by_label("Stop and keep  (K)").click();
+    step_until(&mut harness, "the episode is finished", |app| {
+        app.snapshot().last_episode.is_some()
+    });
+    let finished = harness.state().snapshot().last_episode.clone().unwrap();
+    assert!(finished.kept);
+    assert!(
+        harness.query_by_label_contains("RESET").is_some(),
+        "the reset phase is shown"
+    );
+
+    // The catalog lists it as complete, and its file holds every camera.
+    let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+    let rows = catalog.episodes().unwrap();
+    assert_eq!(rows.len(), 1);
+    let row = &rows[0];
+    assert_eq!(row.id, finished.id);
+    assert_eq!(row.status, EpisodeStatus::Complete);
+    assert_eq!(
+        (row.garment.as_str(), row.preference.as_deref()),
+        ("trousers", Some("pref_1"))
+    );
+    assert!(
+        row.duration_s.unwrap() > 1.0,
+        "duration {:?}",
+        row.duration_s
+    );
+    let reader = EpisodeReader::open(dir.path().join(&row.file)).unwrap();
+    let cameras = harness
+        .state()
+        .snapshot()
+        .rig
+        .as_ref()
+        .unwrap()
+        .cameras
+        .len();
+    assert_eq!(reader.cameras().len(), cameras);
+    for camera in reader.cameras() {
+        assert!(
+            reader.frames(&camera).len() >= 10,
+            "{camera}: {} frames",
+            reader.frames(&camera).len()
+        );
+    }
+    assert!(reader.states().len() >= 10);
+
+    // Label it a win for its preference with one key, then undo by relabelling.
+    harness.get_by_label("Annotate  (annotator)").click();
+    step_until(&mut harness, "the episode is listed", |app| {
+        app.annotate.visible_rows().len() == 1
+    });
+    harness.get_by_label(&row.id).click();
+    step_until(&mut harness, "the episode plays back", |app| {
+        app.annotate.is_playing_back()
+    });
+    harness.key_press(egui::Key::W);
+    harness.step();
+    let labels = catalog.current_labels().unwrap();
+    assert_eq!(labels.len(), 1);
+    assert_eq!(
+        (labels[0].preference.as_str(), labels[0].outcome),
+        ("pref_1", LabelOutcome::Win)
+    );
+    harness.key_press(egui::Key::L);
+    harness.step();
+    assert_eq!(
+        catalog.current_labels().unwrap()[0].outcome,
+        LabelOutcome::Lose
+    );
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert_eq!(
+        catalog.current_labels().unwrap()[0].outcome,
+        LabelOutcome::Win,
+        "undo restores the win"
+    );
+    assert_eq!(
+        catalog.label_history(&row.id).unwrap().len(),
+        3,
+        "relabelling keeps history"
+    );
+}
+
+#[test]
+fn discard_deletes_the_take_and_records_it_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    harness.key_press(egui::Key::B);
+    step_until(&mut harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    let first = harness.state().snapshot().recording.clone().unwrap();
+    run_for(&mut harness, 0.5);
+    harness.key_press(egui::Key::X);
+    step_until(&mut harness, "the second take starts", |app| {
+        app.snapshot()
+            .recording
+            .as_ref()
+            .is_some_and(|r| r.id != first.id)
+    });
+    assert!(!first.path.exists(), "the discarded take's file is gone");
+    let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+    let discarded = catalog.episode(&first.id).unwrap();
+    assert_eq!(
+        discarded.problem.as_deref(),
+        Some(super::service::DISCARDED)
+    );
+    // Closing the window mid-recording finishes the episode.
+    let second = harness.state().snapshot().recording.clone().unwrap();
+    drop(harness);
+    let row = catalog.episode(&second.id).unwrap();
+    assert_eq!(row.status, EpisodeStatus::Complete);
+    EpisodeReader::open(&second.path).unwrap();
+}
+
+#[test]
+fn the_estop_key_latches_a_hold_until_cleared() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    harness.key_press(egui::Key::Escape);
+    step_until(&mut harness, "the e-stop latches", |app| {
+        app.snapshot().estop.is_some()
+    });
+    assert!(harness.query_by_label("E-STOPPED").is_some());
+    harness.get_by_label("Clear e-stop  (Enter)").click();
+    step_until(&mut harness, "the e-stop clears", |app| {
+        app.snapshot().estop.is_none()
+    });
+}
+
+/// An untrained `lite` policy for the cameras of trousers/pref_1, saved as `DIR/best` with the
+/// index `crease train` writes, so the Operate tab lists it.
+fn untrained_checkpoint(dir: &Path) {
+    use policy::checkpoint::TrainingRecord;
+    use policy::{DiffusionPolicy, MinMaxNormalizer, Normalizers, PolicyConfig};
+    let config = PolicyConfig::preset("lite")
+        .unwrap()
+        .with_cameras(vec!["birdseye".into(), "right_wrist".into()]);
+    let rows: Vec<Vec<f64>> = vec![vec![-0.5; 10], vec![0.5; 10]];
+    let fit = || MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())).unwrap();
+    let normalizers = Normalizers {
+        state: fit(),
+        action: fit(),
+    };
+    let policy = DiffusionPolicy::new(config, normalizers, policy::tch::Device::Cpu).unwrap();
+    let record = TrainingRecord {
+        method: policy::loss::Method::Ddpm,
+        step: 0,
+        loss: 0.0,
+        preference: Some("pref_1".into()),
+        dataset: None,
+        training_episodes: Vec::new(),
+        validation_episodes: Vec::new(),
+        reference: None,
+        init: None,
+        validation_loss: None,
+        validation_reward_margin: None,
+    };
+    let best = dir.join("best");
+    policy::checkpoint::save(&best, &policy, &record, None).unwrap();
+    let index = serde_json::json!([{
+        "path": best, "method": "ddpm", "preference": "pref_1", "step": 0,
+        "validation_loss": null, "validation_reward_margin": null, "episodes": 0
+    }]);
+    std::fs::write(dir.join("checkpoints.json"), index.to_string()).unwrap();
+}
+
+#[test]
+fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoints = dir.path().join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    untrained_checkpoint(&checkpoints);
+    let dataset = dir.path().join("dataset");
+    let mut harness = window_with(
+        GuiArgs {
+            dataset: Some(dataset.clone()),
+            checkpoints: Some(checkpoints.clone()),
+            ..GuiArgs::default()
+        },
+        Tab::Operate,
+    );
+    harness.get_by_label_contains("best").click();
+    harness.step();
+    harness.get_by_label("Start rollout").click();
+    step_until(&mut harness, "the policy commands", |app| {
+        app.snapshot().in_control == super::service::InControl::Policy
+    });
+    harness.key_down(egui::Key::Space);
+    step_until(&mut harness, "the operator takes over", |app| {
+        app.snapshot().in_control == super::service::InControl::Operator
+    });
+    assert!(
+        harness.query_by_label_contains("OPERATOR").is_some(),
+        "who is in control is shown"
+    );
+    run_for(&mut harness, 0.3);
+    harness.key_up(egui::Key::Space);
+    step_until(&mut harness, "the policy is back in control", |app| {
+        app.snapshot().in_control != super::service::InControl::Operator
+    });
+    assert_eq!(
+        harness
+            .state()
+            .snapshot()
+            .rollout
+            .as_ref()
+            .unwrap()
+            .takeovers,
+        1
+    );
+    harness.get_by_label("Stop rollout").click();
+    step_until(&mut harness, "the rollout is finished", |app| {
+        app.snapshot().last_episode.is_some() && app.snapshot().rollout.is_none()
+    });
+    let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
+    let rows = catalog.episodes().unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!((rows[0].source.as_str(), rows[0].takeovers), ("rollout", 1));
+    let segments = catalog.segments(&rows[0].id).unwrap();
+    assert!(segments[0].end_ns.unwrap() > segments[0].start_ns);
+    let reader = EpisodeReader::open(dataset.join(&rows[0].file)).unwrap();
+    assert_eq!(reader.takeovers().len(), 1);
+}

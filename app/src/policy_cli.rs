@@ -1,0 +1,120 @@
+//! `crease policy ...`: the policy presets with their parameter counts, and the benchmark.
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use policy::bench::{self, BenchOptions};
+use policy::config::PRESET_NAMES;
+use policy::normalizer::{MinMaxNormalizer, Normalizers};
+use policy::tch::Device;
+use policy::{DiffusionPolicy, PolicyConfig};
+
+#[derive(Subcommand)]
+pub enum PolicyCommand {
+    /// Print every preset (as data) with its parameter counts.
+    Presets {
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure inference latency (one chunk, batch 1, observation encoding included) and
+    /// training throughput (DDPM, and RKO with its frozen reference).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// paper, lite or lite-lowdim.
+    #[arg(long, default_value = "paper")]
+    preset: String,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Timed inference calls.
+    #[arg(long, default_value_t = 20)]
+    iterations: usize,
+    /// Timed training steps per method.
+    #[arg(long, default_value_t = 5)]
+    train_steps: usize,
+    /// Training batch size.
+    #[arg(long, default_value_t = 8)]
+    train_batch: usize,
+    /// DDIM steps per chunk.
+    #[arg(long, default_value_t = 10)]
+    ddim_steps: usize,
+    /// Torch CPU threads. Default: the number of cores.
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+pub fn run(command: PolicyCommand) -> Result<()> {
+    match command {
+        PolicyCommand::Presets { json } => presets(json),
+        PolicyCommand::Bench(args) => run_bench(args),
+    }
+}
+
+fn presets(json: bool) -> Result<()> {
+    let mut all = Vec::new();
+    for name in PRESET_NAMES {
+        let config = PolicyConfig::preset(name).map_err(anyhow::Error::msg)?;
+        let unit = |d: usize| {
+            let (lo, hi) = (vec![-1.0; d], vec![1.0; d]);
+            MinMaxNormalizer::fit([lo.as_slice(), hi.as_slice()]).map_err(anyhow::Error::msg)
+        };
+        let normalizers = Normalizers {
+            state: unit(config.state_dim())?,
+            action: unit(config.action_dim)?,
+        };
+        let counts = DiffusionPolicy::new(config.clone(), normalizers, Device::Cpu)?.param_counts();
+        all.push(serde_json::json!({ "config": config, "params": counts }));
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&all)?);
+    } else {
+        for entry in &all {
+            println!("{}\n", serde_json::to_string_pretty(entry)?);
+        }
+    }
+    Ok(())
+}
+
+fn run_bench(args: BenchArgs) -> Result<()> {
+    let device = policy::device::select_device();
+    if let Some(threads) = args.threads {
+        policy::tch::set_num_threads(threads.max(1));
+    }
+    let mut config = PolicyConfig::preset(&args.preset).map_err(anyhow::Error::msg)?;
+    config.diffusion.inference_steps = args.ddim_steps;
+    config.validate().map_err(anyhow::Error::msg)?;
+    let options = BenchOptions {
+        infer_iterations: args.iterations.max(1),
+        train_steps: args.train_steps.max(1),
+        train_batch: args.train_batch.max(2),
+    };
+    if !args.json {
+        eprintln!(
+            "benchmarking preset {} on {}",
+            config.preset,
+            policy::device::describe(device)
+        );
+    }
+    let report = bench::run(&config, device, &options)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "parameters: {} total, {} U-Net, {} encoders",
+            report.params_total, report.params_unet, report.params_encoders
+        );
+        println!(
+            "inference: {:.1} ms median, {:.1} ms p95 per chunk ({} DDIM steps)",
+            report.infer_ms_median, report.infer_ms_p95, report.ddim_steps
+        );
+        println!(
+            "training at batch {}: {:.2} samples/s DDPM, {:.2} samples/s RKO",
+            report.train_batch, report.train_samples_per_s, report.train_samples_per_s_rko
+        );
+        println!("device: {}", report.device);
+    }
+    Ok(())
+}

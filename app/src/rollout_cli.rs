@@ -1,0 +1,342 @@
+//! `crease rollout`: headless policy rollouts on the simulated rig through the control loop and
+//! safety filter, each recorded into a dataset and scored; with `--auto-takeover` the scripted
+//! expert takes over when the policy stalls or goes wrong, and the takeover segments are marked
+//! in the episode.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, checkpoint};
+use recorder::{Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
+use rig::{ACTION_DIM, FramePixels, RigCommand, Robot};
+use serde::Serialize;
+use sim::{Expert, SimOptions, SimRig, TaskLibrary};
+use teleop::arbiter::{PolicySource, TickContext};
+use teleop::control::{ControlLoop, Pacing};
+use teleop::simulation::{AutoTakeover, AutoTakeoverConfig, SimDriver, sim_loop_config};
+use teleop::takeover::TakeoverSegment;
+
+use crate::teleop_cli::EpisodeSink;
+
+/// Roll a checkpoint out on a rig, recorded and scored.
+#[derive(Args)]
+pub struct RolloutArgs {
+    /// The rig; `sim` is the only one without hardware.
+    #[arg(long, default_value = "sim")]
+    rig: String,
+    /// Checkpoint directory (as written by `crease train`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long)]
+    garment: String,
+    #[arg(long)]
+    pref: String,
+    #[arg(long, default_value_t = 1)]
+    episodes: u64,
+    /// Dataset directory the episodes are recorded into.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Let the scripted expert take over when the policy stalls or undoes progress.
+    #[arg(long)]
+    auto_takeover: bool,
+    /// Seconds without score progress that count as a stall.
+    #[arg(long, default_value_t = 8.0)]
+    stall_s: f64,
+    /// Seed of the first episode; episode k uses seed + k.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Garment assets directory (default: the built-in assets or CREASE_ASSETS).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+/// One recorded rollout.
+#[derive(Serialize)]
+struct RolloutEpisode {
+    seed: u64,
+    score: f64,
+    end_reason: String,
+    sim_seconds: f64,
+    ticks: u64,
+    takeovers: Vec<TakeoverSegment>,
+    inferences: u64,
+    episode: String,
+}
+
+pub fn run(args: RolloutArgs) -> Result<()> {
+    if args.rig != "sim" {
+        bail!(
+            "--rig {}: only the simulated rig (`sim`) is available without hardware",
+            args.rig
+        );
+    }
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if !(args.stall_s.is_finite() && args.stall_s > 0.0) {
+        bail!(
+            "--stall-s {} must be a positive number of seconds",
+            args.stall_s
+        );
+    }
+    let device = policy::device::select_device();
+    let (loaded, _) = checkpoint::load(&args.checkpoint, device)
+        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+    let library = match &args.assets {
+        Some(dir) => TaskLibrary::load_dir(dir),
+        None => TaskLibrary::load_default(),
+    }
+    .context("loading the garments")?;
+    let task = library
+        .task(&args.garment, &args.pref)
+        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
+    let image_size = match &loaded.config.observation {
+        ObservationConfig::Images {
+            image_size: [h, w],
+            cameras,
+            ..
+        } => {
+            if h != w {
+                bail!(
+                    "{}: the simulator renders square images, the policy reads {w}x{h}",
+                    args.checkpoint.display()
+                );
+            }
+            if let Some(missing) = cameras.iter().find(|c| !task.cameras().contains(c)) {
+                bail!(
+                    "the policy reads camera {missing}; task {} has {}",
+                    task.key(),
+                    task.cameras().join(", ")
+                );
+            }
+            *h as u32
+        }
+        ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
+    };
+    let mut dataset = Dataset::create_or_open(&args.dataset)
+        .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
+    let policy = Arc::new(Mutex::new(ChunkPolicy::new(loaded)));
+
+    let bar = ProgressBar::new(args.episodes);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "rollout {bar:30} {pos}/{len} episodes [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let mut episodes = Vec::new();
+    for k in 0..args.episodes {
+        let seed = args.seed + k;
+        let rig = SimDriver::new(SimRig::new(
+            &task,
+            seed,
+            SimOptions {
+                image_width: image_size,
+                image_height: image_size,
+            },
+        ));
+        let mut meta = EpisodeMeta::new(
+            &args.garment,
+            "fold",
+            if args.auto_takeover {
+                "expert"
+            } else {
+                "policy"
+            },
+            EpisodeSource::Rollout,
+            rig.description().clone(),
+        );
+        meta.preference = Some(args.pref.clone());
+        meta.seed = Some(seed);
+        // Stepped rollouts run faster than real time: the recorder must keep up, not drop.
+        let options = WriterOptions {
+            block_when_full: true,
+            ..WriterOptions::default()
+        };
+        let writer = Arc::new(Mutex::new(Some(dataset.begin_episode(meta, options)?)));
+        policy.lock().unwrap_or_else(|e| e.into_inner()).reset();
+        let mut control = ControlLoop::new(rig, sim_loop_config(Pacing::Stepped))
+            .with_policy(Box::new(policy.clone()))
+            .with_sink(Box::new(EpisodeSink::new(writer.clone())));
+        if args.auto_takeover {
+            let supervisor = AutoTakeover::new(
+                Expert::new(&task, seed),
+                AutoTakeoverConfig {
+                    stall_s: args.stall_s,
+                    ..AutoTakeoverConfig::default()
+                },
+            );
+            control = control.with_operator(Box::new(supervisor));
+        }
+        let mut ticks = 0;
+        let segments = control.run(|_, rig| {
+            ticks += 1;
+            !rig.sim().is_done()
+        })?;
+        if let Some(error) = policy
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .error
+            .take()
+        {
+            bail!("episode {seed}: the policy failed: {error}");
+        }
+        let sim = control.rig().sim();
+        let report = sim.score().clone();
+        let end_reason = report.end.map_or("none".into(), |r| r.to_string());
+        let mut writer = writer
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .expect("the sink leaves the writer in place");
+        let mut outcome = BTreeMap::new();
+        outcome.insert("score".to_string(), format!("{:.6}", report.score));
+        outcome.insert("end_reason".to_string(), end_reason.clone());
+        outcome.insert("takeovers".to_string(), segments.len().to_string());
+        writer.record_outcome(outcome)?;
+        let summary = dataset.finish_episode(writer)?;
+        bar.set_message(format!(
+            "last score {:.2}, {} takeover(s)",
+            report.score,
+            segments.len()
+        ));
+        bar.inc(1);
+        episodes.push(RolloutEpisode {
+            seed,
+            score: report.score,
+            end_reason,
+            sim_seconds: sim.time_s(),
+            ticks,
+            takeovers: segments,
+            inferences: policy.lock().unwrap_or_else(|e| e.into_inner()).inferences,
+            episode: summary.path.display().to_string(),
+        });
+    }
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&episodes)?);
+    } else {
+        for e in &episodes {
+            println!(
+                "seed {:>6}  score {:.3}  {:>6.1} s  {} takeover(s)  {}  {}",
+                e.seed,
+                e.score,
+                e.sim_seconds,
+                e.takeovers.len(),
+                e.end_reason,
+                e.episode
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The diffusion policy run synchronously, chunk by chunk, on the loop's observations: on a
+/// stepped simulation the loop waits for each inference instead of running ahead of it.
+struct ChunkPolicy {
+    policy: DiffusionPolicy,
+    history: VecDeque<ObservationStep>,
+    queue: VecDeque<Vec<f64>>,
+    inferences: u64,
+    error: Option<String>,
+}
+
+impl ChunkPolicy {
+    fn new(policy: DiffusionPolicy) -> Self {
+        ChunkPolicy {
+            policy,
+            history: VecDeque::new(),
+            queue: VecDeque::new(),
+            inferences: 0,
+            error: None,
+        }
+    }
+
+    /// Forgets everything of the previous episode.
+    fn reset(&mut self) {
+        self.history.clear();
+        self.queue.clear();
+        self.inferences = 0;
+    }
+
+    /// The policy's view of this tick: state (plus landmarks for a low-dimensional policy) and
+    /// its cameras' newest frames.
+    fn observation(&self, context: &TickContext<'_, SimDriver>) -> Result<ObservationStep, String> {
+        let mut state = context.state.to_vector().to_vec();
+        let images = match &self.policy.config.observation {
+            ObservationConfig::LowDim { .. } => {
+                state.extend(context.rig.sim().landmarks().iter().flat_map(|(_, p)| *p));
+                Vec::new()
+            }
+            ObservationConfig::Images { cameras, .. } => cameras
+                .iter()
+                .map(|name| {
+                    let frame = context
+                        .frames
+                        .iter()
+                        .find(|f| &f.camera == name)
+                        .ok_or_else(|| format!("no frame from camera {name} yet"))?;
+                    match &frame.pixels {
+                        FramePixels::Rgb8(rgb) => Ok(Image {
+                            width: frame.width as usize,
+                            height: frame.height as usize,
+                            rgb: rgb.clone(),
+                        }),
+                        FramePixels::Jpeg(_) => Err(format!(
+                            "camera {name} delivered JPEG; the policy reads RGB"
+                        )),
+                    }
+                })
+                .collect::<Result<_, String>>()?,
+        };
+        Ok(ObservationStep { state, images })
+    }
+}
+
+impl PolicySource<SimDriver> for ChunkPolicy {
+    fn observe(&mut self, context: &TickContext<'_, SimDriver>) {
+        match self.observation(context) {
+            Ok(step) => {
+                let window = self.policy.config.n_obs_steps;
+                if self.history.is_empty() {
+                    // The first window repeats the first observation, as in training.
+                    self.history
+                        .extend(std::iter::repeat_n(step.clone(), window.saturating_sub(1)));
+                }
+                self.history.push_back(step);
+                while self.history.len() > window {
+                    self.history.pop_front();
+                }
+            }
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    fn act(&mut self, _context: &TickContext<'_, SimDriver>) -> Result<Option<RigCommand>, String> {
+        if self.queue.is_empty() {
+            let window: Vec<ObservationStep> = self.history.iter().cloned().collect();
+            let chunk = self.policy.act(&window).map_err(|e| {
+                let message = format!("{e:#}");
+                self.error = Some(message.clone());
+                message
+            })?;
+            self.inferences += 1;
+            self.queue.extend(chunk);
+        }
+        Ok(self.queue.pop_front().map(|action| {
+            let mut v = [0.0; ACTION_DIM];
+            v.copy_from_slice(&action[..ACTION_DIM]);
+            RigCommand::from_vector(&v)
+        }))
+    }
+
+    fn discard_pending(&mut self) {
+        self.queue.clear();
+    }
+}

@@ -1,0 +1,476 @@
+//! `crease teleop`: headless teleop of the simulated rig by a Quest (or `crease quest-sim`),
+//! recording one episode; `crease teleop bench`: the teleop latency and takeover benchmark.
+//! Also the adapter that makes a recorder episode the control loop's tick sink.
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
+use rig::Robot;
+use serde::Serialize;
+use sim::{SimOptions, SimRig, TaskLibrary};
+use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
+use teleop::clutch::{Clutch, ClutchConfig};
+use teleop::control::{ControlLoop, Pacing, TickRecord, TickSink};
+use teleop::operator::QuestOperator;
+use teleop::quest::server::describe_addresses;
+use teleop::quest::{EndpointConfig, QuestEndpoint};
+use teleop::simulation::{SimDriver, sim_loop_config};
+use teleop::takeover::{Controller, TakeoverEvent, TakeoverSegment};
+
+/// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct TeleopArgs {
+    #[command(subcommand)]
+    command: Option<TeleopCommand>,
+    #[command(flatten)]
+    run: TeleopRunArgs,
+}
+
+#[derive(Subcommand)]
+enum TeleopCommand {
+    /// Stand-in headset frames over loopback at 72 Hz and 1000 Hz: latency, takeover switch,
+    /// engage jump, throughput.
+    Bench(BenchArgs),
+    /// Measure the controller-to-robot mapping with two guided moves and save it into a rig
+    /// configuration file.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Args)]
+struct CalibrateArgs {
+    /// Where the Quest2ROS app connects.
+    #[arg(long, default_value = "0.0.0.0:10000")]
+    listen: SocketAddr,
+    /// The rig configuration file (TOML) to write the [calibration] table into.
+    #[arg(long)]
+    config: PathBuf,
+    /// The hand that calibrates.
+    #[arg(long, default_value = "right")]
+    hand: String,
+    /// Robot metres per controller metre.
+    #[arg(long, default_value_t = 1.0)]
+    scale: f64,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 120.0)]
+    timeout: f64,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Print the figures as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Seconds per rate.
+    #[arg(long, default_value_t = 5.0)]
+    duration: f64,
+}
+
+#[derive(Args)]
+struct TeleopRunArgs {
+    /// The rig to drive; `sim` is the only one without hardware.
+    #[arg(long, default_value = "sim")]
+    rig: String,
+    /// Where the Quest2ROS app connects (the app's default port is 10000).
+    #[arg(long, default_value = "0.0.0.0:10000")]
+    listen: SocketAddr,
+    /// Accept only these client addresses (repeatable).
+    #[arg(long = "allow")]
+    allow: Vec<IpAddr>,
+    /// Record the episode into this dataset directory.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Run without the window; needs --duration.
+    #[arg(long)]
+    headless: bool,
+    /// Seconds to run.
+    #[arg(long)]
+    duration: Option<f64>,
+    #[arg(long, default_value = "trousers")]
+    garment: String,
+    #[arg(long, default_value = "pref_1")]
+    pref: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A rig configuration file whose [calibration] table maps controller to robot frame.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// Garment assets directory (default: the built-in assets or CREASE_ASSETS).
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: TeleopArgs) -> Result<()> {
+    match args.command {
+        Some(TeleopCommand::Bench(bench)) => run_bench(bench),
+        Some(TeleopCommand::Calibrate(calibrate)) => run_calibrate(calibrate),
+        None => run_teleop(args.run),
+    }
+}
+
+fn run_bench(args: BenchArgs) -> Result<()> {
+    if !(args.duration.is_finite() && args.duration > 0.0) {
+        bail!(
+            "--duration {} must be a positive number of seconds",
+            args.duration
+        );
+    }
+    let spinner = ProgressBar::new_spinner();
+    spinner.set_message(format!(
+        "teleop bench: 72 Hz and 1000 Hz, {} s each",
+        args.duration
+    ));
+    spinner.enable_steady_tick(Duration::from_millis(100));
+    let report = teleop::bench::run(&[72.0, 1000.0], Duration::from_secs_f64(args.duration))?;
+    spinner.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for r in &report.runs {
+            println!(
+                "{:>6.0} Hz: latency p50 {:.0} us, p99 {:.0} us, max {:.0} us ({} samples); takeover switch {} tick(s) over {} takeovers; engage jump {:.4} m (one tick at the speed limit: {:.4} m); {:.0} frames/s",
+                r.rate_hz,
+                r.latency_us_p50,
+                r.latency_us_p99,
+                r.latency_us_max,
+                r.latency_samples,
+                r.takeover_switch_ticks,
+                r.takeovers,
+                r.engage_jump_m,
+                r.velocity_limit_step_m,
+                r.frames_per_s
+            );
+        }
+    }
+    Ok(())
+}
+
+fn run_calibrate(args: CalibrateArgs) -> Result<()> {
+    let hand = match args.hand.as_str() {
+        "left" => rig::ArmSide::Left,
+        "right" => rig::ArmSide::Right,
+        other => bail!("--hand {other}: left or right"),
+    };
+    if !(args.timeout.is_finite() && args.timeout > 0.0) {
+        bail!(
+            "--timeout {} must be a positive number of seconds",
+            args.timeout
+        );
+    }
+    let endpoint = QuestEndpoint::start(EndpointConfig {
+        listen: args.listen,
+        ..EndpointConfig::default()
+    })?;
+    eprintln!("{}", describe_addresses(&endpoint.status()));
+    let slot = endpoint.headset();
+    let mut procedure = CalibrationProcedure::new(args.scale);
+    let thresholds = ClutchConfig::default();
+    let mut shown: Option<(CalibrationStep, Option<String>)> = None;
+    let mut held = false;
+    let deadline = Instant::now() + Duration::from_secs_f64(args.timeout);
+    let (_, mut seen) = slot.get();
+    while Instant::now() < deadline {
+        slot.wait_for_change(seen, Instant::now() + Duration::from_millis(100));
+        let (headset, version) = slot.get();
+        seen = version;
+        let state = headset.hands.get(hand);
+        let grip = state.inputs.press_middle;
+        held = if held {
+            grip >= thresholds.release_at
+        } else {
+            grip > thresholds.engage_at
+        };
+        let step = procedure.update(state.pose.as_ref(), held);
+        let now_shown = (step, procedure.last_error().map(str::to_owned));
+        if shown.as_ref() != Some(&now_shown) {
+            if let Some(error) = &now_shown.1
+                && shown.as_ref().is_none_or(|s| s.1.as_ref() != Some(error))
+            {
+                eprintln!("  {error}");
+            }
+            eprintln!("{}", step.prompt());
+            shown = Some(now_shown);
+        }
+        if let Some(calibration) = procedure.result() {
+            calibration.save(&args.config)?;
+            println!("{}", serde_json::to_string_pretty(&calibration)?);
+            eprintln!("saved to {}", args.config.display());
+            return Ok(());
+        }
+    }
+    bail!(
+        "calibration not finished within {} s (at: {})",
+        args.timeout,
+        procedure.step().prompt()
+    )
+}
+
+/// What `crease teleop` did.
+#[derive(Serialize)]
+struct TeleopSummary {
+    listen: String,
+    app_addresses: Vec<String>,
+    ticks: u64,
+    operator_ticks: u64,
+    connections: u64,
+    frames_received: u64,
+    frames_dropped: u64,
+    right_arm_travel_m: f64,
+    left_arm_travel_m: f64,
+    score: f64,
+    /// Why the simulated episode ended, if it did.
+    end_reason: Option<String>,
+    episode: Option<String>,
+}
+
+fn run_teleop(args: TeleopRunArgs) -> Result<()> {
+    if args.rig != "sim" {
+        bail!(
+            "--rig {}: only the simulated rig (`sim`) is available without hardware",
+            args.rig
+        );
+    }
+    if !args.headless {
+        bail!(
+            "interactive teleop runs in the window (`crease gui`); on the command line pass --headless --duration S"
+        );
+    }
+    let duration = args.duration.context("--headless needs --duration S")?;
+    if !(duration.is_finite() && duration > 0.0) {
+        bail!("--duration {duration} must be a positive number of seconds");
+    }
+    let library = match &args.assets {
+        Some(dir) => TaskLibrary::load_dir(dir),
+        None => TaskLibrary::load_default(),
+    }
+    .context("loading the garments")?;
+    let task = library
+        .task(&args.garment, &args.pref)
+        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
+    let calibration = match &args.calibration {
+        Some(path) => Calibration::load(path)?,
+        None => Calibration::default(),
+    };
+    let rig = SimDriver::new(SimRig::new(&task, args.seed, SimOptions::default()));
+    let description = rig.description().clone();
+
+    let endpoint = QuestEndpoint::start(EndpointConfig {
+        listen: args.listen,
+        allow: (!args.allow.is_empty()).then(|| args.allow.clone()),
+        ..EndpointConfig::default()
+    })?;
+    eprintln!("{}", describe_addresses(&endpoint.status()));
+
+    let mut dataset = match &args.dataset {
+        Some(dir) => Some(
+            Dataset::create_or_open(dir)
+                .with_context(|| format!("opening dataset {}", dir.display()))?,
+        ),
+        None => None,
+    };
+    let writer = match &dataset {
+        Some(dataset) => {
+            let mut meta = EpisodeMeta::new(
+                &args.garment,
+                "fold",
+                "headset",
+                EpisodeSource::Demonstration,
+                description,
+            );
+            meta.preference = Some(args.pref.clone());
+            meta.seed = Some(args.seed);
+            meta.calibration = serde_json::json!({ "teleop": calibration });
+            Some(dataset.begin_episode(meta, WriterOptions::default())?)
+        }
+        None => None,
+    };
+    let episode = Arc::new(Mutex::new(writer));
+
+    let operator = QuestOperator::new(
+        endpoint.headset(),
+        Clutch::new(ClutchConfig::default(), calibration),
+        Some(endpoint.haptics()),
+    );
+    let mut control =
+        ControlLoop::new(rig, sim_loop_config(Pacing::RealTime)).with_operator(Box::new(operator));
+    if dataset.is_some() {
+        control = control.with_sink(Box::new(EpisodeSink::new(episode.clone())));
+    }
+    let start = control.rig_mut().read_state()?;
+    let operator_ticks = Arc::new(Mutex::new(0u64));
+    let counted = operator_ticks.clone();
+    let thread = control.spawn(move |tick, _| {
+        if tick.controller == Controller::Operator && tick.operator_engaged {
+            *counted.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+        }
+        true
+    })?;
+
+    let bar = ProgressBar::new((duration * 10.0).ceil() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("teleop {bar:30} {elapsed_precise} {msg}")
+            .expect("a valid template"),
+    );
+    let started = Instant::now();
+    let mut last_event = None;
+    while started.elapsed().as_secs_f64() < duration {
+        std::thread::sleep(Duration::from_millis(100));
+        bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
+        let status = endpoint.status();
+        // Connects, disconnects and dropped frames, with their reasons (the latest of each
+        // 100 ms; the endpoint counts every drop in `frames_dropped`).
+        if status.last_event != last_event {
+            if let Some(event) = &status.last_event {
+                bar.println(format!("quest endpoint: {event}"));
+            }
+            last_event = status.last_event.clone();
+        }
+        bar.set_message(match (status.client, status.last_pose_age()) {
+            (Some(client), Some(age)) => {
+                format!("{client} connected, pose {} ms old", age.as_millis())
+            }
+            (Some(client), None) => format!("{client} connected, no pose yet"),
+            (None, _) => "waiting for the headset".into(),
+        });
+    }
+    let (mut control, result) = thread.stop();
+    bar.finish_and_clear();
+    result?;
+    let end = control.rig_mut().read_state()?;
+    let report = control.rig().sim().score();
+    let (score, end_reason) = (
+        report.score,
+        report
+            .end_detail
+            .clone()
+            .or_else(|| report.end.map(|e| e.to_string())),
+    );
+    let status = endpoint.status();
+    let writer = episode.lock().unwrap_or_else(|e| e.into_inner()).take();
+    let episode_path = match (dataset.as_mut(), writer) {
+        (Some(dataset), Some(writer)) => {
+            Some(dataset.finish_episode(writer)?.path.display().to_string())
+        }
+        _ => None,
+    };
+    let travel = |side: rig::ArmSide| end.arms.get(side).pose.distance(&start.arms.get(side).pose);
+    let summary = TeleopSummary {
+        listen: status.listen.to_string(),
+        app_addresses: status.app_addresses.iter().map(|a| a.to_string()).collect(),
+        ticks: control.controls().status().tick + 1,
+        operator_ticks: *operator_ticks.lock().unwrap_or_else(|e| e.into_inner()),
+        connections: status.connections,
+        frames_received: status.frames_received,
+        frames_dropped: status.frames_dropped,
+        right_arm_travel_m: travel(rig::ArmSide::Right),
+        left_arm_travel_m: travel(rig::ArmSide::Left),
+        score,
+        end_reason,
+        episode: episode_path,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} ticks ({} engaged) from {} connection(s); right arm moved {:.3} m, left {:.3} m{}",
+            summary.ticks,
+            summary.operator_ticks,
+            summary.connections,
+            summary.right_arm_travel_m,
+            summary.left_arm_travel_m,
+            summary
+                .episode
+                .as_deref()
+                .map(|p| format!("; recorded {p}"))
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+/// A recorder episode as the control loop's tick sink: state, command and commanding source
+/// every tick, camera frames as they arrive, and takeover boundaries. Times are the rig clock's.
+/// The writer stays shared so the caller can finish it into its dataset after the loop.
+pub struct EpisodeSink {
+    writer: Arc<Mutex<Option<EpisodeWriter>>>,
+    last_ns: u64,
+}
+
+impl EpisodeSink {
+    /// Records into the writer in `writer` (left in place for the caller to finish).
+    pub fn new(writer: Arc<Mutex<Option<EpisodeWriter>>>) -> Self {
+        EpisodeSink { writer, last_ns: 0 }
+    }
+}
+
+/// How a takeover segment's boundaries are labelled in the episode.
+fn takeover_label(segment: &TakeoverSegment) -> String {
+    let reason = serde_json::to_value(segment.reason)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default();
+    if segment.detail.is_empty() {
+        format!("{} by {}", reason, segment.by)
+    } else {
+        format!("{} by {}: {}", reason, segment.by, segment.detail)
+    }
+}
+
+impl TickSink for EpisodeSink {
+    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), String> {
+        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(writer) = guard.as_mut() else {
+            return Ok(());
+        };
+        let time = tick.state.time_ns;
+        self.last_ns = time;
+        let source = match tick.controller {
+            Controller::Operator => ControlSource::Operator,
+            Controller::Policy => ControlSource::Policy,
+            Controller::Hold => ControlSource::Hold,
+        };
+        let result = (|| -> recorder::Result<()> {
+            match tick.event {
+                Some(TakeoverEvent::Started(segment)) => {
+                    writer.begin_takeover(time, &takeover_label(segment))?;
+                }
+                Some(TakeoverEvent::Ended(segment)) => {
+                    writer.end_takeover(time, &format!("handed back by {}", segment.by))?
+                }
+                None => {}
+            }
+            writer.record_state(tick.state)?;
+            writer.record_command(time, tick.command)?;
+            writer.record_control(time, source)?;
+            for frame in tick.new_frames {
+                writer.record_frame(frame)?;
+            }
+            Ok(())
+        })();
+        result.map_err(|e| e.to_string())
+    }
+
+    fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), String> {
+        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(writer) = guard.as_mut()
+            && writer
+                .takeovers()
+                .last()
+                .is_some_and(|s| s.end_ns.is_none())
+        {
+            writer
+                .end_takeover(self.last_ns, "episode ended")
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,209 @@
+//! `crease policy bench`: parameter counts, inference latency of one action chunk at batch 1
+//! (observation encoding and DDIM included) and training throughput for DDPM and for RKO (which
+//! also runs the frozen reference), on synthetic data of the preset's shapes.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{ObservationConfig, PolicyConfig};
+use crate::diffusion_policy::{DiffusionPolicy, Image, ObservationStep};
+use crate::loss::Method;
+use crate::model::{Network, ObservationBatch};
+use crate::normalizer::{MinMaxNormalizer, Normalizers};
+use crate::trainer::{TrainBatch, Trainer};
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Timed inference calls (after two warm-up calls).
+    pub infer_iterations: usize,
+    /// Timed training steps per method (after one warm-up step).
+    pub train_steps: usize,
+    /// Training batch size (the anchor's is 8).
+    pub train_batch: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            infer_iterations: 20,
+            train_steps: 5,
+            train_batch: 8,
+        }
+    }
+}
+
+/// The measured figures, printed as JSON by `crease policy bench --json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub preset: String,
+    pub params_total: i64,
+    pub params_unet: i64,
+    pub params_encoders: i64,
+    pub infer_ms_median: f64,
+    pub infer_ms_p95: f64,
+    pub ddim_steps: usize,
+    pub train_batch: usize,
+    pub train_samples_per_s: f64,
+    pub train_samples_per_s_rko: f64,
+    pub device: String,
+}
+
+/// Runs the benchmark for `config` on `device`.
+pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Result<BenchReport> {
+    tch::manual_seed(0);
+    let normalizers = synthetic_normalizers(config);
+    let policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
+    let counts = policy.param_counts();
+
+    let window = synthetic_window(config);
+    for _ in 0..2 {
+        policy.act(&window)?;
+    }
+    let mut latencies: Vec<f64> = (0..options.infer_iterations)
+        .map(|_| {
+            let start = Instant::now();
+            policy
+                .act(&window)
+                .map(|_| start.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<_>>()?;
+    latencies.sort_by(f64::total_cmp);
+    let percentile = |p: f64| latencies[((latencies.len() - 1) as f64 * p).round() as usize];
+
+    let batch = synthetic_batch(config, options.train_batch as i64, device);
+    let ddpm = Trainer::new(policy, None, Method::Ddpm)?;
+    let train_samples_per_s = throughput(ddpm, &batch, options)?;
+    let policy = DiffusionPolicy::new(config.clone(), normalizers, device)?;
+    let reference = Network::copy_of(config, &policy.network)?;
+    let rko = Trainer::new(policy, Some(reference), Method::Rko)?;
+    let train_samples_per_s_rko = throughput(rko, &batch, options)?;
+
+    Ok(BenchReport {
+        preset: config.preset.clone(),
+        params_total: counts.total,
+        params_unet: counts.unet,
+        params_encoders: counts.encoders,
+        infer_ms_median: percentile(0.5),
+        infer_ms_p95: percentile(0.95),
+        ddim_steps: config.diffusion.inference_steps,
+        train_batch: options.train_batch,
+        train_samples_per_s,
+        train_samples_per_s_rko,
+        device: crate::device::describe(device),
+    })
+}
+
+fn throughput(mut trainer: Trainer, batch: &TrainBatch, options: &BenchOptions) -> Result<f64> {
+    trainer.step(batch, 1e-5)?;
+    let start = Instant::now();
+    for _ in 0..options.train_steps {
+        trainer.step(batch, 1e-5)?;
+    }
+    Ok((options.train_steps * options.train_batch) as f64 / start.elapsed().as_secs_f64())
+}
+
+fn synthetic_normalizers(config: &PolicyConfig) -> Normalizers {
+    let fit = |d: usize| {
+        let lo = vec![-0.5; d];
+        let hi = vec![0.5; d];
+        MinMaxNormalizer::fit([lo.as_slice(), hi.as_slice()]).expect("two finite rows")
+    };
+    Normalizers {
+        state: fit(config.state_dim()),
+        action: fit(config.action_dim),
+    }
+}
+
+fn synthetic_window(config: &PolicyConfig) -> Vec<ObservationStep> {
+    let images = match &config.observation {
+        ObservationConfig::Images {
+            cameras,
+            image_size: [h, w],
+            ..
+        } => cameras
+            .iter()
+            .enumerate()
+            .map(|(c, _)| Image {
+                width: *w,
+                height: *h,
+                rgb: (0..h * w * 3)
+                    .map(|i| ((i * 7 + c * 13) % 256) as u8)
+                    .collect(),
+            })
+            .collect(),
+        ObservationConfig::LowDim { .. } => Vec::new(),
+    };
+    (0..config.n_obs_steps)
+        .map(|s| ObservationStep {
+            state: (0..config.state_dim())
+                .map(|d| 0.01 * (d + s) as f64)
+                .collect(),
+            images: images.clone(),
+        })
+        .collect()
+}
+
+/// Half winners, half losers, random images, states and actions.
+fn synthetic_batch(config: &PolicyConfig, b: i64, device: Device) -> TrainBatch {
+    let to = config.n_obs_steps as i64;
+    let images = match &config.observation {
+        ObservationConfig::Images {
+            cameras,
+            image_size: [h, w],
+            ..
+        } => Some(Tensor::randint(
+            256,
+            [b, to, cameras.len() as i64, 3, *h as i64, *w as i64],
+            (Kind::Uint8, device),
+        )),
+        ObservationConfig::LowDim { .. } => None,
+    };
+    let options = (Kind::Float, device);
+    let half = b / 2;
+    let labels = Tensor::cat(
+        &[
+            Tensor::ones([half], options),
+            -Tensor::ones([b - half], options),
+        ],
+        0,
+    );
+    TrainBatch {
+        observations: ObservationBatch {
+            state: Tensor::rand([b, to, config.state_dim() as i64], options) * 2.0 - 1.0,
+            images,
+        },
+        actions: Tensor::rand(
+            [b, config.horizon as i64, config.action_dim as i64],
+            options,
+        ) * 2.0
+            - 1.0,
+        labels: Some(labels),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion_policy::tests::tiny_config;
+
+    #[test]
+    fn the_bench_measures_every_figure_on_a_tiny_config() {
+        let options = BenchOptions {
+            infer_iterations: 3,
+            train_steps: 1,
+            train_batch: 4,
+        };
+        let report = run(&tiny_config(), Device::Cpu, &options).unwrap();
+        assert_eq!(
+            report.params_total,
+            report.params_unet + report.params_encoders
+        );
+        assert!(report.infer_ms_median > 0.0 && report.infer_ms_p95 >= report.infer_ms_median);
+        assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
+        assert_eq!(report.ddim_steps, 10);
+    }
+}

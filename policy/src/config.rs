@@ -1,0 +1,311 @@
+//! Policy configurations and the named presets. A configuration is plain data: it is stored in
+//! every checkpoint's JSON, and `crease policy presets` prints it with its parameter counts.
+
+use serde::{Deserialize, Serialize};
+
+/// Everything that fixes a policy's shapes and its diffusion process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// The preset this configuration came from (`paper`, `lite`, `lite-lowdim`).
+    pub preset: String,
+    pub observation: ObservationConfig,
+    /// Length of one action vector (10: per arm x, y, z, yaw, gripper).
+    pub action_dim: usize,
+    /// Observation window To.
+    pub n_obs_steps: usize,
+    /// Prediction horizon H; divisible by 4 for the U-Net's two down-samplings.
+    pub horizon: usize,
+    /// Actions executed per chunk Ta, starting at index To - 1 of the prediction.
+    pub n_action_steps: usize,
+    pub unet: UnetConfig,
+    pub diffusion: DiffusionConfig,
+}
+
+/// What the policy sees at each observation step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum ObservationConfig {
+    /// Camera images plus the robot state.
+    Images {
+        /// Camera names, in the order images are stacked; one encoder per camera.
+        cameras: Vec<String>,
+        /// Height and width of the recorded images.
+        image_size: [usize; 2],
+        /// Height and width after cropping (random in training, centred at inference).
+        crop_size: [usize; 2],
+        /// Length of the robot state vector.
+        state_dim: usize,
+        encoder: EncoderConfig,
+    },
+    /// A low-dimensional vector: robot state plus the simulator's garment landmarks.
+    LowDim {
+        /// Length of the observation vector.
+        obs_dim: usize,
+    },
+}
+
+/// The image trunk of each camera encoder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum EncoderConfig {
+    /// ResNet18 without pooling and fc, GroupNorm (channels / 16 groups) instead of BatchNorm.
+    ResNet18 { num_keypoints: usize },
+    /// A few 3x3 stride-2 convolutions with GroupNorm and ReLU, one per entry of `channels`.
+    SmallCnn {
+        channels: Vec<usize>,
+        num_keypoints: usize,
+    },
+}
+
+impl EncoderConfig {
+    /// Keypoints of the spatial softmax; the encoder's feature is twice this long.
+    pub fn num_keypoints(&self) -> usize {
+        match self {
+            EncoderConfig::ResNet18 { num_keypoints } => *num_keypoints,
+            EncoderConfig::SmallCnn { num_keypoints, .. } => *num_keypoints,
+        }
+    }
+}
+
+/// The conditional 1-D U-Net denoiser.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UnetConfig {
+    pub down_dims: Vec<usize>,
+    /// Diffusion step embedding size (dsed).
+    pub step_embed_dim: usize,
+    pub kernel_size: usize,
+    pub n_groups: usize,
+}
+
+/// The noise schedule and sampler.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiffusionConfig {
+    /// DDPM training steps (squaredcos_cap_v2 schedule, epsilon prediction).
+    pub train_steps: usize,
+    /// DDIM steps at inference.
+    pub inference_steps: usize,
+    /// Clip the predicted x0 into [-1, 1].
+    pub clip_sample: bool,
+}
+
+/// Names of the presets, for help texts and errors.
+pub const PRESET_NAMES: [&str; 3] = ["paper", "lite", "lite-lowdim"];
+
+/// The default cameras of the paper's rig: bird's eye and both wrists.
+pub fn paper_cameras() -> Vec<String> {
+    ["birdseye", "left_wrist", "right_wrist"]
+        .map(String::from)
+        .to_vec()
+}
+
+impl PolicyConfig {
+    /// A named preset. `paper` is Chi et al.'s real-robot configuration with three cameras;
+    /// `lite` is small enough to train on two CPU cores; `lite-lowdim` replaces images with the
+    /// state and garment landmarks (its `obs_dim` is set from the data with
+    /// [`PolicyConfig::with_obs_dim`]).
+    pub fn preset(name: &str) -> Result<PolicyConfig, String> {
+        let diffusion = DiffusionConfig {
+            train_steps: 100,
+            inference_steps: 10,
+            clip_sample: true,
+        };
+        let (observation, unet) = match name {
+            "paper" => (
+                ObservationConfig::Images {
+                    cameras: paper_cameras(),
+                    image_size: [96, 96],
+                    crop_size: [84, 84],
+                    state_dim: rig::ACTION_DIM,
+                    encoder: EncoderConfig::ResNet18 { num_keypoints: 32 },
+                },
+                UnetConfig {
+                    down_dims: vec![256, 512, 1024],
+                    step_embed_dim: 128,
+                    kernel_size: 5,
+                    n_groups: 8,
+                },
+            ),
+            "lite" => (
+                ObservationConfig::Images {
+                    cameras: paper_cameras(),
+                    image_size: [96, 96],
+                    crop_size: [84, 84],
+                    state_dim: rig::ACTION_DIM,
+                    encoder: EncoderConfig::SmallCnn {
+                        channels: vec![16, 32, 64],
+                        num_keypoints: 32,
+                    },
+                },
+                UnetConfig {
+                    down_dims: vec![64, 128, 256],
+                    step_embed_dim: 64,
+                    kernel_size: 5,
+                    n_groups: 8,
+                },
+            ),
+            "lite-lowdim" => (
+                ObservationConfig::LowDim {
+                    obs_dim: rig::ACTION_DIM,
+                },
+                UnetConfig {
+                    down_dims: vec![64, 128, 256],
+                    step_embed_dim: 64,
+                    kernel_size: 5,
+                    n_groups: 8,
+                },
+            ),
+            other => {
+                return Err(format!(
+                    "unknown preset `{other}`; presets: {}",
+                    PRESET_NAMES.join(", ")
+                ));
+            }
+        };
+        Ok(PolicyConfig {
+            preset: name.to_string(),
+            observation,
+            action_dim: rig::ACTION_DIM,
+            n_obs_steps: 2,
+            horizon: 16,
+            n_action_steps: 8,
+            unet,
+            diffusion,
+        })
+    }
+
+    /// The same configuration for another set of cameras (image presets only).
+    pub fn with_cameras(mut self, names: Vec<String>) -> Self {
+        if let ObservationConfig::Images { cameras, .. } = &mut self.observation {
+            *cameras = names;
+        }
+        self
+    }
+
+    /// The same configuration with another low-dimensional observation length.
+    pub fn with_obs_dim(mut self, dim: usize) -> Self {
+        if let ObservationConfig::LowDim { obs_dim } = &mut self.observation {
+            *obs_dim = dim;
+        }
+        self
+    }
+
+    /// The cameras this policy reads, empty for low-dimensional policies.
+    pub fn cameras(&self) -> &[String] {
+        match &self.observation {
+            ObservationConfig::Images { cameras, .. } => cameras,
+            ObservationConfig::LowDim { .. } => &[],
+        }
+    }
+
+    /// Length of the vector observation of one step (robot state, or state plus landmarks).
+    pub fn state_dim(&self) -> usize {
+        match &self.observation {
+            ObservationConfig::Images { state_dim, .. } => *state_dim,
+            ObservationConfig::LowDim { obs_dim } => *obs_dim,
+        }
+    }
+
+    /// Length of the observation feature of one step: camera features then the state.
+    pub fn step_feature_dim(&self) -> usize {
+        match &self.observation {
+            ObservationConfig::Images {
+                cameras,
+                state_dim,
+                encoder,
+                ..
+            } => cameras.len() * 2 * encoder.num_keypoints() + state_dim,
+            ObservationConfig::LowDim { obs_dim } => *obs_dim,
+        }
+    }
+
+    /// Length of the U-Net's global condition: the step features over the To steps.
+    pub fn global_cond_dim(&self) -> usize {
+        self.n_obs_steps * self.step_feature_dim()
+    }
+
+    /// Checks the invariants the model relies on, naming the field that breaks one.
+    pub fn validate(&self) -> Result<(), String> {
+        if !self.horizon.is_multiple_of(4) || self.horizon == 0 {
+            return Err(format!(
+                "horizon {} must be a positive multiple of 4",
+                self.horizon
+            ));
+        }
+        if self.n_obs_steps == 0 || self.n_obs_steps - 1 + self.n_action_steps > self.horizon {
+            return Err(format!(
+                "n_obs_steps {} and n_action_steps {} do not fit the horizon {}",
+                self.n_obs_steps, self.n_action_steps, self.horizon
+            ));
+        }
+        if self.unet.down_dims.is_empty()
+            || self
+                .unet
+                .down_dims
+                .iter()
+                .any(|d| d % self.unet.n_groups != 0)
+        {
+            return Err(format!(
+                "unet.down_dims {:?} must be non-empty multiples of n_groups {}",
+                self.unet.down_dims, self.unet.n_groups
+            ));
+        }
+        if self.unet.kernel_size.is_multiple_of(2) {
+            return Err(format!(
+                "unet.kernel_size {} must be odd",
+                self.unet.kernel_size
+            ));
+        }
+        if self.diffusion.inference_steps == 0
+            || !self
+                .diffusion
+                .train_steps
+                .is_multiple_of(self.diffusion.inference_steps)
+        {
+            return Err(format!(
+                "diffusion.inference_steps {} must divide train_steps {}",
+                self.diffusion.inference_steps, self.diffusion.train_steps
+            ));
+        }
+        if let ObservationConfig::Images {
+            cameras,
+            image_size,
+            crop_size,
+            ..
+        } = &self.observation
+        {
+            if cameras.is_empty() {
+                return Err("an image policy needs at least one camera".into());
+            }
+            if crop_size[0] > image_size[0] || crop_size[1] > image_size[1] {
+                return Err(format!(
+                    "crop_size {crop_size:?} is larger than image_size {image_size:?}"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_is_valid_and_unknown_names_are_refused() {
+        for name in PRESET_NAMES {
+            let config = PolicyConfig::preset(name).unwrap();
+            config.validate().unwrap();
+            assert_eq!(config.preset, name);
+        }
+        let error = PolicyConfig::preset("huge").unwrap_err();
+        assert!(error.contains("huge") && error.contains("paper"), "{error}");
+    }
+
+    #[test]
+    fn the_paper_condition_holds_three_cameras_and_the_state_over_two_steps() {
+        let config = PolicyConfig::preset("paper").unwrap();
+        assert_eq!(config.global_cond_dim(), 2 * (3 * 64 + 10));
+        let two = config.with_cameras(vec!["birdseye".into(), "right_wrist".into()]);
+        assert_eq!(two.global_cond_dim(), 2 * (2 * 64 + 10));
+    }
+}

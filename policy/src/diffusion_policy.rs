@@ -1,0 +1,294 @@
+//! A complete policy: configuration, normalisers, trained weights and their EMA, and inference
+//! from an observation window to the executed slice of an action chunk.
+
+use anyhow::{Context, Result, bail};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{ObservationConfig, PolicyConfig};
+use crate::model::{Network, NoiseSchedule, ObservationBatch, action_noise};
+use crate::normalizer::Normalizers;
+
+/// One observation step as the policy reads it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationStep {
+    /// Robot state (10-D), or for low-dimensional policies the state followed by landmarks.
+    pub state: Vec<f64>,
+    /// One RGB image per camera of the policy, in its camera order; empty for low-dim policies.
+    pub images: Vec<Image>,
+}
+
+/// A decoded RGB image, row-major, 3 bytes a pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+}
+
+/// Parameter counts of a policy network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct ParamCounts {
+    pub total: i64,
+    pub unet: i64,
+    pub encoders: i64,
+}
+
+/// Configuration, normalisers, weights (trained and EMA) and the noise schedule.
+#[derive(Debug)]
+pub struct DiffusionPolicy {
+    pub config: PolicyConfig,
+    pub normalizers: Normalizers,
+    pub schedule: NoiseSchedule,
+    /// The weights the optimiser updates.
+    pub network: Network,
+    /// The exponential moving average of `network`, used for inference.
+    pub ema: Network,
+}
+
+impl DiffusionPolicy {
+    /// A freshly initialised policy; its EMA starts equal to the weights.
+    pub fn new(config: PolicyConfig, normalizers: Normalizers, device: Device) -> Result<Self> {
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("invalid policy configuration: {e}"))?;
+        if normalizers.state.dim() != config.state_dim()
+            || normalizers.action.dim() != config.action_dim
+        {
+            bail!(
+                "normaliser sizes (state {}, action {}) do not match the configuration (state {}, action {})",
+                normalizers.state.dim(),
+                normalizers.action.dim(),
+                config.state_dim(),
+                config.action_dim
+            );
+        }
+        let network = Network::new(&config, device);
+        let ema = Network::copy_of(&config, &network)?;
+        Ok(DiffusionPolicy {
+            schedule: NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps),
+            config,
+            normalizers,
+            network,
+            ema,
+        })
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> Device {
+        self.network.vs.device()
+    }
+
+    /// Parameters in total, in the U-Net (`model.*`) and in the camera encoders.
+    pub fn param_counts(&self) -> ParamCounts {
+        ParamCounts {
+            total: self.network.param_count(""),
+            unet: self.network.param_count("model."),
+            encoders: self.network.param_count("obs_encoder."),
+        }
+    }
+
+    /// One observation window as a batch of one, normalised and checked against the
+    /// configuration.
+    pub fn window_batch(&self, window: &[ObservationStep]) -> Result<ObservationBatch> {
+        let to = self.config.n_obs_steps;
+        if window.len() != to {
+            bail!(
+                "the policy needs {to} observation steps, got {}",
+                window.len()
+            );
+        }
+        let mut state = Vec::with_capacity(to * self.config.state_dim());
+        for (index, step) in window.iter().enumerate() {
+            if step.state.len() != self.config.state_dim() {
+                bail!(
+                    "observation step {index}: state has {} values, the policy reads {}",
+                    step.state.len(),
+                    self.config.state_dim()
+                );
+            }
+            state.extend(
+                self.normalizers
+                    .state
+                    .normalize(&step.state)
+                    .iter()
+                    .map(|&v| v as f32),
+            );
+        }
+        let state = Tensor::from_slice(&state).view([1, to as i64, -1]);
+        let images = match &self.config.observation {
+            ObservationConfig::LowDim { .. } => None,
+            ObservationConfig::Images {
+                cameras,
+                image_size: [h, w],
+                ..
+            } => {
+                let mut bytes = Vec::with_capacity(to * cameras.len() * h * w * 3);
+                for (index, step) in window.iter().enumerate() {
+                    if step.images.len() != cameras.len() {
+                        bail!(
+                            "observation step {index}: {} images, the policy reads {} cameras ({})",
+                            step.images.len(),
+                            cameras.len(),
+                            cameras.join(", ")
+                        );
+                    }
+                    for (image, camera) in step.images.iter().zip(cameras) {
+                        if (image.height, image.width) != (*h, *w) || image.rgb.len() != h * w * 3 {
+                            bail!(
+                                "observation step {index}, camera {camera}: image is {}x{} ({} bytes), the policy reads {w}x{h} RGB",
+                                image.width,
+                                image.height,
+                                image.rgb.len()
+                            );
+                        }
+                        bytes.extend_from_slice(&image.rgb);
+                    }
+                }
+                let (h, w) = (*h as i64, *w as i64);
+                Some(
+                    Tensor::from_slice(&bytes)
+                        .view([1, to as i64, cameras.len() as i64, h, w, 3])
+                        .permute([0, 1, 2, 5, 3, 4]),
+                )
+            }
+        };
+        Ok(ObservationBatch { state, images }.to_device(self.device()))
+    }
+
+    /// The actions to execute for this window: `n_action_steps` unnormalised action vectors
+    /// from index To - 1 of a sampled chunk, using the EMA weights.
+    pub fn act(&self, window: &[ObservationStep]) -> Result<Vec<Vec<f64>>> {
+        let batch = self.window_batch(window)?;
+        let chunk =
+            tch::no_grad(|| self.sample_chunk(&batch, self.config.diffusion.inference_steps));
+        let start = self.config.n_obs_steps as i64 - 1;
+        let executed = chunk
+            .get(0)
+            .narrow(0, start, self.config.n_action_steps as i64)
+            .to_device(Device::Cpu)
+            .to_kind(Kind::Double)
+            .contiguous();
+        let flat: Vec<f64> = Vec::try_from(executed.view([-1])).context("reading actions")?;
+        Ok(flat
+            .chunks(self.config.action_dim)
+            .map(|a| self.normalizers.action.unnormalize(a))
+            .collect())
+    }
+
+    /// A normalised action chunk (B, H, Da) for a batch of windows with the EMA weights.
+    pub fn sample_chunk(&self, batch: &ObservationBatch, steps: usize) -> Tensor {
+        let model = &self.ema.model;
+        let cond = model.encoder.global_cond(batch, false);
+        let noise = action_noise(&self.config, batch.batch_size(), self.device());
+        model.sample(
+            &cond,
+            noise,
+            &self.schedule,
+            steps,
+            self.config.diffusion.clip_sample,
+        )
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::normalizer::MinMaxNormalizer;
+
+    /// A tiny image configuration (one camera, 16x16 images) for fast tests.
+    pub(crate) fn tiny_config() -> PolicyConfig {
+        let mut config = PolicyConfig::preset("lite")
+            .unwrap()
+            .with_cameras(vec!["birdseye".into()]);
+        if let ObservationConfig::Images {
+            image_size,
+            crop_size,
+            encoder,
+            ..
+        } = &mut config.observation
+        {
+            *image_size = [16, 16];
+            *crop_size = [12, 12];
+            *encoder = crate::config::EncoderConfig::SmallCnn {
+                channels: vec![16],
+                num_keypoints: 4,
+            };
+        }
+        config.unet.down_dims = vec![16, 32];
+        config.unet.step_embed_dim = 8;
+        config.horizon = 8;
+        config.n_action_steps = 4;
+        config
+    }
+
+    pub(crate) fn unit_normalizers(config: &PolicyConfig) -> Normalizers {
+        let unit = |d: usize| {
+            let lo = vec![-1.0; d];
+            let hi = vec![1.0; d];
+            MinMaxNormalizer::fit([lo.as_slice(), hi.as_slice()]).unwrap()
+        };
+        Normalizers {
+            state: unit(config.state_dim()),
+            action: unit(config.action_dim),
+        }
+    }
+
+    pub(crate) fn tiny_policy() -> DiffusionPolicy {
+        let config = tiny_config();
+        let normalizers = unit_normalizers(&config);
+        DiffusionPolicy::new(config, normalizers, Device::Cpu).unwrap()
+    }
+
+    pub(crate) fn tiny_window(config: &PolicyConfig) -> Vec<ObservationStep> {
+        let [h, w] = match &config.observation {
+            ObservationConfig::Images { image_size, .. } => *image_size,
+            ObservationConfig::LowDim { .. } => [0, 0],
+        };
+        (0..config.n_obs_steps)
+            .map(|s| ObservationStep {
+                state: vec![0.1 * s as f64; config.state_dim()],
+                images: config
+                    .cameras()
+                    .iter()
+                    .map(|_| Image {
+                        width: w,
+                        height: h,
+                        rgb: (0..h * w * 3).map(|i| (i % 251) as u8).collect(),
+                    })
+                    .collect(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn act_returns_the_executed_slice_within_the_action_range() {
+        tch::manual_seed(3);
+        let policy = tiny_policy();
+        let actions = policy.act(&tiny_window(&policy.config)).unwrap();
+        assert_eq!(actions.len(), policy.config.n_action_steps);
+        // Clipped x0 and a unit normaliser keep every action in [-1, 1].
+        assert!(actions.iter().flatten().all(|a| a.abs() <= 1.0 + 1e-6));
+        assert!(actions.iter().all(|a| a.len() == 10));
+    }
+
+    #[test]
+    fn a_window_of_the_wrong_shape_is_refused_with_the_reason() {
+        let policy = tiny_policy();
+        let mut window = tiny_window(&policy.config);
+        window[1].images[0].width = 15;
+        let error = policy.act(&window).unwrap_err().to_string();
+        assert!(
+            error.contains("step 1") && error.contains("birdseye"),
+            "{error}"
+        );
+        let error = policy.act(&window[..1]).unwrap_err().to_string();
+        assert!(error.contains("2 observation steps"), "{error}");
+    }
+
+    #[test]
+    fn parameter_counts_split_into_unet_and_encoders() {
+        let counts = tiny_policy().param_counts();
+        assert_eq!(counts.total, counts.unet + counts.encoders);
+        assert!(counts.unet > 0 && counts.encoders > 0);
+    }
+}

@@ -1,0 +1,111 @@
+//! The diffusion policy network: observation encoder plus conditional U-Net, with the noise
+//! schedule that trains and samples it.
+
+pub mod encoder;
+pub mod schedule;
+pub mod unet;
+
+use tch::nn::{self, VarStore};
+use tch::{Device, Kind, Tensor};
+
+pub use encoder::{ObservationBatch, ObservationEncoder, PreparedObservation};
+pub use schedule::NoiseSchedule;
+pub use unet::{ConditionalUnet1D, Conditioning};
+
+use crate::config::PolicyConfig;
+
+/// Encoder and denoiser, with variables named `obs_encoder.*` and `model.*` as in Chi et al.'s
+/// `DiffusionUnetHybridImagePolicy`.
+#[derive(Debug)]
+pub struct DiffusionModel {
+    pub encoder: ObservationEncoder,
+    pub unet: ConditionalUnet1D,
+}
+
+impl DiffusionModel {
+    /// Builds the network's variables under `root`.
+    pub fn new(root: nn::Path, config: &PolicyConfig) -> Self {
+        DiffusionModel {
+            encoder: ObservationEncoder::new(&root / "obs_encoder", &config.observation),
+            unet: ConditionalUnet1D::new(
+                &root / "model",
+                config.action_dim,
+                config.global_cond_dim(),
+                &config.unet,
+            ),
+        }
+    }
+
+    /// Denoises from Gaussian noise with DDIM: the observation condition is computed once,
+    /// the FiLM parameters of all steps in one batch, then one U-Net pass per step.
+    /// Returns normalised action sequences (B, H, Da).
+    pub fn sample(
+        &self,
+        global_cond: &Tensor,
+        noise: Tensor,
+        schedule: &NoiseSchedule,
+        steps: usize,
+        clip: bool,
+    ) -> Tensor {
+        let b = global_cond.size()[0];
+        let timesteps = schedule.ddim_timesteps(steps);
+        let stride = schedule.train_steps() / steps;
+        let t: Vec<i64> = timesteps
+            .iter()
+            .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
+            .collect();
+        let t = Tensor::from_slice(&t).to_device(global_cond.device());
+        let cond = global_cond.repeat([steps as i64, 1]);
+        let conditioning = self.unet.condition(&t, &cond);
+        let mut x = noise;
+        for (index, &t) in timesteps.iter().enumerate() {
+            let eps = self
+                .unet
+                .forward_conditioned(&x, &conditioning.rows(index as i64 * b, b));
+            x = schedule.ddim_step(&x, &eps, t, stride, clip);
+        }
+        x
+    }
+}
+
+/// A network with its own variable store (the trained weights, their EMA, or a frozen
+/// reference).
+#[derive(Debug)]
+pub struct Network {
+    pub vs: VarStore,
+    pub model: DiffusionModel,
+}
+
+impl Network {
+    /// Fresh weights (PyTorch's default initialisation) on `device`.
+    pub fn new(config: &PolicyConfig, device: Device) -> Self {
+        let vs = VarStore::new(device);
+        let model = DiffusionModel::new(vs.root(), config);
+        Network { vs, model }
+    }
+
+    /// A network with the same weights as `source`.
+    pub fn copy_of(config: &PolicyConfig, source: &Network) -> Result<Self, tch::TchError> {
+        let mut network = Network::new(config, source.vs.device());
+        network.vs.copy(&source.vs)?;
+        Ok(network)
+    }
+
+    /// Number of parameters whose names start with `prefix`.
+    pub fn param_count(&self, prefix: &str) -> i64 {
+        self.vs
+            .variables()
+            .iter()
+            .filter(|(name, _)| name.starts_with(prefix))
+            .map(|(_, t)| t.numel() as i64)
+            .sum()
+    }
+}
+
+/// Standard normal noise of the action-sequence shape.
+pub fn action_noise(config: &PolicyConfig, batch: i64, device: Device) -> Tensor {
+    Tensor::randn(
+        [batch, config.horizon as i64, config.action_dim as i64],
+        (Kind::Float, device),
+    )
+}

@@ -1,0 +1,437 @@
+//! The conditional 1-D U-Net denoiser, one-to-one with Chi et al.'s `conditional_unet1d.py`
+//! (`cond_predict_scale=True`): module names, shapes and the forward pass match, so PyTorch state
+//! dicts of that class load by name (`down_modules.0.0.blocks.0.block.0.weight`, ...).
+//!
+//! One addition for speed: the FiLM parameters depend only on the step embedding and the global
+//! condition, so [`ConditionalUnet1D::condition`] computes them for many timesteps in one batch
+//! and the denoising loop only slices them.
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use crate::config::UnetConfig;
+
+/// PyTorch's default init for Conv/Linear weights and biases: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+pub(crate) fn torch_default_init(fan_in: i64) -> nn::Init {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    nn::Init::Uniform {
+        lo: -bound,
+        up: bound,
+    }
+}
+
+pub(crate) fn linear(path: nn::Path, i: i64, o: i64) -> nn::Linear {
+    let init = torch_default_init(i);
+    nn::linear(
+        path,
+        i,
+        o,
+        nn::LinearConfig {
+            ws_init: init,
+            bs_init: Some(init),
+            bias: true,
+        },
+    )
+}
+
+fn conv1d(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> Conv1d {
+    let init = torch_default_init(i * k);
+    Conv1d {
+        weight: path.var("weight", &[o, i, k], init),
+        bias: path.var("bias", &[o], init),
+        stride,
+        padding,
+    }
+}
+
+/// `nn.Conv1d` computed as one matrix product over unfolded columns. At the U-Net's short
+/// sequences (4 to 16 steps) and small batches, libtorch's convolution kernels are several
+/// times slower than a GEMM that reads the weights once.
+#[derive(Debug)]
+struct Conv1d {
+    /// (out, in, kernel), PyTorch's layout.
+    weight: Tensor,
+    bias: Tensor,
+    stride: i64,
+    padding: i64,
+}
+
+impl Module for Conv1d {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let size = self.weight.size();
+        let (out, input, k) = (size[0], size[1], size[2]);
+        let b = x.size()[0];
+        let cols = if k == 1 && self.stride == 1 {
+            x.shallow_clone()
+        } else {
+            // (B, C, L) -> (B, C, L', k) windows -> (B, C * k, L'), channel-major like the weight.
+            x.constant_pad_nd([self.padding, self.padding])
+                .unfold(2, k, self.stride)
+                .transpose(2, 3)
+                .flatten(1, 2)
+        };
+        let l = cols.size()[2];
+        let cols = if b == 1 {
+            cols.view([input * k, l])
+        } else {
+            cols.transpose(0, 1).reshape([input * k, b * l])
+        };
+        let y = self
+            .bias
+            .view([-1, 1])
+            .addmm(&self.weight.view([out, input * k]), &cols);
+        y.view([out, b, l]).transpose(0, 1)
+    }
+}
+
+/// Conv1d -> GroupNorm -> Mish (`Conv1dBlock`).
+#[derive(Debug)]
+struct Conv1dBlock {
+    conv: Conv1d,
+    norm: nn::GroupNorm,
+}
+
+impl Conv1dBlock {
+    fn new(path: nn::Path, i: i64, o: i64, k: i64, groups: i64) -> Self {
+        let block = &path / "block";
+        Conv1dBlock {
+            conv: conv1d(&block / 0, i, o, k, 1, k / 2),
+            norm: nn::group_norm(&block / 1, groups, o, Default::default()),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.norm.forward(&self.conv.forward(x)).mish()
+    }
+}
+
+/// `ConditionalResidualBlock1D`: two Conv1dBlocks with FiLM between them and a residual path.
+#[derive(Debug)]
+struct ResidualBlock {
+    blocks: [Conv1dBlock; 2],
+    /// Linear(Mish(cond)) -> (scale, bias), `cond_encoder.1`.
+    cond_encoder: nn::Linear,
+    residual_conv: Option<Conv1d>,
+    out_channels: i64,
+}
+
+impl ResidualBlock {
+    fn new(path: nn::Path, i: i64, o: i64, cond_dim: i64, k: i64, groups: i64) -> Self {
+        let blocks = &path / "blocks";
+        ResidualBlock {
+            blocks: [
+                Conv1dBlock::new(&blocks / 0, i, o, k, groups),
+                Conv1dBlock::new(&blocks / 1, o, o, k, groups),
+            ],
+            cond_encoder: linear(&path / "cond_encoder" / 1, cond_dim, 2 * o),
+            residual_conv: (i != o).then(|| conv1d(&path / "residual_conv", i, o, 1, 1, 0)),
+            out_channels: o,
+        }
+    }
+
+    /// FiLM parameters for a batch of conditions: (scale, bias), each (N, C, 1).
+    fn film(&self, cond: &Tensor) -> Film {
+        let embed = self
+            .cond_encoder
+            .forward(&cond.mish())
+            .view([-1, 2, self.out_channels, 1]);
+        Film {
+            scale: embed.select(1, 0),
+            bias: embed.select(1, 1),
+        }
+    }
+
+    fn forward(&self, x: &Tensor, film: &Film) -> Tensor {
+        let out = self.blocks[0].forward(x);
+        let out = film.bias.addcmul(&out, &film.scale);
+        let out = self.blocks[1].forward(&out);
+        match &self.residual_conv {
+            Some(conv) => out + conv.forward(x),
+            None => out + x,
+        }
+    }
+}
+
+/// One block's FiLM scale and bias.
+#[derive(Debug)]
+struct Film {
+    scale: Tensor,
+    bias: Tensor,
+}
+
+/// FiLM parameters of every residual block for a batch of (timestep, condition) rows, in block
+/// order (down, mid, up).
+#[derive(Debug)]
+pub struct Conditioning {
+    films: Vec<Film>,
+}
+
+impl Conditioning {
+    /// The parameters of rows `start..start + len`, as views (one denoising step's batch).
+    pub fn rows(&self, start: i64, len: i64) -> Conditioning {
+        Conditioning {
+            films: self
+                .films
+                .iter()
+                .map(|f| Film {
+                    scale: f.scale.narrow(0, start, len),
+                    bias: f.bias.narrow(0, start, len),
+                })
+                .collect(),
+        }
+    }
+}
+
+type Level<U> = (ResidualBlock, ResidualBlock, U);
+
+/// `ConditionalUnet1D` over action sequences (B, H, Da).
+#[derive(Debug)]
+pub struct ConditionalUnet1D {
+    step_embed_dim: i64,
+    /// `diffusion_step_encoder.1` and `.3` (0 is the sinusoidal embedding, 2 is Mish).
+    step_encoder: [nn::Linear; 2],
+    down_modules: Vec<Level<Option<Conv1d>>>,
+    mid_modules: Vec<ResidualBlock>,
+    up_modules: Vec<Level<nn::ConvTranspose1D>>,
+    final_block: Conv1dBlock,
+    final_conv: Conv1d,
+}
+
+impl ConditionalUnet1D {
+    /// A U-Net for `input_dim`-D actions conditioned on a `global_cond_dim` vector.
+    pub fn new(
+        path: nn::Path,
+        input_dim: usize,
+        global_cond_dim: usize,
+        config: &UnetConfig,
+    ) -> Self {
+        let dsed = config.step_embed_dim as i64;
+        let k = config.kernel_size as i64;
+        let groups = config.n_groups as i64;
+        let cond_dim = dsed + global_cond_dim as i64;
+        let mut all_dims = vec![input_dim as i64];
+        all_dims.extend(config.down_dims.iter().map(|&d| d as i64));
+        let in_out: Vec<(i64, i64)> = all_dims.windows(2).map(|w| (w[0], w[1])).collect();
+
+        let step = &path / "diffusion_step_encoder";
+        let step_encoder = [
+            linear(&step / 1, dsed, dsed * 4),
+            linear(&step / 3, dsed * 4, dsed),
+        ];
+
+        let down = &path / "down_modules";
+        let down_modules = in_out
+            .iter()
+            .enumerate()
+            .map(|(index, &(dim_in, dim_out))| {
+                let level = &down / index;
+                let is_last = index + 1 >= in_out.len();
+                (
+                    ResidualBlock::new(&level / 0, dim_in, dim_out, cond_dim, k, groups),
+                    ResidualBlock::new(&level / 1, dim_out, dim_out, cond_dim, k, groups),
+                    (!is_last).then(|| conv1d(&level / 2 / "conv", dim_out, dim_out, 3, 2, 1)),
+                )
+            })
+            .collect();
+
+        let mid_dim = *all_dims.last().unwrap();
+        let mid = &path / "mid_modules";
+        let mid_modules = (0..2)
+            .map(|index| ResidualBlock::new(&mid / index, mid_dim, mid_dim, cond_dim, k, groups))
+            .collect();
+
+        let up = &path / "up_modules";
+        let up_modules = in_out[1..]
+            .iter()
+            .rev()
+            .enumerate()
+            .map(|(index, &(dim_in, dim_out))| {
+                let level = &up / index;
+                // Chi's `is_last` test never holds on the up path (it has one level fewer),
+                // so every up level upsamples.
+                let init = torch_default_init(dim_in * 4);
+                let upsample = nn::conv_transpose1d(
+                    &level / 2 / "conv",
+                    dim_in,
+                    dim_in,
+                    4,
+                    nn::ConvTransposeConfig {
+                        stride: 2,
+                        padding: 1,
+                        ws_init: init,
+                        bs_init: init,
+                        ..Default::default()
+                    },
+                );
+                (
+                    ResidualBlock::new(&level / 0, dim_out * 2, dim_in, cond_dim, k, groups),
+                    ResidualBlock::new(&level / 1, dim_in, dim_in, cond_dim, k, groups),
+                    upsample,
+                )
+            })
+            .collect();
+
+        let start_dim = all_dims[1];
+        let final_path = &path / "final_conv";
+        ConditionalUnet1D {
+            step_embed_dim: dsed,
+            step_encoder,
+            down_modules,
+            mid_modules,
+            up_modules,
+            final_block: Conv1dBlock::new(&final_path / 0, start_dim, start_dim, k, groups),
+            final_conv: conv1d(&final_path / 1, start_dim, input_dim as i64, 1, 1, 0),
+        }
+    }
+
+    /// The FiLM parameters of every block for (N,) timesteps and (N, G) global conditions.
+    pub fn condition(&self, timesteps: &Tensor, global_cond: &Tensor) -> Conditioning {
+        let embedding = sinusoidal_embedding(timesteps, self.step_embed_dim);
+        let step = self.step_encoder[1].forward(&self.step_encoder[0].forward(&embedding).mish());
+        let cond = Tensor::cat(&[step, global_cond.shallow_clone()], -1);
+        let films = self.blocks().map(|block| block.film(&cond)).collect();
+        Conditioning { films }
+    }
+
+    /// Predicted noise (B, H, Da) for noisy actions (B, H, Da) under precomputed conditioning
+    /// (one row per sample, or a single row broadcast over the batch).
+    pub fn forward_conditioned(&self, sample: &Tensor, conditioning: &Conditioning) -> Tensor {
+        let mut films = conditioning.films.iter();
+        let mut next = || films.next().expect("conditioning has a film per block");
+        let mut x = sample.transpose(1, 2);
+        let mut skips = Vec::with_capacity(self.down_modules.len());
+        for (first, second, downsample) in &self.down_modules {
+            x = first.forward(&x, next());
+            x = second.forward(&x, next());
+            skips.push(x.shallow_clone());
+            if let Some(conv) = downsample {
+                x = conv.forward(&x);
+            }
+        }
+        for block in &self.mid_modules {
+            x = block.forward(&x, next());
+        }
+        for (first, second, upsample) in &self.up_modules {
+            let skip = skips.pop().expect("one skip per level");
+            x = Tensor::cat(&[x, skip], 1);
+            x = first.forward(&x, next());
+            x = second.forward(&x, next());
+            x = upsample.forward(&x);
+        }
+        let x = self.final_conv.forward(&self.final_block.forward(&x));
+        x.transpose(1, 2)
+    }
+
+    /// Predicted noise for noisy actions (B, H, Da), timesteps (B,) and conditions (B, G).
+    pub fn forward(&self, sample: &Tensor, timesteps: &Tensor, global_cond: &Tensor) -> Tensor {
+        self.forward_conditioned(sample, &self.condition(timesteps, global_cond))
+    }
+
+    fn blocks(&self) -> impl Iterator<Item = &ResidualBlock> {
+        let down = self.down_modules.iter().flat_map(|(a, b, _)| [a, b]);
+        let up = self.up_modules.iter().flat_map(|(a, b, _)| [a, b]);
+        down.chain(self.mid_modules.iter()).chain(up)
+    }
+}
+
+/// `SinusoidalPosEmb`: [sin(t w_k), cos(t w_k)], w_k = exp(-k log(10000) / (half - 1)).
+fn sinusoidal_embedding(timesteps: &Tensor, dim: i64) -> Tensor {
+    let half = dim / 2;
+    let scale = (10000f64).ln() / (half - 1) as f64;
+    let freqs = (Tensor::arange(half, (Kind::Float, timesteps.device())) * -scale).exp();
+    let args = timesteps.to_kind(Kind::Float).unsqueeze(1) * freqs.unsqueeze(0);
+    Tensor::cat(&[args.sin(), args.cos()], -1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn tiny() -> UnetConfig {
+        UnetConfig {
+            down_dims: vec![16, 32],
+            step_embed_dim: 8,
+            kernel_size: 5,
+            n_groups: 8,
+        }
+    }
+
+    #[test]
+    fn names_follow_the_pytorch_module_tree() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        ConditionalUnet1D::new(vs.root(), 3, 6, &tiny());
+        let names = vs.variables();
+        for name in [
+            "diffusion_step_encoder.1.weight",
+            "diffusion_step_encoder.3.bias",
+            "down_modules.0.0.blocks.0.block.0.weight",
+            "down_modules.0.0.blocks.1.block.1.weight",
+            "down_modules.0.0.cond_encoder.1.weight",
+            "down_modules.0.0.residual_conv.weight",
+            "down_modules.0.2.conv.weight",
+            "mid_modules.1.blocks.0.block.0.bias",
+            "up_modules.0.0.residual_conv.weight",
+            "final_conv.0.block.0.weight",
+            "final_conv.1.weight",
+        ] {
+            assert!(names.contains_key(name), "missing {name}");
+        }
+        // Two levels: only the first downsamples; the single up level upsamples back.
+        assert!(!names.contains_key("down_modules.1.2.conv.weight"));
+        assert!(names.contains_key("up_modules.0.2.conv.weight"));
+        assert_eq!(
+            names["down_modules.0.0.cond_encoder.1.weight"].size(),
+            vec![32, 8 + 6]
+        );
+    }
+
+    #[test]
+    fn the_output_has_the_input_shape_and_batched_conditioning_matches_per_row() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let unet = ConditionalUnet1D::new(vs.root(), 3, 6, &tiny());
+        let sample = Tensor::randn([2, 8, 3], (Kind::Float, Device::Cpu));
+        let t = Tensor::from_slice(&[3i64, 70]);
+        let cond = Tensor::randn([2, 6], (Kind::Float, Device::Cpu));
+        let out = unet.forward(&sample, &t, &cond);
+        assert_eq!(out.size(), vec![2, 8, 3]);
+        let conditioning = unet.condition(&t, &cond);
+        let second = unet.forward_conditioned(&sample.narrow(0, 1, 1), &conditioning.rows(1, 1));
+        let diff = f64::try_from((second - out.narrow(0, 1, 1)).abs().max()).unwrap();
+        assert!(diff < 1e-5, "{diff}");
+    }
+
+    #[test]
+    fn the_gemm_convolution_matches_libtorch_conv1d() {
+        tch::manual_seed(2);
+        let vs = nn::VarStore::new(Device::Cpu);
+        for (k, stride, padding, b) in [(5, 1, 2, 1), (5, 1, 2, 3), (3, 2, 1, 2), (1, 1, 0, 2)] {
+            let conv = conv1d(
+                vs.root() / format!("c{k}{stride}{b}"),
+                6,
+                4,
+                k,
+                stride,
+                padding,
+            );
+            let x = Tensor::randn([b, 6, 8], (Kind::Float, Device::Cpu));
+            let expected = x.conv1d(&conv.weight, Some(&conv.bias), [stride], [padding], [1], 1);
+            let got = conv.forward(&x);
+            assert_eq!(got.size(), expected.size());
+            let diff = f64::try_from((got - expected).abs().max()).unwrap();
+            assert!(diff < 1e-5, "k {k} stride {stride}: {diff}");
+        }
+    }
+
+    #[test]
+    fn the_step_embedding_is_sin_then_cos() {
+        let e = sinusoidal_embedding(&Tensor::from_slice(&[2i64]), 4);
+        let got: Vec<f32> = Vec::try_from(e.view([-1])).unwrap();
+        let w1 = (-(10000f64).ln()).exp() as f32;
+        let expected = [2f32.sin(), (2.0 * w1).sin(), 2f32.cos(), (2.0 * w1).cos()];
+        for (g, e) in got.iter().zip(expected) {
+            assert!((g - e).abs() < 1e-6, "{got:?} vs {expected:?}");
+        }
+    }
+}

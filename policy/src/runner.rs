@@ -1,0 +1,419 @@
+//! The live runner: a thread that turns the latest observations into timestamped action chunks
+//! at the policy rate, for the control loop to execute through [`ActionSource`].
+//!
+//! Following Chi et al.'s deployment: the executed slice of a chunk is timestamped from the
+//! time of its newest observation plus k / rate; actions whose time has passed are dropped. The
+//! runner can be paused, flushed (on takeover) and resumed, and swaps in a new checkpoint
+//! between two inferences without stopping.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+
+use anyhow::{Result, bail};
+use rig::{ACTION_DIM, RigCommand};
+
+use crate::diffusion_policy::{DiffusionPolicy, ObservationStep};
+
+/// What the control loop needs from an autonomous command source. The teleop crate drives it;
+/// `policy` knows nothing of teleop.
+pub trait ActionSource: Send {
+    /// Hands over the newest observation, stamped with its capture time on the rig clock.
+    fn observe(&mut self, time_ns: u64, observation: ObservationStep);
+    /// The command to execute at `now_ns`: the latest action scheduled at or before `now_ns`
+    /// and less than one policy period old. `None` when there is none (still thinking, paused,
+    /// flushed); the control loop then holds.
+    fn action_at(&mut self, now_ns: u64) -> Option<RigCommand>;
+    /// Stops producing actions and forgets the queued ones (e.g. the operator took over).
+    fn pause(&mut self);
+    /// Produces actions again from the next observations.
+    fn resume(&mut self);
+    /// Forgets queued actions and any chunk being computed, without pausing.
+    fn flush(&mut self);
+}
+
+/// Settings of the runner.
+#[derive(Debug, Clone, Copy)]
+pub struct RunnerOptions {
+    /// Policy rate, Hz (10 in the paper).
+    pub rate_hz: f64,
+    /// Start the next inference when this few actions remain queued.
+    pub refill_at: usize,
+}
+
+impl Default for RunnerOptions {
+    fn default() -> Self {
+        RunnerOptions {
+            rate_hz: 10.0,
+            refill_at: 2,
+        }
+    }
+}
+
+/// Counters for the GUI and tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunnerStats {
+    /// Chunks computed and queued.
+    pub chunks: u64,
+    /// Actions dropped because their time had passed.
+    pub dropped: u64,
+    /// Checkpoints swapped in.
+    pub swaps: u64,
+}
+
+/// The runner thread and its shared state; implements [`ActionSource`].
+pub struct PolicyRunner {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+    shape: (Vec<String>, usize),
+    period: u64,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    wake: Condvar,
+}
+
+struct Current {
+    time_ns: u64,
+    action: Vec<f64>,
+    /// Handed to the control loop at least once (else it was dropped).
+    executed: bool,
+}
+
+struct State {
+    history: VecDeque<(u64, ObservationStep)>,
+    queue: VecDeque<(u64, Vec<f64>)>,
+    /// The action being executed.
+    current: Option<Current>,
+    paused: bool,
+    /// Bumped by flush and pause so a chunk computed before them is discarded.
+    generation: u64,
+    latest_now: u64,
+    pending: Option<DiffusionPolicy>,
+    stats: RunnerStats,
+    stop: bool,
+    error: Option<String>,
+}
+
+impl PolicyRunner {
+    /// Starts the runner thread with `policy`. It starts paused only if `paused` is set.
+    pub fn start(policy: DiffusionPolicy, options: RunnerOptions, paused: bool) -> Self {
+        let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
+        let shared = Arc::new(Shared {
+            state: Mutex::new(State {
+                history: VecDeque::new(),
+                queue: VecDeque::new(),
+                current: None,
+                paused,
+                generation: 0,
+                latest_now: 0,
+                pending: None,
+                stats: RunnerStats::default(),
+                stop: false,
+                error: None,
+            }),
+            wake: Condvar::new(),
+        });
+        let thread_shared = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("policy-runner".into())
+            .spawn(move || run(thread_shared, policy, options))
+            .expect("spawning the policy runner thread");
+        PolicyRunner {
+            shared,
+            thread: Some(thread),
+            shape,
+            period: period_ns(options.rate_hz),
+        }
+    }
+
+    /// Replaces the policy before the next inference; queued actions of the old one stay until
+    /// the new one's first chunk replaces them. The new policy must read the same cameras and
+    /// state.
+    pub fn swap(&self, policy: DiffusionPolicy) -> Result<()> {
+        let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
+        if shape != self.shape {
+            bail!(
+                "the new checkpoint reads cameras {:?} and a {}-D state; the running one {:?} and {}",
+                shape.0,
+                shape.1,
+                self.shape.0,
+                self.shape.1
+            );
+        }
+        self.lock().pending = Some(policy);
+        self.shared.wake.notify_all();
+        Ok(())
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> RunnerStats {
+        self.lock().stats
+    }
+
+    /// The error that stopped inference, if any (e.g. an observation of the wrong shape).
+    pub fn error(&self) -> Option<String> {
+        self.lock().error.clone()
+    }
+
+    /// Number of actions queued for the future.
+    pub fn queued(&self) -> usize {
+        self.lock().queue.len()
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.shared.state.lock().expect("runner state poisoned")
+    }
+}
+
+impl ActionSource for PolicyRunner {
+    fn observe(&mut self, time_ns: u64, observation: ObservationStep) {
+        let mut state = self.lock();
+        state.history.push_back((time_ns, observation));
+        // One second of history is far more than To steps at the policy rate.
+        while state.history.len() > 64 {
+            state.history.pop_front();
+        }
+        state.latest_now = state.latest_now.max(time_ns);
+        drop(state);
+        self.shared.wake.notify_all();
+    }
+
+    fn action_at(&mut self, now_ns: u64) -> Option<RigCommand> {
+        let period = self.period;
+        let mut state = self.lock();
+        state.latest_now = state.latest_now.max(now_ns);
+        while let Some(next) = state.queue.pop_front_if(|(t, _)| *t <= now_ns) {
+            let replaced = state.current.replace(Current {
+                time_ns: next.0,
+                action: next.1,
+                executed: false,
+            });
+            if replaced.is_some_and(|c| !c.executed) {
+                state.stats.dropped += 1;
+            }
+        }
+        let action = match &mut state.current {
+            Some(current) if now_ns - current.time_ns < period => {
+                current.executed = true;
+                Some(to_command(&current.action))
+            }
+            _ => None,
+        };
+        if action.is_none() && state.current.take().is_some_and(|c| !c.executed) {
+            state.stats.dropped += 1;
+        }
+        drop(state);
+        self.shared.wake.notify_all();
+        action
+    }
+
+    fn pause(&mut self) {
+        let mut state = self.lock();
+        state.paused = true;
+        clear(&mut state);
+    }
+
+    fn resume(&mut self) {
+        let mut state = self.lock();
+        state.paused = false;
+        // Observations from before the pause do not describe the rig now.
+        state.history.clear();
+        drop(state);
+        self.shared.wake.notify_all();
+    }
+
+    fn flush(&mut self) {
+        clear(&mut self.lock());
+        self.shared.wake.notify_all();
+    }
+}
+
+impl Drop for PolicyRunner {
+    fn drop(&mut self) {
+        self.lock().stop = true;
+        self.shared.wake.notify_all();
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+fn clear(state: &mut State) {
+    state.queue.clear();
+    state.current = None;
+    state.generation += 1;
+}
+
+fn period_ns(rate_hz: f64) -> u64 {
+    (1e9 / rate_hz).round() as u64
+}
+
+fn to_command(action: &[f64]) -> RigCommand {
+    let mut v = [0.0; ACTION_DIM];
+    v.copy_from_slice(&action[..ACTION_DIM]);
+    RigCommand::from_vector(&v)
+}
+
+/// The To newest observations spaced one policy period apart, oldest first: for each offset
+/// the newest observation at least that much older than the newest one, else the oldest.
+fn window(
+    history: &VecDeque<(u64, ObservationStep)>,
+    n_obs_steps: usize,
+    period: u64,
+) -> Option<(u64, Vec<ObservationStep>)> {
+    let &(newest, _) = history.back()?;
+    let steps = (0..n_obs_steps)
+        .rev()
+        .map(|k| {
+            let wanted = newest.saturating_sub(k as u64 * period);
+            history
+                .iter()
+                .rev()
+                .find(|(t, _)| *t <= wanted)
+                .unwrap_or(&history[0])
+                .1
+                .clone()
+        })
+        .collect();
+    Some((newest, steps))
+}
+
+fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions) {
+    let period = period_ns(options.rate_hz);
+    let mut state = shared.state.lock().expect("runner state poisoned");
+    loop {
+        if state.stop {
+            return;
+        }
+        if let Some(next) = state.pending.take() {
+            policy = next;
+            state.stats.swaps += 1;
+        }
+        // Actions whose time has passed are dropped, so they neither run nor delay the refill.
+        let now = state.latest_now;
+        let before = state.queue.len();
+        state.queue.retain(|(t, _)| *t + period > now);
+        state.stats.dropped += (before - state.queue.len()) as u64;
+        let wanted =
+            !state.paused && state.error.is_none() && state.queue.len() <= options.refill_at;
+        let observed = if wanted {
+            window(&state.history, policy.config.n_obs_steps, period)
+        } else {
+            None
+        };
+        let Some((time_ns, steps)) = observed else {
+            state = shared.wake.wait(state).expect("runner state poisoned");
+            continue;
+        };
+        let generation = state.generation;
+        drop(state);
+        let result = tch::no_grad(|| policy.act(&steps));
+        state = shared.state.lock().expect("runner state poisoned");
+        match result {
+            Err(error) => state.error = Some(format!("{error:#}")),
+            Ok(actions) if generation == state.generation && !state.paused => {
+                let now = state.latest_now;
+                let before = actions.len() as u64;
+                state.queue = actions
+                    .into_iter()
+                    .enumerate()
+                    .map(|(k, a)| (time_ns + k as u64 * period, a))
+                    .filter(|(t, _)| *t + period > now)
+                    .collect();
+                state.stats.dropped += before - state.queue.len() as u64;
+                state.stats.chunks += 1;
+            }
+            // Flushed or paused while thinking: the chunk is stale.
+            Ok(_) => {}
+        }
+        // Wait for the queue to drain or new observations rather than spinning.
+        if state.queue.len() > options.refill_at
+            || state.history.back().is_some_and(|(t, _)| *t == time_ns)
+        {
+            state = shared.wake.wait(state).expect("runner state poisoned");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion_policy::tests::{tiny_policy, tiny_window};
+    use std::time::{Duration, Instant};
+
+    const PERIOD: u64 = 100_000_000;
+
+    fn wait_for(runner: &PolicyRunner, what: impl Fn(&PolicyRunner) -> bool) {
+        let start = Instant::now();
+        while !what(runner) {
+            assert!(
+                start.elapsed() < Duration::from_secs(10),
+                "timed out; stats {:?}, error {:?}",
+                runner.stats(),
+                runner.error()
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn feed(runner: &mut PolicyRunner, t0: u64) {
+        let window = tiny_window(&tiny_policy().config);
+        runner.observe(t0, window[0].clone());
+        runner.observe(t0 + PERIOD, window[1].clone());
+    }
+
+    #[test]
+    fn chunks_are_timestamped_from_the_newest_observation_and_passed_actions_are_dropped() {
+        tch::manual_seed(0);
+        let mut runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), false);
+        feed(&mut runner, 0);
+        wait_for(&runner, |r| r.stats().chunks >= 1);
+        // The first action is due at the newest observation's time.
+        assert!(runner.action_at(PERIOD).is_some());
+        // Half a period later the same action still holds.
+        assert!(runner.action_at(PERIOD + PERIOD / 2).is_some());
+        // Jumping far ahead: every queued action has passed; nothing stale is executed.
+        assert!(runner.action_at(PERIOD * 50).is_none());
+        assert!(runner.stats().dropped > 0);
+    }
+
+    #[test]
+    fn pause_flush_resume_and_hot_swap() {
+        tch::manual_seed(1);
+        let mut runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), true);
+        feed(&mut runner, 0);
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(runner.stats().chunks, 0, "paused runners do not think");
+        runner.resume();
+        feed(&mut runner, 10 * PERIOD);
+        wait_for(&runner, |r| r.stats().chunks >= 1);
+        runner.flush();
+        assert_eq!(runner.queued(), 0);
+        assert!(
+            runner.action_at(11 * PERIOD).is_none(),
+            "flushed actions are gone"
+        );
+        runner.swap(tiny_policy()).unwrap();
+        let chunks = runner.stats().chunks;
+        feed(&mut runner, 20 * PERIOD);
+        wait_for(&runner, |r| {
+            r.stats().swaps == 1 && r.stats().chunks > chunks && r.queued() > 0
+        });
+        assert!(runner.action_at(21 * PERIOD).is_some());
+        runner.pause();
+        assert!(runner.action_at(21 * PERIOD).is_none());
+    }
+
+    #[test]
+    fn a_checkpoint_with_other_inputs_is_not_swapped_in() {
+        let runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), true);
+        let mut other = crate::diffusion_policy::tests::tiny_config();
+        other = other.with_cameras(vec!["left_wrist".into()]);
+        let normalizers = crate::diffusion_policy::tests::unit_normalizers(&other);
+        let policy = DiffusionPolicy::new(other, normalizers, tch::Device::Cpu).unwrap();
+        let error = runner.swap(policy).unwrap_err().to_string();
+        assert!(error.contains("left_wrist"), "{error}");
+    }
+}

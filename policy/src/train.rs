@@ -1,0 +1,413 @@
+//! The training loop shared by every method: batches, learning-rate schedule, held-out
+//! validation, checkpoint selection (validation loss for DDPM, the win-lose implicit reward
+//! margin for preference methods) and `last`/`best` checkpoints that `--resume` continues from.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use tch::{Kind, Tensor};
+
+use crate::checkpoint::{self, TrainingRecord};
+use crate::data::{BatchSampler, EpisodeSet, preference_batch};
+use crate::loss::Method;
+use crate::optim::learning_rate;
+use crate::trainer::{TrainBatch, Trainer, draw_noise};
+
+/// Name of the checkpoint written at every evaluation, with optimiser state (for `--resume`).
+pub const LAST: &str = "last";
+/// Name of the checkpoint with the best held-out metric.
+pub const BEST: &str = "best";
+
+/// How to train.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Total optimiser steps (a resumed run continues up to this).
+    pub steps: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub warmup_steps: usize,
+    /// Validate and write checkpoints every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Held-out samples used for validation, per role.
+    pub validation_samples: usize,
+    pub seed: u64,
+    /// Folder for the `last` and `best` checkpoints.
+    pub out: PathBuf,
+}
+
+/// The data of a run, already split.
+#[derive(Debug)]
+pub enum TrainData {
+    /// Demonstrations for DDPM.
+    Demonstrations {
+        train: EpisodeSet,
+        validation: Option<EpisodeSet>,
+    },
+    /// Winners and losers for a preference method.
+    Preference {
+        winners: EpisodeSet,
+        losers: EpisodeSet,
+        /// Held-out winners and losers.
+        validation: Option<Box<(EpisodeSet, EpisodeSet)>>,
+    },
+}
+
+/// What the progress bar shows after each step.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub step: usize,
+    pub total: usize,
+    pub loss: f64,
+    pub reward_margin: f64,
+    pub implicit_accuracy: f64,
+    /// The latest held-out metric (validation loss or reward margin).
+    pub validation: Option<f64>,
+    pub steps_per_s: f64,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub last: PathBuf,
+    pub best: PathBuf,
+    pub best_metric: Option<f64>,
+    pub final_loss: f64,
+}
+
+/// Trains from `trainer`'s current step to `options.steps`, writing checkpoints into
+/// `options.out`. `record` describes the run (data ids, method, ...); its step, loss and
+/// metrics are filled in per checkpoint. `progress` is called after every step.
+pub fn train(
+    trainer: &mut Trainer,
+    data: &TrainData,
+    options: &TrainOptions,
+    mut record: TrainingRecord,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<TrainSummary> {
+    let method = trainer.method;
+    match (method.is_preference(), data) {
+        (true, TrainData::Demonstrations { .. }) => bail!("{method} needs winners and losers"),
+        (false, TrainData::Preference { .. }) => bail!("ddpm trains on demonstrations"),
+        _ => {}
+    }
+    for set in sets(data) {
+        if set.is_empty() {
+            bail!("a training set has no samples (episodes {:?})", set.ids());
+        }
+    }
+    let device = trainer.policy.device();
+    let config = trainer.policy.config.clone();
+    tch::manual_seed(options.seed as i64);
+    let validation =
+        validation_batch(data, options.validation_samples, &config, device).map(|batch| {
+            let (t, eps) = draw_noise(
+                method,
+                &batch.actions,
+                trainer.policy.schedule.train_steps(),
+            );
+            (batch, t, eps)
+        });
+    let mut sampler = BatchSampler::new(
+        options
+            .seed
+            .wrapping_add(trainer.optimizer.steps_taken() as u64),
+    );
+    let last = options.out.join(LAST);
+    let best = options.out.join(BEST);
+    let mut best_metric = read_best_metric(&best, method);
+    let mut latest_validation = best_metric;
+    let start_step = trainer.optimizer.steps_taken() as usize;
+    if start_step >= options.steps {
+        bail!(
+            "{} is already at step {start_step} of {}",
+            last.display(),
+            options.steps
+        );
+    }
+    let started = Instant::now();
+    let mut final_loss = f64::NAN;
+    for step in start_step..options.steps {
+        let batch = match data {
+            TrainData::Demonstrations { train, .. } => {
+                sampler.plain(train, options.batch_size, &config, device)
+            }
+            TrainData::Preference {
+                winners, losers, ..
+            } => sampler.preference(winners, losers, options.batch_size, &config, device),
+        };
+        let lr = learning_rate(
+            options.learning_rate,
+            step,
+            options.warmup_steps,
+            options.steps,
+        );
+        let stats = trainer.step(&batch, lr)?;
+        if !stats.loss.is_finite() {
+            bail!("the loss diverged at step {} ({})", step + 1, stats.loss);
+        }
+        final_loss = stats.loss;
+        let done = step + 1;
+        if done % options.eval_every == 0 || done == options.steps {
+            let metric = match &validation {
+                Some((batch, t, eps)) => Some(validation_metric(trainer, batch, t, eps)?),
+                None => None,
+            };
+            latest_validation = metric.or(latest_validation);
+            record.step = done;
+            record.loss = stats.loss;
+            match method {
+                Method::Ddpm => record.validation_loss = metric,
+                _ => record.validation_reward_margin = metric,
+            }
+            checkpoint::save(&last, &trainer.policy, &record, Some(&trainer.optimizer))?;
+            let improved = match (metric, best_metric) {
+                (Some(m), Some(b)) => is_better(method, m, b),
+                (Some(_), None) => true,
+                (None, _) => true,
+            };
+            if improved {
+                checkpoint::save(&best, &trainer.policy, &record, None)?;
+                best_metric = metric;
+            }
+        }
+        let elapsed = started.elapsed().as_secs_f64();
+        progress(&Progress {
+            step: done,
+            total: options.steps,
+            loss: stats.loss,
+            reward_margin: stats.reward_margin,
+            implicit_accuracy: stats.implicit_accuracy,
+            validation: latest_validation,
+            steps_per_s: (done - start_step) as f64 / elapsed.max(1e-9),
+        });
+    }
+    Ok(TrainSummary {
+        steps: options.steps,
+        last,
+        best,
+        best_metric,
+        final_loss,
+    })
+}
+
+fn sets(data: &TrainData) -> Vec<&EpisodeSet> {
+    match data {
+        TrainData::Demonstrations { train, .. } => vec![train],
+        TrainData::Preference {
+            winners, losers, ..
+        } => vec![winners, losers],
+    }
+}
+
+/// Lower validation loss is better for DDPM; a larger reward margin for preference methods.
+fn is_better(method: Method, candidate: f64, best: f64) -> bool {
+    if method.is_preference() {
+        candidate > best
+    } else {
+        candidate < best
+    }
+}
+
+fn read_best_metric(best: &Path, method: Method) -> Option<f64> {
+    let info = checkpoint::read_info(best).ok()?;
+    match method {
+        Method::Ddpm => info.training.validation_loss,
+        _ => info.training.validation_reward_margin,
+    }
+}
+
+/// Up to `samples` held-out samples per role, evenly spread, in one fixed batch.
+fn validation_batch(
+    data: &TrainData,
+    samples: usize,
+    config: &crate::PolicyConfig,
+    device: tch::Device,
+) -> Option<TrainBatch> {
+    let spread = |set: &EpisodeSet| -> Vec<usize> {
+        let n = set.len().min(samples).max(1);
+        (0..n).map(|k| k * set.len() / n).collect()
+    };
+    match data {
+        TrainData::Demonstrations {
+            validation: Some(set),
+            ..
+        } if !set.is_empty() => {
+            let (observations, actions) = set.batch(&spread(set), config);
+            Some(TrainBatch {
+                observations: observations.to_device(device),
+                actions: actions.to_device(device),
+                labels: None,
+            })
+        }
+        TrainData::Preference {
+            validation: Some(held_out),
+            ..
+        } if !held_out.0.is_empty() && !held_out.1.is_empty() => {
+            let (w, l) = (&held_out.0, &held_out.1);
+            let (iw, il) = (spread(w), spread(l));
+            let n = iw.len().min(il.len());
+            Some(preference_batch(w, &iw[..n], l, &il[..n], config, device))
+        }
+        _ => None,
+    }
+}
+
+/// DDPM: the EMA weights' loss; preference methods: mean implicit reward of held-out winners
+/// minus losers under the EMA weights.
+fn validation_metric(
+    trainer: &Trainer,
+    batch: &TrainBatch,
+    t: &Tensor,
+    eps: &Tensor,
+) -> Result<f64> {
+    let model = &trainer.policy.ema.model;
+    if !trainer.method.is_preference() {
+        let output = tch::no_grad(|| trainer.loss(model, batch, t, eps, false))?;
+        return Ok(f64::try_from(&output.loss)?);
+    }
+    let rewards = trainer.implicit_rewards(model, batch, t, eps)?;
+    let labels = batch
+        .labels
+        .as_ref()
+        .expect("preference validation batches are labelled");
+    let winners = rewards.masked_select(&labels.gt(0.0)).mean(Kind::Float);
+    let losers = rewards.masked_select(&labels.lt(0.0)).mean(Kind::Float);
+    Ok(f64::try_from(winners - losers)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::fit_normalizers;
+    use crate::data::tests::counting_episode;
+    use crate::diffusion_policy::DiffusionPolicy;
+    use crate::diffusion_policy::tests::tiny_config;
+    use crate::model::Network;
+    use tch::Device;
+
+    fn record(method: Method) -> TrainingRecord {
+        TrainingRecord {
+            method,
+            step: 0,
+            loss: f64::NAN,
+            preference: None,
+            dataset: None,
+            training_episodes: vec![],
+            validation_episodes: vec![],
+            reference: None,
+            init: None,
+            validation_loss: None,
+            validation_reward_margin: None,
+        }
+    }
+
+    fn options(out: &Path, steps: usize) -> TrainOptions {
+        TrainOptions {
+            steps,
+            batch_size: 8,
+            learning_rate: 1e-3,
+            warmup_steps: 2,
+            eval_every: 5,
+            validation_samples: 8,
+            seed: 3,
+            out: out.to_path_buf(),
+        }
+    }
+
+    #[test]
+    fn ddpm_training_writes_last_and_best_and_resumes_to_the_target_step() {
+        tch::manual_seed(0);
+        let config = tiny_config();
+        let episodes: Vec<_> = (0..3)
+            .map(|i| counting_episode(&format!("e{i}"), 12, 0, &config))
+            .collect();
+        let refs: Vec<_> = episodes.iter().collect();
+        let normalizers = fit_normalizers(&refs).unwrap();
+        let data = TrainData::Demonstrations {
+            train: EpisodeSet::new(&refs[..2], &config, &normalizers).unwrap(),
+            validation: Some(EpisodeSet::new(&refs[2..], &config, &normalizers).unwrap()),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let policy = DiffusionPolicy::new(config.clone(), normalizers, Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(policy, None, Method::Ddpm).unwrap();
+        let mut seen = Vec::new();
+        let summary = train(
+            &mut trainer,
+            &data,
+            &options(dir.path(), 10),
+            record(Method::Ddpm),
+            &mut |p| seen.push(p.step),
+        )
+        .unwrap();
+        assert_eq!(seen, (1..=10).collect::<Vec<_>>());
+        assert!(summary.best_metric.is_some());
+        let info = checkpoint::read_info(&summary.last).unwrap();
+        assert_eq!(info.training.step, 10);
+        assert!(info.training.validation_loss.is_some());
+
+        // Resume: a fresh trainer from `last` with its optimiser continues from step 10.
+        let (policy, _) = checkpoint::load(&summary.last, Device::Cpu).unwrap();
+        let mut resumed = Trainer::new(policy, None, Method::Ddpm).unwrap();
+        assert!(checkpoint::load_optimizer(&summary.last, &mut resumed.optimizer).unwrap());
+        let mut steps = Vec::new();
+        train(
+            &mut resumed,
+            &data,
+            &options(dir.path(), 15),
+            record(Method::Ddpm),
+            &mut |p| steps.push(p.step),
+        )
+        .unwrap();
+        assert_eq!(steps, (11..=15).collect::<Vec<_>>());
+        assert_eq!(
+            checkpoint::read_info(&summary.last).unwrap().training.step,
+            15
+        );
+    }
+
+    #[test]
+    fn preference_training_selects_by_held_out_reward_margin() {
+        tch::manual_seed(1);
+        let config = tiny_config();
+        let w: Vec<_> = (0..2)
+            .map(|i| counting_episode(&format!("w{i}"), 10, 0, &config))
+            .collect();
+        let mut l: Vec<_> = (0..2)
+            .map(|i| counting_episode(&format!("l{i}"), 10, 0, &config))
+            .collect();
+        for step in l.iter_mut().flat_map(|e| e.steps.iter_mut()) {
+            step.action.iter_mut().for_each(|a| *a = -*a);
+        }
+        let all: Vec<_> = w.iter().chain(l.iter()).collect();
+        let normalizers = fit_normalizers(&all).unwrap();
+        let set = |e: &[crate::data::Episode]| {
+            EpisodeSet::new(&e.iter().collect::<Vec<_>>(), &config, &normalizers).unwrap()
+        };
+        let data = TrainData::Preference {
+            winners: set(&w[..1]),
+            losers: set(&l[..1]),
+            validation: Some(Box::new((set(&w[1..]), set(&l[1..])))),
+        };
+        let policy = DiffusionPolicy::new(config.clone(), normalizers, Device::Cpu).unwrap();
+        let reference = Network::copy_of(&config, &policy.network).unwrap();
+        let mut trainer = Trainer::new(policy, Some(reference), Method::Rko).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let summary = train(
+            &mut trainer,
+            &data,
+            &options(dir.path(), 10),
+            record(Method::Rko),
+            &mut |_| {},
+        )
+        .unwrap();
+        let best = checkpoint::read_info(&summary.best).unwrap();
+        assert_eq!(best.training.validation_reward_margin, summary.best_metric);
+        let last = checkpoint::read_info(&summary.last).unwrap();
+        assert!(
+            best.training.validation_reward_margin.unwrap()
+                >= last.training.validation_reward_margin.unwrap()
+        );
+    }
+}

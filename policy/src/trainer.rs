@@ -1,0 +1,335 @@
+//! One optimisation step of any method: noise the action sequences, run the policy (and the
+//! frozen reference for preference losses) on the same crops, noise and timesteps, take the
+//! loss, update the weights and their EMA.
+
+use anyhow::{Result, bail};
+use tch::{Device, Kind, Tensor};
+
+use crate::diffusion_policy::DiffusionPolicy;
+use crate::loss::{self, LossOutput, Method, PreferenceTerms};
+use crate::model::{DiffusionModel, Network, ObservationBatch, PreparedObservation};
+use crate::optim::{AdamW, Ema};
+
+/// A training batch: observation windows, normalised action sequences and, for preference
+/// methods, labels.
+#[derive(Debug)]
+pub struct TrainBatch {
+    pub observations: ObservationBatch,
+    /// (B, H, Da), normalised.
+    pub actions: Tensor,
+    /// (B,) +1 winner / -1 loser. Paired methods expect winners first, winner k paired with
+    /// loser k.
+    pub labels: Option<Tensor>,
+}
+
+impl TrainBatch {
+    /// The batch moved to `device`.
+    pub fn to_device(&self, device: Device) -> TrainBatch {
+        TrainBatch {
+            observations: self.observations.to_device(device),
+            actions: self.actions.to_device(device),
+            labels: self.labels.as_ref().map(|l| l.to_device(device)),
+        }
+    }
+}
+
+/// Timesteps (B,) and noise (B, H, Da) for a batch. Paired methods give loser k the winner k's
+/// timestep and noise; the others draw each sample's own.
+pub fn draw_noise(method: Method, actions: &Tensor, train_steps: usize) -> (Tensor, Tensor) {
+    let b = actions.size()[0];
+    let device = actions.device();
+    if method.is_paired() {
+        let half = b / 2;
+        let t = Tensor::randint(train_steps as i64, [half], (Kind::Int64, device));
+        let eps = actions.narrow(0, 0, half).randn_like();
+        (t.repeat([2]), eps.repeat([2, 1, 1]))
+    } else {
+        let t = Tensor::randint(train_steps as i64, [b], (Kind::Int64, device));
+        (t, actions.randn_like())
+    }
+}
+
+/// Statistics of one step, for the progress bar and logs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    pub loss: f64,
+    pub reward_margin: f64,
+    pub implicit_accuracy: f64,
+}
+
+/// The policy being trained, its optimiser and EMA, and the frozen reference.
+#[derive(Debug)]
+pub struct Trainer {
+    pub policy: DiffusionPolicy,
+    pub reference: Option<Network>,
+    pub optimizer: AdamW,
+    ema: Ema,
+    pub method: Method,
+    pub beta: f64,
+    pub tau: f64,
+}
+
+impl Trainer {
+    /// A trainer for `method`. Preference methods need the frozen reference, which the policy
+    /// is expected to have been initialised from.
+    pub fn new(
+        policy: DiffusionPolicy,
+        reference: Option<Network>,
+        method: Method,
+    ) -> Result<Self> {
+        if method.is_preference() && reference.is_none() {
+            bail!("{method} needs a reference policy (--reference CHECKPOINT)");
+        }
+        let reference = reference.map(|mut r| {
+            r.vs.freeze();
+            r
+        });
+        let optimizer = AdamW::new(&policy.network.vs);
+        let ema = Ema::new(&policy.ema.vs, &policy.network.vs)?;
+        Ok(Trainer {
+            policy,
+            reference,
+            optimizer,
+            ema,
+            method,
+            beta: method.default_beta(),
+            tau: loss::TAU,
+        })
+    }
+
+    /// One optimiser step at learning rate `lr`.
+    pub fn step(&mut self, batch: &TrainBatch, lr: f64) -> Result<StepStats> {
+        let (t, eps) = draw_noise(
+            self.method,
+            &batch.actions,
+            self.policy.schedule.train_steps(),
+        );
+        let output = self.loss(&self.policy.network.model, batch, &t, &eps, true)?;
+        self.optimizer.backward_step(&output.loss, lr);
+        self.ema.update(self.optimizer.steps_taken() - 1);
+        Ok(StepStats {
+            loss: f64::try_from(&output.loss)?,
+            reward_margin: output.reward_margin,
+            implicit_accuracy: output.implicit_accuracy,
+        })
+    }
+
+    /// The loss of `model` (the trained weights or their EMA) on a batch with given noise.
+    pub fn loss(
+        &self,
+        model: &DiffusionModel,
+        batch: &TrainBatch,
+        t: &Tensor,
+        eps: &Tensor,
+        train: bool,
+    ) -> Result<LossOutput> {
+        let prepared = model.encoder.prepare(&batch.observations, train);
+        let noisy = self.policy.schedule.add_noise(&batch.actions, eps, t);
+        let prediction = predict(model, &prepared, &noisy, t);
+        if !self.method.is_preference() {
+            return Ok(LossOutput {
+                loss: loss::ddpm_loss(&prediction, eps),
+                reward_margin: 0.0,
+                implicit_accuracy: 0.0,
+            });
+        }
+        let Some(labels) = &batch.labels else {
+            bail!("{} batches need win/lose labels", self.method);
+        };
+        let reference = &self.reference.as_ref().expect("checked in new").model;
+        let (r, embeddings) = tch::no_grad(|| {
+            let cond = reference.encoder.encode(&prepared);
+            let pred = reference.unet.forward(&noisy, t, &cond);
+            (loss::per_sample_mse(&pred, eps), cond)
+        });
+        let terms = PreferenceTerms {
+            m: loss::per_sample_mse(&prediction, eps),
+            r,
+            q: labels.shallow_clone(),
+            embeddings: self.method.uses_similarity().then_some(embeddings),
+        };
+        Ok(loss::preference_loss(
+            self.method,
+            self.beta,
+            self.tau,
+            &terms,
+        ))
+    }
+
+    /// Implicit rewards r - m (B,) of `model` against the reference on a batch with given noise,
+    /// without gradient and with centre crops.
+    pub fn implicit_rewards(
+        &self,
+        model: &DiffusionModel,
+        batch: &TrainBatch,
+        t: &Tensor,
+        eps: &Tensor,
+    ) -> Result<Tensor> {
+        let Some(reference) = &self.reference else {
+            bail!("implicit rewards need a reference policy");
+        };
+        Ok(tch::no_grad(|| {
+            let prepared = model.encoder.prepare(&batch.observations, false);
+            let noisy = self.policy.schedule.add_noise(&batch.actions, eps, t);
+            let m = loss::per_sample_mse(&predict(model, &prepared, &noisy, t), eps);
+            let r = loss::per_sample_mse(&predict(&reference.model, &prepared, &noisy, t), eps);
+            r - m
+        }))
+    }
+}
+
+fn predict(
+    model: &DiffusionModel,
+    prepared: &PreparedObservation,
+    noisy: &Tensor,
+    t: &Tensor,
+) -> Tensor {
+    let cond = model.encoder.encode(prepared);
+    model.unet.forward(noisy, t, &cond)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::diffusion_policy::tests::{tiny_config, tiny_policy};
+
+    /// Four winners then four losers with distinct states, images and actions.
+    fn fixed_batch() -> TrainBatch {
+        let config = tiny_config();
+        let (b, to, ds) = (8, config.n_obs_steps as i64, config.state_dim() as i64);
+        let sign = Tensor::cat(
+            &[
+                Tensor::ones([4], (Kind::Float, Device::Cpu)),
+                -Tensor::ones([4], (Kind::Float, Device::Cpu)),
+            ],
+            0,
+        );
+        let state = sign.view([b, 1, 1]).expand([b, to, ds], false) * 0.5;
+        let images = (Tensor::arange(b, (Kind::Int64, Device::Cpu)) * 30)
+            .view([b, 1, 1, 1, 1, 1])
+            .expand([b, to, 1, 3, 16, 16], false)
+            .to_kind(Kind::Uint8);
+        let actions = sign
+            .view([b, 1, 1])
+            .expand([b, config.horizon as i64, 10], false)
+            * 0.6;
+        TrainBatch {
+            observations: ObservationBatch {
+                state,
+                images: Some(images),
+            },
+            actions,
+            labels: Some(sign),
+        }
+    }
+
+    fn trainer(method: Method) -> Trainer {
+        tch::manual_seed(7);
+        let policy = tiny_policy();
+        let reference = Network::copy_of(&policy.config, &policy.network).unwrap();
+        Trainer::new(policy, Some(reference), method).unwrap()
+    }
+
+    #[test]
+    fn one_step_of_each_preference_loss_raises_winner_rewards_and_lowers_loser_rewards() {
+        let batch = fixed_batch();
+        for method in [
+            Method::Dpo,
+            Method::Rpo,
+            Method::Kto,
+            Method::Rko,
+            Method::RkoNoRw,
+        ] {
+            let mut trainer = trainer(method);
+            tch::manual_seed(11);
+            let (t, eps) = draw_noise(method, &batch.actions, 100);
+            let before = trainer
+                .implicit_rewards(&trainer.policy.network.model, &batch, &t, &eps)
+                .unwrap();
+            assert!(
+                f64::try_from(before.abs().max()).unwrap() < 1e-6,
+                "policy starts equal to the reference"
+            );
+            // The step uses the same fixed noise as the measurement.
+            let output = trainer
+                .loss(&trainer.policy.network.model, &batch, &t, &eps, false)
+                .unwrap();
+            assert_eq!(
+                output.implicit_accuracy, 0.0,
+                "{method}: accuracy reads 0 at initialisation"
+            );
+            trainer.optimizer.backward_step(&output.loss, 1e-3);
+            let after = trainer
+                .implicit_rewards(&trainer.policy.network.model, &batch, &t, &eps)
+                .unwrap();
+            let winners = f64::try_from(after.narrow(0, 0, 4).mean(Kind::Float)).unwrap();
+            let losers = f64::try_from(after.narrow(0, 4, 4).mean(Kind::Float)).unwrap();
+            assert!(winners > 0.0, "{method}: winner reward {winners}");
+            assert!(losers < 0.0, "{method}: loser reward {losers}");
+        }
+    }
+
+    #[test]
+    fn ddpm_steps_lower_the_loss_on_a_fixed_batch_and_move_the_ema() {
+        let mut trainer = {
+            tch::manual_seed(5);
+            Trainer::new(tiny_policy(), None, Method::Ddpm).unwrap()
+        };
+        let batch = fixed_batch();
+        tch::manual_seed(2);
+        let (t, eps) = draw_noise(Method::Ddpm, &batch.actions, 100);
+        let measure = |trainer: &Trainer| {
+            f64::try_from(
+                trainer
+                    .loss(&trainer.policy.network.model, &batch, &t, &eps, false)
+                    .unwrap()
+                    .loss,
+            )
+            .unwrap()
+        };
+        let before = measure(&trainer);
+        for _ in 0..20 {
+            let output = trainer
+                .loss(&trainer.policy.network.model, &batch, &t, &eps, false)
+                .unwrap();
+            trainer.optimizer.backward_step(&output.loss, 1e-3);
+            trainer.ema.update(trainer.optimizer.steps_taken() - 1);
+        }
+        let after = measure(&trainer);
+        assert!(after < 0.7 * before, "loss {before} -> {after}");
+        let ema_loss = f64::try_from(
+            trainer
+                .loss(&trainer.policy.ema.model, &batch, &t, &eps, false)
+                .unwrap()
+                .loss,
+        )
+        .unwrap();
+        assert!(
+            ema_loss < before,
+            "EMA follows the weights: {ema_loss} vs {before}"
+        );
+    }
+
+    #[test]
+    fn preference_methods_refuse_to_run_without_a_reference_or_labels() {
+        let error = Trainer::new(tiny_policy(), None, Method::Rko)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("reference"), "{error}");
+        let mut trainer = trainer(Method::Kto);
+        let mut batch = fixed_batch();
+        batch.labels = None;
+        let error = trainer.step(&batch, 1e-3).unwrap_err().to_string();
+        assert!(error.contains("labels"), "{error}");
+    }
+
+    #[test]
+    fn paired_methods_share_noise_between_winner_and_loser() {
+        let actions = Tensor::zeros([6, 8, 10], (Kind::Float, Device::Cpu));
+        let (t, eps) = draw_noise(Method::Dpo, &actions, 100);
+        assert!(t.narrow(0, 0, 3).equal(&t.narrow(0, 3, 3)));
+        assert!(eps.narrow(0, 0, 3).equal(&eps.narrow(0, 3, 3)));
+        let (_, eps) = draw_noise(Method::Kto, &actions, 100);
+        assert!(!eps.narrow(0, 0, 3).equal(&eps.narrow(0, 3, 3)));
+    }
+}

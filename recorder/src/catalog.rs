@@ -1,0 +1,635 @@
+//! The dataset catalog: an SQLite database (WAL mode) at `DIR/catalog.sqlite`, next to
+//! `DIR/episodes/`.
+//!
+//! Episodes are keyed by id, never by position. Labels are appended, never updated, so
+//! relabelling keeps history; the current label of an episode for a preference is its newest.
+//! Commits are synchronous (`synchronous = FULL`): a label acknowledged to the annotator survives
+//! a crash or power loss. The GUI and the CLI may write at once; a writer waits up to
+//! [`BUSY_TIMEOUT`] for the other. Nothing here ever deletes a row.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use rusqlite::{Connection, params};
+use serde::Serialize;
+
+use crate::episode::{EpisodeMeta, TakeoverSegment};
+use crate::error::{RecorderError, Result};
+
+/// How long a write waits for another process's write to finish.
+pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The schema migrations, in order: `MIGRATIONS[i]` takes the catalog from version `i` to `i + 1`.
+/// Later issues (training runs, checkpoints) append here; never edit a released step.
+const MIGRATIONS: &[&str] = &[
+    // 1: episodes, their segments, preferences and labels.
+    "CREATE TABLE episodes (
+        id TEXT PRIMARY KEY,
+        file TEXT NOT NULL UNIQUE,
+        garment TEXT NOT NULL,
+        task TEXT NOT NULL,
+        preference TEXT,
+        operator TEXT NOT NULL,
+        source TEXT NOT NULL CHECK (source IN ('demonstration', 'rollout')),
+        status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'recovered', 'corrupt')),
+        started_at TEXT NOT NULL,
+        duration_s REAL,
+        takeovers INTEGER NOT NULL DEFAULT 0,
+        seed INTEGER,
+        problem TEXT
+    );
+    CREATE TABLE segments (
+        episode_id TEXT NOT NULL REFERENCES episodes(id),
+        idx INTEGER NOT NULL,
+        kind TEXT NOT NULL CHECK (kind IN ('takeover')),
+        start_ns INTEGER NOT NULL,
+        end_ns INTEGER,
+        start_reason TEXT NOT NULL,
+        end_reason TEXT,
+        PRIMARY KEY (episode_id, idx)
+    );
+    CREATE TABLE preferences (
+        garment TEXT NOT NULL,
+        name TEXT NOT NULL,
+        description TEXT NOT NULL,
+        PRIMARY KEY (garment, name)
+    );
+    CREATE TABLE labels (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        episode_id TEXT NOT NULL REFERENCES episodes(id),
+        garment TEXT NOT NULL,
+        preference TEXT NOT NULL,
+        outcome TEXT NOT NULL CHECK (outcome IN ('win', 'lose')),
+        annotator TEXT NOT NULL,
+        labelled_at TEXT NOT NULL,
+        FOREIGN KEY (garment, preference) REFERENCES preferences(garment, name)
+    );
+    CREATE INDEX labels_by_episode ON labels(episode_id, preference, id);",
+];
+
+/// The schema version this crease writes.
+pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
+
+/// Where an episode stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeStatus {
+    /// Being written, or killed while being written (recovery will tell).
+    Recording,
+    Complete,
+    /// Salvaged after a crash; its duration is what was salvaged.
+    Recovered,
+    /// Its file could not be read or is missing; the row stays, with the problem.
+    Corrupt,
+}
+
+impl EpisodeStatus {
+    fn name(self) -> &'static str {
+        match self {
+            EpisodeStatus::Recording => "recording",
+            EpisodeStatus::Complete => "complete",
+            EpisodeStatus::Recovered => "recovered",
+            EpisodeStatus::Corrupt => "corrupt",
+        }
+    }
+
+    fn parse(name: &str) -> Self {
+        match name {
+            "recording" => EpisodeStatus::Recording,
+            "complete" => EpisodeStatus::Complete,
+            "recovered" => EpisodeStatus::Recovered,
+            // The CHECK constraint admits nothing else.
+            _ => EpisodeStatus::Corrupt,
+        }
+    }
+}
+
+/// Win or lose, for one preference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelOutcome {
+    Win,
+    Lose,
+}
+
+impl LabelOutcome {
+    fn name(self) -> &'static str {
+        match self {
+            LabelOutcome::Win => "win",
+            LabelOutcome::Lose => "lose",
+        }
+    }
+}
+
+/// One episode as the catalog lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeRow {
+    pub id: String,
+    /// Path of the file relative to the dataset root.
+    pub file: String,
+    pub garment: String,
+    pub task: String,
+    pub preference: Option<String>,
+    pub operator: String,
+    pub source: String,
+    pub status: EpisodeStatus,
+    pub started_at: String,
+    pub duration_s: Option<f64>,
+    pub takeovers: i64,
+    pub seed: Option<i64>,
+    /// What is wrong with the episode, if anything.
+    pub problem: Option<String>,
+}
+
+/// One label given to an episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Label {
+    pub episode_id: String,
+    pub garment: String,
+    pub preference: String,
+    pub outcome: LabelOutcome,
+    pub annotator: String,
+    pub labelled_at: String,
+}
+
+/// A named folding style for a garment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Preference {
+    pub garment: String,
+    pub name: String,
+    pub description: String,
+}
+
+/// An open catalog.
+pub struct Catalog {
+    path: PathBuf,
+    db: Connection,
+}
+
+impl Catalog {
+    /// Opens (creating if needed) the catalog at `path` and migrates it to [`SCHEMA_VERSION`].
+    /// A catalog from a newer crease is refused untouched.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let sql = sql_at(&path);
+        let db = Connection::open(&path).map_err(sql)?;
+        let mut catalog = Catalog { path, db };
+        catalog.configure()?;
+        catalog.migrate()?;
+        Ok(catalog)
+    }
+
+    fn configure(&self) -> Result<()> {
+        self.db.busy_timeout(BUSY_TIMEOUT).map_err(self.sql())?;
+        self.db
+            .execute_batch(
+                "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;",
+            )
+            .map_err(self.sql())
+    }
+
+    fn migrate(&mut self) -> Result<()> {
+        let path = self.path.clone();
+        let tx = self
+            .db
+            .transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)
+            .map_err(sql_at(&path))?;
+        let version: i64 = tx
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(sql_at(&path))?;
+        if version > SCHEMA_VERSION {
+            return Err(RecorderError::CatalogTooNew {
+                path,
+                found: version,
+                supported: SCHEMA_VERSION,
+            });
+        }
+        for (step, migration) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+            tx.execute_batch(migration).map_err(sql_at(&path))?;
+            tx.pragma_update(None, "user_version", step as i64 + 1)
+                .map_err(sql_at(&path))?;
+        }
+        tx.commit().map_err(sql_at(&path))
+    }
+
+    /// The catalog's file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The catalog's schema version.
+    pub fn schema_version(&self) -> Result<i64> {
+        self.db
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(self.sql())
+    }
+
+    /// Registers an episode that starts recording into `file` (relative to the dataset root).
+    pub fn insert_recording(&self, meta: &EpisodeMeta, file: &str) -> Result<()> {
+        self.db
+            .execute(
+                "INSERT INTO episodes (id, file, garment, task, preference, operator, source, status, started_at, seed)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, 'recording', ?8, ?9)",
+                params![
+                    meta.id.0,
+                    file,
+                    meta.garment,
+                    meta.task,
+                    meta.preference,
+                    meta.operator,
+                    meta.source.name(),
+                    meta.started_at_rfc3339(),
+                    meta.seed.map(|s| s as i64),
+                ],
+            )
+            .map_err(self.sql())?;
+        Ok(())
+    }
+
+    /// Marks an episode finished (`Complete` or `Recovered`) with its duration and takeover
+    /// segments, in one transaction.
+    pub fn mark_finished(
+        &mut self,
+        id: &str,
+        status: EpisodeStatus,
+        duration_s: f64,
+        takeovers: &[TakeoverSegment],
+        problem: Option<&str>,
+    ) -> Result<()> {
+        let path = self.path.clone();
+        let tx = self.db.transaction().map_err(sql_at(&path))?;
+        let updated = tx
+            .execute(
+                "UPDATE episodes SET status = ?2, duration_s = ?3, takeovers = ?4, problem = ?5 WHERE id = ?1",
+                params![id, status.name(), duration_s, takeovers.len() as i64, problem],
+            )
+            .map_err(sql_at(&path))?;
+        if updated == 0 {
+            return Err(RecorderError::UnknownEpisode {
+                id: id.into(),
+                path,
+            });
+        }
+        for (idx, segment) in takeovers.iter().enumerate() {
+            tx.execute(
+                "INSERT OR REPLACE INTO segments (episode_id, idx, kind, start_ns, end_ns, start_reason, end_reason)
+                 VALUES (?1, ?2, 'takeover', ?3, ?4, ?5, ?6)",
+                params![
+                    id,
+                    idx as i64,
+                    segment.start_ns as i64,
+                    segment.end_ns.map(|t| t as i64),
+                    segment.start_reason,
+                    segment.end_reason,
+                ],
+            )
+            .map_err(sql_at(&path))?;
+        }
+        tx.commit().map_err(sql_at(&path))
+    }
+
+    /// Marks an episode corrupt, keeping its row, with what is wrong.
+    pub fn mark_corrupt(&self, id: &str, problem: &str) -> Result<()> {
+        self.db
+            .execute(
+                "UPDATE episodes SET status = 'corrupt', problem = ?2 WHERE id = ?1",
+                params![id, problem],
+            )
+            .map_err(self.sql())?;
+        Ok(())
+    }
+
+    /// Every episode, oldest first (ids sort by start time).
+    pub fn episodes(&self) -> Result<Vec<EpisodeRow>> {
+        self.query_episodes("SELECT * FROM episodes ORDER BY id", [])
+    }
+
+    /// Episodes with this status.
+    pub fn episodes_with_status(&self, status: EpisodeStatus) -> Result<Vec<EpisodeRow>> {
+        self.query_episodes(
+            "SELECT * FROM episodes WHERE status = ?1 ORDER BY id",
+            [status.name()],
+        )
+    }
+
+    /// One episode by id.
+    pub fn episode(&self, id: &str) -> Result<EpisodeRow> {
+        self.query_episodes("SELECT * FROM episodes WHERE id = ?1", [id])?
+            .pop()
+            .ok_or_else(|| RecorderError::UnknownEpisode {
+                id: id.into(),
+                path: self.path.clone(),
+            })
+    }
+
+    /// The takeover segments of an episode.
+    pub fn segments(&self, id: &str) -> Result<Vec<TakeoverSegment>> {
+        let mut statement = self
+            .db
+            .prepare("SELECT start_ns, end_ns, start_reason, end_reason FROM segments WHERE episode_id = ?1 ORDER BY idx")
+            .map_err(self.sql())?;
+        let rows = statement
+            .query_map([id], |r| {
+                Ok(TakeoverSegment {
+                    start_ns: r.get::<_, i64>(0)? as u64,
+                    end_ns: r.get::<_, Option<i64>>(1)?.map(|t| t as u64),
+                    start_reason: r.get(2)?,
+                    end_reason: r.get(3)?,
+                })
+            })
+            .map_err(self.sql())?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
+    }
+
+    /// Adds a preference, or updates its description.
+    pub fn upsert_preference(&self, preference: &Preference) -> Result<()> {
+        self.db
+            .execute(
+                "INSERT INTO preferences (garment, name, description) VALUES (?1, ?2, ?3)
+                 ON CONFLICT (garment, name) DO UPDATE SET description = excluded.description",
+                params![preference.garment, preference.name, preference.description],
+            )
+            .map_err(self.sql())?;
+        Ok(())
+    }
+
+    /// The preferences of a garment.
+    pub fn preferences(&self, garment: &str) -> Result<Vec<Preference>> {
+        let mut statement = self
+            .db
+            .prepare("SELECT garment, name, description FROM preferences WHERE garment = ?1 ORDER BY name")
+            .map_err(self.sql())?;
+        let rows = statement
+            .query_map([garment], |r| {
+                Ok(Preference {
+                    garment: r.get(0)?,
+                    name: r.get(1)?,
+                    description: r.get(2)?,
+                })
+            })
+            .map_err(self.sql())?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
+    }
+
+    /// Labels episode `id` a win or a loss for `preference` of its garment. Returns once the
+    /// label is durable. An unknown episode or preference is refused, naming the known ones.
+    pub fn label(
+        &self,
+        id: &str,
+        preference: &str,
+        outcome: LabelOutcome,
+        annotator: &str,
+    ) -> Result<Label> {
+        let episode = self.episode(id)?;
+        let known = self.preferences(&episode.garment)?;
+        if !known.iter().any(|p| p.name == preference) {
+            let names: Vec<_> = known.iter().map(|p| p.name.as_str()).collect();
+            return Err(RecorderError::UnknownPreference {
+                name: preference.into(),
+                garment: episode.garment,
+                known: if names.is_empty() {
+                    "none".into()
+                } else {
+                    names.join(", ")
+                },
+            });
+        }
+        let label = Label {
+            episode_id: id.into(),
+            garment: episode.garment,
+            preference: preference.into(),
+            outcome,
+            annotator: annotator.into(),
+            labelled_at: humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string(),
+        };
+        self.db
+            .execute(
+                "INSERT INTO labels (episode_id, garment, preference, outcome, annotator, labelled_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![
+                    label.episode_id,
+                    label.garment,
+                    label.preference,
+                    outcome.name(),
+                    label.annotator,
+                    label.labelled_at
+                ],
+            )
+            .map_err(self.sql())?;
+        Ok(label)
+    }
+
+    /// Every label an episode was given, oldest first.
+    pub fn label_history(&self, id: &str) -> Result<Vec<Label>> {
+        self.query_labels(
+            "SELECT * FROM labels WHERE episode_id = ?1 ORDER BY id",
+            [id],
+        )
+    }
+
+    /// The current (newest) label per episode and preference, over the whole dataset.
+    pub fn current_labels(&self) -> Result<Vec<Label>> {
+        self.query_labels(
+            "SELECT * FROM labels WHERE id IN (SELECT MAX(id) FROM labels GROUP BY episode_id, preference)
+             ORDER BY episode_id, preference",
+            [],
+        )
+    }
+
+    /// SQLite's own consistency check; `Ok(())` when it finds nothing wrong.
+    pub fn integrity_check(&self) -> Result<()> {
+        let verdict: String = self
+            .db
+            .query_row("PRAGMA integrity_check", [], |r| r.get(0))
+            .map_err(self.sql())?;
+        if verdict == "ok" {
+            Ok(())
+        } else {
+            Err(RecorderError::Invalid {
+                what: format!("catalog {}", self.path.display()),
+                detail: verdict,
+            })
+        }
+    }
+
+    fn query_episodes(&self, sql: &str, params: impl rusqlite::Params) -> Result<Vec<EpisodeRow>> {
+        let mut statement = self.db.prepare(sql).map_err(self.sql())?;
+        let rows = statement
+            .query_map(params, |r| {
+                Ok(EpisodeRow {
+                    id: r.get("id")?,
+                    file: r.get("file")?,
+                    garment: r.get("garment")?,
+                    task: r.get("task")?,
+                    preference: r.get("preference")?,
+                    operator: r.get("operator")?,
+                    source: r.get("source")?,
+                    status: EpisodeStatus::parse(&r.get::<_, String>("status")?),
+                    started_at: r.get("started_at")?,
+                    duration_s: r.get("duration_s")?,
+                    takeovers: r.get("takeovers")?,
+                    seed: r.get("seed")?,
+                    problem: r.get("problem")?,
+                })
+            })
+            .map_err(self.sql())?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
+    }
+
+    fn query_labels(&self, sql: &str, params: impl rusqlite::Params) -> Result<Vec<Label>> {
+        let mut statement = self.db.prepare(sql).map_err(self.sql())?;
+        let rows = statement
+            .query_map(params, |r| {
+                Ok(Label {
+                    episode_id: r.get("episode_id")?,
+                    garment: r.get("garment")?,
+                    preference: r.get("preference")?,
+                    outcome: if r.get::<_, String>("outcome")? == "win" {
+                        LabelOutcome::Win
+                    } else {
+                        LabelOutcome::Lose
+                    },
+                    annotator: r.get("annotator")?,
+                    labelled_at: r.get("labelled_at")?,
+                })
+            })
+            .map_err(self.sql())?;
+        rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
+    }
+
+    fn sql(&self) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> {
+        sql_at(&self.path)
+    }
+}
+
+fn sql_at(path: &Path) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> {
+    let path = path.to_path_buf();
+    move |source| RecorderError::Sql { path, source }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::small_meta;
+
+    fn catalog_with_episode(dir: &Path) -> (Catalog, String) {
+        let catalog = Catalog::open(dir.join("catalog.sqlite")).unwrap();
+        let meta = small_meta();
+        catalog
+            .insert_recording(&meta, &format!("episodes/{}.mcap", meta.id))
+            .unwrap();
+        for name in ["pref_1", "pref_2"] {
+            catalog
+                .upsert_preference(&Preference {
+                    garment: "trousers".into(),
+                    name: name.into(),
+                    description: format!("{name}: legs first, then in half"),
+                })
+                .unwrap();
+        }
+        (catalog, meta.id.0)
+    }
+
+    #[test]
+    fn relabelling_keeps_history_and_the_newest_label_counts() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, id) = catalog_with_episode(dir.path());
+        catalog
+            .label(&id, "pref_1", LabelOutcome::Win, "ann")
+            .unwrap();
+        catalog
+            .label(&id, "pref_1", LabelOutcome::Lose, "bob")
+            .unwrap();
+        catalog
+            .label(&id, "pref_2", LabelOutcome::Win, "ann")
+            .unwrap();
+        let history = catalog.label_history(&id).unwrap();
+        assert_eq!(history.len(), 3);
+        let current = catalog.current_labels().unwrap();
+        assert_eq!(current.len(), 2);
+        assert_eq!(
+            (
+                current[0].preference.as_str(),
+                current[0].outcome,
+                current[0].annotator.as_str()
+            ),
+            ("pref_1", LabelOutcome::Lose, "bob")
+        );
+        drop(catalog);
+        // A reopened catalog (as after a crash) has every acknowledged label.
+        let reopened = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+        assert_eq!(reopened.label_history(&id).unwrap(), history);
+    }
+
+    #[test]
+    fn unknown_preference_and_episode_are_refused_by_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, id) = catalog_with_episode(dir.path());
+        let error = catalog
+            .label(&id, "pref_9", LabelOutcome::Win, "ann")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.contains("\"pref_9\"") && error.contains("pref_1, pref_2"),
+            "{error}"
+        );
+        let error = catalog
+            .label("no-such-id", "pref_1", LabelOutcome::Win, "ann")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("\"no-such-id\""), "{error}");
+        assert!(catalog.label_history(&id).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_catalog_from_a_newer_crease_is_refused_untouched() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        let (catalog, _) = catalog_with_episode(dir.path());
+        assert_eq!(catalog.schema_version().unwrap(), SCHEMA_VERSION);
+        drop(catalog);
+        Connection::open(&path)
+            .unwrap()
+            .pragma_update(None, "user_version", SCHEMA_VERSION + 1)
+            .unwrap();
+        let error = Catalog::open(&path).err().expect("refused").to_string();
+        assert!(
+            error.contains("catalog.sqlite") && error.contains("newer"),
+            "{error}"
+        );
+        let raw = Connection::open(&path).unwrap();
+        let episodes: i64 = raw
+            .query_row("SELECT COUNT(*) FROM episodes", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(episodes, 1);
+    }
+
+    #[test]
+    fn two_writers_at_once_both_land() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, id) = catalog_with_episode(dir.path());
+        let path = catalog.path().to_path_buf();
+        let threads: Vec<_> = ["gui", "cli"]
+            .into_iter()
+            .map(|who| {
+                let (path, id) = (path.clone(), id.clone());
+                std::thread::spawn(move || {
+                    let catalog = Catalog::open(&path).unwrap();
+                    for k in 0..25 {
+                        let outcome = if k % 2 == 0 {
+                            LabelOutcome::Win
+                        } else {
+                            LabelOutcome::Lose
+                        };
+                        catalog.label(&id, "pref_1", outcome, who).unwrap();
+                    }
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        assert_eq!(catalog.label_history(&id).unwrap().len(), 50);
+        catalog.integrity_check().unwrap();
+    }
+}

@@ -1,0 +1,294 @@
+//! End-to-end: the policy commands of the `crease` binary: presets, bench, and a short
+//! train -> resume -> eval -> preference fine-tuning run on a freshly recorded sim dataset.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn crease(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_crease"))
+        .args(args)
+        .output()
+        .expect("running crease")
+}
+
+fn ok(args: &[&str]) -> String {
+    let output = crease(args);
+    assert!(
+        output.status.success(),
+        "crease {} failed:\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout).expect("UTF-8 output")
+}
+
+#[test]
+fn presets_are_printed_with_parameter_counts() {
+    let text = ok(&["policy", "presets", "--json"]);
+    let presets: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let paper = presets
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["config"]["preset"] == "paper")
+        .expect("paper preset");
+    assert_eq!(
+        paper["config"]["unet"]["down_dims"],
+        serde_json::json!([256, 512, 1024])
+    );
+    let params = &paper["params"];
+    let total = params["total"].as_i64().unwrap();
+    assert_eq!(
+        total,
+        params["unet"].as_i64().unwrap() + params["encoders"].as_i64().unwrap()
+    );
+    // Three ResNet18 encoders (about 11.2 M each) and the real-robot U-Net.
+    assert!((90_000_000..110_000_000).contains(&total), "{total}");
+}
+
+#[test]
+fn bench_prints_every_figure_as_json() {
+    let text = ok(&[
+        "policy",
+        "bench",
+        "--preset",
+        "lite",
+        "--json",
+        "--iterations",
+        "2",
+        "--train-steps",
+        "1",
+        "--train-batch",
+        "4",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for key in [
+        "params_total",
+        "params_unet",
+        "params_encoders",
+        "infer_ms_median",
+        "infer_ms_p95",
+        "train_samples_per_s",
+        "train_samples_per_s_rko",
+    ] {
+        assert!(
+            report[key].as_f64().unwrap() > 0.0,
+            "{key}: {}",
+            report[key]
+        );
+    }
+    assert_eq!(report["ddim_steps"], 10);
+    assert_eq!(report["train_batch"], 4);
+    assert!(
+        report["device"].as_str().unwrap().starts_with("cpu")
+            || report["device"].as_str().unwrap().starts_with("cuda")
+    );
+}
+
+#[test]
+fn unknown_presets_and_methods_are_refused_clearly() {
+    let output = crease(&["policy", "bench", "--preset", "giant"]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("unknown preset `giant`"));
+    let output = crease(&[
+        "train",
+        "--dataset",
+        "nowhere",
+        "--method",
+        "ppo",
+        "--pref",
+        "pref_1",
+    ]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("rko-norw"));
+}
+
+#[test]
+fn a_corrupt_checkpoint_is_reported_with_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    std::fs::create_dir(&ckpt).unwrap();
+    std::fs::write(ckpt.join("config.json"), "{ not json").unwrap();
+    let output = crease(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+        "--runs",
+        "1",
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("config.json") && stderr.contains("not a valid checkpoint"),
+        "{stderr}"
+    );
+}
+
+fn record(dataset: &Path, pref: &str, episodes: &str, seed: &str) {
+    ok(&[
+        "record",
+        "sim",
+        "--garment",
+        "trousers",
+        "--pref",
+        pref,
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--dataset",
+        dataset.to_str().unwrap(),
+    ]);
+}
+
+#[test]
+fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("data");
+    record(&dataset, "pref_1", "2", "0");
+    record(&dataset, "pref_2", "1", "10");
+    let out = dir.path().join("ref");
+    let out_s = out.to_str().unwrap();
+    let data = dataset.to_str().unwrap();
+    let common = [
+        "--preset",
+        "lite",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        out_s,
+    ];
+    let mut args = vec![
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--steps",
+        "2",
+    ];
+    args.extend(common);
+    ok(&args);
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("last/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["training"]["step"], 2);
+    assert_eq!(
+        info["training"]["training_episodes"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+
+    // Resume continues to the new target from the saved step.
+    let mut args = vec![
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--steps",
+        "4",
+        "--resume",
+    ];
+    args.extend(common);
+    ok(&args);
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("last/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["training"]["step"], 4);
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoints.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        index.as_array().unwrap().len(),
+        2,
+        "best and last are registered once each"
+    );
+
+    // One short evaluation episode with the trained checkpoint.
+    let best = out.join("best");
+    let text = ok(&[
+        "eval",
+        "--checkpoint",
+        best.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+        "--runs",
+        "1",
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let score = report["score_mean"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&score), "{score}");
+    assert_eq!(report["runs"].as_array().unwrap().len(), 1);
+    assert!(
+        report["end_reasons"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v.as_u64().unwrap())
+            .sum::<u64>()
+            == 1
+    );
+
+    // RKO from the reference: pref_1 demonstrations win, the pref_2 one is labelled a loser.
+    let ids = ok(&["dataset", "ls", data, "--json"]);
+    let rows: serde_json::Value = serde_json::from_str(&ids).unwrap();
+    let loser = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["preference"] == "pref_2")
+        .expect("the pref_2 episode")["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    ok(&[
+        "dataset", "label", data, &loser, "--pref", "pref_1", "--lose",
+    ]);
+    let tuned = dir.path().join("rko");
+    ok(&[
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "rko",
+        "--pref",
+        "pref_1",
+        "--reference",
+        best.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        tuned.to_str().unwrap(),
+    ]);
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("best/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["training"]["method"], "rko");
+    assert_eq!(
+        info["policy"],
+        serde_json::from_str::<serde_json::Value>(
+            &std::fs::read_to_string(best.join("config.json")).unwrap()
+        )
+        .unwrap()["policy"]
+    );
+}

@@ -1,0 +1,266 @@
+//! `crease dataset ...` and `crease record ...` end to end, including bad input: a truncated
+//! episode, a missing one, a catalog from a newer crease and an unknown preference.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn crease(args: &[&str], dataset: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_crease"))
+        .args(args)
+        .arg(dataset)
+        .output()
+        .unwrap()
+}
+
+fn crease_on(dataset: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_crease"))
+        .args(&args[..2])
+        .arg(dataset)
+        .args(&args[2..])
+        .output()
+        .unwrap()
+}
+
+fn ok(output: Output) -> String {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout).unwrap()
+}
+
+fn failure(output: Output) -> String {
+    assert!(
+        !output.status.success(),
+        "expected a failure: {}",
+        String::from_utf8_lossy(&output.stdout)
+    );
+    String::from_utf8(output.stderr).unwrap()
+}
+
+fn episode_ids(dataset: &Path) -> Vec<String> {
+    let listing: serde_json::Value =
+        serde_json::from_str(&ok(crease(&["dataset", "ls", "--json"], dataset))).unwrap();
+    listing
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["id"].as_str().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn sim_episodes_are_listed_shown_labelled_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    ok(crease(
+        &[
+            "record",
+            "sim",
+            "--garment",
+            "sleeves",
+            "--pref",
+            "pref_2",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--dataset",
+        ],
+        &dataset,
+    ));
+    let ids = episode_ids(&dataset);
+    assert_eq!(ids.len(), 2);
+    assert!(ids[0] < ids[1], "ids sort by start time");
+
+    let show: serde_json::Value = serde_json::from_str(&ok(crease_on(
+        &dataset,
+        &["dataset", "show", &ids[1], "--json"],
+    )))
+    .unwrap();
+    assert_eq!(show["episode"]["status"], "complete");
+    assert_eq!(show["episode"]["seed"], 6);
+    assert_eq!(show["metadata"]["preference"], "pref_2");
+    assert!(
+        show["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c["topic"] == "/camera/birdseye")
+    );
+
+    ok(crease_on(
+        &dataset,
+        &["dataset", "label", &ids[0], "--pref", "pref_2", "--win"],
+    ));
+    ok(crease_on(
+        &dataset,
+        &[
+            "dataset",
+            "label",
+            &ids[0],
+            "--pref",
+            "pref_2",
+            "--lose",
+            "--annotator",
+            "bob",
+        ],
+    ));
+    ok(crease_on(
+        &dataset,
+        &["dataset", "label", &ids[1], "--pref", "pref_1", "--lose"],
+    ));
+    let error = failure(crease_on(
+        &dataset,
+        &["dataset", "label", &ids[1], "--pref", "legs_first", "--win"],
+    ));
+    assert!(
+        error.contains("\"legs_first\"") && error.contains("pref_1, pref_2, pref_3"),
+        "{error}"
+    );
+    let error = failure(crease_on(
+        &dataset,
+        &["dataset", "label", "nope", "--pref", "pref_1", "--win"],
+    ));
+    assert!(error.contains("\"nope\""), "{error}");
+
+    let stats: serde_json::Value =
+        serde_json::from_str(&ok(crease(&["dataset", "stats", "--json"], &dataset))).unwrap();
+    assert_eq!(stats["episodes"], 2);
+    assert_eq!(stats["by_status"]["complete"], 2);
+    assert_eq!(
+        stats["labels"]["sleeves/pref_2"],
+        serde_json::json!({"lose": 1}),
+        "the relabel counts"
+    );
+    assert_eq!(
+        stats["labels"]["sleeves/pref_1"],
+        serde_json::json!({"lose": 1})
+    );
+    let show: serde_json::Value = serde_json::from_str(&ok(crease_on(
+        &dataset,
+        &["dataset", "show", &ids[0], "--json"],
+    )))
+    .unwrap();
+    assert_eq!(
+        show["labels"].as_array().unwrap().len(),
+        2,
+        "relabelling keeps history"
+    );
+}
+
+#[test]
+fn broken_files_and_a_newer_catalog_give_clear_errors_and_keep_everything() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    for _ in 0..3 {
+        ok(crease(
+            &[
+                "record",
+                "bench",
+                "--seconds",
+                "0.5",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--json",
+                "--dataset",
+            ],
+            &dataset,
+        ));
+    }
+    let ids = episode_ids(&dataset);
+    let file = |id: &str| dataset.join("episodes").join(format!("{id}.mcap"));
+    // Truncated, missing, scrambled.
+    let bytes = std::fs::read(file(&ids[0])).unwrap();
+    std::fs::write(file(&ids[0]), &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::remove_file(file(&ids[1])).unwrap();
+    std::fs::write(file(&ids[2]), b"not an episode").unwrap();
+
+    let report: serde_json::Value =
+        serde_json::from_str(&ok(crease(&["dataset", "recover", "--json"], &dataset))).unwrap();
+    let actions: Vec<_> = report
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["id"].as_str().unwrap().to_string(),
+                r["action"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        actions,
+        vec![
+            (ids[0].clone(), "recovered".into()),
+            (ids[1].clone(), "corrupt".into()),
+            (ids[2].clone(), "corrupt".into())
+        ]
+    );
+    let missing = report[1]["reason"].as_str().unwrap();
+    assert!(
+        missing.contains("missing") && missing.contains(&ids[1]),
+        "{missing}"
+    );
+    let listing: serde_json::Value =
+        serde_json::from_str(&ok(crease(&["dataset", "ls", "--json"], &dataset))).unwrap();
+    let statuses: Vec<_> = listing
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["status"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        statuses,
+        vec!["recovered", "corrupt", "corrupt"],
+        "nothing is deleted"
+    );
+    assert_eq!(std::fs::read(file(&ids[2])).unwrap(), b"not an episode");
+    let show = ok(crease_on(&dataset, &["dataset", "show", &ids[1]]));
+    assert!(
+        show.contains("status Corrupt") && show.contains(&format!("{}.mcap is missing", ids[1])),
+        "{show}"
+    );
+    let show: serde_json::Value = serde_json::from_str(&ok(crease_on(
+        &dataset,
+        &["dataset", "show", &ids[0], "--json"],
+    )))
+    .unwrap();
+    assert!(
+        show["file_error"].is_null(),
+        "the salvaged file reads: {show}"
+    );
+    assert!(show["episode"]["duration_s"].as_f64().unwrap() > 0.0);
+
+    // A catalog written by a newer crease is refused, untouched.
+    let catalog = dataset.join("catalog.sqlite");
+    let db = set_user_version(&catalog, 99);
+    let error = failure(crease(&["dataset", "ls"], &dataset));
+    assert!(
+        error.contains("catalog.sqlite") && error.contains("99") && error.contains("newer"),
+        "{error}"
+    );
+    assert_eq!(std::fs::read(&catalog).unwrap(), db);
+    let error = failure(crease(&["dataset", "ls"], &dir.path().join("nowhere")));
+    assert!(
+        error.contains("nowhere") && error.contains("not a crease dataset"),
+        "{error}"
+    );
+}
+
+/// Sets SQLite's `user_version` (a big-endian u32 at byte 60 of the database header) as a newer
+/// crease would, and returns the file's bytes.
+fn set_user_version(catalog: &Path, version: u32) -> Vec<u8> {
+    // Fold the WAL into the database first, so the header write is the whole truth.
+    ok(crease(
+        &["dataset", "stats", "--json"],
+        catalog.parent().unwrap(),
+    ));
+    let mut bytes = std::fs::read(catalog).unwrap();
+    bytes[60..64].copy_from_slice(&version.to_be_bytes());
+    std::fs::write(catalog, &bytes).unwrap();
+    bytes
+}
