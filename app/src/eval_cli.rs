@@ -166,6 +166,8 @@ fn rollout(policy: &DiffusionPolicy, task: &Task, seed: u64, image_size: u32) ->
         image_width: image_size,
         image_height: image_size,
     };
+    // The sampler's noise is drawn from the run's seed too, so a run repeats exactly.
+    policy::tch::manual_seed(seed as i64);
     let mut rig = SimRig::new(task, seed, options);
     let mut filter = SafetyFilter::new(rig.description());
     let to = policy.config.n_obs_steps;

@@ -4,10 +4,10 @@
 mod dataset_cli;
 mod eval_cli;
 mod gui;
-mod record_cli;
-mod rollout_cli;
 mod policy_cli;
 mod quest_sim_cli;
+mod record_cli;
+mod rollout_cli;
 mod sim_cli;
 mod teleop_cli;
 mod train_cli;
@@ -17,7 +17,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "crease", version, about = "Teach a bimanual robot to fold garments the way you like them folded.")]
+#[command(
+    name = "crease",
+    version,
+    about = "Teach a bimanual robot to fold garments the way you like them folded."
+)]
 struct Cli {
     /// Without a subcommand, crease opens its window on the simulated rig.
     #[command(subcommand)]

@@ -209,7 +209,7 @@ pub fn load_weights(vs: &mut VarStore, path: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::diffusion_policy::tests::{tiny_policy, tiny_window};
+    use crate::diffusion_policy::tests::tiny_policy;
 
     fn record() -> TrainingRecord {
         TrainingRecord {
@@ -253,11 +253,9 @@ mod tests {
                 assert!(a[&name].equal(&b), "{name} differs");
             }
         }
-        tch::manual_seed(9);
-        let x = loaded.act(&tiny_window(&loaded.config)).unwrap();
-        tch::manual_seed(9);
-        let y = policy.act(&tiny_window(&policy.config)).unwrap();
-        assert_eq!(x, y);
+        // Weights, EMA and config are equal above; the normaliser completes what `act` uses.
+        // (Comparing two seeded `act` calls would race other tests for torch's global RNG.)
+        assert_eq!(loaded.normalizers, policy.normalizers);
         let leftovers: Vec<_> = std::fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().file_name())

@@ -328,9 +328,14 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
             // Flushed or paused while thinking: the chunk is stale.
             Ok(_) => {}
         }
-        // Wait for the queue to drain or new observations rather than spinning.
-        if state.queue.len() > options.refill_at
-            || state.history.back().is_some_and(|(t, _)| *t == time_ns)
+        // Wait for the queue to drain or new observations rather than spinning. A stop, swap or
+        // flush that arrived while the lock was released for inference has already notified,
+        // so it must not be slept through.
+        let woken_while_thinking =
+            state.stop || state.pending.is_some() || generation != state.generation;
+        if !woken_while_thinking
+            && (state.queue.len() > options.refill_at
+                || state.history.back().is_some_and(|(t, _)| *t == time_ns))
         {
             state = shared.wake.wait(state).expect("runner state poisoned");
         }

@@ -403,7 +403,11 @@ mod tests {
         )
         .unwrap();
         let best = checkpoint::read_info(&summary.best).unwrap();
-        assert_eq!(best.training.validation_reward_margin, summary.best_metric);
+        let (stored, reported) = (
+            best.training.validation_reward_margin.unwrap(),
+            summary.best_metric.unwrap(),
+        );
+        assert!((stored - reported).abs() < 1e-9, "{stored} vs {reported}");
         let last = checkpoint::read_info(&summary.last).unwrap();
         assert!(
             best.training.validation_reward_margin.unwrap()

@@ -33,10 +33,13 @@ const REFRESH_EVERY: Duration = Duration::from_secs(2);
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SortOrder {
     #[default]
-    NewestFirst,
-    OldestFirst,
-    LongestFirst,
+    Newest,
+    Oldest,
+    Longest,
 }
+
+/// An episode file being opened for playback on a worker thread.
+type Loading = (String, Receiver<Result<EpisodeReader, String>>);
 
 /// The Annotate tab's own state.
 #[derive(Default)]
@@ -52,7 +55,7 @@ pub struct AnnotateTab {
     pub sort: SortOrder,
     selected: Option<String>,
     playback: Option<Playback>,
-    loading: Option<(String, Receiver<Result<EpisodeReader, String>>)>,
+    loading: Option<Loading>,
     thumbnails: Thumbnails,
     /// Labels given in this session, newest last, with the label they replaced.
     undo: Vec<(Label, Option<Label>)>,
@@ -330,9 +333,9 @@ impl AnnotateTab {
             })
             .collect();
         match self.sort {
-            SortOrder::NewestFirst => rows.sort_by(|a, b| b.id.cmp(&a.id)),
-            SortOrder::OldestFirst => rows.sort_by(|a, b| a.id.cmp(&b.id)),
-            SortOrder::LongestFirst => rows.sort_by(|a, b| {
+            SortOrder::Newest => rows.sort_by(|a, b| b.id.cmp(&a.id)),
+            SortOrder::Oldest => rows.sort_by(|a, b| a.id.cmp(&b.id)),
+            SortOrder::Longest => rows.sort_by(|a, b| {
                 b.duration_s
                     .unwrap_or(0.0)
                     .total_cmp(&a.duration_s.unwrap_or(0.0))
@@ -380,14 +383,14 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
         ui.checkbox(&mut tab.unlabelled_first, "Unlabelled first");
         egui::ComboBox::from_id_salt("sort")
             .selected_text(match tab.sort {
-                SortOrder::NewestFirst => "newest first",
-                SortOrder::OldestFirst => "oldest first",
-                SortOrder::LongestFirst => "longest first",
+                SortOrder::Newest => "newest first",
+                SortOrder::Oldest => "oldest first",
+                SortOrder::Longest => "longest first",
             })
             .show_ui(ui, |ui| {
-                ui.selectable_value(&mut tab.sort, SortOrder::NewestFirst, "newest first");
-                ui.selectable_value(&mut tab.sort, SortOrder::OldestFirst, "oldest first");
-                ui.selectable_value(&mut tab.sort, SortOrder::LongestFirst, "longest first");
+                ui.selectable_value(&mut tab.sort, SortOrder::Newest, "newest first");
+                ui.selectable_value(&mut tab.sort, SortOrder::Oldest, "oldest first");
+                ui.selectable_value(&mut tab.sort, SortOrder::Longest, "longest first");
             });
     });
     if let Some(error) = &tab.error {

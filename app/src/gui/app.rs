@@ -144,10 +144,8 @@ impl CreaseApp {
 
     fn estop_button(&mut self, ui: &mut egui::Ui) {
         let latched = self.snapshot.estop.is_some();
-        if latched {
-            if ui.button("Clear e-stop  (Enter)").clicked() {
-                self.request(Request::ClearEStop);
-            }
+        if latched && ui.button("Clear e-stop  (Enter)").clicked() {
+            self.request(Request::ClearEStop);
         }
         let text = RichText::new(if latched {
             "E-STOPPED"
@@ -259,10 +257,10 @@ impl CreaseApp {
     }
 
     fn screenshot_and_exit(&mut self, ctx: &egui::Context) {
-        if let Some(after) = self.args.exit_after {
-            if self.started.elapsed().as_secs_f64() >= after {
-                ctx.send_viewport_cmd(egui::ViewportCommand::Close);
-            }
+        if let Some(after) = self.args.exit_after
+            && self.started.elapsed().as_secs_f64() >= after
+        {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
         let cameras_live = !self.snapshot.frames.is_empty() || self.snapshot.rig.is_none();
         let Some(shot) = &mut self.screenshot else {
@@ -307,9 +305,6 @@ impl eframe::App for CreaseApp {
                 Tab::Record => super::record::show(self, ui),
                 Tab::Annotate => super::annotate::show(self, ui),
                 Tab::Operate => super::operate::show(self, ui),
-                Tab::Retrain => {
-                    ui.label("This tab is being built.");
-                }
             }
         });
         if self.fps.frame() && self.args.log_fps {

@@ -86,9 +86,11 @@ pub fn open(choice: &RigChoice) -> anyhow::Result<Box<dyn LiveRig>> {
     }
 }
 
-/// The garments and preferences the simulator offers, for the selectors: `(garment,
-/// [(preference, description)])`.
-pub fn simulated_tasks() -> anyhow::Result<Vec<(String, Vec<(String, String)>)>> {
+/// A garment and its preferences as `(name, description)`, for the selectors.
+pub type GarmentChoice = (String, Vec<(String, String)>);
+
+/// The garments and preferences the simulator offers, for the selectors.
+pub fn simulated_tasks() -> anyhow::Result<Vec<GarmentChoice>> {
     let assets = load_assets()?;
     Ok(assets
         .garments

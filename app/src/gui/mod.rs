@@ -1,6 +1,6 @@
-//! The crease window: one place for demonstrators (Record), operators (Operate), annotators
-//! (Annotate) and whoever retrains (Retrain). `crease` with no subcommand opens it on the
-//! simulated rig.
+//! The crease window: one place for demonstrators (Record), operators (Operate) and annotators
+//! (Annotate). `crease` with no subcommand opens it on the simulated rig. Retraining is
+//! `crease train` for now.
 //!
 //! Nothing heavy runs on the GUI thread: the [`service::RigService`] thread runs the control loop,
 //! renders the cameras and writes recordings; the window reads its newest snapshot each frame and
@@ -41,7 +41,7 @@ pub struct GuiArgs {
     /// Folder of trained checkpoints (with `checkpoints.json`) for the Operate tab.
     #[arg(long)]
     pub checkpoints: Option<PathBuf>,
-    /// Tab to open: record, operate, annotate or retrain.
+    /// Tab to open: record, operate or annotate.
     #[arg(long)]
     pub tab: Option<String>,
     /// Print the window's measured frames per second, once a second, to stderr.
@@ -58,9 +58,10 @@ pub struct GuiArgs {
 /// Opens the window and returns when it is closed.
 pub fn run(args: GuiArgs) -> anyhow::Result<()> {
     let tab = match &args.tab {
-        Some(name) => Some(settings::Tab::parse(name).ok_or_else(|| {
-            anyhow!("--tab {name:?}: expected record, operate, annotate or retrain")
-        })?),
+        Some(name) => Some(
+            settings::Tab::parse(name)
+                .ok_or_else(|| anyhow!("--tab {name:?}: expected record, operate or annotate"))?,
+        ),
         None => None,
     };
     let options = eframe::NativeOptions {

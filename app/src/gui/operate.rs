@@ -37,12 +37,15 @@ enum Purpose {
     Deploy,
 }
 
+/// A checkpoint being loaded on a worker thread, by name.
+type Loading = (String, Receiver<Result<(DiffusionPolicy, Purpose), String>>);
+
 /// The Operate tab's own state.
 #[derive(Default)]
 pub struct OperateTab {
     pub folder: String,
     selected: Option<PathBuf>,
-    loading: Option<(String, Receiver<Result<(DiffusionPolicy, Purpose), String>>)>,
+    loading: Option<Loading>,
     pub error: Option<String>,
 }
 
@@ -131,8 +134,7 @@ fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
         },
         Err(_) => {
             ui.label(format!(
-                "No checkpoints in {} yet: train one with `crease train --dataset DIR --out {}` \
-                 or in the Retrain tab.",
+                "No checkpoints in {} yet: train one with `crease train --dataset DIR --out {}`.",
                 app.operate.folder, app.operate.folder
             ));
             Vec::new()

@@ -498,7 +498,7 @@ impl Loop {
             }
         };
         let dt = 1.0 / CONTROL_HZ;
-        let camera_tick = self.ticks % CAMERA_EVERY == 0;
+        let camera_tick = self.ticks.is_multiple_of(CAMERA_EVERY);
         self.ticks += 1;
         let (proposal, in_control) = match self.mode {
             ControlMode::Hold => (self.last_command, InControl::Hold),
@@ -631,10 +631,10 @@ impl Loop {
                     if let Some(index) = index {
                         push_rate_sample(&mut self.camera_times[index], now);
                         let frame = Arc::new(frame);
-                        if let Some((writer, status)) = &mut self.writer {
-                            if writer.record_frame(&frame).is_ok() {
-                                status.frames += 1;
-                            }
+                        if let Some((writer, status)) = &mut self.writer
+                            && writer.record_frame(&frame).is_ok()
+                        {
+                            status.frames += 1;
                         }
                         if self.frames.len() <= index {
                             self.frames.resize(index + 1, frame.clone());
@@ -832,9 +832,13 @@ impl Loop {
             frames: self.frames.clone(),
             camera_fps: self.camera_times.iter().map(rate_of).collect(),
             scene: self.scene.clone(),
-            arms_in_scene: project_arms(rig, |side| self.state.arms.get(side).pose.position),
+            arms_in_scene: project_arms(rig.map(|r| r.as_ref()), |side| {
+                self.state.arms.get(side).pose.position
+            }),
             targets_in_scene: match self.last_command {
-                Some(command) => project_arms(rig, |side| command.arms.get(side).target.position),
+                Some(command) => project_arms(rig.map(|r| r.as_ref()), |side| {
+                    command.arms.get(side).target.position
+                }),
                 None => Vec::new(),
             },
             loop_hz: rate_of(&self.tick_times),
@@ -856,7 +860,7 @@ impl Loop {
 
 /// Projects one point per arm into the scene view.
 fn project_arms(
-    rig: Option<&Box<dyn LiveRig>>,
+    rig: Option<&dyn LiveRig>,
     point: impl Fn(ArmSide) -> [f64; 3],
 ) -> Vec<(ArmSide, [f32; 2])> {
     let Some(rig) = rig else {

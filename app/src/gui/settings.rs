@@ -10,19 +10,18 @@ use super::live_rig::RigChoice;
 /// The storage key.
 const KEY: &str = "crease.settings";
 
-/// The four jobs the window is for, one tab each.
+/// The jobs the window is for, one tab each.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Tab {
     #[default]
     Record,
     Operate,
     Annotate,
-    Retrain,
 }
 
 impl Tab {
     /// Every tab, in the order shown.
-    pub const ALL: [Tab; 4] = [Tab::Record, Tab::Operate, Tab::Annotate, Tab::Retrain];
+    pub const ALL: [Tab; 3] = [Tab::Record, Tab::Operate, Tab::Annotate];
 
     /// The tab's title.
     pub fn title(self) -> &'static str {
@@ -30,7 +29,6 @@ impl Tab {
             Tab::Record => "Record",
             Tab::Operate => "Operate",
             Tab::Annotate => "Annotate",
-            Tab::Retrain => "Retrain",
         }
     }
 
@@ -40,11 +38,10 @@ impl Tab {
             Tab::Record => "demonstrator",
             Tab::Operate => "operator",
             Tab::Annotate => "annotator",
-            Tab::Retrain => "trainer",
         }
     }
 
-    /// Parses a tab name (`record`, `operate`, `annotate`, `retrain`).
+    /// Parses a tab name (`record`, `operate`, `annotate`).
     pub fn parse(name: &str) -> Option<Tab> {
         Tab::ALL
             .into_iter()
@@ -109,9 +106,11 @@ mod tests {
 
     #[test]
     fn settings_round_trip_through_json_and_missing_fields_take_defaults() {
-        let mut settings = Settings::default();
-        settings.dataset = "/data/lab".into();
-        settings.tab = Tab::Retrain;
+        let settings = Settings {
+            dataset: "/data/lab".into(),
+            tab: Tab::Annotate,
+            ..Settings::default()
+        };
         let text = serde_json::to_string(&settings).unwrap();
         assert_eq!(serde_json::from_str::<Settings>(&text).unwrap(), settings);
         let partial: Settings = serde_json::from_str(r#"{"operator":"ana"}"#).unwrap();

@@ -261,7 +261,7 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
         },
         Tab::Operate,
     );
-    harness.get_by_label_contains("best").click();
+    harness.get_by_label("checkpoints/best").click();
     harness.step();
     harness.get_by_label("Start rollout").click();
     step_until(&mut harness, "the policy commands", |app| {
@@ -272,7 +272,10 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
         app.snapshot().in_control == super::service::InControl::Operator
     });
     assert!(
-        harness.query_by_label_contains("OPERATOR").is_some(),
+        harness
+            .query_all_by_label_contains("OPERATOR")
+            .next()
+            .is_some(),
         "who is in control is shown"
     );
     run_for(&mut harness, 0.3);

@@ -26,10 +26,10 @@ impl CameraTextures {
         frame: &Arc<CameraFrame>,
     ) -> Option<TextureHandle> {
         let identity = Arc::as_ptr(frame) as usize;
-        if let Some((shown, texture)) = self.textures.get(key) {
-            if *shown == identity {
-                return Some(texture.clone());
-            }
+        if let Some((shown, texture)) = self.textures.get(key)
+            && *shown == identity
+        {
+            return Some(texture.clone());
         }
         let image = color_image(frame)?;
         self.uploads += 1;
