@@ -68,41 +68,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
-    let device = policy::device::select_device();
-    let (policy, _) = checkpoint::load(&args.checkpoint, device)?;
-    let library = match &args.assets {
-        Some(dir) => TaskLibrary::load_dir(dir),
-        None => TaskLibrary::load_default(),
-    }
-    .context("loading the garments")?;
-    let task = library
-        .task(&args.garment, &args.pref)
-        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
-    let image_size = match &policy.config.observation {
-        ObservationConfig::Images {
-            image_size: [h, w],
-            cameras,
-            ..
-        } => {
-            if h != w {
-                bail!(
-                    "{}: the simulator renders square images, the policy reads {w}x{h}",
-                    args.checkpoint.display()
-                );
-            }
-            for camera in cameras {
-                if !task.cameras().contains(camera) {
-                    bail!(
-                        "the policy reads camera {camera}, task {} has {}",
-                        task.key(),
-                        task.cameras().join(", ")
-                    );
-                }
-            }
-            *h as u32
-        }
-        ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
-    };
+    let (policy, task, image_size) = load_for_sim(
+        &args.checkpoint,
+        args.assets.as_deref(),
+        &args.garment,
+        &args.pref,
+    )?;
     let bar = ProgressBar::new(args.runs);
     bar.set_style(
         ProgressStyle::with_template(
@@ -134,7 +105,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         score_mean: mean,
         score_std: std,
         end_reasons,
-        device: policy::device::describe(device),
+        device: policy::device::describe(policy.device()),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -158,6 +129,51 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Loads a checkpoint and the simulated task it will run on, checking that the task has every
+/// camera the policy reads; returns the square image size to render.
+pub(crate) fn load_for_sim(
+    checkpoint_dir: &std::path::Path,
+    assets: Option<&std::path::Path>,
+    garment: &str,
+    pref: &str,
+) -> Result<(policy::DiffusionPolicy, sim::Task, u32)> {
+    let device = policy::device::select_device();
+    let (policy, _) = checkpoint::load(checkpoint_dir, device)
+        .with_context(|| format!("loading checkpoint {}", checkpoint_dir.display()))?;
+    let library = match assets {
+        Some(dir) => TaskLibrary::load_dir(dir),
+        None => TaskLibrary::load_default(),
+    }
+    .context("loading the garments")?;
+    let task = library
+        .task(garment, pref)
+        .with_context(|| format!("task {garment}/{pref}"))?;
+    let image_size = match &policy.config.observation {
+        ObservationConfig::Images {
+            image_size: [h, w],
+            cameras,
+            ..
+        } => {
+            if h != w {
+                bail!(
+                    "{}: the simulator renders square images, the policy reads {w}x{h}",
+                    checkpoint_dir.display()
+                );
+            }
+            if let Some(missing) = cameras.iter().find(|c| !task.cameras().contains(c)) {
+                bail!(
+                    "the policy reads camera {missing}; task {} has {}",
+                    task.key(),
+                    task.cameras().join(", ")
+                );
+            }
+            *h as u32
+        }
+        ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
+    };
+    Ok((policy, task, image_size))
 }
 
 /// One episode driven by the policy.

@@ -10,11 +10,11 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, checkpoint};
+use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep};
 use recorder::{Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
 use rig::{ACTION_DIM, FramePixels, RigCommand, Robot};
 use serde::Serialize;
-use sim::{Expert, SimOptions, SimRig, TaskLibrary};
+use sim::{Expert, SimOptions, SimRig};
 use teleop::arbiter::{PolicySource, TickContext};
 use teleop::control::{ControlLoop, Pacing};
 use teleop::simulation::{AutoTakeover, AutoTakeoverConfig, SimDriver, sim_loop_config};
@@ -85,40 +85,12 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             args.stall_s
         );
     }
-    let device = policy::device::select_device();
-    let (loaded, _) = checkpoint::load(&args.checkpoint, device)
-        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
-    let library = match &args.assets {
-        Some(dir) => TaskLibrary::load_dir(dir),
-        None => TaskLibrary::load_default(),
-    }
-    .context("loading the garments")?;
-    let task = library
-        .task(&args.garment, &args.pref)
-        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
-    let image_size = match &loaded.config.observation {
-        ObservationConfig::Images {
-            image_size: [h, w],
-            cameras,
-            ..
-        } => {
-            if h != w {
-                bail!(
-                    "{}: the simulator renders square images, the policy reads {w}x{h}",
-                    args.checkpoint.display()
-                );
-            }
-            if let Some(missing) = cameras.iter().find(|c| !task.cameras().contains(c)) {
-                bail!(
-                    "the policy reads camera {missing}; task {} has {}",
-                    task.key(),
-                    task.cameras().join(", ")
-                );
-            }
-            *h as u32
-        }
-        ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
-    };
+    let (loaded, task, image_size) = crate::eval_cli::load_for_sim(
+        &args.checkpoint,
+        args.assets.as_deref(),
+        &args.garment,
+        &args.pref,
+    )?;
     let mut dataset = Dataset::create_or_open(&args.dataset)
         .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
     let policy = Arc::new(Mutex::new(ChunkPolicy::new(loaded)));
