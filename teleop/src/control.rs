@@ -316,8 +316,8 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
         }
         let previous_command = self.commanded.unwrap_or_else(|| RigCommand::hold(&state));
 
-        // Every operator is polled each tick so their state (clutch anchors, e-stop keys)
-        // stays current; the first engaged one commands.
+        // One view of this tick for every source. Every operator is polled each tick so their
+        // state (clutch anchors, e-stop keys) stays current; the first engaged one commands.
         let context = TickContext {
             rig: &self.rig,
             state: &state,
@@ -351,15 +351,7 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
             .arbiter
             .decide(self.tick, now_ns, leader.map(|i| &inputs[i].signal));
         if let Some(policy) = self.policy.as_mut() {
-            policy.observe(&TickContext {
-                rig: &self.rig,
-                state: &state,
-                commanded: &previous_command,
-                frames: &self.latest_frames,
-                tick: self.tick,
-                now_ns,
-                dt_s,
-            });
+            policy.observe(&context);
         }
         match &decision.event {
             Some(TakeoverEvent::Started(_)) => {
@@ -392,15 +384,6 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
                 )
             }
             Controller::Policy => {
-                let context = TickContext {
-                    rig: &self.rig,
-                    state: &state,
-                    commanded: &previous_command,
-                    frames: &self.latest_frames,
-                    tick: self.tick,
-                    now_ns,
-                    dt_s,
-                };
                 let policy = self
                     .policy
                     .as_mut()
