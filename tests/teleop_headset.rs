@@ -1,5 +1,6 @@
 //! `crease quest-sim` drives `crease teleop --headless` over loopback: the right arm of the
-//! simulated rig moves with the stand-in controller and one episode is recorded.
+//! simulated rig moves with the stand-in controller and one episode is recorded, with the raw
+//! controller input.
 
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -97,7 +98,14 @@ fn a_stand_in_headset_drives_the_simulated_arm_and_the_episode_is_recorded() {
         "{summary}"
     );
     let episode = summary["episode"].as_str().unwrap();
-    assert!(std::path::Path::new(episode).is_file());
+    let reader = recorder::EpisodeReader::open(episode).unwrap();
+    // The raw controller input is kept next to the filtered commands, once per tick it changed.
+    let inputs = reader.message_counts().get("/teleop/input").copied();
+    assert!(
+        inputs.is_some_and(|n| n >= 10),
+        "{inputs:?} /teleop/input messages: {:?}",
+        reader.message_counts()
+    );
 }
 
 #[test]

@@ -6,7 +6,7 @@
 //! while the policy thinks, so results do not depend on the machine's speed.
 
 use std::collections::{BTreeMap, VecDeque};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -31,7 +31,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 10)]
     runs: u64,
     /// First seed; the default keeps clear of the seeds demonstrations are recorded with.
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(long, default_value_t = FIRST_SEED)]
     seed: u64,
     /// Print one JSON object.
     #[arg(long)]
@@ -41,39 +41,37 @@ pub struct EvalArgs {
     assets: Option<PathBuf>,
 }
 
-#[derive(Serialize)]
-struct Run {
-    seed: u64,
-    score: f64,
-    end_reason: String,
+/// One evaluation episode.
+#[derive(Debug, Clone, Serialize)]
+pub struct Run {
+    pub seed: u64,
+    pub score: f64,
+    pub end_reason: String,
     /// The end in words, with its details.
-    end_detail: Option<String>,
-    sim_seconds: f64,
+    pub end_detail: Option<String>,
+    pub sim_seconds: f64,
 }
 
-#[derive(Serialize)]
-struct Report {
-    checkpoint: String,
-    task: String,
-    runs: Vec<Run>,
-    score_mean: f64,
-    score_std: f64,
+/// A checkpoint's evaluation on one task.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub checkpoint: String,
+    pub task: String,
+    pub runs: Vec<Run>,
+    pub score_mean: f64,
+    pub score_std: f64,
     /// Fraction of runs with score >= 0.75 (the paper's success threshold).
-    success_rate: f64,
-    end_reasons: BTreeMap<String, usize>,
-    device: String,
+    pub success_rate: f64,
+    pub end_reasons: BTreeMap<String, usize>,
+    pub device: String,
 }
 
+/// The first evaluation seed by default: clear of the seeds demonstrations are recorded with.
+pub const FIRST_SEED: u64 = 1_000_000;
+
+/// `crease eval`: evaluates with a progress bar, prints the report and keeps the score in the
+/// checkpoint index next to the checkpoint.
 pub fn run(args: EvalArgs) -> Result<()> {
-    if args.runs == 0 {
-        bail!("--runs must be at least 1");
-    }
-    let (policy, task, image_size) = load_for_sim(
-        &args.checkpoint,
-        args.assets.as_deref(),
-        &args.garment,
-        &args.pref,
-    )?;
     let bar = ProgressBar::new(args.runs);
     bar.set_style(
         ProgressStyle::with_template(
@@ -81,32 +79,20 @@ pub fn run(args: EvalArgs) -> Result<()> {
         )
         .expect("a valid template"),
     );
-    let mut runs = Vec::new();
-    for k in 0..args.runs {
-        let seed = args.seed + k;
-        let run = rollout(&policy, &task, seed, image_size)?;
-        bar.set_message(format!("last score {:.2}", run.score));
-        bar.inc(1);
-        runs.push(run);
-    }
+    let report = evaluate(
+        &args.checkpoint,
+        args.assets.as_deref(),
+        &args.garment,
+        &args.pref,
+        args.runs,
+        args.seed,
+        &mut |run| {
+            bar.set_message(format!("last score {:.2}", run.score));
+            bar.inc(1);
+        },
+    )?;
     bar.finish_and_clear();
-    let n = runs.len() as f64;
-    let mean = runs.iter().map(|r| r.score).sum::<f64>() / n;
-    let std = (runs.iter().map(|r| (r.score - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let mut end_reasons = BTreeMap::new();
-    for run in &runs {
-        *end_reasons.entry(run.end_reason.clone()).or_insert(0) += 1;
-    }
-    let report = Report {
-        checkpoint: args.checkpoint.display().to_string(),
-        task: task.key(),
-        success_rate: runs.iter().filter(|r| r.score >= 0.75).count() as f64 / n,
-        runs,
-        score_mean: mean,
-        score_std: std,
-        end_reasons,
-        device: policy::device::describe(policy.device()),
-    };
+    crate::train_cli::record_evaluation(&args.checkpoint, &report)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -131,11 +117,52 @@ pub fn run(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// Rolls `checkpoint_dir` out `runs` times on `garment`/`pref` (seeds `first_seed`, +1, ...)
+/// and scores every run; `on_run` sees each as it ends.
+pub fn evaluate(
+    checkpoint_dir: &Path,
+    assets: Option<&Path>,
+    garment: &str,
+    pref: &str,
+    runs: u64,
+    first_seed: u64,
+    on_run: &mut dyn FnMut(&Run),
+) -> Result<Report> {
+    if runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let (policy, task, image_size) = load_for_sim(checkpoint_dir, assets, garment, pref)?;
+    let runs: Vec<Run> = (0..runs)
+        .map(|k| {
+            let run = rollout(&policy, &task, first_seed + k, image_size)?;
+            on_run(&run);
+            Ok(run)
+        })
+        .collect::<Result<_>>()?;
+    let n = runs.len() as f64;
+    let mean = runs.iter().map(|r| r.score).sum::<f64>() / n;
+    let std = (runs.iter().map(|r| (r.score - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let mut end_reasons = BTreeMap::new();
+    for run in &runs {
+        *end_reasons.entry(run.end_reason.clone()).or_insert(0) += 1;
+    }
+    Ok(Report {
+        checkpoint: checkpoint_dir.display().to_string(),
+        task: task.key(),
+        success_rate: runs.iter().filter(|r| r.score >= 0.75).count() as f64 / n,
+        runs,
+        score_mean: mean,
+        score_std: std,
+        end_reasons,
+        device: policy::device::describe(policy.device()),
+    })
+}
+
 /// Loads a checkpoint and the simulated task it will run on, checking that the task has every
 /// camera the policy reads; returns the square image size to render.
 pub(crate) fn load_for_sim(
-    checkpoint_dir: &std::path::Path,
-    assets: Option<&std::path::Path>,
+    checkpoint_dir: &Path,
+    assets: Option<&Path>,
     garment: &str,
     pref: &str,
 ) -> Result<(policy::DiffusionPolicy, sim::Task, u32)> {

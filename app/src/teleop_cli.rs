@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use recorder::schema::proto::ControllerInput;
 use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::Robot;
 use serde::Serialize;
@@ -19,8 +20,9 @@ use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::control::{ControlLoop, Pacing, TickRecord, TickSink};
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
-use teleop::quest::{EndpointConfig, QuestEndpoint};
+use teleop::quest::{EndpointConfig, HandState, HeadsetState, QuestEndpoint};
 use teleop::simulation::{SimDriver, sim_loop_config};
+use teleop::slot::LatestSlot;
 use teleop::takeover::{Controller, TakeoverEvent, TakeoverSegment};
 
 /// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
@@ -303,7 +305,8 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     let mut control =
         ControlLoop::new(rig, sim_loop_config(Pacing::RealTime)).with_operator(Box::new(operator));
     if dataset.is_some() {
-        control = control.with_sink(Box::new(EpisodeSink::new(episode.clone())));
+        let sink = EpisodeSink::new(episode.clone()).with_headset(endpoint.headset());
+        control = control.with_sink(Box::new(sink));
     }
     let start = control.rig_mut().read_state()?;
     let operator_ticks = Arc::new(Mutex::new(0u64));
@@ -403,12 +406,74 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
 pub struct EpisodeSink {
     writer: Arc<Mutex<Option<EpisodeWriter>>>,
     last_ns: u64,
+    /// The endpoint's headset slot and the last version written to `/teleop/input`.
+    headset: Option<(Arc<LatestSlot<HeadsetState>>, u64)>,
 }
 
 impl EpisodeSink {
     /// Records into the writer in `writer` (left in place for the caller to finish).
     pub fn new(writer: Arc<Mutex<Option<EpisodeWriter>>>) -> Self {
-        EpisodeSink { writer, last_ns: 0 }
+        EpisodeSink {
+            writer,
+            last_ns: 0,
+            headset: None,
+        }
+    }
+
+    /// Also records the raw controller input of `headset` on every tick it changed, so an
+    /// episode keeps what the demonstrator's hands did, not only the filtered commands.
+    pub fn with_headset(mut self, headset: Arc<LatestSlot<HeadsetState>>) -> Self {
+        self.headset = Some((headset, u64::MAX));
+        self
+    }
+
+    /// The headset's controllers as recorded, if the slot changed since the last tick.
+    fn new_teleop_input(&mut self) -> Option<Vec<ControllerInput>> {
+        let (slot, seen) = self.headset.as_mut()?;
+        let (headset, version) = slot.get();
+        if version == *seen {
+            return None;
+        }
+        *seen = version;
+        headset.client?;
+        Some(
+            rig::ArmSide::BOTH
+                .into_iter()
+                .map(|hand| controller_input(hand, headset.hands.get(hand)))
+                .collect(),
+        )
+    }
+}
+
+/// One controller as the recorder's `/teleop/input` stores it (the app's frame, untransformed).
+fn controller_input(hand: rig::ArmSide, state: &HandState) -> ControllerInput {
+    let inputs = &state.inputs;
+    let (position, orientation) = state.pose.map_or(([0.0; 3], [0.0, 0.0, 0.0, 1.0]), |p| {
+        (p.position, p.orientation)
+    });
+    let pressed = [
+        (inputs.button_upper, "upper"),
+        (inputs.button_lower, "lower"),
+    ];
+    ControllerInput {
+        hand: hand.name().into(),
+        tracked: state.pose.is_some(),
+        x: position[0],
+        y: position[1],
+        z: position[2],
+        qx: orientation[0],
+        qy: orientation[1],
+        qz: orientation[2],
+        qw: orientation[3],
+        trigger: inputs.press_index,
+        grip: inputs.press_middle,
+        thumbstick_x: inputs.thumb_stick_horizontal,
+        thumbstick_y: inputs.thumb_stick_vertical,
+        pressed_buttons: pressed
+            .into_iter()
+            .filter(|(down, _)| *down)
+            .map(|(_, name)| name.to_string())
+            .collect(),
     }
 }
 
@@ -427,6 +492,7 @@ fn takeover_label(segment: &TakeoverSegment) -> String {
 
 impl TickSink for EpisodeSink {
     fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), String> {
+        let teleop_input = self.new_teleop_input();
         let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
         let Some(writer) = guard.as_mut() else {
             return Ok(());
@@ -447,6 +513,9 @@ impl TickSink for EpisodeSink {
                     writer.end_takeover(time, &format!("handed back by {}", segment.by))?
                 }
                 None => {}
+            }
+            if let Some(controllers) = &teleop_input {
+                writer.record_teleop_input(time, controllers)?;
             }
             writer.record_state(tick.state)?;
             writer.record_command(time, tick.command)?;

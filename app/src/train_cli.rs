@@ -8,6 +8,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -17,78 +19,223 @@ use policy::checkpoint::{self, TrainingRecord};
 use policy::data::{Episode, EpisodeSet, Outcome, Step, fit_normalizers};
 use policy::loss::{self, Method};
 use policy::model::Network;
-use policy::train::{self, TrainData, TrainOptions};
+use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig};
-use recorder::{Dataset, EpisodeSource, LabelOutcome};
+use recorder::{Catalog, Dataset, EpisodeRow, EpisodeSource, LabelOutcome};
 use serde::{Deserialize, Serialize};
 
 /// Policy rate of every preset, Hz.
 const POLICY_RATE_HZ: f64 = 10.0;
 
-#[derive(Args)]
+#[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
     /// Dataset directory (with its catalog).
     #[arg(long)]
-    dataset: PathBuf,
+    pub dataset: PathBuf,
     /// ddpm, dpo, rpo, kto, rko or rko-norw.
     #[arg(long, value_parser = |s: &str| Method::parse(s))]
-    method: Method,
+    pub method: Method,
     /// The preference to train for, e.g. pref_1.
     #[arg(long)]
-    pref: String,
+    pub pref: String,
+    /// Only this garment's episodes (preference names repeat across garments).
+    #[arg(long)]
+    pub garment: Option<String>,
     /// Frozen reference checkpoint (preference methods); the policy starts from it unless
     /// --init says otherwise.
     #[arg(long)]
-    reference: Option<PathBuf>,
+    pub reference: Option<PathBuf>,
     /// Warm-start from this checkpoint (incremental retraining).
     #[arg(long)]
-    init: Option<PathBuf>,
+    pub init: Option<PathBuf>,
     /// Preset for a policy trained from scratch: paper, lite or lite-lowdim.
     #[arg(long, default_value = "lite")]
-    preset: String,
+    pub preset: String,
     /// Optimiser steps.
     #[arg(long, default_value_t = 20_000)]
-    steps: usize,
+    pub steps: usize,
     /// Batch size (the paper's is 64).
     #[arg(long, default_value_t = loss::BATCH_SIZE)]
-    batch: usize,
+    pub batch: usize,
     /// Learning rate. Default: 1e-4 from scratch (Chi et al.), 3e-5 when fine-tuning (paper).
     #[arg(long)]
-    lr: Option<f64>,
+    pub lr: Option<f64>,
     /// Loss temperature beta. Default: the paper's for the method.
     #[arg(long)]
-    beta: Option<f64>,
+    pub beta: Option<f64>,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 500)]
-    eval_every: usize,
+    pub eval_every: usize,
     /// Output folder for the `best` and `last` checkpoints and checkpoints.json.
     #[arg(long, default_value = "checkpoints")]
-    out: PathBuf,
+    pub out: PathBuf,
     /// Continue from OUT/last (weights, EMA, optimiser, data split).
     #[arg(long)]
-    resume: bool,
+    pub resume: bool,
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub seed: u64,
 }
+
+/// The checkpoint index `crease train` keeps in its output folder.
+pub const CHECKPOINT_INDEX: &str = "checkpoints.json";
 
 /// One line of `checkpoints.json`: the checkpoint index kept next to the checkpoints (the
 /// catalog has no checkpoint table yet).
-#[derive(Debug, Serialize, Deserialize)]
-struct IndexEntry {
-    path: String,
-    method: String,
-    preference: Option<String>,
-    step: usize,
-    validation_loss: Option<f64>,
-    validation_reward_margin: Option<f64>,
-    dataset: Option<String>,
-    episodes: usize,
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct IndexEntry {
+    /// Absolute path of the checkpoint folder.
+    pub path: PathBuf,
+    pub method: String,
+    pub preference: Option<String>,
+    pub step: usize,
+    pub validation_loss: Option<f64>,
+    pub validation_reward_margin: Option<f64>,
+    pub dataset: Option<String>,
+    pub episodes: usize,
+    /// The latest simulator evaluation of these weights (`crease eval`, or the GUI).
+    #[serde(default)]
+    pub evaluation: Option<EvaluationEntry>,
 }
 
+/// A checkpoint's score in the simulator.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvaluationEntry {
+    pub task: String,
+    pub runs: usize,
+    pub score_mean: f64,
+    pub score_std: f64,
+}
+
+/// The entries of `folder`'s checkpoint index; none if there is no index yet.
+pub fn read_index(folder: &Path) -> Result<Vec<IndexEntry>> {
+    let path = folder.join(CHECKPOINT_INDEX);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a checkpoint index", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
+/// The checkpoints indexed in `folder` and in its immediate subfolders (one per training run,
+/// as the GUI makes them), in path order.
+pub fn read_indexes_under(folder: &Path) -> Result<Vec<IndexEntry>> {
+    let mut entries = read_index(folder)?;
+    if let Ok(children) = std::fs::read_dir(folder) {
+        for child in children.flatten() {
+            if child.path().join(CHECKPOINT_INDEX).is_file() {
+                entries.extend(read_index(&child.path())?);
+            }
+        }
+    }
+    entries.sort_by(|a, b| a.path.cmp(&b.path));
+    Ok(entries)
+}
+
+/// Replaces `folder`'s index atomically.
+fn write_index(folder: &Path, index: &[IndexEntry]) -> Result<()> {
+    let staging = folder.join(format!(".{CHECKPOINT_INDEX}.tmp"));
+    std::fs::write(&staging, serde_json::to_string_pretty(index)?)?;
+    std::fs::rename(&staging, folder.join(CHECKPOINT_INDEX))?;
+    Ok(())
+}
+
+/// Keeps `report` as the evaluation of its checkpoint in the index of the checkpoint's folder,
+/// when that index lists it (a checkpoint outside any index is left alone).
+pub fn record_evaluation(checkpoint: &Path, report: &crate::eval_cli::Report) -> Result<()> {
+    let dir = std::fs::canonicalize(checkpoint)
+        .with_context(|| format!("resolving {}", checkpoint.display()))?;
+    let Some(folder) = dir.parent() else {
+        return Ok(());
+    };
+    let mut index = read_index(folder)?;
+    let Some(entry) = index.iter_mut().find(|e| e.path == dir) else {
+        return Ok(());
+    };
+    entry.evaluation = Some(EvaluationEntry {
+        task: report.task.clone(),
+        runs: report.runs.len(),
+        score_mean: report.score_mean,
+        score_std: report.score_std,
+    });
+    write_index(folder, &index)
+}
+
+/// `crease train`: [`train_dataset`] with a progress bar, a line per checkpoint and a summary.
 pub fn run(args: TrainArgs) -> Result<()> {
+    let started = Instant::now();
+    let bar = ProgressBar::new(args.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("a valid template"),
+    );
+    bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    let preference = args.method.is_preference();
+    let eval_every = args.eval_every.max(1);
+    let mut shown = false;
+    let summary = train_dataset(
+        &args,
+        None,
+        &mut |line| bar.suspend(|| eprintln!("{line}")),
+        &mut |p| {
+            if !shown {
+                // Drawn from the first step on, after the decoding bar has gone.
+                bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+                shown = true;
+            }
+            bar.set_position(p.step as u64);
+            let validation = p.validation.map_or("-".into(), |v| format!("{v:.4}"));
+            bar.set_message(if preference {
+                format!(
+                    "{:.2} steps/s loss {:.4} margin {:+.4} acc {:.2} val margin {validation}",
+                    p.steps_per_s, p.loss, p.reward_margin, p.implicit_accuracy
+                )
+            } else {
+                format!(
+                    "{:.2} steps/s loss {:.4} val loss {validation}",
+                    p.steps_per_s, p.loss
+                )
+            });
+            // A line per checkpoint, so a log (or a terminal scrolled back) keeps the curve.
+            if p.step % eval_every == 0 || p.step == p.total {
+                let action_mse = p
+                    .action_mse
+                    .map_or(String::new(), |m| format!(" val action mse {m:.4}"));
+                // (`suspend` holds the bar's lock: read the message before.)
+                let line = format!("step {}: {}{action_mse}", p.step, bar.message());
+                bar.suspend(|| eprintln!("{line}"));
+            }
+        },
+    )?;
+    bar.finish();
+    eprintln!(
+        "trained {} steps in {:.0} s; best {} ({}), last {}",
+        summary.steps,
+        started.elapsed().as_secs_f64(),
+        summary.best.display(),
+        summary
+            .best_metric
+            .map_or("no validation data".into(), |m| format!("{m:.4}")),
+        summary.last.display()
+    );
+    Ok(())
+}
+
+/// Trains as `args` say: reads the catalog's winners and losers for the preference, holds out
+/// a validation split, trains, and registers `last` and `best` in `OUT/checkpoints.json`.
+/// `log` gets a line per phase (device, data, model); `progress` every step; `stop` ends the
+/// run early with `last` written.
+pub fn train_dataset(
+    args: &TrainArgs,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<TrainSummary> {
     let device = policy::device::select_device();
-    eprintln!("device: {}", policy::device::describe(device));
+    log(&format!("device: {}", policy::device::describe(device)));
     let started = Instant::now();
 
     let last = args.out.join(train::LAST);
@@ -120,6 +267,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let preset = PolicyConfig::preset(&args.preset).map_err(anyhow::Error::msg)?;
     let mut episodes = load_episodes(
         &dataset,
+        args.garment.as_deref(),
         &args.pref,
         base_config.as_ref().unwrap_or(&preset),
         base_config.is_none(),
@@ -146,7 +294,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         role(&validation_eps, Outcome::Win),
         role(&validation_eps, Outcome::Lose),
     );
-    eprintln!(
+    log(&format!(
         "data: {} winners, {} losers for {} ({} + {} held out), {} samples",
         winners.len(),
         losers.len(),
@@ -157,7 +305,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             .iter()
             .map(|e| e.episode.steps.iter().filter(|s| !s.context).count())
             .sum::<usize>()
-    );
+    ));
     if winners.is_empty() {
         bail!(
             "{}: no winning demonstrations for {}",
@@ -210,10 +358,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 .transpose()?,
         }
     };
-    eprintln!(
+    log(&format!(
         "decoded into memory in {:.1} s",
         started.elapsed().as_secs_f64()
-    );
+    ));
 
     let reference = match &args.reference {
         Some(dir) if args.method.is_preference() => {
@@ -236,14 +384,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
         checkpoint::load_optimizer(dir, &mut trainer.optimizer)?;
     }
     let counts = trainer.policy.param_counts();
-    eprintln!(
+    log(&format!(
         "policy: preset {}, {} parameters ({} U-Net, {} encoders), cameras [{}]",
         config.preset,
         counts.total,
         counts.unet,
         counts.encoders,
         config.cameras().join(", ")
-    );
+    ));
 
     let fine_tuning = start_from.is_some();
     let options = TrainOptions {
@@ -263,6 +411,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         validation_samples: 64,
         seed: args.seed,
         out: args.out.clone(),
+        stop,
     };
     let ids = |list: &[&LoadedEpisode]| {
         list.iter()
@@ -281,47 +430,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
         init: args.init.as_ref().map(|p| p.display().to_string()),
         validation_loss: None,
         validation_reward_margin: None,
+        validation_action_mse: None,
     };
 
-    let bar = ProgressBar::new(args.steps as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
-        )
-        .expect("a valid template"),
-    );
-    bar.set_position(trainer.optimizer.steps_taken() as u64);
-    let preference = args.method.is_preference();
-    let summary = train::train(&mut trainer, &data, &options, record, &mut |p| {
-        bar.set_position(p.step as u64);
-        let validation = p.validation.map_or("-".into(), |v| format!("{v:.4}"));
-        bar.set_message(if preference {
-            format!(
-                "{:.2} steps/s loss {:.4} margin {:+.4} acc {:.2} val margin {validation}",
-                p.steps_per_s, p.loss, p.reward_margin, p.implicit_accuracy
-            )
-        } else {
-            format!(
-                "{:.2} steps/s loss {:.4} val loss {validation}",
-                p.steps_per_s, p.loss
-            )
-        });
-    })?;
-    bar.finish();
+    let summary = train::train(&mut trainer, &data, &options, record, progress)?;
     for dir in [&summary.last, &summary.best] {
         register(&args.out, dir)?;
     }
-    eprintln!(
-        "trained {} steps in {:.0} s; best {} ({}), last {}",
-        summary.steps,
-        started.elapsed().as_secs_f64(),
-        summary.best.display(),
-        summary
-            .best_metric
-            .map_or("no validation data".into(), |m| format!("{m:.4}")),
-        summary.last.display()
-    );
-    Ok(())
+    Ok(summary)
 }
 
 /// The episodes of `list` with this outcome.
@@ -366,14 +482,27 @@ impl LoadedEpisode {
     }
 }
 
-/// Reads winners and losers of `pref` from the catalog, resampled to the policy rate.
-fn load_episodes(
-    dataset: &Dataset,
+/// What a run for one preference would train on, counted from the catalog without decoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct DataCounts {
+    /// Demonstrations that win for the preference (labelled so, or recorded for it).
+    pub winning_demonstrations: usize,
+    /// Rollouts that win, whose operator takeover segments are demonstrations.
+    pub winning_rollouts: usize,
+    /// Takeover segments of the winning rollouts.
+    pub takeover_segments: usize,
+    /// Episodes labelled as losing for the preference.
+    pub losing: usize,
+    /// Finished episodes of the garment that neither win nor lose (e.g. a reference set).
+    pub other: usize,
+}
+
+/// The finished episodes of the catalog, of `garment` if given, with their role for `pref`.
+fn episodes_for(
+    catalog: &Catalog,
+    garment: Option<&str>,
     pref: &str,
-    config: &PolicyConfig,
-    fitting: bool,
-) -> Result<Vec<LoadedEpisode>> {
-    let catalog = dataset.catalog();
+) -> Result<Vec<(EpisodeRow, Option<Outcome>)>> {
     let labels: BTreeMap<String, LabelOutcome> = catalog
         .current_labels()?
         .into_iter()
@@ -382,19 +511,58 @@ fn load_episodes(
         .collect();
     let mut rows = catalog.episodes_with_status(recorder::EpisodeStatus::Complete)?;
     rows.extend(catalog.episodes_with_status(recorder::EpisodeStatus::Recovered)?);
+    Ok(rows
+        .into_iter()
+        .filter(|row| garment.is_none_or(|g| row.garment == g))
+        .map(|row| {
+            let outcome = match labels.get(&row.id) {
+                Some(LabelOutcome::Win) => Some(Outcome::Win),
+                Some(LabelOutcome::Lose) => Some(Outcome::Lose),
+                None if row.preference.as_deref() == Some(pref) => Some(Outcome::Win),
+                None => None,
+            };
+            (row, outcome)
+        })
+        .collect())
+}
+
+/// Counts what training for `pref` (of `garment`, if given) would use, from a dataset's catalog.
+pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Result<DataCounts> {
+    let mut counts = DataCounts::default();
+    for (row, outcome) in episodes_for(catalog, garment, pref)? {
+        let rollout = row.source == EpisodeSource::Rollout.name();
+        match outcome {
+            Some(Outcome::Win) if rollout => {
+                counts.winning_rollouts += 1;
+                counts.takeover_segments += row.takeovers.max(0) as usize;
+            }
+            Some(Outcome::Win) => counts.winning_demonstrations += 1,
+            Some(Outcome::Lose) => counts.losing += 1,
+            None => counts.other += 1,
+        }
+    }
+    Ok(counts)
+}
+
+/// Reads winners and losers of `pref` from the catalog, resampled to the policy rate.
+fn load_episodes(
+    dataset: &Dataset,
+    garment: Option<&str>,
+    pref: &str,
+    config: &PolicyConfig,
+    fitting: bool,
+) -> Result<Vec<LoadedEpisode>> {
+    let rows = episodes_for(dataset.catalog(), garment, pref)?;
     let bar = ProgressBar::new(rows.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("decoding {bar:30} {pos}/{len} episodes {msg}")
             .expect("a valid template"),
     );
     let mut episodes = Vec::new();
-    for row in rows {
+    for (row, outcome) in rows {
         bar.inc(1);
-        let outcome = match labels.get(&row.id) {
-            Some(LabelOutcome::Win) => Outcome::Win,
-            Some(LabelOutcome::Lose) => Outcome::Lose,
-            None if row.preference.as_deref() == Some(pref) => Outcome::Win,
-            None => continue,
+        let Some(outcome) = outcome else {
+            continue;
         };
         let reader = dataset.open_episode(&row.id)?;
         let segments: Vec<Option<(u64, u64)>> = if reader.meta().source == EpisodeSource::Rollout {
@@ -537,16 +705,12 @@ fn fnv(text: &str) -> u64 {
     })
 }
 
-/// Adds or updates a checkpoint in `OUT/checkpoints.json`.
+/// Adds or updates a checkpoint in `OUT/checkpoints.json` (new weights: no evaluation yet).
 fn register(out: &Path, dir: &Path) -> Result<()> {
     let info = checkpoint::read_info(dir)?;
-    let index_path = out.join("checkpoints.json");
-    let mut index: Vec<IndexEntry> = match std::fs::read_to_string(&index_path) {
-        Ok(text) => serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a checkpoint index", index_path.display()))?,
-        Err(_) => Vec::new(),
-    };
-    let path = dir.display().to_string();
+    let path =
+        std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
+    let mut index = read_index(out)?;
     index.retain(|e| e.path != path);
     index.push(IndexEntry {
         path,
@@ -557,9 +721,7 @@ fn register(out: &Path, dir: &Path) -> Result<()> {
         validation_reward_margin: info.training.validation_reward_margin,
         dataset: info.training.dataset.clone(),
         episodes: info.training.training_episodes.len(),
+        evaluation: None,
     });
-    let staging = out.join(".checkpoints.json.tmp");
-    std::fs::write(&staging, serde_json::to_string_pretty(&index)?)?;
-    std::fs::rename(&staging, &index_path)?;
-    Ok(())
+    write_index(out, &index)
 }

@@ -57,6 +57,11 @@ pub struct TrainingRecord {
     pub validation_loss: Option<f64>,
     /// Held-out win-lose implicit reward margin of the EMA weights (preference methods).
     pub validation_reward_margin: Option<f64>,
+    /// Mean squared error (normalised units) between actions the EMA weights sample with DDIM
+    /// and the held-out demonstrations' actions: whether the sampler, not only the denoiser,
+    /// has learnt the data.
+    #[serde(default)]
+    pub validation_action_mse: Option<f64>,
 }
 
 /// Writes a checkpoint folder atomically, replacing one already at `dir`.
@@ -224,6 +229,7 @@ mod tests {
             init: None,
             validation_loss: Some(0.4),
             validation_reward_margin: None,
+            validation_action_mse: None,
         }
     }
 

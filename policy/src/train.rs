@@ -3,6 +3,8 @@
 //! margin for preference methods) and `last`/`best` checkpoints that `--resume` continues from.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Result, bail};
@@ -34,6 +36,9 @@ pub struct TrainOptions {
     pub seed: u64,
     /// Folder for the `last` and `best` checkpoints.
     pub out: PathBuf,
+    /// Set from another thread to stop after the current step; `last` is written first, so
+    /// `--resume` continues from there.
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 /// The data of a run, already split.
@@ -63,13 +68,18 @@ pub struct Progress {
     pub implicit_accuracy: f64,
     /// The latest held-out metric (validation loss or reward margin).
     pub validation: Option<f64>,
+    /// The latest held-out action error of sampled chunks (DDPM).
+    pub action_mse: Option<f64>,
     pub steps_per_s: f64,
 }
 
 /// What a run did.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
+    /// Steps taken in all (fewer than asked when stopped).
     pub steps: usize,
+    /// Whether `options.stop` ended the run early.
+    pub stopped: bool,
     pub last: PathBuf,
     pub best: PathBuf,
     pub best_metric: Option<f64>,
@@ -118,6 +128,7 @@ pub fn train(
     let best = options.out.join(BEST);
     let mut best_metric = read_best_metric(&best, method);
     let mut latest_validation = best_metric;
+    let mut latest_action_mse = None;
     let start_step = trainer.optimizer.steps_taken() as usize;
     if start_step >= options.steps {
         bail!(
@@ -128,6 +139,8 @@ pub fn train(
     }
     let started = Instant::now();
     let mut final_loss = f64::NAN;
+    let mut steps_done = start_step;
+    let mut stopped = false;
     for step in start_step..options.steps {
         let batch = match data {
             TrainData::Demonstrations { train, .. } => {
@@ -149,12 +162,21 @@ pub fn train(
         }
         final_loss = stats.loss;
         let done = step + 1;
-        if done % options.eval_every == 0 || done == options.steps {
+        steps_done = done;
+        stopped = options
+            .stop
+            .as_ref()
+            .is_some_and(|stop| stop.load(Ordering::Relaxed));
+        if done % options.eval_every == 0 || done == options.steps || stopped {
             let metric = match &validation {
                 Some((batch, t, eps)) => Some(validation_metric(trainer, batch, t, eps)?),
                 None => None,
             };
             latest_validation = metric.or(latest_validation);
+            if let (Method::Ddpm, Some((batch, _, _))) = (method, &validation) {
+                latest_action_mse = Some(validation_action_mse(trainer, batch)?);
+                record.validation_action_mse = latest_action_mse;
+            }
             record.step = done;
             record.loss = stats.loss;
             match method {
@@ -180,11 +202,16 @@ pub fn train(
             reward_margin: stats.reward_margin,
             implicit_accuracy: stats.implicit_accuracy,
             validation: latest_validation,
+            action_mse: latest_action_mse,
             steps_per_s: (done - start_step) as f64 / elapsed.max(1e-9),
         });
+        if stopped {
+            break;
+        }
     }
     Ok(TrainSummary {
-        steps: options.steps,
+        steps: steps_done,
+        stopped,
         last,
         best,
         best_metric,
@@ -277,6 +304,17 @@ fn validation_metric(
     Ok(f64::try_from(winners - losers)?)
 }
 
+/// Mean squared error between DDIM chunks of the EMA weights and the batch's actions, in
+/// normalised units (Chi et al.'s `train_action_mse_error`).
+fn validation_action_mse(trainer: &Trainer, batch: &TrainBatch) -> Result<f64> {
+    let policy = &trainer.policy;
+    let steps = policy.config.diffusion.inference_steps;
+    let chunk = tch::no_grad(|| policy.sample_chunk(&batch.observations, steps));
+    Ok(f64::try_from(
+        (chunk - &batch.actions).square().mean(Kind::Float),
+    )?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -300,11 +338,13 @@ mod tests {
             init: None,
             validation_loss: None,
             validation_reward_margin: None,
+            validation_action_mse: None,
         }
     }
 
     fn options(out: &Path, steps: usize) -> TrainOptions {
         TrainOptions {
+            stop: None,
             steps,
             batch_size: 8,
             learning_rate: 1e-3,
@@ -365,6 +405,31 @@ mod tests {
             checkpoint::read_info(&summary.last).unwrap().training.step,
             15
         );
+
+        // Stopped from outside at step 17 of 40 (between checkpoints): `last` is written there.
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut stopping = options(dir.path(), 40);
+        stopping.stop = Some(stop.clone());
+        let (policy, _) = checkpoint::load(&summary.last, Device::Cpu).unwrap();
+        let mut resumed = Trainer::new(policy, None, Method::Ddpm).unwrap();
+        checkpoint::load_optimizer(&summary.last, &mut resumed.optimizer).unwrap();
+        let stopped = train(
+            &mut resumed,
+            &data,
+            &stopping,
+            record(Method::Ddpm),
+            &mut |p| {
+                if p.step == 16 {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            },
+        )
+        .unwrap();
+        assert!(stopped.stopped);
+        assert_eq!(stopped.steps, 17);
+        let info = checkpoint::read_info(&stopped.last).unwrap();
+        assert_eq!(info.training.step, 17);
+        assert!(info.training.validation_action_mse.is_some());
     }
 
     #[test]

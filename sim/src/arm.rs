@@ -9,6 +9,11 @@ use rig::{ArmCommand, ArmDescription, ArmSide, EePose, MotionLimits, WorkspaceBo
 /// Height below the table surface (metres) at which the gripper counts as pushed into the table.
 pub const TABLE_COLLISION_Z: f64 = -0.008;
 
+/// Floor of each arm's workspace box: low enough to pinch cloth lying on the table (the expert
+/// grasps at -0.003 m), above [`TABLE_COLLISION_Z`], so a filtered command can press on the table
+/// but never push into it, whatever a policy proposes.
+pub const WORKSPACE_FLOOR_Z: f64 = -0.005;
+
 /// The geometry of one simulated arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmGeometry {
@@ -49,7 +54,7 @@ impl ArmGeometry {
                 max_gripper_rate: 3.0,
             },
             workspace: WorkspaceBox {
-                min: [xmin, -0.32, -0.015],
+                min: [xmin, -0.32, WORKSPACE_FLOOR_Z],
                 max: [xmax, 0.32, 0.30],
             },
             home: EePose::new(

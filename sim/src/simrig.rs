@@ -729,10 +729,16 @@ damping = 0.5
 
     /// Drives the right arm straight to `to` with the gripper open until the episode ends or
     /// `seconds` pass.
-    fn push_right_arm(to: [f64; 3], seconds: f64) -> SimRig {
+    /// Drives the right arm towards `to` through a safety filter made from `description`
+    /// (the rig's own, or a looser one).
+    fn push_right_arm_with(
+        to: [f64; 3],
+        seconds: f64,
+        description: impl FnOnce(&RigDescription) -> RigDescription,
+    ) -> SimRig {
         let task = TaskLibrary::builtin().task("trousers", "pref_1").unwrap();
         let mut rig = SimRig::new(&task, 0, SimOptions::default());
-        let mut filter = SafetyFilter::new(rig.description());
+        let mut filter = SafetyFilter::new(&description(rig.description()));
         let mut command = RigCommand::hold(&rig.state());
         command.arms.right.target = EePose::new(to[0], to[1], to[2], std::f64::consts::PI);
         while !rig.is_done() && rig.time_s() < seconds {
@@ -741,9 +747,26 @@ damping = 0.5
         rig
     }
 
+    fn push_right_arm(to: [f64; 3], seconds: f64) -> SimRig {
+        push_right_arm_with(to, seconds, RigDescription::clone)
+    }
+
+    #[test]
+    fn the_workspace_floor_keeps_a_filtered_gripper_out_of_the_table() {
+        let rig = push_right_arm([0.3, 0.3, -0.05], 3.0);
+        assert_eq!(rig.end_reason(), None);
+        let z = rig.state().arms.right.pose.position[2];
+        assert!((z - crate::arm::WORKSPACE_FLOOR_Z).abs() < 1e-6, "z = {z}");
+    }
+
     #[test]
     fn pushing_a_gripper_into_the_table_ends_the_episode() {
-        let rig = push_right_arm([0.3, 0.3, -0.015], 5.0);
+        // Only a filter with a floor below the table lets it happen (a misconfigured rig).
+        let rig = push_right_arm_with([0.3, 0.3, -0.015], 5.0, |d| {
+            let mut loose = d.clone();
+            loose.arms.right.workspace.min[2] = -0.05;
+            loose
+        });
         assert_eq!(
             rig.end_reason(),
             Some(EndReason::TableCollision {

@@ -13,6 +13,7 @@ use super::annotate::AnnotateTab;
 use super::live_rig::{self, RigChoice};
 use super::operate::OperateTab;
 use super::record::RecordTab;
+use super::retrain::RetrainTab;
 use super::service::{InControl, Request, RigService, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
@@ -33,6 +34,7 @@ pub struct CreaseApp {
     pub(super) record: RecordTab,
     pub(super) annotate: AnnotateTab,
     pub(super) operate: OperateTab,
+    pub(super) retrain: RetrainTab,
     /// Garments and preferences offered by the simulator, for the selectors.
     pub(super) tasks: Vec<(String, Vec<(String, String)>)>,
     fps: FpsMeter,
@@ -102,6 +104,7 @@ impl CreaseApp {
             record: RecordTab::default(),
             annotate: AnnotateTab::default(),
             operate,
+            retrain: RetrainTab::default(),
             tasks,
             fps: FpsMeter::new(),
             args,
@@ -305,7 +308,10 @@ impl eframe::App for CreaseApp {
                 Tab::Record => super::record::show(self, ui),
                 Tab::Annotate => super::annotate::show(self, ui),
                 Tab::Operate => super::operate::show(self, ui),
+                Tab::Retrain => super::retrain::show(self, ui),
             }
+            // A checkpoint loads for whichever tab asked (Operate or Retrain).
+            super::operate::poll_loading(self);
         });
         if self.fps.frame() && self.args.log_fps {
             eprintln!(

@@ -1,16 +1,17 @@
-//! The crease window: one place for demonstrators (Record), operators (Operate) and annotators
-//! (Annotate). `crease` with no subcommand opens it on the simulated rig. Retraining is
-//! `crease train` for now.
+//! The crease window: one place for demonstrators (Record), operators (Operate, Retrain) and
+//! annotators (Annotate). `crease` with no subcommand opens it on the simulated rig.
 //!
 //! Nothing heavy runs on the GUI thread: the [`service::RigService`] thread runs the control loop,
-//! renders the cameras and writes recordings; the window reads its newest snapshot each frame and
-//! uploads a camera texture only when a new frame arrived.
+//! renders the cameras and writes recordings; training, evaluation and checkpoint loading run on
+//! worker threads; the window reads their newest state each frame and uploads a camera texture
+//! only when a new frame arrived.
 
 mod annotate;
 mod app;
 mod live_rig;
 mod operate;
 mod record;
+mod retrain;
 mod service;
 mod settings;
 #[cfg(test)]
@@ -38,10 +39,10 @@ pub struct GuiArgs {
     /// Dataset folder to record into and annotate (remembered from the last run otherwise).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
-    /// Folder of trained checkpoints (with `checkpoints.json`) for the Operate tab.
+    /// Folder of trained checkpoints (with `checkpoints.json`) for the Operate and Retrain tabs.
     #[arg(long)]
     pub checkpoints: Option<PathBuf>,
-    /// Tab to open: record, operate or annotate.
+    /// Tab to open: record, operate, annotate or retrain.
     #[arg(long)]
     pub tab: Option<String>,
     /// Print the window's measured frames per second, once a second, to stderr.
@@ -58,10 +59,9 @@ pub struct GuiArgs {
 /// Opens the window and returns when it is closed.
 pub fn run(args: GuiArgs) -> anyhow::Result<()> {
     let tab = match &args.tab {
-        Some(name) => Some(
-            settings::Tab::parse(name)
-                .ok_or_else(|| anyhow!("--tab {name:?}: expected record, operate or annotate"))?,
-        ),
+        Some(name) => Some(settings::Tab::parse(name).ok_or_else(|| {
+            anyhow!("--tab {name:?}: expected record, operate, annotate or retrain")
+        })?),
         None => None,
     };
     let options = eframe::NativeOptions {

@@ -5,34 +5,23 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, RichText};
 use policy::DiffusionPolicy;
 use policy::runner::{PolicyRunner, RunnerOptions};
 use recorder::EpisodeSource;
-use serde::Deserialize;
 
 use super::app::{CreaseApp, control_badge};
 use super::record;
 use super::service::{RecordingPlan, Request};
+use crate::train_cli::{IndexEntry, read_indexes_under};
 
-/// The file `crease train` keeps in its output folder, listing the checkpoints it wrote.
-const CHECKPOINT_INDEX: &str = "checkpoints.json";
-
-/// One entry of the checkpoint index.
-#[derive(Debug, Clone, Deserialize)]
-pub struct CheckpointEntry {
-    pub path: PathBuf,
-    pub method: String,
-    pub preference: Option<String>,
-    pub step: usize,
-    pub validation_loss: Option<f64>,
-    pub validation_reward_margin: Option<f64>,
-    pub episodes: usize,
-}
+/// How often the checkpoint index is re-read (training adds to it while the window is open).
+const INDEX_REFRESH: Duration = Duration::from_secs(1);
 
 /// What the operator asked to do with a loaded checkpoint.
-enum Purpose {
+pub(super) enum Purpose {
     Rollout,
     Deploy,
 }
@@ -47,6 +36,28 @@ pub struct OperateTab {
     selected: Option<PathBuf>,
     loading: Option<Loading>,
     pub error: Option<String>,
+    /// The folder's index as last read, and when.
+    index: Option<(String, Instant, Result<Vec<IndexEntry>, String>)>,
+}
+
+impl OperateTab {
+    /// The checkpoints of the folder and its run folders, re-read once a second.
+    fn entries(&mut self) -> Result<Vec<IndexEntry>, String> {
+        let stale = self
+            .index
+            .as_ref()
+            .is_none_or(|(folder, at, _)| *folder != self.folder || at.elapsed() >= INDEX_REFRESH);
+        if stale {
+            let entries = read_indexes_under(Path::new(&self.folder)).map_err(|e| format!("{e:#}"));
+            self.index = Some((self.folder.clone(), Instant::now(), entries));
+        }
+        self.index.as_ref().expect("just filled").2.clone()
+    }
+
+    /// Forgets the cached index, so the next frame shows a change at once.
+    pub(super) fn refresh(&mut self) {
+        self.index = None;
+    }
 }
 
 /// Draws the tab.
@@ -55,7 +66,6 @@ pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
         app.operate.folder = "checkpoints".into();
     }
     record::keyboard_teleop(app, ui.ctx());
-    poll_loading(app);
     egui::Panel::left("operate_side")
         .resizable(true)
         .default_size(360.0)
@@ -117,31 +127,28 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
     );
 }
 
-fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
+/// The checkpoints of the folder with their method, data, held-out metric and simulator score;
+/// pick one to start a rollout with or deploy into the running policy.
+pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     ui.heading("Checkpoints");
     super::views::text_field(ui, "Folder", &mut app.operate.folder);
-    let index = Path::new(&app.operate.folder).join(CHECKPOINT_INDEX);
-    let entries: Vec<CheckpointEntry> = match std::fs::read_to_string(&index) {
-        Ok(text) => match serde_json::from_str(&text) {
-            Ok(entries) => entries,
-            Err(error) => {
-                ui.label(
-                    RichText::new(format!("{}: {error}", index.display()))
-                        .color(Color32::LIGHT_RED),
-                );
-                Vec::new()
-            }
-        },
-        Err(_) => {
+    let entries = match app.operate.entries() {
+        Ok(entries) if entries.is_empty() => {
             ui.label(format!(
-                "No checkpoints in {} yet: train one with `crease train --dataset DIR --out {}`.",
+                "No checkpoints in {} yet: train one in the Retrain tab, or with \
+                 `crease train --dataset DIR --out {}`.",
                 app.operate.folder, app.operate.folder
             ));
+            entries
+        }
+        Ok(entries) => entries,
+        Err(error) => {
+            ui.label(RichText::new(error).color(Color32::LIGHT_RED));
             Vec::new()
         }
     };
     egui::Grid::new("checkpoints").striped(true).show(ui, |ui| {
-        for heading in ["checkpoint", "method", "data", "held-out"] {
+        for heading in ["checkpoint", "method", "data", "held-out", "sim score"] {
             ui.label(RichText::new(heading).strong());
         }
         ui.end_row();
@@ -177,6 +184,14 @@ fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
                     (Some(loss), None) => format!("loss {loss:.4}"),
                     (None, None) => "not measured".into(),
                 },
+            );
+            ui.label(
+                entry
+                    .evaluation
+                    .as_ref()
+                    .map_or("not evaluated".into(), |e| {
+                        format!("{:.2} ± {:.2} ({} runs)", e.score_mean, e.score_std, e.runs)
+                    }),
             );
             ui.end_row();
         }
@@ -222,8 +237,13 @@ fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     }
 }
 
-/// Loads a checkpoint on a worker thread.
-fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
+/// The checkpoint picked in the list, if any.
+pub(super) fn selected(app: &CreaseApp) -> Option<&Path> {
+    app.operate.selected.as_deref()
+}
+
+/// Loads a checkpoint on a worker thread, then starts a rollout with it or deploys it.
+pub(super) fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
     let (done, result) = channel();
     let name = dir.display().to_string();
     std::thread::spawn(move || {
@@ -237,7 +257,8 @@ fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
     app.operate.error = None;
 }
 
-fn poll_loading(app: &mut CreaseApp) {
+/// Hands a loaded checkpoint to the rig service (rollout or deploy), or shows why it failed.
+pub(super) fn poll_loading(app: &mut CreaseApp) {
     let Some((name, result)) = &app.operate.loading else {
         return;
     };

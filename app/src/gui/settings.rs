@@ -17,11 +17,12 @@ pub enum Tab {
     Record,
     Operate,
     Annotate,
+    Retrain,
 }
 
 impl Tab {
     /// Every tab, in the order shown.
-    pub const ALL: [Tab; 3] = [Tab::Record, Tab::Operate, Tab::Annotate];
+    pub const ALL: [Tab; 4] = [Tab::Record, Tab::Operate, Tab::Annotate, Tab::Retrain];
 
     /// The tab's title.
     pub fn title(self) -> &'static str {
@@ -29,6 +30,7 @@ impl Tab {
             Tab::Record => "Record",
             Tab::Operate => "Operate",
             Tab::Annotate => "Annotate",
+            Tab::Retrain => "Retrain",
         }
     }
 
@@ -38,10 +40,11 @@ impl Tab {
             Tab::Record => "demonstrator",
             Tab::Operate => "operator",
             Tab::Annotate => "annotator",
+            Tab::Retrain => "operator",
         }
     }
 
-    /// Parses a tab name (`record`, `operate`, `annotate`).
+    /// Parses a tab name (`record`, `operate`, `annotate`, `retrain`).
     pub fn parse(name: &str) -> Option<Tab> {
         Tab::ALL
             .into_iter()

@@ -236,6 +236,7 @@ fn untrained_checkpoint(dir: &Path) {
         init: None,
         validation_loss: None,
         validation_reward_margin: None,
+        validation_action_mse: None,
     };
     let best = dir.join("best");
     policy::checkpoint::save(&best, &policy, &record, None).unwrap();
@@ -305,4 +306,142 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     assert!(segments[0].end_ns.unwrap() > segments[0].start_ns);
     let reader = EpisodeReader::open(dataset.join(&rows[0].file)).unwrap();
     assert_eq!(reader.takeovers().len(), 1);
+}
+
+/// Steps until the Retrain tab's training run has ended, failing with its error if it failed.
+fn wait_for_training(harness: &mut Harness<'_, CreaseApp>) -> std::path::PathBuf {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        harness.step();
+        if let Some(outcome) = harness.state().retrain.outcome() {
+            let best = outcome.unwrap_or_else(|e| panic!("training failed: {e}"));
+            harness.step();
+            return best;
+        }
+        assert!(Instant::now() < deadline, "training did not end in 120 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn record_label_train_roll_out_take_over_retrain_and_deploy() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("dataset");
+    let checkpoints = dir.path().join("checkpoints");
+    let mut harness = window_with(
+        GuiArgs {
+            dataset: Some(dataset.clone()),
+            checkpoints: Some(checkpoints.clone()),
+            ..GuiArgs::default()
+        },
+        Tab::Record,
+    );
+
+    // Record: a demonstration by the scripted expert.
+    harness.get_by_label("Scripted expert").click();
+    step_until(&mut harness, "the expert drives", |app| {
+        app.snapshot().mode == super::service::ControlMode::ScriptedExpert
+    });
+    harness.key_press(egui::Key::B);
+    step_until(&mut harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    run_for(&mut harness, 2.0);
+    harness.key_press(egui::Key::K);
+    step_until(&mut harness, "the demonstration is kept", |app| {
+        app.snapshot().last_episode.is_some()
+    });
+    let demo = harness.state().snapshot().last_episode.clone().unwrap();
+
+    // Label: a win for pref_1.
+    harness.get_by_label("Annotate  (annotator)").click();
+    step_until(&mut harness, "the episode is listed", |app| {
+        app.annotate.visible_rows().len() == 1
+    });
+    harness.get_by_label(&demo.id).click();
+    harness.step();
+    harness.key_press(egui::Key::W);
+    harness.step();
+    let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
+    assert_eq!(
+        catalog.current_labels().unwrap()[0].outcome,
+        LabelOutcome::Win
+    );
+
+    // Train: DDPM from scratch, a few small steps; the tab counts the data first.
+    harness.get_by_label("Retrain  (operator)").click();
+    harness.step();
+    assert!(
+        harness
+            .query_by_label_contains("winning: 1 demonstrations")
+            .is_some(),
+        "the data the run will use is shown"
+    );
+    harness.state_mut().retrain.steps = 3;
+    harness.state_mut().retrain.batch = 4;
+    harness.get_by_label("Start training").click();
+    let first = wait_for_training(&mut harness);
+    let info = policy::checkpoint::read_info(&first).unwrap();
+    assert_eq!(info.training.step, 3);
+    assert_eq!(info.training.training_episodes, vec![demo.id.clone()]);
+
+    // Roll it out and take over with the keyboard.
+    harness
+        .get_by_label("Start a rollout with the best checkpoint")
+        .click();
+    step_until(&mut harness, "the policy commands", |app| {
+        app.snapshot().in_control == super::service::InControl::Policy
+    });
+    harness.key_down(egui::Key::Space);
+    step_until(&mut harness, "the operator takes over", |app| {
+        app.snapshot().in_control == super::service::InControl::Operator
+    });
+    run_for(&mut harness, 0.3);
+    harness.key_up(egui::Key::Space);
+    step_until(&mut harness, "the policy is back in control", |app| {
+        app.snapshot().in_control != super::service::InControl::Operator
+    });
+
+    // Retrain from this loop: warm-start from the deployed policy, then deploy the result.
+    harness
+        .get_by_label("the deployed policy (retrain from this loop)")
+        .click();
+    harness.step();
+    harness.state_mut().retrain.steps = 2;
+    harness.get_by_label("Start training").click();
+    harness.step();
+    assert_eq!(harness.state().retrain.error, None);
+    let second = wait_for_training(&mut harness);
+    assert_ne!(first, second, "each run keeps its own checkpoints");
+    let info = policy::checkpoint::read_info(&second).unwrap();
+    assert_eq!(
+        info.training.init.as_deref().map(std::path::Path::new),
+        Some(first.as_path())
+    );
+    harness.get_by_label("Deploy the best checkpoint").click();
+    let deployed = second.display().to_string();
+    step_until(&mut harness, "the new checkpoint runs", |app| {
+        app.snapshot()
+            .rollout
+            .as_ref()
+            .is_some_and(|r| r.checkpoint == deployed)
+    });
+    harness.get_by_label("Operate  (operator)").click();
+    run_for(&mut harness, 0.2);
+    harness.get_by_label("Stop rollout").click();
+    step_until(&mut harness, "the rollout is finished", |app| {
+        app.snapshot().rollout.is_none() && app.snapshot().last_episode.is_some()
+    });
+
+    // The catalog holds the demonstration and the rollout with its takeover segment; the
+    // checkpoint index lists both runs.
+    let rows = catalog.episodes().unwrap();
+    assert_eq!(rows.len(), 2);
+    let rollout = rows.iter().find(|r| r.source == "rollout").unwrap();
+    assert_eq!(rollout.takeovers, 1);
+    assert_eq!(rollout.status, EpisodeStatus::Complete);
+    let listed = crate::train_cli::read_indexes_under(&checkpoints).unwrap();
+    for best in [&first, &second] {
+        assert!(listed.iter().any(|e| &e.path == best), "{best:?} listed");
+    }
 }

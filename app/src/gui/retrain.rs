@@ -1,0 +1,628 @@
+//! The Retrain tab: pick a method and a preference, see the data it will use, train on a worker
+//! thread with a progress bar and live plots, evaluate checkpoints in the simulator and deploy
+//! one into the running policy. "Retrain from this loop" warm-starts from the deployed policy
+//! with everything the catalog holds now (new demonstrations, takeover segments, labels).
+//!
+//! Training is `crease train`'s own code ([`train_cli::train_dataset`]); the GUI thread only
+//! reads the job's shared progress.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use eframe::egui::{self, Color32, RichText};
+use egui_plot::{Legend, Line, Plot, PlotPoints};
+use policy::loss::Method;
+use policy::train::Progress;
+use recorder::Catalog;
+
+use super::app::{CreaseApp, control_badge};
+use super::live_rig::RigChoice;
+use super::operate::{self, Purpose};
+use super::record;
+use crate::eval_cli;
+use crate::train_cli::{self, DataCounts, TrainArgs};
+
+/// Every method the tab offers, in the order shown.
+/// Presets a policy trained from scratch can use.
+const PRESETS: [&str; 3] = ["lite", "lite-lowdim", "paper"];
+
+/// How often the data counts are re-read from the catalog.
+const COUNTS_REFRESH: Duration = Duration::from_secs(2);
+
+/// Simulator runs per evaluation from the tab.
+const EVAL_RUNS: u64 = 5;
+
+/// Where the weights of a new run come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StartFrom {
+    /// A fresh policy of the chosen preset.
+    Scratch,
+    /// The checkpoint the live runner uses now ("retrain from this loop").
+    Deployed,
+    /// The checkpoint picked in the list.
+    Selected,
+}
+
+/// The Retrain tab's own state.
+pub struct RetrainTab {
+    pub method: Method,
+    pub preset: String,
+    pub steps: usize,
+    pub batch: usize,
+    pub start_from: StartFrom,
+    /// Frozen reference of a preference method (a checkpoint folder).
+    pub reference: String,
+    counts: Option<(CountsKey, Instant, Result<DataCounts, String>)>,
+    job: Option<Job>,
+    evaluation: Option<Job>,
+    pub error: Option<String>,
+}
+
+impl Default for RetrainTab {
+    fn default() -> Self {
+        RetrainTab {
+            method: Method::Ddpm,
+            preset: "lite".into(),
+            steps: 2000,
+            batch: policy::loss::BATCH_SIZE,
+            start_from: StartFrom::Scratch,
+            reference: String::new(),
+            counts: None,
+            job: None,
+            evaluation: None,
+            error: None,
+        }
+    }
+}
+
+impl RetrainTab {
+    /// How the last training run ended: its best checkpoint, or what went wrong; `None` while
+    /// it runs or before the first.
+    #[cfg(test)]
+    pub fn outcome(&self) -> Option<Result<PathBuf, String>> {
+        let state = self.job.as_ref()?.state();
+        match state.outcome.clone()? {
+            Ok(_) => Some(
+                state
+                    .best
+                    .clone()
+                    .ok_or_else(|| "no best checkpoint".into()),
+            ),
+            Err(error) => Some(Err(error)),
+        }
+    }
+}
+
+/// Dataset, garment and preference the counts were read for.
+type CountsKey = (PathBuf, String, String);
+
+/// A worker thread (training or evaluation) and what it shares with the window.
+struct Job {
+    stop: Arc<AtomicBool>,
+    shared: Arc<Mutex<JobState>>,
+    started: Instant,
+}
+
+/// What a worker reports.
+#[derive(Default)]
+struct JobState {
+    /// Phase lines (device, data, model), newest last.
+    log: Vec<String>,
+    /// One point per step: step, loss, win-lose margin, implicit accuracy, held-out metric.
+    curve: Vec<[f64; 5]>,
+    latest: Option<Progress>,
+    /// Evaluation: runs done of runs.
+    runs: (u64, u64),
+    /// `Ok(line)` on success, `Err(what went wrong and what to do)`.
+    outcome: Option<Result<String, String>>,
+    /// The best checkpoint of a finished training run.
+    best: Option<PathBuf>,
+}
+
+impl Job {
+    fn spawn(work: impl FnOnce(Arc<AtomicBool>, &Mutex<JobState>) + Send + 'static) -> Job {
+        let stop = Arc::new(AtomicBool::new(false));
+        let shared = Arc::new(Mutex::new(JobState::default()));
+        let (thread_stop, thread_shared) = (stop.clone(), shared.clone());
+        std::thread::spawn(move || work(thread_stop, &thread_shared));
+        Job {
+            stop,
+            shared,
+            started: Instant::now(),
+        }
+    }
+
+    fn state(&self) -> std::sync::MutexGuard<'_, JobState> {
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn finished(&self) -> bool {
+        self.state().outcome.is_some()
+    }
+}
+
+/// The garment and preference the tab trains for: the simulated task's, else none.
+fn task_of(app: &CreaseApp) -> Option<(String, String)> {
+    match &app.settings.rig {
+        RigChoice::Simulated {
+            garment,
+            preference,
+            ..
+        } => Some((garment.clone(), preference.clone())),
+        RigChoice::Hardware { .. } => None,
+    }
+}
+
+/// Draws the tab.
+pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    // The operator may watch training while a rollout runs: the takeover keys work here too.
+    record::keyboard_teleop(app, ui.ctx());
+    egui::Panel::left("retrain_side")
+        .resizable(true)
+        .default_size(380.0)
+        .show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| {
+                run_panel(app, ui);
+                ui.separator();
+                operate::checkpoint_list(app, ui);
+                evaluation_panel(app, ui);
+            })
+        });
+    egui::CentralPanel::default_margins().show(ui, |ui| plots(app, ui));
+    if app.retrain.job.as_ref().is_some_and(|j| !j.finished())
+        || app
+            .retrain
+            .evaluation
+            .as_ref()
+            .is_some_and(|j| !j.finished())
+    {
+        ui.ctx().request_repaint_after(Duration::from_millis(200));
+    }
+}
+
+fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    ui.heading("Retrain");
+    if app.snapshot.rollout.is_some() {
+        let (text, color) = control_badge(&app.snapshot);
+        ui.label(RichText::new(text).strong().color(color));
+    }
+    let Some((garment, preference)) = task_of(app) else {
+        ui.label("Retraining from the window needs the simulated rig's task; use `crease train`.");
+        return;
+    };
+    let running = app.retrain.job.as_ref().is_some_and(|j| !j.finished());
+    ui.add_enabled_ui(!running, |ui| {
+        egui::Grid::new("retrain_options").show(ui, |ui| {
+            ui.label("Method");
+            egui::ComboBox::from_id_salt("retrain_method")
+                .selected_text(app.retrain.method.name())
+                .show_ui(ui, |ui| {
+                    for method in Method::ALL {
+                        ui.selectable_value(&mut app.retrain.method, method, method.name());
+                    }
+                });
+            ui.end_row();
+            ui.label("Preference");
+            ui.label(format!("{garment} / {preference} (the rig's task)"));
+            ui.end_row();
+            ui.label("Start from");
+            ui.vertical(|ui| {
+                let tab = &mut app.retrain;
+                ui.radio_value(&mut tab.start_from, StartFrom::Scratch, "a new policy");
+                ui.radio_value(
+                    &mut tab.start_from,
+                    StartFrom::Deployed,
+                    "the deployed policy (retrain from this loop)",
+                );
+                ui.radio_value(
+                    &mut tab.start_from,
+                    StartFrom::Selected,
+                    "the checkpoint picked below",
+                );
+            });
+            ui.end_row();
+            if app.retrain.start_from == StartFrom::Scratch {
+                ui.label("Preset");
+                egui::ComboBox::from_id_salt("retrain_preset")
+                    .selected_text(app.retrain.preset.clone())
+                    .show_ui(ui, |ui| {
+                        for preset in PRESETS {
+                            ui.selectable_value(&mut app.retrain.preset, preset.into(), preset);
+                        }
+                    });
+                ui.end_row();
+            }
+            if app.retrain.method.is_preference() {
+                ui.label("Reference");
+                ui.add(
+                    egui::TextEdit::singleline(&mut app.retrain.reference)
+                        .hint_text("checkpoint folder of the frozen reference"),
+                );
+                ui.end_row();
+            }
+            ui.label("Steps");
+            ui.add(egui::DragValue::new(&mut app.retrain.steps).range(1..=1_000_000));
+            ui.end_row();
+            ui.label("Batch");
+            ui.add(egui::DragValue::new(&mut app.retrain.batch).range(1..=1024));
+            ui.end_row();
+        });
+    });
+    data_counts(app, ui, &garment, &preference);
+    ui.horizontal(|ui| {
+        if running {
+            if ui
+                .button(RichText::new("Stop training").size(16.0))
+                .clicked()
+                && let Some(job) = &app.retrain.job
+            {
+                job.stop.store(true, Ordering::Relaxed);
+            }
+        } else if ui
+            .button(RichText::new("Start training").size(16.0))
+            .clicked()
+        {
+            start_training(app, garment.clone(), preference.clone());
+        }
+    });
+    training_status(app, ui);
+    if let Some(error) = &app.retrain.error {
+        ui.label(RichText::new(error).color(Color32::LIGHT_RED));
+    }
+}
+
+/// The counts of what a run would train on, from the catalog, refreshed every two seconds.
+fn data_counts(app: &mut CreaseApp, ui: &mut egui::Ui, garment: &str, preference: &str) {
+    let key: CountsKey = (
+        app.settings.dataset.clone(),
+        garment.to_string(),
+        preference.to_string(),
+    );
+    let stale = app
+        .retrain
+        .counts
+        .as_ref()
+        .is_none_or(|(k, at, _)| *k != key || at.elapsed() >= COUNTS_REFRESH);
+    if stale {
+        let file = key.0.join(recorder::dataset::CATALOG_FILE);
+        let counts = if file.is_file() {
+            Catalog::open(&file)
+                .map_err(anyhow::Error::from)
+                .and_then(|catalog| train_cli::data_counts(&catalog, Some(garment), preference))
+                .map_err(|e| format!("{}: {e:#}", file.display()))
+        } else {
+            Err(format!("{} has no dataset yet", key.0.display()))
+        };
+        app.retrain.counts = Some((key, Instant::now(), counts));
+    }
+    match &app.retrain.counts.as_ref().expect("just filled").2 {
+        Ok(c) => {
+            ui.label(RichText::new("Data").strong());
+            ui.label(format!(
+                "winning: {} demonstrations, {} takeover segments (from {} rollouts)",
+                c.winning_demonstrations, c.takeover_segments, c.winning_rollouts
+            ));
+            ui.label(format!(
+                "losing: {} episodes · other episodes of the garment: {}",
+                c.losing, c.other
+            ));
+            if app.retrain.method.is_preference() && c.losing == 0 {
+                ui.label(
+                    RichText::new("No losing episodes yet: label some in the Annotate tab.")
+                        .color(Color32::YELLOW),
+                );
+            }
+        }
+        Err(error) => {
+            ui.label(
+                RichText::new(format!("{error}. Record some episodes first."))
+                    .color(Color32::YELLOW),
+            );
+        }
+    }
+}
+
+/// Starts a training run on a worker thread with the tab's choices.
+fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
+    app.retrain.error = None;
+    let tab = &app.retrain;
+    let init = match tab.start_from {
+        StartFrom::Scratch => None,
+        StartFrom::Deployed => match &app.snapshot.rollout {
+            Some(rollout) => Some(PathBuf::from(&rollout.checkpoint)),
+            None => {
+                app.retrain.error = Some(
+                    "No policy is deployed: start a rollout in the Operate tab, or start from \
+                     a new policy or a picked checkpoint."
+                        .into(),
+                );
+                return;
+            }
+        },
+        StartFrom::Selected => match operate::selected(app) {
+            Some(dir) => Some(dir.to_path_buf()),
+            None => {
+                app.retrain.error = Some("Pick a checkpoint in the list below first.".into());
+                return;
+            }
+        },
+    };
+    let reference = if tab.method.is_preference() {
+        if tab.reference.trim().is_empty() {
+            app.retrain.error = Some(format!(
+                "{} needs a frozen reference: enter its checkpoint folder.",
+                tab.method.name()
+            ));
+            return;
+        }
+        Some(PathBuf::from(tab.reference.trim()))
+    } else {
+        None
+    };
+    let out = next_run_folder(Path::new(&app.operate.folder), tab.method, &preference);
+    let args = TrainArgs {
+        dataset: app.settings.dataset.clone(),
+        method: tab.method,
+        pref: preference,
+        garment: Some(garment),
+        reference,
+        init,
+        preset: tab.preset.clone(),
+        steps: tab.steps,
+        batch: tab.batch,
+        lr: None,
+        beta: None,
+        eval_every: (tab.steps / 10).clamp(1, 500),
+        out,
+        resume: false,
+        seed: 0,
+    };
+    app.retrain.job = Some(Job::spawn(move |stop, shared| {
+        let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
+        let result = train_cli::train_dataset(
+            &args,
+            Some(stop),
+            &mut |line| lock().log.push(line.to_string()),
+            &mut |p| {
+                let mut state = lock();
+                state.curve.push([
+                    p.step as f64,
+                    p.loss,
+                    p.reward_margin,
+                    p.implicit_accuracy,
+                    p.validation.unwrap_or(f64::NAN),
+                ]);
+                state.latest = Some(*p);
+            },
+        );
+        let mut state = lock();
+        state.outcome = Some(match result {
+            Ok(summary) => {
+                state.best = Some(summary.best.clone());
+                Ok(format!(
+                    "{} at step {}: best {}",
+                    if summary.stopped { "stopped" } else { "done" },
+                    summary.steps,
+                    summary.best.display()
+                ))
+            }
+            Err(error) => Err(format!("training failed: {error:#}")),
+        });
+    }));
+    app.operate.refresh();
+}
+
+/// The progress bar with ETA, the phase lines and the outcome with what to do next.
+fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let Some(job) = &app.retrain.job else {
+        return;
+    };
+    let state = job.state();
+    if let Some(p) = &state.latest {
+        let fraction = p.step as f32 / p.total.max(1) as f32;
+        let remaining = (p.total - p.step) as f64 / p.steps_per_s.max(1e-9);
+        let text = if state.outcome.is_none() {
+            format!(
+                "step {}/{} · {:.1} steps/s · ETA {}",
+                p.step,
+                p.total,
+                p.steps_per_s,
+                format_duration(remaining)
+            )
+        } else {
+            format!("step {}/{}", p.step, p.total)
+        };
+        ui.add(egui::ProgressBar::new(fraction).text(text));
+    } else if state.outcome.is_none() {
+        ui.horizontal(|ui| {
+            ui.spinner();
+            ui.label(format!(
+                "reading and decoding the data ({:.0} s)",
+                job.started.elapsed().as_secs_f64()
+            ));
+        });
+    }
+    for line in &state.log {
+        ui.label(RichText::new(line).weak());
+    }
+    let best = state.best.clone();
+    let outcome = state.outcome.clone();
+    drop(state);
+    match outcome {
+        Some(Ok(line)) => {
+            ui.label(RichText::new(line).color(Color32::LIGHT_GREEN));
+            if let Some(best) = best {
+                deploy_buttons(app, ui, best);
+            }
+        }
+        Some(Err(error)) => {
+            ui.label(RichText::new(error).color(Color32::LIGHT_RED));
+        }
+        None => {}
+    }
+}
+
+/// Deploy a new checkpoint into the running policy, or start a rollout with it.
+fn deploy_buttons(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
+    let running = app.snapshot.rollout.is_some();
+    ui.horizontal(|ui| {
+        if running {
+            if ui.button("Deploy the best checkpoint").clicked() {
+                operate::load(app, best, Purpose::Deploy);
+            }
+        } else if ui
+            .button("Start a rollout with the best checkpoint")
+            .clicked()
+        {
+            operate::load(app, best, Purpose::Rollout);
+        }
+    });
+}
+
+/// Evaluate the picked checkpoint in the simulator; the score lands in the checkpoint list.
+fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let Some((garment, preference)) = task_of(app) else {
+        return;
+    };
+    let busy = app
+        .retrain
+        .evaluation
+        .as_ref()
+        .is_some_and(|j| !j.finished());
+    let chosen = operate::selected(app).map(Path::to_path_buf);
+    if ui
+        .add_enabled(
+            chosen.is_some() && !busy,
+            egui::Button::new(format!(
+                "Evaluate the picked checkpoint ({EVAL_RUNS} runs of {garment}/{preference})"
+            )),
+        )
+        .clicked()
+        && let Some(dir) = chosen
+    {
+        app.retrain.evaluation = Some(Job::spawn(move |_, shared| {
+            let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
+            lock().runs = (0, EVAL_RUNS);
+            let result = eval_cli::evaluate(
+                &dir,
+                None,
+                &garment,
+                &preference,
+                EVAL_RUNS,
+                eval_cli::FIRST_SEED,
+                &mut |_| lock().runs.0 += 1,
+            )
+            .and_then(|report| {
+                train_cli::record_evaluation(&dir, &report)?;
+                Ok(report)
+            });
+            lock().outcome = Some(
+                result
+                    .map(|r| format!("score {:.2} ± {:.2}", r.score_mean, r.score_std))
+                    .map_err(|e| format!("evaluation failed: {e:#}")),
+            );
+        }));
+    }
+    if let Some(job) = &app.retrain.evaluation {
+        let state = job.state();
+        match &state.outcome {
+            None => {
+                let (done, total) = state.runs;
+                ui.add(
+                    egui::ProgressBar::new(done as f32 / total.max(1) as f32)
+                        .text(format!("evaluating: run {done} of {total}")),
+                );
+            }
+            Some(Ok(line)) => {
+                ui.label(RichText::new(line).color(Color32::LIGHT_GREEN));
+            }
+            Some(Err(error)) => {
+                ui.label(RichText::new(error).color(Color32::LIGHT_RED));
+            }
+        }
+        if state.outcome.is_some() {
+            app.operate.refresh();
+        }
+    }
+}
+
+/// Loss, win-lose reward margin and implicit accuracy of the current run, per step.
+fn plots(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let Some(job) = &app.retrain.job else {
+        ui.label("Start a training run to see its loss, reward margin and accuracy here.");
+        return;
+    };
+    let state = job.state();
+    let series = |column: usize| -> PlotPoints<'static> {
+        state
+            .curve
+            .iter()
+            .filter(|p| p[column].is_finite())
+            .map(|p| [p[0], p[column]])
+            .collect()
+    };
+    let preference = state
+        .latest
+        .is_some_and(|_| app.retrain.method.is_preference());
+    let height = (ui.available_height() / if preference { 3.0 } else { 1.0 } - 30.0).max(120.0);
+    ui.label(RichText::new("Loss").strong());
+    Plot::new("loss")
+        .height(height)
+        .legend(Legend::default())
+        .show(ui, |plot| {
+            plot.line(Line::new("training loss", series(1)));
+            if !preference {
+                plot.line(Line::new("held-out loss", series(4)));
+            }
+        });
+    if preference {
+        ui.label(RichText::new("Win-lose implicit reward margin").strong());
+        Plot::new("margin")
+            .height(height)
+            .legend(Legend::default())
+            .show(ui, |plot| {
+                plot.line(Line::new("training batch", series(2)));
+                plot.line(Line::new("held out", series(4)));
+            });
+        ui.label(RichText::new("Implicit accuracy").strong());
+        Plot::new("accuracy")
+            .height(height)
+            .include_y(0.0)
+            .include_y(1.0)
+            .show(ui, |plot| plot.line(Line::new("training batch", series(3))));
+    }
+}
+
+/// A new folder for a run's checkpoints inside `folder`: `ddpm-pref_1-1`, `ddpm-pref_1-2`, ...
+/// so no run overwrites the checkpoint another one deployed.
+fn next_run_folder(folder: &Path, method: Method, preference: &str) -> PathBuf {
+    (1..)
+        .map(|n| folder.join(format!("{}-{preference}-{n}", method.name())))
+        .find(|dir| !dir.exists())
+        .expect("some run number is free")
+}
+
+/// 95 -> "1 min 35 s".
+fn format_duration(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min {} s", s / 60, s % 60),
+        _ => format!("{} h {} min", s / 3600, (s % 3600) / 60),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::format_duration;
+
+    #[test]
+    fn durations_read_in_the_largest_useful_units() {
+        assert_eq!(format_duration(42.4), "42 s");
+        assert_eq!(format_duration(95.0), "1 min 35 s");
+        assert_eq!(format_duration(7260.0), "2 h 1 min");
+        assert_eq!(format_duration(-3.0), "0 s");
+    }
+}
