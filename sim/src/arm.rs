@@ -14,6 +14,11 @@ pub const TABLE_COLLISION_Z: f64 = -0.008;
 /// but never push into it, whatever a policy proposes.
 pub const WORKSPACE_FLOOR_Z: f64 = -0.005;
 
+/// How much harder the arm's drives can accelerate than its published limits (which the safety
+/// filter enforces on commands). Real arms have this headroom; without it the arm lags a
+/// filtered command that brakes at the limit and overshoots it, e.g. into the table.
+pub const DRIVE_ACCELERATION_HEADROOM: f64 = 3.0;
+
 /// The geometry of one simulated arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmGeometry {
@@ -177,9 +182,10 @@ impl Arm {
             + to_target[1] * to_target[1]
             + to_target[2] * to_target[2])
             .sqrt();
+        let drive_acceleration = DRIVE_ACCELERATION_HEADROOM * lim.max_acceleration;
         let cap = lim
             .max_speed
-            .min((1.8 * lim.max_acceleration * remaining).sqrt());
+            .min((1.8 * drive_acceleration * remaining).sqrt());
         let speed =
             (desired[0] * desired[0] + desired[1] * desired[1] + desired[2] * desired[2]).sqrt();
         if speed > cap {
@@ -187,7 +193,7 @@ impl Arm {
         }
         let dv = [0, 1, 2].map(|k| desired[k] - self.velocity[k]);
         let dvn = (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]).sqrt();
-        let max_dv = lim.max_acceleration * dt;
+        let max_dv = drive_acceleration * dt;
         let scale = if dvn > max_dv { max_dv / dvn } else { 1.0 };
         for k in 0..3 {
             self.velocity[k] += dv[k] * scale;
