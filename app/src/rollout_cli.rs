@@ -141,7 +141,6 @@ pub fn run(args: RolloutArgs) -> Result<()> {
                 Expert::new(&task, seed),
                 AutoTakeoverConfig {
                     stall_s: args.stall_s,
-                    ..AutoTakeoverConfig::default()
                 },
             );
             control = control.with_operator(Box::new(supervisor));

@@ -102,6 +102,8 @@ pub struct ScoreReport {
     pub steps: Vec<StepResult>,
     /// The step being worked on (0-based); equals the number of steps once complete.
     pub current_step: usize,
+    /// Lifts of a landmark the current step does not pick (the sequence going wrong).
+    pub wrong_lifts: usize,
     /// Why the episode ended, once it has.
     pub end: Option<EndReason>,
     /// The end, in words with its details (which arm, how far, what went wrong).
@@ -233,6 +235,7 @@ impl Scorer {
                 score: 0.0,
                 steps,
                 current_step: 0,
+                wrong_lifts: 0,
                 end: None,
                 end_detail: None,
                 events: Vec::new(),
@@ -484,6 +487,7 @@ impl Scorer {
                 self.rescore();
             }
             Role::Wrong => {
+                self.report.wrong_lifts += 1;
                 let expected = if k < steps {
                     self.action_index(k, arm)
                         .map(|a| {

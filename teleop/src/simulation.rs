@@ -1,7 +1,7 @@
 //! The simulated rig in the control loop, and the auto-takeover supervisor that produces the
 //! paper's takeover demonstrations in simulation: the scripted expert takes over when the
-//! policy's progress on the preference sequence stalls or goes backwards, and hands back once it
-//! has completed the step it took over in.
+//! policy's progress on the preference sequence stalls or goes wrong (it lifts a landmark out of
+//! order), and hands back once it has completed the step it took over in.
 //!
 //! The simulation's expert and scorer count in its own control periods (10 Hz,
 //! [`sim::CONTROL_RATE_HZ`]), so a loop driving it runs at that rate ([`sim_loop_config`]).
@@ -103,21 +103,16 @@ impl RigDriver for SimDriver {
     }
 }
 
-/// When the supervisor steps in.
+/// When the supervisor steps in (besides a wrong lift, at once).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AutoTakeoverConfig {
     /// No increase of the score for this long is a stall.
     pub stall_s: f64,
-    /// A score drop larger than this (0..1 scale) means the policy is undoing progress.
-    pub regression: f64,
 }
 
 impl Default for AutoTakeoverConfig {
     fn default() -> Self {
-        AutoTakeoverConfig {
-            stall_s: 8.0,
-            regression: 0.02,
-        }
+        AutoTakeoverConfig { stall_s: 8.0 }
     }
 }
 
@@ -127,6 +122,8 @@ pub struct AutoTakeover {
     config: AutoTakeoverConfig,
     best_score: f64,
     progress_at_ns: u64,
+    /// Wrong lifts already answered.
+    wrong_lifts: usize,
     /// While the expert drives: the step it took over in, and why.
     driving: Option<(usize, TakeoverReason, String)>,
 }
@@ -139,6 +136,7 @@ impl AutoTakeover {
             config,
             best_score: 0.0,
             progress_at_ns: 0,
+            wrong_lifts: 0,
             driving: None,
         }
     }
@@ -158,15 +156,21 @@ impl Operator<SimDriver> for AutoTakeover {
             self.progress_at_ns = now;
         }
         if self.driving.is_none() {
-            if report.score > self.best_score + 1e-9 {
+            // A wrong lift seen while the expert drove is the expert's own business.
+            let seen = self.wrong_lifts;
+            self.wrong_lifts = report.wrong_lifts;
+            if report.wrong_lifts > seen {
+                let detail = report
+                    .events
+                    .iter()
+                    .rev()
+                    .find(|e| e.contains("but step"))
+                    .cloned()
+                    .unwrap_or_else(|| "a landmark lifted out of order".into());
+                self.driving = Some((report.current_step, TakeoverReason::WentWrong, detail));
+            } else if report.score > self.best_score + 1e-9 {
                 self.best_score = report.score;
                 self.progress_at_ns = now;
-            } else if report.score < self.best_score - self.config.regression {
-                let detail = format!(
-                    "score fell from {:.3} to {:.3} at step {}",
-                    self.best_score, report.score, report.current_step
-                );
-                self.driving = Some((report.current_step, TakeoverReason::WentWrong, detail));
             } else if now.saturating_sub(self.progress_at_ns) as f64 * 1e-9 > self.config.stall_s {
                 let detail = format!(
                     "no progress for {:.1} s at step {} (score {:.3})",
@@ -212,6 +216,81 @@ mod tests {
             .unwrap()
             .task("trousers", "pref_1")
             .unwrap()
+    }
+
+    /// A policy that goes for the wrong hem: trousers/pref_1 picks hem_left first, this one
+    /// grasps and lifts hem_right. Each plan entry: right gripper position, gripper, ticks.
+    struct WrongHem {
+        plan: std::collections::VecDeque<([f64; 3], f64)>,
+    }
+
+    impl WrongHem {
+        fn new(hem: [f64; 3]) -> Self {
+            let (x, y) = (hem[0], hem[1]);
+            let segments = [
+                ([x, y, 0.05], 1.0, 15),
+                ([x, y, 0.0], 1.0, 8),
+                ([x, y, 0.0], 0.0, 5),
+                ([x, y, 0.12], 0.0, 30),
+            ];
+            WrongHem {
+                plan: segments
+                    .into_iter()
+                    .flat_map(|(p, g, n)| std::iter::repeat_n((p, g), n))
+                    .collect(),
+            }
+        }
+    }
+
+    impl crate::arbiter::PolicySource<SimDriver> for WrongHem {
+        fn act(
+            &mut self,
+            context: &TickContext<'_, SimDriver>,
+        ) -> Result<Option<rig::RigCommand>, String> {
+            let Some((p, gripper)) = self.plan.pop_front() else {
+                return Ok(None);
+            };
+            let mut command = rig::RigCommand::hold(context.state);
+            command.arms.right.target = rig::EePose::new(p[0], p[1], p[2], std::f64::consts::PI);
+            command.arms.right.gripper = gripper;
+            Ok(Some(command))
+        }
+
+        fn discard_pending(&mut self) {
+            self.plan.clear();
+        }
+    }
+
+    #[test]
+    fn a_wrong_lift_hands_control_to_the_expert_at_once() {
+        let task = task();
+        let mut sim = SimRig::new(&task, 2, sim::SimOptions::default());
+        sim.set_grasp_chances(sim::GraspChances {
+            miss: 0.0,
+            slip: 0.0,
+            slip_few: 0.0,
+            slip_jerk: 0.0,
+            slip_acceleration: 1e9,
+        });
+        let hem = sim
+            .landmarks()
+            .iter()
+            .find(|(name, _)| name == "hem_right")
+            .unwrap()
+            .1;
+        let supervisor = AutoTakeover::new(Expert::new(&task, 2), AutoTakeoverConfig::default());
+        let mut control = ControlLoop::new(SimDriver::new(sim), sim_loop_config(Pacing::Stepped))
+            .with_policy(Box::new(WrongHem::new(hem)))
+            .with_operator(Box::new(supervisor));
+        let took_over_at = (0..60)
+            .find(|_| control.tick().unwrap().controller == crate::takeover::Controller::Operator);
+        // Within 60 ticks, well before the stall clock (8 s = 80 ticks), and before the end.
+        took_over_at.expect("the expert takes over");
+        assert!(!control.rig().sim().is_done());
+        let segment = &control.segments()[0];
+        assert_eq!(segment.reason, TakeoverReason::WentWrong);
+        assert!(segment.detail.contains("hem_right"), "{}", segment.detail);
+        assert_eq!(control.rig().sim().score().wrong_lifts, 1);
     }
 
     #[test]
