@@ -85,6 +85,9 @@ fn a_stand_in_headset_drives_the_simulated_arm_and_the_episode_is_recorded() {
         stderr.contains("in the app enter IP 127.0.0.1 and port"),
         "{stderr}"
     );
+    // The endpoint's own log of the connection reaches the terminal.
+    assert!(stderr.contains("quest endpoint: 127.0.0.1:"), "{stderr}");
+    assert!(stderr.contains("connected"), "{stderr}");
     let summary: serde_json::Value = serde_json::from_slice(&teleop.stdout).unwrap();
     let travel = summary["right_arm_travel_m"].as_f64().unwrap();
     assert!(

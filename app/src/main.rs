@@ -58,6 +58,17 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // What the crates log (a headset connecting, a frame dropped and why, a policy failing) goes
+    // to stderr; CREASE_LOG takes a filter such as `debug` or `teleop=debug`.
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("CREASE_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
     let result = match cli.command {
         None => gui::run(gui::GuiArgs::default()),
         Some(Command::Gui(args)) => gui::run(args),
