@@ -100,4 +100,16 @@ fn auto_takeover_rollouts_are_recorded_with_their_segments() {
         "takeover reasons stored: {text}"
     );
     assert!(text.contains("/control/takeover"), "{text}");
+    // Every inference's predicted chunk is kept.
+    let chunks = shown["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["topic"] == "/policy/action_chunk")
+        .and_then(|c| c["messages"].as_u64());
+    assert_eq!(
+        chunks,
+        episode["inferences"].as_u64(),
+        "one /policy/action_chunk per inference: {text}"
+    );
 }

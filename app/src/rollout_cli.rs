@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep};
-use recorder::{Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
+use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::{ACTION_DIM, FramePixels, RigCommand, Robot};
 use serde::Serialize;
 use sim::{Expert, SimOptions, SimRig};
@@ -21,6 +21,7 @@ use teleop::simulation::{AutoTakeover, AutoTakeoverConfig, SimDriver, sim_loop_c
 use teleop::takeover::TakeoverSegment;
 
 use crate::teleop_cli::EpisodeSink;
+use crate::train_cli::POLICY_RATE_HZ;
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -132,7 +133,10 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             ..WriterOptions::default()
         };
         let writer = Arc::new(Mutex::new(Some(dataset.begin_episode(meta, options)?)));
-        policy.lock().unwrap_or_else(|e| e.into_inner()).reset();
+        policy
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .reset(writer.clone());
         let mut control = ControlLoop::new(rig, sim_loop_config(Pacing::Stepped))
             .with_policy(Box::new(policy.clone()))
             .with_sink(Box::new(EpisodeSink::new(writer.clone())));
@@ -216,6 +220,8 @@ struct ChunkPolicy {
     queue: VecDeque<Vec<f64>>,
     inferences: u64,
     error: Option<String>,
+    /// The episode each predicted chunk is recorded into (`/policy/action_chunk`).
+    writer: Option<Arc<Mutex<Option<EpisodeWriter>>>>,
 }
 
 impl ChunkPolicy {
@@ -226,14 +232,34 @@ impl ChunkPolicy {
             queue: VecDeque::new(),
             inferences: 0,
             error: None,
+            writer: None,
         }
     }
 
-    /// Forgets everything of the previous episode.
-    fn reset(&mut self) {
+    /// Forgets everything of the previous episode; chunks go into `writer` from now on.
+    fn reset(&mut self, writer: Arc<Mutex<Option<EpisodeWriter>>>) {
         self.history.clear();
         self.queue.clear();
         self.inferences = 0;
+        self.writer = Some(writer);
+    }
+
+    /// Keeps a predicted chunk in the episode, one action per policy period from `time_ns`.
+    fn record_chunk(&mut self, time_ns: u64, chunk: &[Vec<f64>]) {
+        let Some(writer) = &self.writer else {
+            return;
+        };
+        let mut guard = writer.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(writer) = guard.as_mut() else {
+            return;
+        };
+        let actions: Vec<[f32; ACTION_DIM]> = chunk
+            .iter()
+            .map(|a| std::array::from_fn(|k| a[k] as f32))
+            .collect();
+        if let Err(error) = writer.record_action_chunk(time_ns, 1.0 / POLICY_RATE_HZ, &actions) {
+            self.error = Some(format!("recording the action chunk: {error}"));
+        }
     }
 
     /// The policy's view of this tick: state (plus landmarks for a low-dimensional policy) and
@@ -289,7 +315,7 @@ impl PolicySource<SimDriver> for ChunkPolicy {
         }
     }
 
-    fn act(&mut self, _context: &TickContext<'_, SimDriver>) -> Result<Option<RigCommand>, String> {
+    fn act(&mut self, context: &TickContext<'_, SimDriver>) -> Result<Option<RigCommand>, String> {
         if self.queue.is_empty() {
             let window: Vec<ObservationStep> = self.history.iter().cloned().collect();
             let chunk = self.policy.act(&window).map_err(|e| {
@@ -298,6 +324,7 @@ impl PolicySource<SimDriver> for ChunkPolicy {
                 message
             })?;
             self.inferences += 1;
+            self.record_chunk(context.state.time_ns, &chunk);
             self.queue.extend(chunk);
         }
         Ok(self.queue.pop_front().map(|action| {

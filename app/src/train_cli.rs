@@ -26,7 +26,7 @@ use recorder::{Catalog, Dataset, EpisodeRow, EpisodeSource, LabelOutcome};
 use serde::{Deserialize, Serialize};
 
 /// Policy rate of every preset, Hz.
-const POLICY_RATE_HZ: f64 = 10.0;
+pub(crate) const POLICY_RATE_HZ: f64 = 10.0;
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {

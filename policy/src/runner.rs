@@ -162,6 +162,23 @@ impl PolicyRunner {
         self.lock().queue.len()
     }
 
+    /// What the policy will do next: the action in force and the queued ones, each with the
+    /// rig time it is scheduled for (for drawing the predicted chunk and recording it).
+    pub fn upcoming(&self) -> Vec<(u64, RigCommand)> {
+        let state = self.lock();
+        state
+            .current
+            .iter()
+            .map(|c| (c.time_ns, to_command(&c.action)))
+            .chain(state.queue.iter().map(|(t, a)| (*t, to_command(a))))
+            .collect()
+    }
+
+    /// One policy period, nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        self.period
+    }
+
     fn lock(&self) -> MutexGuard<'_, State> {
         self.shared.state.lock().expect("runner state poisoned")
     }
@@ -375,6 +392,10 @@ mod tests {
         let mut runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), false);
         feed(&mut runner, 0);
         wait_for(&runner, |r| r.stats().chunks >= 1);
+        // The whole executed slice is queued, one period apart from the newest observation.
+        let upcoming: Vec<u64> = runner.upcoming().iter().map(|(t, _)| *t).collect();
+        let n = tiny_policy().config.n_action_steps as u64;
+        assert_eq!(upcoming, (1..=n).map(|k| k * PERIOD).collect::<Vec<_>>());
         // The first action is due at the newest observation's time.
         assert!(runner.action_at(PERIOD).is_some());
         // Half a period later the same action still holds.

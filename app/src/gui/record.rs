@@ -559,13 +559,7 @@ pub(super) fn camera_grid(app: &mut CreaseApp, ui: &mut egui::Ui) {
             Some(texture) => {
                 let (rect, scale) =
                     views::show_image(ui, &texture, scene_size, "scene (bird's eye)");
-                views::draw_arms(
-                    ui.painter(),
-                    rect,
-                    scale,
-                    &snapshot.arms_in_scene,
-                    &snapshot.targets_in_scene,
-                );
+                views::draw_arms(ui.painter(), rect, scale, &snapshot);
             }
             None => views::no_image(ui, scene_size, "waiting for the rig…"),
         }

@@ -168,6 +168,8 @@ struct Rollout {
     cameras: Vec<String>,
     /// Length of the policy's state vector: above 10, garment landmarks follow the arm state.
     state_dim: usize,
+    /// Chunks already written to the recording's `/policy/action_chunk`.
+    chunks_recorded: u64,
 }
 
 /// Everything the GUI shows about the live rig, as of one control tick.
@@ -192,6 +194,8 @@ pub struct Snapshot {
     pub arms_in_scene: Vec<(ArmSide, [f32; 2])>,
     /// Where each arm's commanded target is in the scene view, pixels.
     pub targets_in_scene: Vec<(ArmSide, [f32; 2])>,
+    /// The policy's predicted targets for the coming ticks, per arm, in the scene view.
+    pub chunk_in_scene: Vec<(ArmSide, Vec<[f32; 2]>)>,
     /// Measured control ticks per second.
     pub loop_hz: f64,
     pub score: Option<f64>,
@@ -220,6 +224,7 @@ impl Snapshot {
             scene: None,
             arms_in_scene: Vec::new(),
             targets_in_scene: Vec::new(),
+            chunk_in_scene: Vec::new(),
             loop_hz: 0.0,
             score: None,
             recording: None,
@@ -461,6 +466,7 @@ impl Loop {
                     takeover: TakeoverState::new(),
                     cameras,
                     state_dim,
+                    chunks_recorded: 0,
                 });
                 self.mode = ControlMode::Policy;
             }
@@ -702,10 +708,29 @@ impl Loop {
     /// Records the tick's state, command and commanding source.
     fn record_tick(&mut self, state: &RigState, command: &RigCommand, in_control: InControl) {
         if let Some((writer, _)) = &mut self.writer {
+            // A chunk computed since the last tick is kept as the policy predicted it.
+            let chunk = self.rollout.as_mut().and_then(|rollout| {
+                let chunks = rollout.runner.stats().chunks;
+                (chunks > rollout.chunks_recorded).then(|| {
+                    rollout.chunks_recorded = chunks;
+                    let step_s = rollout.runner.period_ns() as f64 * 1e-9;
+                    (step_s, rollout.runner.upcoming())
+                })
+            });
             let written = writer
                 .record_state(state)
                 .and_then(|()| writer.record_command(state.time_ns, command))
-                .and_then(|()| writer.record_control(state.time_ns, in_control.source()));
+                .and_then(|()| writer.record_control(state.time_ns, in_control.source()))
+                .and_then(|()| match chunk {
+                    Some((step_s, actions)) if !actions.is_empty() => {
+                        let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
+                            .iter()
+                            .map(|(_, a)| a.to_vector().map(|v| v as f32))
+                            .collect();
+                        writer.record_action_chunk(actions[0].0, step_s, &vectors)
+                    }
+                    _ => Ok(()),
+                });
             if let Err(error) = written {
                 self.error = Some(format!(
                     "recording stopped: {error}. Everything up to now is kept; free some disk \
@@ -840,6 +865,24 @@ impl Loop {
                     command.arms.get(side).target.position
                 }),
                 None => Vec::new(),
+            },
+            chunk_in_scene: match (&self.rollout, rig) {
+                (Some(rollout), Some(rig)) if self.in_control == InControl::Policy => {
+                    let upcoming = rollout.runner.upcoming();
+                    ArmSide::BOTH
+                        .into_iter()
+                        .map(|side| {
+                            let points = upcoming
+                                .iter()
+                                .filter_map(|(_, c)| {
+                                    rig.project_to_scene(c.arms.get(side).target.position)
+                                })
+                                .collect();
+                            (side, points)
+                        })
+                        .collect()
+                }
+                _ => Vec::new(),
             },
             loop_hz: rate_of(&self.tick_times),
             score: rig.and_then(|r| r.score()),

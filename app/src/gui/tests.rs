@@ -268,6 +268,12 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     step_until(&mut harness, "the policy commands", |app| {
         app.snapshot().in_control == super::service::InControl::Policy
     });
+    step_until(&mut harness, "the predicted chunk is drawn", |app| {
+        app.snapshot()
+            .chunk_in_scene
+            .iter()
+            .any(|(_, points)| points.len() > 1)
+    });
     harness.key_down(egui::Key::Space);
     step_until(&mut harness, "the operator takes over", |app| {
         app.snapshot().in_control == super::service::InControl::Operator
@@ -306,6 +312,14 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     assert!(segments[0].end_ns.unwrap() > segments[0].start_ns);
     let reader = EpisodeReader::open(dataset.join(&rows[0].file)).unwrap();
     assert_eq!(reader.takeovers().len(), 1);
+    assert!(
+        reader
+            .message_counts()
+            .get("/policy/action_chunk")
+            .is_some_and(|&n| n >= 1),
+        "the predicted chunks are recorded: {:?}",
+        reader.message_counts()
+    );
 }
 
 /// Steps until the Retrain tab's training run has ended, failing with its error if it failed.

@@ -112,25 +112,34 @@ pub fn no_image(ui: &mut egui::Ui, size: Vec2, why: &str) {
     );
 }
 
-/// Draws the arms (filled) and their commanded targets (rings) over the scene view.
+/// Draws the arms (filled), their commanded targets (rings) and the policy's predicted chunk
+/// (a fading path of dots, nearest first) over the scene view.
 pub fn draw_arms(
     painter: &egui::Painter,
     image_rect: Rect,
     scale: f32,
-    arms: &[(ArmSide, [f32; 2])],
-    targets: &[(ArmSide, [f32; 2])],
+    snapshot: &super::service::Snapshot,
 ) {
-    let at = |p: [f32; 2]| {
+    let at = |p: &[f32; 2]| {
         Pos2::new(
             image_rect.left() + p[0] * scale,
             image_rect.top() + p[1] * scale,
         )
     };
-    for (side, p) in targets {
-        painter.circle_stroke(at(*p), 7.0, Stroke::new(2.0, arm_color(*side)));
+    for (side, points) in &snapshot.chunk_in_scene {
+        let path: Vec<Pos2> = points.iter().map(at).collect();
+        let color = arm_color(*side).gamma_multiply(0.6);
+        painter.add(egui::Shape::line(path.clone(), Stroke::new(1.5, color)));
+        for (k, p) in path.iter().enumerate() {
+            let fade = 1.0 - k as f32 / path.len().max(1) as f32 * 0.7;
+            painter.circle_filled(*p, 2.5, color.gamma_multiply(fade));
+        }
     }
-    for (side, p) in arms {
-        painter.circle_filled(at(*p), 4.0, arm_color(*side));
+    for (side, p) in &snapshot.targets_in_scene {
+        painter.circle_stroke(at(p), 7.0, Stroke::new(2.0, arm_color(*side)));
+    }
+    for (side, p) in &snapshot.arms_in_scene {
+        painter.circle_filled(at(p), 4.0, arm_color(*side));
     }
 }
 
