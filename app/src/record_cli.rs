@@ -268,3 +268,63 @@ pub fn report_recovered(dataset: &Dataset) {
         );
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Mean absolute difference of two RGB images of the same size.
+    fn mean_difference(a: &[u8], b: &[u8]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| x.abs_diff(*y) as f64)
+            .sum::<f64>()
+            / a.len() as f64
+    }
+
+    #[test]
+    fn recorded_frames_decode_to_what_the_camera_saw() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut dataset = Dataset::create_or_open(dir.path()).unwrap();
+        let task = TaskLibrary::load_default()
+            .unwrap()
+            .task("trousers", "pref_1")
+            .unwrap();
+        let options = SimOptions::default();
+        let (id, _) = record_sim_episode(&mut dataset, &task, 3, options).unwrap();
+        let reader = dataset.open_episode(&id).unwrap();
+        let first = &reader.training_steps(10.0, None, 0).unwrap().steps[0];
+        let rig = SimRig::new(&task, 3, options);
+        for (camera, decoded) in reader.cameras().iter().zip(&first.images) {
+            let seen = rig
+                .render(camera, options.image_width, options.image_height)
+                .unwrap();
+            let (w, h) = (decoded.width as usize, decoded.height as usize);
+            assert_eq!(
+                (w as u32, h as u32),
+                (options.image_width, options.image_height)
+            );
+            // JPEG loses a little; a swapped channel order or a transposed image loses a lot.
+            let error = mean_difference(&decoded.data, &seen);
+            let swapped: Vec<u8> = seen.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+            let transposed: Vec<u8> = (0..w * h)
+                .flat_map(|i| {
+                    let (y, x) = (i / w, i % w);
+                    let j = (x * w + y) * 3;
+                    [seen[j], seen[j + 1], seen[j + 2]]
+                })
+                .collect();
+            assert!(error < 8.0, "{camera}: mean error {error}");
+            assert!(
+                error * 3.0 < mean_difference(&decoded.data, &swapped),
+                "{camera}: channels, {error} vs {}",
+                mean_difference(&decoded.data, &swapped)
+            );
+            assert!(
+                error * 3.0 < mean_difference(&decoded.data, &transposed),
+                "{camera}: orientation, {error} vs {}",
+                mean_difference(&decoded.data, &transposed)
+            );
+        }
+    }
+}
