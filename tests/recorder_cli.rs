@@ -151,6 +151,49 @@ fn sim_episodes_are_listed_shown_labelled_and_counted() {
 }
 
 #[test]
+fn an_episode_opens_in_rerun_as_an_rrd_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    ok(crease(
+        &[
+            "record",
+            "sim",
+            "--garment",
+            "trousers",
+            "--pref",
+            "pref_1",
+            "--episodes",
+            "1",
+            "--dataset",
+        ],
+        &dataset,
+    ));
+    let id = &episode_ids(&dataset)[0];
+    let rrd = dir.path().join("episode.rrd");
+    let rrd_arg = rrd.display().to_string();
+    let stderr = String::from_utf8(
+        crease_on(&dataset, &["dataset", "rerun", id, "--save", &rrd_arg]).stderr,
+    )
+    .unwrap();
+    assert!(stderr.contains("open it with `rerun"), "{stderr}");
+    let bytes = std::fs::read(&rrd).unwrap();
+    assert_eq!(&bytes[..4], b"RRF2");
+    // Every camera frame of the episode is in it, still JPEG: far more than the states alone.
+    let episode = std::fs::read_dir(dataset.join("episodes"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let mcap = std::fs::metadata(episode).unwrap().len();
+    assert!(
+        bytes.len() as u64 > mcap / 2,
+        "{} bytes of rrd for {mcap} bytes of MCAP",
+        bytes.len()
+    );
+}
+
+#[test]
 fn broken_files_and_a_newer_catalog_give_clear_errors_and_keep_everything() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = dir.path().join("ds");

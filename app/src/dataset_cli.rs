@@ -40,6 +40,17 @@ pub enum DatasetCommand {
     },
     /// Label an episode a win or a loss for a preference of its garment.
     Label(LabelArgs),
+    /// Open an episode in a Rerun viewer (cameras, arms, control, takeovers on one timeline), or
+    /// write it as an .rrd file.
+    Rerun {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Episode id.
+        id: String,
+        /// Write this .rrd file instead of streaming to the viewer on 127.0.0.1:9876.
+        #[arg(long)]
+        save: Option<PathBuf>,
+    },
     /// Check every episode file; salvage unfinished ones and report what was kept.
     Recover {
         /// Dataset directory.
@@ -73,6 +84,7 @@ pub struct LabelArgs {
 pub fn run(command: DatasetCommand) -> Result<()> {
     match command {
         DatasetCommand::Ls { dir, json } => ls(dir, json),
+        DatasetCommand::Rerun { dir, id, save } => rerun(dir, &id, save),
         DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
         DatasetCommand::Stats { dir, json } => stats(dir, json),
         DatasetCommand::Label(args) => label(args),
@@ -123,6 +135,36 @@ struct ChannelInfo {
     topic: String,
     messages: usize,
     rate_hz: f64,
+}
+
+fn rerun(dir: PathBuf, id: &str, save: Option<PathBuf>) -> Result<()> {
+    let dataset = open(&dir)?;
+    let row = dataset.catalog().episode(id)?;
+    let reader = dataset.open_episode(id)?;
+    let name = format!(
+        "{} {} {}",
+        row.garment,
+        row.preference.unwrap_or_default(),
+        id
+    );
+    let mut stream = match &save {
+        Some(path) => crate::rerun_stream::RigStream::to_file(&name, path)?,
+        None => crate::rerun_stream::RigStream::connect(&name)?,
+    };
+    let bar = indicatif::ProgressBar::new(100);
+    crate::rerun_stream::log_episode(&mut stream, &reader, &mut |done| {
+        bar.set_position((done * 100.0) as u64)
+    })?;
+    bar.finish_and_clear();
+    match save {
+        Some(path) => eprintln!(
+            "wrote {}; open it with `rerun {}`",
+            path.display(),
+            path.display()
+        ),
+        None => eprintln!("sent episode {id} to the Rerun viewer"),
+    }
+    Ok(())
 }
 
 fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {

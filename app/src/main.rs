@@ -7,6 +7,7 @@ mod gui;
 mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;
+mod rerun_stream;
 mod rollout_cli;
 mod sim_cli;
 mod teleop_cli;

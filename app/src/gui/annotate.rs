@@ -5,8 +5,8 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, Key, RichText, Sense, Stroke, TextureHandle, Vec2};
@@ -62,6 +62,8 @@ pub struct AnnotateTab {
     new_preference: (String, String),
     error: Option<String>,
     textures: CameraTextures,
+    /// What sending an episode to the Rerun viewer did, as its worker last said.
+    rerun: Arc<Mutex<Option<String>>>,
 }
 
 struct Playback {
@@ -597,6 +599,41 @@ fn preference_manager(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
     }
 }
 
+/// "Open in Rerun": sends the episode to a running viewer on a worker thread.
+fn open_in_rerun(
+    status: &Arc<Mutex<Option<String>>>,
+    ui: &mut egui::Ui,
+    reader: &Arc<EpisodeReader>,
+) {
+    ui.horizontal(|ui| {
+        if ui.button("Open in Rerun").clicked() {
+            let (status, reader) = (status.clone(), reader.clone());
+            let set =
+                move |text: String| *status.lock().unwrap_or_else(|e| e.into_inner()) = Some(text);
+            set("connecting to the Rerun viewer…".into());
+            std::thread::spawn(move || {
+                let name = reader
+                    .path()
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                let sent = crate::rerun_stream::RigStream::connect(&name).and_then(|mut stream| {
+                    crate::rerun_stream::log_episode(&mut stream, &reader, &mut |done| {
+                        set(format!("sending to Rerun: {:.0} %", done * 100.0))
+                    })
+                });
+                set(match sent {
+                    Ok(()) => format!("{name} is open in the Rerun viewer"),
+                    Err(error) => format!("{error:#}"),
+                });
+            });
+        }
+        if let Some(text) = status.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            ui.label(RichText::new(text).weak());
+        }
+    });
+}
+
 fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
     if let Some((id, _)) = &tab.loading {
         ui.label(format!("Loading episode {id}…"));
@@ -645,6 +682,7 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
         }
     });
     timeline(ui, &reader, play.time_ns);
+    open_in_rerun(&tab.rerun, ui, &reader);
     ui.label(format!(
         "{} · {} · operator {} · seed {}",
         reader.meta().garment,

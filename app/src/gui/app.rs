@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, Key, RichText};
@@ -17,6 +18,7 @@ use super::retrain::RetrainTab;
 use super::service::{InControl, Request, RigService, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
+use crate::rerun_stream::RigStream;
 
 /// The e-stop key, shown on the button.
 pub const ESTOP_KEY: Key = Key::Escape;
@@ -38,6 +40,10 @@ pub struct CreaseApp {
     /// Garments and preferences offered by the simulator, for the selectors.
     pub(super) tasks: Vec<(String, Vec<(String, String)>)>,
     fps: FpsMeter,
+    /// A connection to the Rerun viewer being made on a worker thread.
+    rerun_connecting: Option<Receiver<anyhow::Result<RigStream>>>,
+    /// Why the last attempt to stream to Rerun failed.
+    rerun_error: Option<String>,
     args: GuiArgs,
     started: Instant,
     screenshot: Option<ScreenshotState>,
@@ -107,6 +113,8 @@ impl CreaseApp {
             retrain: RetrainTab::default(),
             tasks,
             fps: FpsMeter::new(),
+            rerun_connecting: None,
+            rerun_error: None,
             args,
             started: Instant::now(),
             screenshot,
@@ -213,15 +221,59 @@ impl CreaseApp {
             }
             ui.separator();
             ui.label(format!("dataset: {}", self.settings.dataset.display()));
+            ui.separator();
+            self.rerun_button(ui);
         });
+    }
+
+    /// Starts or stops streaming the live rig to a Rerun viewer; connecting runs on a worker.
+    fn rerun_button(&mut self, ui: &mut egui::Ui) {
+        if let Some(connecting) = &self.rerun_connecting
+            && let Ok(result) = connecting.try_recv()
+        {
+            self.rerun_connecting = None;
+            match result {
+                Ok(stream) => {
+                    self.rerun_error = None;
+                    self.request(Request::Rerun(Some(Box::new(stream))));
+                }
+                Err(error) => self.rerun_error = Some(format!("{error:#}")),
+            }
+        }
+        if self.rerun_connecting.is_some() {
+            ui.spinner();
+            ui.label("connecting to Rerun…");
+        } else if self.snapshot.rerun {
+            if ui.button("Stop streaming to Rerun").clicked() {
+                self.request(Request::Rerun(None));
+            }
+        } else if ui
+            .button("Stream to Rerun")
+            .on_hover_text(format!(
+                "Cameras, arms, who is in control and the predicted chunk, live, to the viewer on \
+                 {}",
+                crate::rerun_stream::VIEWER_ADDRESS
+            ))
+            .clicked()
+        {
+            let (sender, receiver) = channel();
+            std::thread::spawn(move || {
+                let _ = sender.send(RigStream::connect("live rig"));
+            });
+            self.rerun_connecting = Some(receiver);
+        }
     }
 
     /// An error banner where the user looks, with what to do next.
     fn error_banner(&mut self, ui: &mut egui::Ui) {
-        let errors: Vec<String> = [self.service_error.clone(), self.snapshot.error.clone()]
-            .into_iter()
-            .flatten()
-            .collect();
+        let errors: Vec<String> = [
+            self.service_error.clone(),
+            self.snapshot.error.clone(),
+            self.rerun_error.clone(),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
         for error in errors {
             egui::Frame::new()
                 .fill(Color32::from_rgb(90, 20, 20))

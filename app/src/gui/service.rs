@@ -21,6 +21,7 @@ use teleop::slot::LatestSlot;
 use teleop::takeover::{Controller, EngageSignal, TakeoverEvent, TakeoverReason, TakeoverState};
 
 use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
+use crate::rerun_stream::RigStream;
 
 /// Control ticks per second of the rig service.
 pub const CONTROL_HZ: f64 = 50.0;
@@ -117,6 +118,9 @@ pub enum Request {
         policy: Box<DiffusionPolicy>,
         checkpoint: String,
     },
+    /// Starts (with the stream, connected on the GUI's worker) or stops streaming the live rig
+    /// to a Rerun viewer.
+    Rerun(Option<Box<RigStream>>),
 }
 
 /// Where and as whom to record the next episode.
@@ -203,6 +207,8 @@ pub struct Snapshot {
     pub last_episode: Option<FinishedEpisode>,
     /// The running policy's checkpoint, chunks computed and takeovers so far.
     pub rollout: Option<RolloutStatus>,
+    /// Whether the live rig streams to a Rerun viewer.
+    pub rerun: bool,
     /// The newest problem, with what to do about it.
     pub error: Option<String>,
 }
@@ -230,6 +236,7 @@ impl Snapshot {
             recording: None,
             last_episode: None,
             rollout: None,
+            rerun: false,
             error: None,
         }
     }
@@ -311,6 +318,8 @@ struct Loop {
     dataset: Option<Dataset>,
     last_episode: Option<FinishedEpisode>,
     error: Option<String>,
+    /// The live stream to a Rerun viewer, while one is on.
+    rerun: Option<Box<RigStream>>,
 }
 
 impl Loop {
@@ -343,6 +352,7 @@ impl Loop {
             dataset: None,
             last_episode: None,
             error: None,
+            rerun: None,
         };
         service.open(&choice);
         service
@@ -471,6 +481,7 @@ impl Loop {
                 self.mode = ControlMode::Policy;
             }
             Request::StopRollout => self.stop_rollout(),
+            Request::Rerun(stream) => self.rerun = stream,
             Request::Deploy { policy, checkpoint } => match &mut self.rollout {
                 Some(rollout) => match rollout.runner.swap(*policy) {
                     Ok(()) => rollout.checkpoint = checkpoint,
@@ -619,6 +630,7 @@ impl Loop {
             self.observe_for_policy(&state);
         }
         self.record_tick(&state, &command, in_control);
+        self.stream_tick(&state, &command, camera_tick);
     }
 
     /// Reads every camera and the scene view, and records the frames.
@@ -706,6 +718,41 @@ impl Loop {
     }
 
     /// Records the tick's state, command and commanding source.
+    /// Sends the tick (and the frames that arrived with it) to the Rerun viewer, if streaming;
+    /// a failed stream is stopped with the reason shown.
+    fn stream_tick(&mut self, state: &RigState, command: &RigCommand, new_frames: bool) {
+        let Some(stream) = &mut self.rerun else {
+            return;
+        };
+        let chunk: Vec<RigCommand> = match (&self.rollout, self.in_control) {
+            (Some(rollout), InControl::Policy) => rollout
+                .runner
+                .upcoming()
+                .into_iter()
+                .map(|(_, c)| c)
+                .collect(),
+            _ => Vec::new(),
+        };
+        let control = match self.in_control {
+            InControl::Operator => "operator",
+            InControl::Policy => "policy",
+            InControl::Hold => "hold",
+        };
+        let mut sent = stream.log_tick(state, command, control, &chunk);
+        if new_frames {
+            for frame in &self.frames {
+                sent = sent.and_then(|()| stream.log_frame(frame));
+            }
+        }
+        if let Err(error) = sent {
+            self.rerun = None;
+            self.error = Some(format!(
+                "streaming to Rerun stopped: {error:#}. Check the viewer, then start the stream \
+                 again."
+            ));
+        }
+    }
+
     fn record_tick(&mut self, state: &RigState, command: &RigCommand, in_control: InControl) {
         if let Some((writer, _)) = &mut self.writer {
             // A chunk computed since the last tick is kept as the policy predicted it.
@@ -894,6 +941,7 @@ impl Loop {
                 takeovers: rollout.takeover.segments().len(),
                 queued: rollout.runner.queued(),
             }),
+            rerun: self.rerun.is_some(),
             error: self.error.clone(),
         };
         self.published.update(|slot| *slot = Arc::new(snapshot));
