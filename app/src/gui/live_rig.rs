@@ -207,3 +207,15 @@ impl LiveRig for SimulatedRig {
         self.expert = sim::Expert::new(&self.task, seed);
     }
 }
+
+/// The controller-to-robot calibration to drive `choice` with: the `[calibration]` table of a
+/// hardware rig's configuration (as `crease teleop calibrate` writes it), else the default that
+/// matches the simulated rig.
+pub fn calibration(choice: &RigChoice) -> teleop::calibration::Calibration {
+    match choice {
+        RigChoice::Hardware { config } => {
+            teleop::calibration::Calibration::load(config).unwrap_or_default()
+        }
+        RigChoice::Simulated { .. } => teleop::calibration::Calibration::default(),
+    }
+}

@@ -8,7 +8,7 @@ use recorder::EpisodeSource;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 
 use super::app::{CreaseApp, format_duration};
-use super::live_rig::RigChoice;
+use super::live_rig::{self, RigChoice};
 use super::service::{ControlMode, RecordingPlan, Request};
 use super::views;
 
@@ -184,6 +184,10 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                         ..EndpointConfig::default()
                     }) {
                         Ok(endpoint) => {
+                            app.request(Request::Headset(Some((
+                                endpoint.headset(),
+                                live_rig::calibration(&app.settings.rig),
+                            ))));
                             app.record.quest = Some(endpoint);
                             app.record.quest_error = None;
                         }
@@ -235,8 +239,15 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             if let Some(event) = &status.last_event {
                 ui.label(RichText::new(event).weak());
             }
-            ui.label(RichText::new("Driving the arms from the Quest needs the teleop control loop, which this build does not have yet; use the keyboard.").weak());
+            ui.label(
+                RichText::new(
+                    "Choose \"Quest headset\" below, then hold a grip to move that arm and the \
+                     trigger to close its gripper. Releasing holds the arm where it is.",
+                )
+                .weak(),
+            );
             if ui.button("Stop Quest endpoint").clicked() {
+                app.request(Request::Headset(None));
                 app.record.quest = None;
             }
         }
@@ -276,11 +287,19 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
     });
     for choice in [
         ControlMode::Keyboard,
+        ControlMode::Quest,
         ControlMode::ScriptedExpert,
         ControlMode::Hold,
     ] {
         // A policy rollout is started from the Operate tab; choosing another driver ends it.
-        if ui.radio(mode == choice, choice.label()).clicked() && mode != choice {
+        let available = choice != ControlMode::Quest || app.record.quest.is_some();
+        let radio = ui
+            .add_enabled(
+                available,
+                egui::RadioButton::new(mode == choice, choice.label()),
+            )
+            .on_disabled_hover_text("Start the Quest endpoint above first.");
+        if radio.clicked() && mode != choice {
             app.request(Request::SetMode(choice));
         }
     }

@@ -16,7 +16,10 @@ use policy::{DiffusionPolicy, Image, ObservationStep};
 use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::{ArmSide, CameraFrame, FramePixels, RigCommand, RigDescription, RigState, SafetyFilter};
 use serde::{Deserialize, Serialize};
+use teleop::calibration::Calibration;
+use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::keyboard::{Key, KeyBindings, KeyboardTeleop, SafetyRequest};
+use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
 use teleop::takeover::{Controller, EngageSignal, TakeoverEvent, TakeoverReason, TakeoverState};
 
@@ -44,7 +47,11 @@ pub enum ControlMode {
     Keyboard,
     /// The simulator's scripted demonstrator folds the garment.
     ScriptedExpert,
-    /// The deployed policy drives; the operator takes over by holding a teleop key.
+    /// The Quest headset drives through the clutch: an arm follows its hand while the grip is
+    /// held, and holds where it is when released.
+    Quest,
+    /// The deployed policy drives; the operator takes over by holding a teleop key or the
+    /// Quest grip.
     Policy,
 }
 
@@ -55,6 +62,7 @@ impl ControlMode {
             ControlMode::Hold => "Hold",
             ControlMode::Keyboard => "Keyboard teleop",
             ControlMode::ScriptedExpert => "Scripted expert",
+            ControlMode::Quest => "Quest headset (hold grip to move)",
             ControlMode::Policy => "Policy rollout",
         }
     }
@@ -121,6 +129,9 @@ pub enum Request {
     /// Starts (with the stream, connected on the GUI's worker) or stops streaming the live rig
     /// to a Rerun viewer.
     Rerun(Option<Box<RigStream>>),
+    /// The Quest endpoint's headset state and the calibration to drive with, or none when the
+    /// endpoint stopped.
+    Headset(Option<(Arc<LatestSlot<HeadsetState>>, Calibration)>),
 }
 
 /// Where and as whom to record the next episode.
@@ -320,6 +331,8 @@ struct Loop {
     error: Option<String>,
     /// The live stream to a Rerun viewer, while one is on.
     rerun: Option<Box<RigStream>>,
+    /// The Quest headset, read through its clutch, while the endpoint runs.
+    headset: Option<(Arc<LatestSlot<HeadsetState>>, Clutch)>,
 }
 
 impl Loop {
@@ -353,6 +366,7 @@ impl Loop {
             last_episode: None,
             error: None,
             rerun: None,
+            headset: None,
         };
         service.open(&choice);
         service
@@ -482,6 +496,14 @@ impl Loop {
             }
             Request::StopRollout => self.stop_rollout(),
             Request::Rerun(stream) => self.rerun = stream,
+            Request::Headset(headset) => {
+                self.headset = headset.map(|(slot, calibration)| {
+                    (slot, Clutch::new(ClutchConfig::default(), calibration))
+                });
+                if self.headset.is_none() && self.mode == ControlMode::Quest {
+                    self.mode = ControlMode::Hold;
+                }
+            }
             Request::Deploy { policy, checkpoint } => match &mut self.rollout {
                 Some(rollout) => match rollout.runner.swap(*policy) {
                     Ok(()) => rollout.checkpoint = checkpoint,
@@ -517,8 +539,32 @@ impl Loop {
         let dt = 1.0 / CONTROL_HZ;
         let camera_tick = self.ticks.is_multiple_of(CAMERA_EVERY);
         self.ticks += 1;
+        // The headset through its clutch, from what is commanded now (so engaging never jumps
+        // the arm); only in the modes it drives, so a stale anchor never carries over.
+        let quest = match (&mut self.headset, self.mode) {
+            (Some((slot, clutch)), ControlMode::Quest | ControlMode::Policy) => {
+                let commanded = self
+                    .last_command
+                    .unwrap_or_else(|| RigCommand::hold(&state));
+                let (headset, _) = slot.get();
+                headset
+                    .client
+                    .is_some()
+                    .then(|| clutch.update(&headset, &commanded))
+            }
+            (Some((_, clutch)), _) => {
+                clutch.release_all();
+                None
+            }
+            (None, _) => None,
+        };
+        let quest_engaged = quest.as_ref().is_some_and(|q| q.any_engaged());
         let (proposal, in_control) = match self.mode {
             ControlMode::Hold => (self.last_command, InControl::Hold),
+            ControlMode::Quest => match &quest {
+                Some(output) if output.any_engaged() => (Some(output.command), InControl::Operator),
+                _ => (self.last_command, InControl::Hold),
+            },
             ControlMode::ScriptedExpert => {
                 if camera_tick || self.expert_command.is_none() {
                     self.expert_command = rig.scripted_command();
@@ -561,17 +607,22 @@ impl Loop {
                     Some(Rollout {
                         runner, takeover, ..
                     }) => {
+                        let keyboard = alive && self.keyboard.engaged();
                         let signal = EngageSignal {
-                            engaged: alive && self.keyboard.engaged(),
-                            reason: TakeoverReason::Key,
-                            by: "keyboard".into(),
+                            engaged: keyboard || quest_engaged,
+                            reason: if keyboard {
+                                TakeoverReason::Key
+                            } else {
+                                TakeoverReason::Grip
+                            },
+                            by: if keyboard { "keyboard" } else { "headset" }.into(),
                             detail: String::new(),
                         };
                         let (controller, event) = takeover.step(self.ticks, state.time_ns, &signal);
                         if let Some((writer, _)) = &mut self.writer {
                             let written = match &event {
                                 Some(TakeoverEvent::Started(_)) => {
-                                    writer.begin_takeover(state.time_ns, "key").map(|_| ())
+                                    writer.begin_takeover(state.time_ns, &signal.by).map(|_| ())
                                 }
                                 Some(TakeoverEvent::Ended(_)) => {
                                     writer.end_takeover(state.time_ns, "released")
@@ -592,7 +643,10 @@ impl Loop {
                         }
                         match controller {
                             Controller::Operator => (
-                                Some(self.keyboard.command(&commanded, dt)),
+                                match &quest {
+                                    Some(output) if quest_engaged => Some(output.command),
+                                    _ => Some(self.keyboard.command(&commanded, dt)),
+                                },
                                 InControl::Operator,
                             ),
                             Controller::Policy => match runner.action_at(state.time_ns) {

@@ -329,7 +329,8 @@ fn wait_for_training(harness: &mut Harness<'_, CreaseApp>) -> std::path::PathBuf
         harness.step();
         if let Some(outcome) = harness.state().retrain.outcome() {
             let best = outcome.unwrap_or_else(|e| panic!("training failed: {e}"));
-            harness.step();
+            // Let the buttons for the new checkpoint settle before clicking them.
+            run_for(harness, 0.3);
             return best;
         }
         assert!(Instant::now() < deadline, "training did not end in 120 s");
@@ -458,4 +459,79 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     for best in [&first, &second] {
         assert!(listed.iter().any(|e| &e.path == best), "{best:?} listed");
     }
+}
+
+#[test]
+fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    harness.state_mut().settings.quest_listen = format!("127.0.0.1:{port}");
+    harness.get_by_label("Start Quest endpoint").click();
+    run_for(&mut harness, 0.2);
+    harness
+        .get_by_label("Quest headset (hold grip to move)")
+        .click();
+    step_until(&mut harness, "the headset mode is on", |app| {
+        app.snapshot().mode == super::service::ControlMode::Quest
+    });
+    let start = harness.state().snapshot().state.arms.right.pose.position;
+    let left_start = harness.state().snapshot().state.arms.left.pose.position;
+
+    // Engage, move the controller 10 cm along the app's x (robot -x), release.
+    let script = teleop::quest::HeadsetScript::parse(
+        r#"
+rate_hz = 72.0
+[[key]]
+t = 0.0
+hand = "right"
+position = [0.2, 1.0, 0.3]
+[[key]]
+t = 0.3
+hand = "right"
+position = [0.2, 1.0, 0.3]
+grip = 1.0
+[[key]]
+t = 1.5
+hand = "right"
+position = [0.1, 1.0, 0.3]
+grip = 1.0
+[[key]]
+t = 1.8
+hand = "right"
+position = [0.1, 1.0, 0.3]
+"#,
+        "test",
+    )
+    .unwrap();
+    let headset = teleop::quest::StandInHeadset::spawn(
+        teleop::quest::HeadsetOptions::new(format!("127.0.0.1:{port}")),
+        script,
+    )
+    .unwrap();
+    step_until(&mut harness, "the operator drives", |app| {
+        app.snapshot().in_control == super::service::InControl::Operator
+    });
+    run_for(&mut harness, 2.0);
+    headset.join();
+    let end = harness.state().snapshot().state.arms.right.pose.position;
+    let moved = (0..3)
+        .map(|k| (end[k] - start[k]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(
+        (0.06..0.14).contains(&moved),
+        "the right arm moved {moved} m"
+    );
+    // The left arm has no hand on it; after the release the arm holds.
+    let left = harness.state().snapshot().state.arms.left.pose.position;
+    assert_eq!(left, left_start);
+    assert_eq!(
+        harness.state().snapshot().in_control,
+        super::service::InControl::Hold
+    );
 }
