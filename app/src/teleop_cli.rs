@@ -175,23 +175,15 @@ fn run_calibrate(args: CalibrateArgs) -> Result<()> {
     eprintln!("{}", describe_addresses(&endpoint.status()));
     let slot = endpoint.headset();
     let mut procedure = CalibrationProcedure::new(args.scale);
-    let thresholds = ClutchConfig::default();
+    let clutch = ClutchConfig::default();
     let mut shown: Option<(CalibrationStep, Option<String>)> = None;
-    let mut held = false;
     let deadline = Instant::now() + Duration::from_secs_f64(args.timeout);
     let (_, mut seen) = slot.get();
     while Instant::now() < deadline {
         slot.wait_for_change(seen, Instant::now() + Duration::from_millis(100));
         let (headset, version) = slot.get();
         seen = version;
-        let state = headset.hands.get(hand);
-        let grip = state.inputs.press_middle;
-        held = if held {
-            grip >= thresholds.release_at
-        } else {
-            grip > thresholds.engage_at
-        };
-        let step = procedure.update(state.pose.as_ref(), held);
+        let step = procedure.update_hand(headset.hands.get(hand), &clutch);
         let now_shown = (step, procedure.last_error().map(str::to_owned));
         if shown.as_ref() != Some(&now_shown) {
             if let Some(error) = &now_shown.1

@@ -8,7 +8,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::quest::ControllerPose;
+use crate::clutch::ClutchConfig;
+use crate::quest::{ControllerPose, HandState};
 
 /// Controller frame -> robot base frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -198,6 +199,8 @@ impl CalibrationStep {
 #[derive(Debug, Clone)]
 pub struct CalibrationProcedure {
     scale: f64,
+    /// The grip as [`CalibrationProcedure::update_hand`] reads it, with the clutch's hysteresis.
+    grip_held: bool,
     step: CalibrationStep,
     started_at: Option<[f64; 3]>,
     along_x: Option<[f64; 3]>,
@@ -209,6 +212,7 @@ impl CalibrationProcedure {
     pub fn new(scale: f64) -> Self {
         CalibrationProcedure {
             scale,
+            grip_held: false,
             step: CalibrationStep::MoveAlongX,
             started_at: None,
             along_x: None,
@@ -267,6 +271,18 @@ impl CalibrationProcedure {
             _ => {}
         }
         self.step
+    }
+
+    /// Feeds one sample of the calibrating hand as the endpoint reports it; the grip engages
+    /// and releases at the clutch's thresholds, so a wavering grip does not end a move.
+    pub fn update_hand(&mut self, hand: &HandState, clutch: &ClutchConfig) -> CalibrationStep {
+        let grip = hand.inputs.press_middle;
+        self.grip_held = if self.grip_held {
+            grip >= clutch.release_at
+        } else {
+            grip > clutch.engage_at
+        };
+        self.update(hand.pose.as_ref(), self.grip_held)
     }
 
     /// The fitted calibration, once done.

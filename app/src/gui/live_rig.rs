@@ -208,14 +208,18 @@ impl LiveRig for SimulatedRig {
     }
 }
 
-/// The controller-to-robot calibration to drive `choice` with: the `[calibration]` table of a
-/// hardware rig's configuration (as `crease teleop calibrate` writes it), else the default that
-/// matches the simulated rig.
-pub fn calibration(choice: &RigChoice) -> teleop::calibration::Calibration {
-    match choice {
-        RigChoice::Hardware { config } => {
+/// The controller-to-robot calibration to drive `choice` with: one measured in the window,
+/// else the `[calibration]` table of a hardware rig's configuration (as `crease teleop
+/// calibrate` writes it), else the default that matches an operator at the table's front edge.
+pub fn calibration(
+    choice: &RigChoice,
+    measured: Option<teleop::calibration::Calibration>,
+) -> teleop::calibration::Calibration {
+    match (measured, choice) {
+        (Some(calibration), _) => calibration,
+        (None, RigChoice::Hardware { config }) => {
             teleop::calibration::Calibration::load(config).unwrap_or_default()
         }
-        RigChoice::Simulated { .. } => teleop::calibration::Calibration::default(),
+        (None, RigChoice::Simulated { .. }) => teleop::calibration::Calibration::default(),
     }
 }

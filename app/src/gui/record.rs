@@ -5,6 +5,8 @@ use std::time::Instant;
 
 use eframe::egui::{self, Color32, Key, RichText, Vec2};
 use recorder::EpisodeSource;
+use teleop::calibration::CalibrationProcedure;
+use teleop::clutch::ClutchConfig;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 
 use super::app::{CreaseApp, format_duration};
@@ -38,6 +40,8 @@ pub struct RecordTab {
     pub kept: u32,
     quest: Option<QuestEndpoint>,
     quest_error: Option<String>,
+    /// The guided calibration of the Quest frame, while it runs.
+    calibrating: Option<CalibrationProcedure>,
     hardware_config: String,
 }
 
@@ -186,7 +190,10 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                         Ok(endpoint) => {
                             app.request(Request::Headset(Some((
                                 endpoint.headset(),
-                                live_rig::calibration(&app.settings.rig),
+                                live_rig::calibration(
+                                    &app.settings.rig,
+                                    app.settings.quest_calibration,
+                                ),
                             ))));
                             app.record.quest = Some(endpoint);
                             app.record.quest_error = None;
@@ -246,15 +253,57 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 )
                 .weak(),
             );
+            calibration_step(app, ui);
             if ui.button("Stop Quest endpoint").clicked() {
                 app.request(Request::Headset(None));
                 app.record.quest = None;
+                app.record.calibrating = None;
             }
         }
     }
     if let Some(error) = &app.record.quest_error {
         ui.label(RichText::new(error).color(Color32::LIGHT_RED));
     }
+}
+
+/// The guided calibration of the Quest frame with the right controller: two grip-held moves
+/// along the robot's axes. The result drives the arms at once and is remembered with the settings.
+fn calibration_step(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let Some(endpoint) = &app.record.quest else {
+        return;
+    };
+    let Some(procedure) = &mut app.record.calibrating else {
+        let label = if app.settings.quest_calibration.is_some() {
+            "Calibrate the Quest frame again"
+        } else {
+            "Calibrate the Quest frame"
+        };
+        if ui.button(label).clicked() {
+            app.record.calibrating = Some(CalibrationProcedure::new(1.0));
+        }
+        return;
+    };
+    let (headset, _) = endpoint.headset().get();
+    let step = procedure.update_hand(&headset.hands.right, &ClutchConfig::default());
+    egui::Frame::new()
+        .fill(Color32::from_rgb(30, 50, 80))
+        .inner_margin(8.0)
+        .corner_radius(4.0)
+        .show(ui, |ui| {
+            ui.label(RichText::new("Calibration (right controller)").strong());
+            ui.label(step.prompt());
+            if let Some(error) = procedure.last_error() {
+                ui.label(RichText::new(error).color(Color32::YELLOW));
+            }
+        });
+    if let Some(calibration) = procedure.result() {
+        app.settings.quest_calibration = Some(calibration);
+        app.request(Request::Headset(Some((endpoint.headset(), calibration))));
+        app.record.calibrating = None;
+    } else if ui.button("Cancel calibration").clicked() {
+        app.record.calibrating = None;
+    }
+    ui.ctx().request_repaint();
 }
 
 fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {

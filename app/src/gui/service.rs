@@ -858,6 +858,10 @@ impl Loop {
         );
         meta.preference = Some(task.preference.clone());
         meta.seed = task.seed;
+        if let Some((_, clutch)) = &self.headset {
+            // The controller-to-robot frame the demonstrator drove with.
+            meta.calibration = serde_json::json!({ "teleop": clutch.calibration() });
+        }
         let id = meta.id.to_string();
         if self
             .dataset

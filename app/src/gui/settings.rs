@@ -67,6 +67,9 @@ pub struct Settings {
     pub quest_listen: String,
     /// Keyboard jog speed, m/s.
     pub jog_speed: f64,
+    /// The Quest frame's calibration measured in the window (the simulated rig has no
+    /// configuration file to keep it in); `None`: the rig's own or the default.
+    pub quest_calibration: Option<teleop::calibration::Calibration>,
 }
 
 impl Default for Settings {
@@ -78,6 +81,7 @@ impl Default for Settings {
             operator: std::env::var("USER").unwrap_or_else(|_| "operator".into()),
             quest_listen: format!("0.0.0.0:{}", teleop::quest::server::DEFAULT_PORT),
             jog_speed: 0.08,
+            quest_calibration: None,
         }
     }
 }

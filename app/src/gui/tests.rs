@@ -535,3 +535,56 @@ position = [0.1, 1.0, 0.3]
         super::service::InControl::Hold
     );
 }
+
+#[test]
+fn the_quest_frame_is_calibrated_by_two_guided_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    harness.state_mut().settings.quest_listen = format!("127.0.0.1:{port}");
+    harness.get_by_label("Start Quest endpoint").click();
+    run_for(&mut harness, 0.2);
+    harness.get_by_label("Calibrate the Quest frame").click();
+    run_for(&mut harness, 0.1);
+    assert!(harness.query_by_label_contains("robot's +x").is_some());
+    // 20 cm along the app's +x (right), then 20 cm along its +z (forward), grip held for each.
+    let key = |t: f64, p: [f64; 3], grip: f64| {
+        format!(
+            "[[key]]\nt = {t}\nhand = \"right\"\nposition = [{}, {}, {}]\ngrip = {grip}\n",
+            p[0], p[1], p[2]
+        )
+    };
+    let script = [
+        key(0.0, [0.0, 1.0, 0.0], 0.0),
+        key(0.3, [0.0, 1.0, 0.0], 1.0),
+        key(1.0, [0.2, 1.0, 0.0], 1.0),
+        key(1.2, [0.2, 1.0, 0.0], 0.0),
+        key(1.5, [0.2, 1.0, 0.0], 1.0),
+        key(2.2, [0.2, 1.0, 0.2], 1.0),
+        key(2.4, [0.2, 1.0, 0.2], 0.0),
+        key(2.8, [0.2, 1.0, 0.2], 0.0),
+    ]
+    .concat();
+    let script =
+        teleop::quest::HeadsetScript::parse(&format!("rate_hz = 72.0\n{script}"), "test").unwrap();
+    let headset = teleop::quest::StandInHeadset::spawn(
+        teleop::quest::HeadsetOptions::new(format!("127.0.0.1:{port}")),
+        script,
+    )
+    .unwrap();
+    step_until(&mut harness, "the calibration is measured", |app| {
+        app.settings.quest_calibration.is_some()
+    });
+    headset.join();
+    let measured = harness.state().settings.quest_calibration.unwrap();
+    let expected = teleop::calibration::Calibration::default();
+    for (row, want) in measured.rotation.iter().zip(expected.rotation) {
+        for (got, want) in row.iter().zip(want) {
+            assert!((got - want).abs() < 0.05, "{measured:?}");
+        }
+    }
+}
