@@ -461,10 +461,8 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     }
 }
 
-#[test]
-fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut harness = window(dir.path(), Tab::Record);
+/// Starts the Record tab's Quest endpoint on a free loopback port and returns the port.
+fn start_quest_endpoint(harness: &mut Harness<'_, CreaseApp>) -> u16 {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -472,7 +470,36 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
         .port();
     harness.state_mut().settings.quest_listen = format!("127.0.0.1:{port}");
     harness.get_by_label("Start Quest endpoint").click();
-    run_for(&mut harness, 0.2);
+    run_for(harness, 0.2);
+    port
+}
+
+/// A stand-in headset on `port` playing the right controller through `keys`: time (s),
+/// position in the app's frame, grip.
+fn right_hand(port: u16, keys: &[(f64, [f64; 3], f64)]) -> teleop::quest::StandInHeadset {
+    let keys: String = keys
+        .iter()
+        .map(|(t, p, grip)| {
+            format!(
+                "[[key]]\nt = {t}\nhand = \"right\"\nposition = [{}, {}, {}]\ngrip = {grip}\n",
+                p[0], p[1], p[2]
+            )
+        })
+        .collect();
+    let script =
+        teleop::quest::HeadsetScript::parse(&format!("rate_hz = 72.0\n{keys}"), "test").unwrap();
+    teleop::quest::StandInHeadset::spawn(
+        teleop::quest::HeadsetOptions::new(format!("127.0.0.1:{port}")),
+        script,
+    )
+    .unwrap()
+}
+
+#[test]
+fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    let port = start_quest_endpoint(&mut harness);
     harness
         .get_by_label("Quest headset (hold grip to move)")
         .click();
@@ -483,36 +510,15 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
     let left_start = harness.state().snapshot().state.arms.left.pose.position;
 
     // Engage, move the controller 10 cm along the app's x (robot -x), release.
-    let script = teleop::quest::HeadsetScript::parse(
-        r#"
-rate_hz = 72.0
-[[key]]
-t = 0.0
-hand = "right"
-position = [0.2, 1.0, 0.3]
-[[key]]
-t = 0.3
-hand = "right"
-position = [0.2, 1.0, 0.3]
-grip = 1.0
-[[key]]
-t = 1.5
-hand = "right"
-position = [0.1, 1.0, 0.3]
-grip = 1.0
-[[key]]
-t = 1.8
-hand = "right"
-position = [0.1, 1.0, 0.3]
-"#,
-        "test",
-    )
-    .unwrap();
-    let headset = teleop::quest::StandInHeadset::spawn(
-        teleop::quest::HeadsetOptions::new(format!("127.0.0.1:{port}")),
-        script,
-    )
-    .unwrap();
+    let headset = right_hand(
+        port,
+        &[
+            (0.0, [0.2, 1.0, 0.3], 0.0),
+            (0.3, [0.2, 1.0, 0.3], 1.0),
+            (1.5, [0.1, 1.0, 0.3], 1.0),
+            (1.8, [0.1, 1.0, 0.3], 0.0),
+        ],
+    );
     step_until(&mut harness, "the operator drives", |app| {
         app.snapshot().in_control == super::service::InControl::Operator
     });
@@ -540,42 +546,24 @@ position = [0.1, 1.0, 0.3]
 fn the_quest_frame_is_calibrated_by_two_guided_moves() {
     let dir = tempfile::tempdir().unwrap();
     let mut harness = window(dir.path(), Tab::Record);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    harness.state_mut().settings.quest_listen = format!("127.0.0.1:{port}");
-    harness.get_by_label("Start Quest endpoint").click();
-    run_for(&mut harness, 0.2);
+    let port = start_quest_endpoint(&mut harness);
     harness.get_by_label("Calibrate the Quest frame").click();
     run_for(&mut harness, 0.1);
     assert!(harness.query_by_label_contains("robot's +x").is_some());
     // 20 cm along the app's +x (right), then 20 cm along its +z (forward), grip held for each.
-    let key = |t: f64, p: [f64; 3], grip: f64| {
-        format!(
-            "[[key]]\nt = {t}\nhand = \"right\"\nposition = [{}, {}, {}]\ngrip = {grip}\n",
-            p[0], p[1], p[2]
-        )
-    };
-    let script = [
-        key(0.0, [0.0, 1.0, 0.0], 0.0),
-        key(0.3, [0.0, 1.0, 0.0], 1.0),
-        key(1.0, [0.2, 1.0, 0.0], 1.0),
-        key(1.2, [0.2, 1.0, 0.0], 0.0),
-        key(1.5, [0.2, 1.0, 0.0], 1.0),
-        key(2.2, [0.2, 1.0, 0.2], 1.0),
-        key(2.4, [0.2, 1.0, 0.2], 0.0),
-        key(2.8, [0.2, 1.0, 0.2], 0.0),
-    ]
-    .concat();
-    let script =
-        teleop::quest::HeadsetScript::parse(&format!("rate_hz = 72.0\n{script}"), "test").unwrap();
-    let headset = teleop::quest::StandInHeadset::spawn(
-        teleop::quest::HeadsetOptions::new(format!("127.0.0.1:{port}")),
-        script,
-    )
-    .unwrap();
+    let headset = right_hand(
+        port,
+        &[
+            (0.0, [0.0, 1.0, 0.0], 0.0),
+            (0.3, [0.0, 1.0, 0.0], 1.0),
+            (1.0, [0.2, 1.0, 0.0], 1.0),
+            (1.2, [0.2, 1.0, 0.0], 0.0),
+            (1.5, [0.2, 1.0, 0.0], 1.0),
+            (2.2, [0.2, 1.0, 0.2], 1.0),
+            (2.4, [0.2, 1.0, 0.2], 0.0),
+            (2.8, [0.2, 1.0, 0.2], 0.0),
+        ],
+    );
     step_until(&mut harness, "the calibration is measured", |app| {
         app.settings.quest_calibration.is_some()
     });
