@@ -392,10 +392,15 @@ mod tests {
         let mut runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), false);
         feed(&mut runner, 0);
         wait_for(&runner, |r| r.stats().chunks >= 1);
-        // The whole executed slice is queued, one period apart from the newest observation.
+        // The executed slice is queued one period apart (its first action may already have
+        // passed if the chunk was inferred from the first observation alone).
         let upcoming: Vec<u64> = runner.upcoming().iter().map(|(t, _)| *t).collect();
-        let n = tiny_policy().config.n_action_steps as u64;
-        assert_eq!(upcoming, (1..=n).map(|k| k * PERIOD).collect::<Vec<_>>());
+        let n = tiny_policy().config.n_action_steps;
+        assert!((n - 1..=n).contains(&upcoming.len()), "{upcoming:?}");
+        assert!(
+            upcoming.windows(2).all(|w| w[1] - w[0] == PERIOD),
+            "{upcoming:?}"
+        );
         // The first action is due at the newest observation's time.
         assert!(runner.action_at(PERIOD).is_some());
         // Half a period later the same action still holds.
@@ -424,8 +429,11 @@ mod tests {
         runner.swap(tiny_policy()).unwrap();
         let chunks = runner.stats().chunks;
         feed(&mut runner, 20 * PERIOD);
+        // A chunk from these observations (not a re-inference from the flushed history).
         wait_for(&runner, |r| {
-            r.stats().swaps == 1 && r.stats().chunks > chunks && r.queued() > 0
+            r.stats().swaps == 1
+                && r.stats().chunks > chunks
+                && r.upcoming().last().is_some_and(|(t, _)| *t >= 21 * PERIOD)
         });
         assert!(runner.action_at(21 * PERIOD).is_some());
         runner.pause();
