@@ -92,7 +92,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         },
     )?;
     bar.finish_and_clear();
-    crate::train_cli::record_evaluation(&args.checkpoint, &report)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -114,7 +113,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
             println!("  {count} x {reason}");
         }
     }
-    Ok(())
+    // After printing: a broken index must not cost the user the evaluation they waited for.
+    crate::train_cli::record_evaluation(&args.checkpoint, &report)
 }
 
 /// Rolls `checkpoint_dir` out `runs` times on `garment`/`pref` (seeds `first_seed`, +1, ...)

@@ -55,6 +55,8 @@ pub struct RetrainTab {
     /// Frozen reference of a preference method (a checkpoint folder).
     pub reference: String,
     counts: Option<(CountsKey, Instant, Result<DataCounts, String>)>,
+    /// The dataset's catalog, kept open between refreshes of the counts.
+    catalog: Option<(PathBuf, Catalog)>,
     job: Option<Job>,
     evaluation: Option<Job>,
     pub error: Option<String>,
@@ -70,6 +72,7 @@ impl Default for RetrainTab {
             start_from: StartFrom::Scratch,
             reference: String::new(),
             counts: None,
+            catalog: None,
             job: None,
             evaluation: None,
             error: None,
@@ -287,13 +290,21 @@ fn data_counts(app: &mut CreaseApp, ui: &mut egui::Ui, garment: &str, preference
         .is_none_or(|(k, at, _)| *k != key || at.elapsed() >= COUNTS_REFRESH);
     if stale {
         let file = key.0.join(recorder::dataset::CATALOG_FILE);
-        let counts = if file.is_file() {
-            Catalog::open(&file)
-                .map_err(anyhow::Error::from)
-                .and_then(|catalog| train_cli::data_counts(&catalog, Some(garment), preference))
-                .map_err(|e| format!("{}: {e:#}", file.display()))
-        } else {
-            Err(format!("{} has no dataset yet", key.0.display()))
+        let tab = &mut app.retrain;
+        let mut open_error = None;
+        if tab.catalog.as_ref().is_none_or(|(dir, _)| *dir != key.0) && file.is_file() {
+            match Catalog::open(&file) {
+                Ok(catalog) => tab.catalog = Some((key.0.clone(), catalog)),
+                Err(error) => open_error = Some(error.to_string()),
+            }
+        }
+        let counts = match (&tab.catalog, open_error) {
+            (_, Some(error)) => Err(format!("{}: {error}", file.display())),
+            (Some((dir, catalog)), None) if *dir == key.0 => {
+                train_cli::data_counts(catalog, Some(garment), preference)
+                    .map_err(|e| format!("{}: {e:#}", file.display()))
+            }
+            _ => Err(format!("{} has no dataset yet", key.0.display())),
         };
         app.retrain.counts = Some((key, Instant::now(), counts));
     }
