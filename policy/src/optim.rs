@@ -51,34 +51,44 @@ impl AdamW {
         self.step
     }
 
-    /// Clears gradients, back-propagates `loss` and applies one update at learning rate `lr`.
+    /// Back-propagates `loss` and applies one update at learning rate `lr`.
     pub fn backward_step(&mut self, loss: &Tensor, lr: f64) {
-        for (_, p) in &mut self.params {
-            p.zero_grad();
-        }
-        loss.backward();
+        // The gradients come back as fresh tensors rather than accumulating into each
+        // parameter's `.grad`: that would cost a pass to zero them and one to add into them.
+        let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
+        let grads = Tensor::run_backward(&[loss], &params, false, false);
         self.step += 1;
         let (b1, b2) = self.betas;
         let bias1 = 1.0 - b1.powi(self.step as i32);
         let bias2 = 1.0 - b2.powi(self.step as i32);
+        let update = Update {
+            decay: (1.0 - lr * self.weight_decay) as f32,
+            beta1: b1 as f32,
+            beta2: b2 as f32,
+            step_size: (lr / bias1) as f32,
+            bias2_sqrt: bias2.sqrt() as f32,
+            eps: self.eps as f32,
+        };
         tch::no_grad(|| {
-            for (((_, p), m), v) in self
+            let mut fused = Vec::new();
+            for ((((_, p), m), v), g) in self
                 .params
                 .iter_mut()
                 .zip(&mut self.exp_avg)
                 .zip(&mut self.exp_avg_sq)
+                .zip(grads)
             {
-                let g = p.grad();
+                // Undefined: the loss does not depend on this parameter.
                 if !g.defined() {
                     continue;
                 }
-                let _ = p.g_mul_scalar_(1.0 - lr * self.weight_decay);
-                let _ = m.lerp_(&g, 1.0 - b1);
-                let _ = v.g_mul_scalar_(b2);
-                let _ = v.addcmul_(&(&g * (1.0 - b2)), &g);
-                let denom = v.sqrt() / bias2.sqrt() + self.eps;
-                let _ = p.addcdiv_(&(&*m * (-lr / bias1)), &denom);
+                if g.size() == p.size() && [&*p, &g, &*m, &*v].iter().all(|t| is_plain_cpu_f32(t)) {
+                    fused.push([p.shallow_clone(), g, m.shallow_clone(), v.shallow_clone()]);
+                } else {
+                    update.apply_tensors(p, &g, m, v);
+                }
             }
+            update.apply_fused(&fused);
         });
     }
 
@@ -126,6 +136,134 @@ impl AdamW {
         self.step = step;
         Ok(())
     }
+}
+
+/// One AdamW step's coefficients, in the form both update paths use.
+#[derive(Debug, Clone, Copy)]
+struct Update {
+    /// 1 - lr * weight_decay: the decoupled decay of the weights.
+    decay: f32,
+    beta1: f32,
+    beta2: f32,
+    /// lr / (1 - beta1^t).
+    step_size: f32,
+    /// sqrt(1 - beta2^t).
+    bias2_sqrt: f32,
+    eps: f32,
+}
+
+impl Update {
+    /// The update as libtorch operations, for parameters the fused loop cannot read (CUDA).
+    fn apply_tensors(&self, p: &mut Tensor, g: &Tensor, m: &mut Tensor, v: &mut Tensor) {
+        let _ = p.g_mul_scalar_(self.decay as f64);
+        let _ = m.lerp_(g, 1.0 - self.beta1 as f64);
+        let _ = v.g_mul_scalar_(self.beta2 as f64);
+        let _ = v.addcmul_(&(g * (1.0 - self.beta2 as f64)), g);
+        let denom = v.sqrt() / self.bias2_sqrt as f64 + self.eps as f64;
+        let _ = p.addcdiv_(&(&*m * -(self.step_size as f64)), &denom);
+    }
+
+    /// The update of each element of one parameter, reading and writing it once.
+    fn apply_slice(&self, slot: Slot<'_>) {
+        let elements = slot.p.iter_mut().zip(slot.g).zip(slot.m).zip(slot.v);
+        for (((p, &g), m), v) in elements {
+            *m += (g - *m) * (1.0 - self.beta1);
+            *v = *v * self.beta2 + (1.0 - self.beta2) * g * g;
+            let denom = v.sqrt() / self.bias2_sqrt + self.eps;
+            *p = *p * self.decay - self.step_size * *m / denom;
+        }
+    }
+
+    /// The update of contiguous f32 CPU tensors `[param, grad, exp_avg, exp_avg_sq]` in one
+    /// pass over memory, split evenly over libtorch's thread count. The libtorch operations
+    /// pass over the 100 M weights of the `paper` preset about ten times and allocate
+    /// temporaries of their size; this was most of a training step's optimiser time.
+    fn apply_fused(&self, tensors: &[[Tensor; 4]]) {
+        let slots = tensors.iter().map(|[p, g, m, v]| {
+            let n = p.numel();
+            // SAFETY: `is_plain_cpu_f32` checked each tensor is a contiguous f32 CPU tensor of
+            // its parameter's size, so its storage holds `n` floats; the four are distinct
+            // allocations (a parameter, its gradient and two state buffers), the caller holds
+            // them alive for the duration, and no libtorch operation runs on them meanwhile.
+            unsafe {
+                Slot {
+                    p: std::slice::from_raw_parts_mut(p.data_ptr() as *mut f32, n),
+                    g: std::slice::from_raw_parts(g.data_ptr() as *const f32, n),
+                    m: std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, n),
+                    v: std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, n),
+                }
+            }
+        });
+        let workers = tch::get_num_threads().max(1) as usize;
+        let shares = split_evenly(slots.collect(), workers);
+        std::thread::scope(|scope| {
+            for share in shares {
+                scope.spawn(move || share.into_iter().for_each(|slot| self.apply_slice(slot)));
+            }
+        });
+    }
+}
+
+/// The same stretch of a parameter, its gradient and its two moment buffers.
+struct Slot<'a> {
+    p: &'a mut [f32],
+    g: &'a [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+}
+
+impl<'a> Slot<'a> {
+    fn len(&self) -> usize {
+        self.p.len()
+    }
+
+    fn split_at(self, mid: usize) -> (Slot<'a>, Slot<'a>) {
+        let (p0, p1) = self.p.split_at_mut(mid);
+        let (g0, g1) = self.g.split_at(mid);
+        let (m0, m1) = self.m.split_at_mut(mid);
+        let (v0, v1) = self.v.split_at_mut(mid);
+        (
+            Slot {
+                p: p0,
+                g: g0,
+                m: m0,
+                v: v0,
+            },
+            Slot {
+                p: p1,
+                g: g1,
+                m: m1,
+                v: v1,
+            },
+        )
+    }
+}
+
+/// Splits slots into `workers` shares of (nearly) equal element counts, cutting slots where a
+/// share fills up.
+fn split_evenly(slots: Vec<Slot<'_>>, workers: usize) -> Vec<Vec<Slot<'_>>> {
+    let total: usize = slots.iter().map(Slot::len).sum();
+    let share = total.div_ceil(workers).max(1);
+    let mut shares: Vec<Vec<Slot<'_>>> = Vec::new();
+    let mut room = 0;
+    for mut slot in slots {
+        while !slot.p.is_empty() {
+            if room == 0 {
+                shares.push(Vec::new());
+                room = share;
+            }
+            let take = room.min(slot.len());
+            let (head, tail) = slot.split_at(take);
+            room -= head.len();
+            shares.last_mut().expect("a share was opened").push(head);
+            slot = tail;
+        }
+    }
+    shares
+}
+
+fn is_plain_cpu_f32(t: &Tensor) -> bool {
+    t.device() == tch::Device::Cpu && t.kind() == tch::Kind::Float && t.is_contiguous()
 }
 
 /// Linear warm-up then cosine decay to zero over `total` steps (diffusers' `cosine` schedule).
@@ -239,5 +377,70 @@ mod tests {
         assert!((learning_rate(1.0, 0, 10, 100) - 0.1).abs() < 1e-12);
         assert!((learning_rate(1.0, 10, 10, 100) - 1.0).abs() < 1e-12);
         assert!(learning_rate(1.0, 100, 10, 100).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_fused_update_matches_the_libtorch_operations() {
+        tch::manual_seed(4);
+        let update = Update {
+            decay: 1.0 - 1e-3 * 0.1,
+            beta1: 0.95,
+            beta2: 0.999,
+            step_size: 1e-3 / (1.0 - 0.95f32.powi(3)),
+            bias2_sqrt: (1.0 - 0.999f32.powi(3)).sqrt(),
+            eps: 1e-8,
+        };
+        let options = (Kind::Float, Device::Cpu);
+        // Two parameters of odd sizes, so shares cut through them.
+        let shapes: [&[i64]; 2] = [&[1001, 37], &[13]];
+        let mut fused = Vec::new();
+        let mut reference = Vec::new();
+        for shape in shapes {
+            let p = Tensor::randn(shape, options);
+            let g = Tensor::randn(shape, options);
+            let m = Tensor::randn(shape, options) * 0.1;
+            let v = Tensor::rand(shape, options) * 0.01;
+            reference.push([p.copy(), g.shallow_clone(), m.copy(), v.copy()]);
+            fused.push([p, g, m, v]);
+        }
+        update.apply_fused(&fused);
+        for (f, [p, g, m, v]) in fused.iter().zip(&mut reference) {
+            update.apply_tensors(p, g, m, v);
+            for (got, expected) in [(&f[0], &*p), (&f[2], &*m), (&f[3], &*v)] {
+                let diff = f64::try_from((got - expected).abs().max()).unwrap();
+                let scale = f64::try_from(expected.abs().max()).unwrap();
+                assert!(diff <= 1e-6 * scale.max(1.0), "{diff} at scale {scale}");
+            }
+        }
+    }
+
+    #[test]
+    fn work_splits_into_equal_shares_in_order() {
+        let mut buffers: Vec<Vec<Vec<f32>>> = [7usize, 2, 12]
+            .iter()
+            .map(|&n| (0..3).map(|_| vec![0.0; n]).collect())
+            .collect();
+        let gradient: Vec<Vec<f32>> = [7usize, 2, 12]
+            .iter()
+            .map(|&n| (0..n).map(|i| i as f32).collect())
+            .collect();
+        let slots = buffers
+            .iter_mut()
+            .zip(&gradient)
+            .map(|(b, g)| {
+                let [p, m, v] = b.as_mut_slice() else {
+                    unreachable!()
+                };
+                Slot { p, g, m, v }
+            })
+            .collect();
+        let shares = split_evenly(slots, 3);
+        let lengths: Vec<Vec<usize>> = shares
+            .iter()
+            .map(|s| s.iter().map(Slot::len).collect())
+            .collect();
+        assert_eq!(lengths, vec![vec![7], vec![2, 5], vec![7]]);
+        // The cut keeps each stretch of the gradient with its own parameter elements.
+        assert_eq!(shares[2][0].g[0], 5.0);
     }
 }
