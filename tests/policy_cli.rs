@@ -68,6 +68,9 @@ fn bench_prints_every_figure_as_json() {
         "params_encoders",
         "infer_ms_median",
         "infer_ms_p95",
+        "infer_ms_median_bf16",
+        "infer_ms_p95_bf16",
+        "bf16_chunk_max_abs_diff",
         "train_samples_per_s",
         "train_samples_per_s_rko",
     ] {
@@ -216,6 +219,20 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
         2,
         "best and last are registered once each"
     );
+    // The catalog keeps every registration; it lists each path's newest, with its data.
+    let listed = ok(&["dataset", "checkpoints", data, "--json"]);
+    let checkpoints: serde_json::Value = serde_json::from_str(&listed).unwrap();
+    let checkpoints = checkpoints.as_array().unwrap();
+    assert_eq!(checkpoints.len(), 2, "{listed}");
+    let last = checkpoints
+        .iter()
+        .find(|c| c["path"].as_str().unwrap().ends_with("last"))
+        .unwrap();
+    assert_eq!(last["step"], 4);
+    assert_eq!(last["method"], "ddpm");
+    assert_eq!(last["preference"], "pref_1");
+    assert_eq!(last["training_items"], 2);
+    assert_eq!(last["evaluation"], serde_json::Value::Null);
 
     // One short evaluation episode with the trained checkpoint.
     let best = out.join("best");
@@ -234,6 +251,51 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let report: serde_json::Value = serde_json::from_str(&text).unwrap();
     let score = report["score_mean"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&score), "{score}");
+    assert_eq!(report["precision"], "f32");
+    // The score lands in the catalog of the dataset the checkpoint was trained on.
+    let listed = ok(&["dataset", "checkpoints", data, "--json"]);
+    let checkpoints: serde_json::Value = serde_json::from_str(&listed).unwrap();
+    let evaluated = checkpoints
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["path"].as_str().unwrap().ends_with("best"))
+        .unwrap();
+    assert_eq!(evaluated["evaluation"]["score_mean"].as_f64(), Some(score));
+    assert_eq!(evaluated["evaluation"]["runs"], 1);
+    // bfloat16 inference runs the same episode and says so.
+    let text = ok(&[
+        "eval",
+        "--checkpoint",
+        best.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+        "--runs",
+        "1",
+        "--precision",
+        "bf16",
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(report["precision"], "bf16");
+    let output = crease(&[
+        "eval",
+        "--checkpoint",
+        best.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+        "--precision",
+        "f16",
+    ]);
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && error.contains("use f32 or bf16"),
+        "{error}"
+    );
     assert_eq!(report["runs"].as_array().unwrap().len(), 1);
     assert!(
         report["end_reasons"]

@@ -40,6 +40,14 @@ pub enum DatasetCommand {
     },
     /// Label an episode a win or a loss for a preference of its garment.
     Label(LabelArgs),
+    /// List the checkpoints trained on a dataset, with their newest simulator evaluation.
+    Checkpoints {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Open an episode in a Rerun viewer (cameras, arms, control, takeovers on one timeline), or
     /// write it as an .rrd file.
     Rerun {
@@ -88,6 +96,7 @@ pub fn run(command: DatasetCommand) -> Result<()> {
         DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
         DatasetCommand::Stats { dir, json } => stats(dir, json),
         DatasetCommand::Label(args) => label(args),
+        DatasetCommand::Checkpoints { dir, json } => checkpoints(dir, json),
         DatasetCommand::Recover { dir, json } => recover(dir, json),
     }
 }
@@ -126,6 +135,46 @@ fn ls(dir: PathBuf, json: bool) -> Result<()> {
         );
     }
     println!("{} episodes", episodes.len());
+    Ok(())
+}
+
+fn checkpoints(dir: PathBuf, json: bool) -> Result<()> {
+    let dataset = open(&dir)?;
+    let checkpoints = dataset.catalog().checkpoints()?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&checkpoints)?);
+        return Ok(());
+    }
+    println!(
+        "{:<8} {:<18} {:<6} {:>7} {:>9} {:>10} {:>14}  path",
+        "method", "garment/pref", "preset", "step", "episodes", "val", "sim score"
+    );
+    for c in &checkpoints {
+        let validation = match (c.validation_reward_margin, c.validation_loss) {
+            (Some(margin), _) => format!("{margin:+.4}"),
+            (None, Some(loss)) => format!("{loss:.4}"),
+            (None, None) => "-".into(),
+        };
+        let score = c.evaluation.as_ref().map_or("-".into(), |e| {
+            format!("{:.2} ± {:.2} {}", e.score_mean, e.score_std, e.precision)
+        });
+        println!(
+            "{:<8} {:<18} {:<6} {:>7} {:>9} {:>10} {:>14}  {}",
+            c.method,
+            format!(
+                "{}/{}",
+                c.garment.as_deref().unwrap_or("*"),
+                c.preference.as_deref().unwrap_or("-")
+            ),
+            c.preset,
+            c.step,
+            c.training_items,
+            validation,
+            score,
+            c.path
+        );
+    }
+    println!("{} checkpoints", checkpoints.len());
     Ok(())
 }
 

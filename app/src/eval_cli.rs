@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, checkpoint};
+use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, Precision, checkpoint};
 use rig::{ACTION_DIM, RigCommand, Robot, SafetyFilter};
 use serde::Serialize;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
@@ -39,6 +39,31 @@ pub struct EvalArgs {
     /// Folder with garment files. Default: $CREASE_ASSETS, else ./assets, else built in.
     #[arg(long)]
     assets: Option<PathBuf>,
+    /// Number format of inference: f32 as trained, or bf16 (about twice as fast on CPUs with
+    /// bf16 units).
+    #[arg(long, default_value = "f32", value_parser = parse_precision)]
+    precision: Precision,
+}
+
+/// Parses `f32` or `bf16`.
+pub(crate) fn parse_precision(text: &str) -> Result<Precision, String> {
+    Precision::ALL
+        .into_iter()
+        .find(|p| p.name() == text)
+        .ok_or_else(|| format!("`{text}` is not a precision: use f32 or bf16"))
+}
+
+/// What [`evaluate`] rolls out: a checkpoint on one task, `runs` seeds from `first_seed`.
+#[derive(Debug, Clone)]
+pub struct EvalPlan<'a> {
+    pub checkpoint: &'a Path,
+    /// Garment folder; `None` for the default assets.
+    pub assets: Option<&'a Path>,
+    pub garment: &'a str,
+    pub pref: &'a str,
+    pub runs: u64,
+    pub first_seed: u64,
+    pub precision: Precision,
 }
 
 /// One evaluation episode.
@@ -64,6 +89,8 @@ pub struct Report {
     pub success_rate: f64,
     pub end_reasons: BTreeMap<String, usize>,
     pub device: String,
+    /// The number format inference ran in.
+    pub precision: Precision,
 }
 
 /// The first evaluation seed by default: clear of the seeds demonstrations are recorded with.
@@ -79,18 +106,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
         )
         .expect("a valid template"),
     );
-    let report = evaluate(
-        &args.checkpoint,
-        args.assets.as_deref(),
-        &args.garment,
-        &args.pref,
-        args.runs,
-        args.seed,
-        &mut |run| {
-            bar.set_message(format!("last score {:.2}", run.score));
-            bar.inc(1);
-        },
-    )?;
+    let plan = EvalPlan {
+        checkpoint: &args.checkpoint,
+        assets: args.assets.as_deref(),
+        garment: &args.garment,
+        pref: &args.pref,
+        runs: args.runs,
+        first_seed: args.seed,
+        precision: args.precision,
+    };
+    let report = evaluate(&plan, &mut |run| {
+        bar.set_message(format!("last score {:.2}", run.score));
+        bar.inc(1);
+    })?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -117,21 +145,25 @@ pub fn run(args: EvalArgs) -> Result<()> {
     crate::train_cli::record_evaluation(&args.checkpoint, &report)
 }
 
-/// Rolls `checkpoint_dir` out `runs` times on `garment`/`pref` (seeds `first_seed`, +1, ...)
-/// and scores every run; `on_run` sees each as it ends.
-pub fn evaluate(
-    checkpoint_dir: &Path,
-    assets: Option<&Path>,
-    garment: &str,
-    pref: &str,
-    runs: u64,
-    first_seed: u64,
-    on_run: &mut dyn FnMut(&Run),
-) -> Result<Report> {
+/// Rolls the plan's checkpoint out `runs` times on its task (seeds `first_seed`, +1, ...) and
+/// scores every run; `on_run` sees each as it ends.
+pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report> {
+    let EvalPlan {
+        checkpoint: checkpoint_dir,
+        runs,
+        first_seed,
+        ..
+    } = *plan;
     if runs == 0 {
         bail!("--runs must be at least 1");
     }
-    let (policy, task, image_size) = load_for_sim(checkpoint_dir, assets, garment, pref)?;
+    let (policy, task, image_size) = load_for_sim(
+        checkpoint_dir,
+        plan.assets,
+        plan.garment,
+        plan.pref,
+        plan.precision,
+    )?;
     let runs: Vec<Run> = (0..runs)
         .map(|k| {
             let run = rollout(&policy, &task, first_seed + k, image_size)?;
@@ -155,20 +187,24 @@ pub fn evaluate(
         score_std: std,
         end_reasons,
         device: policy::device::describe(policy.device()),
+        precision: policy.inference_precision(),
     })
 }
 
-/// Loads a checkpoint and the simulated task it will run on, checking that the task has every
-/// camera the policy reads; returns the square image size to render.
+/// Loads a checkpoint for inference in `precision` and the simulated task it will run on,
+/// checking that the task has every camera the policy reads; returns the square image size to
+/// render.
 pub(crate) fn load_for_sim(
     checkpoint_dir: &Path,
     assets: Option<&Path>,
     garment: &str,
     pref: &str,
+    precision: Precision,
 ) -> Result<(policy::DiffusionPolicy, sim::Task, u32)> {
     let device = policy::device::select_device();
-    let (policy, _) = checkpoint::load(checkpoint_dir, device)
+    let (mut policy, _) = checkpoint::load(checkpoint_dir, device)
         .with_context(|| format!("loading checkpoint {}", checkpoint_dir.display()))?;
+    policy.set_inference_precision(precision);
     let library = match assets {
         Some(dir) => TaskLibrary::load_dir(dir),
         None => TaskLibrary::load_default(),

@@ -53,6 +53,9 @@ pub struct RolloutArgs {
     /// Garment assets directory (default: the built-in assets or CREASE_ASSETS).
     #[arg(long)]
     assets: Option<PathBuf>,
+    /// Number format of inference: f32 as trained, or bf16.
+    #[arg(long, default_value = "f32", value_parser = crate::eval_cli::parse_precision)]
+    precision: policy::Precision,
     #[arg(long)]
     json: bool,
 }
@@ -91,6 +94,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         args.assets.as_deref(),
         &args.garment,
         &args.pref,
+        args.precision,
     )?;
     let mut dataset = Dataset::create_or_open(&args.dataset)
         .with_context(|| format!("opening dataset {}", args.dataset.display()))?;

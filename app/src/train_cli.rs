@@ -22,7 +22,10 @@ use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig};
-use recorder::{Catalog, Dataset, EpisodeRow, EpisodeSource, LabelOutcome};
+use recorder::{
+    Catalog, CheckpointRecord, DataRole, Dataset, EpisodeRow, EpisodeSource, EvaluationRecord,
+    LabelOutcome, TrainingData,
+};
 use serde::{Deserialize, Serialize};
 
 /// Policy rate of every preset, Hz.
@@ -105,6 +108,9 @@ pub struct EvaluationEntry {
     pub runs: usize,
     pub score_mean: f64,
     pub score_std: f64,
+    /// Inference number format; indexes written before it existed were f32.
+    #[serde(default)]
+    pub precision: policy::Precision,
 }
 
 /// The entries of `folder`'s checkpoint index; none if there is no index yet.
@@ -142,10 +148,35 @@ fn write_index(folder: &Path, index: &[IndexEntry]) -> Result<()> {
 }
 
 /// Keeps `report` as the evaluation of its checkpoint in the index of the checkpoint's folder,
-/// when that index lists it (a checkpoint outside any index is left alone).
+/// when that index lists it (a checkpoint outside any index is left alone), and in the catalog of
+/// the dataset it was trained on, when that dataset is still there.
 pub fn record_evaluation(checkpoint: &Path, report: &crate::eval_cli::Report) -> Result<()> {
     let dir = std::fs::canonicalize(checkpoint)
         .with_context(|| format!("resolving {}", checkpoint.display()))?;
+    let info = checkpoint::read_info(&dir)?;
+    let catalog_file = (info.training.dataset.as_ref())
+        .map(|d| Path::new(d).join(recorder::dataset::CATALOG_FILE))
+        .filter(|f| f.is_file());
+    if let Some(file) = catalog_file {
+        let evaluation = EvaluationRecord {
+            task: report.task.clone(),
+            runs: report.runs.len() as i64,
+            score_mean: report.score_mean,
+            score_std: report.score_std,
+            success_rate: report.success_rate,
+            precision: report.precision.name().into(),
+        };
+        match Catalog::open(&file)
+            .and_then(|c| c.record_evaluation(&dir.display().to_string(), &evaluation))
+        {
+            // Trained before checkpoints were catalogued: the index below still keeps it.
+            Ok(()) | Err(recorder::RecorderError::UnknownCheckpoint { .. }) => {}
+            Err(e) => {
+                return Err(e)
+                    .with_context(|| format!("recording the evaluation in {}", file.display()));
+            }
+        }
+    }
     let Some(folder) = dir.parent() else {
         return Ok(());
     };
@@ -158,6 +189,7 @@ pub fn record_evaluation(checkpoint: &Path, report: &crate::eval_cli::Report) ->
         runs: report.runs.len(),
         score_mean: report.score_mean,
         score_std: report.score_std,
+        precision: report.precision,
     });
     write_index(folder, &index)
 }
@@ -423,7 +455,12 @@ pub fn train_dataset(
         step: 0,
         loss: f64::NAN,
         preference: Some(args.pref.clone()),
-        dataset: Some(args.dataset.display().to_string()),
+        dataset: Some(
+            std::fs::canonicalize(&args.dataset)
+                .unwrap_or_else(|_| args.dataset.clone())
+                .display()
+                .to_string(),
+        ),
         training_episodes: ids(&train_eps),
         validation_episodes: ids(&validation_eps),
         reference: args.reference.as_ref().map(|p| p.display().to_string()),
@@ -435,9 +472,34 @@ pub fn train_dataset(
 
     let summary = train::train(&mut trainer, &data, &options, record, progress)?;
     for dir in [&summary.last, &summary.best] {
-        register(&args.out, dir)?;
+        register(&args.out, dir, dataset.catalog(), args.garment.as_deref())?;
     }
     Ok(summary)
+}
+
+/// Rollouts train only through their takeover segments; checkpoints name those
+/// `<episode id>#takeover<k>`.
+const TAKEOVER_MARK: &str = "#takeover";
+
+/// The id a checkpoint's training record gives an episode, or takeover segment `k` of one.
+fn data_id(episode: &str, takeover_segment: Option<usize>) -> String {
+    match takeover_segment {
+        Some(k) => format!("{episode}{TAKEOVER_MARK}{k}"),
+        None => episode.to_string(),
+    }
+}
+
+/// The catalog's view of a training-record id: the episode and the takeover segment.
+fn training_data(id: &str, role: DataRole) -> TrainingData {
+    let (episode_id, takeover_segment) = match id.rsplit_once(TAKEOVER_MARK) {
+        Some((episode, k)) if k.parse::<i64>().is_ok() => (episode, k.parse().ok()),
+        _ => (id, None),
+    };
+    TrainingData {
+        episode_id: episode_id.to_string(),
+        takeover_segment,
+        role,
+    }
 }
 
 /// The episodes of `list` with this outcome.
@@ -584,11 +646,7 @@ fn load_episodes(
             let steps = reader
                 .training_steps(POLICY_RATE_HZ, segment, context)
                 .with_context(|| format!("reading episode {}", row.id))?;
-            let id = if segment.is_some() {
-                format!("{}#takeover{index}", row.id)
-            } else {
-                row.id.clone()
-            };
+            let id = data_id(&row.id, segment.map(|_| index));
             let lowdim = matches!(config.observation, ObservationConfig::LowDim { .. });
             let converted: Vec<Step> = steps
                 .steps
@@ -705,11 +763,32 @@ fn fnv(text: &str) -> u64 {
     })
 }
 
-/// Adds or updates a checkpoint in `OUT/checkpoints.json` (new weights: no evaluation yet).
-fn register(out: &Path, dir: &Path) -> Result<()> {
+/// Adds or updates a checkpoint in `OUT/checkpoints.json` (new weights: no evaluation yet),
+/// and records it with the data it learnt from in the dataset's catalog.
+fn register(out: &Path, dir: &Path, catalog: &Catalog, garment: Option<&str>) -> Result<()> {
     let info = checkpoint::read_info(dir)?;
     let path =
         std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
+    let training = &info.training;
+    let data = (training.training_episodes.iter())
+        .map(|id| training_data(id, DataRole::Training))
+        .chain(
+            (training.validation_episodes.iter()).map(|id| training_data(id, DataRole::Validation)),
+        )
+        .collect();
+    catalog
+        .register_checkpoint(&CheckpointRecord {
+            path: path.display().to_string(),
+            method: training.method.name().into(),
+            garment: garment.map(str::to_string),
+            preference: training.preference.clone(),
+            preset: info.policy.preset.clone(),
+            step: training.step as i64,
+            validation_loss: training.validation_loss,
+            validation_reward_margin: training.validation_reward_margin,
+            data,
+        })
+        .with_context(|| format!("registering {} in the catalog", path.display()))?;
     let mut index = read_index(out)?;
     index.retain(|e| e.path != path);
     index.push(IndexEntry {

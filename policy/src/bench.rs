@@ -1,6 +1,7 @@
 //! `crease policy bench`: parameter counts, inference latency of one action chunk at batch 1
-//! (observation encoding and DDIM included) and training throughput for DDPM and for RKO (which
-//! also runs the frozen reference), on synthetic data of the preset's shapes.
+//! (observation encoding and DDIM included) in f32 and in bfloat16, how far the bfloat16 chunk
+//! lies from the f32 one, and training throughput for DDPM and for RKO (which also runs the
+//! frozen reference), on synthetic data of the preset's shapes.
 
 use std::time::Instant;
 
@@ -11,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 use crate::config::{ObservationConfig, PolicyConfig};
 use crate::diffusion_policy::{DiffusionPolicy, Image, ObservationStep};
 use crate::loss::Method;
-use crate::model::{Network, ObservationBatch};
+use crate::model::{Network, ObservationBatch, Precision};
 use crate::normalizer::{MinMaxNormalizer, Normalizers};
 use crate::trainer::{TrainBatch, Trainer};
 
@@ -43,8 +44,15 @@ pub struct BenchReport {
     pub params_total: i64,
     pub params_unet: i64,
     pub params_encoders: i64,
+    /// f32 inference, as trained.
     pub infer_ms_median: f64,
     pub infer_ms_p95: f64,
+    /// The same chunk with the weights cast to bfloat16.
+    pub infer_ms_median_bf16: f64,
+    pub infer_ms_p95_bf16: f64,
+    /// Largest difference between the f32 and bfloat16 chunks from the same noise, in
+    /// normalised action units (actions span [-1, 1]).
+    pub bf16_chunk_max_abs_diff: f64,
     pub ddim_steps: usize,
     pub train_batch: usize,
     pub train_samples_per_s: f64,
@@ -56,25 +64,30 @@ pub struct BenchReport {
 pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Result<BenchReport> {
     tch::manual_seed(0);
     let normalizers = synthetic_normalizers(config);
-    let policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
+    let mut policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
     let counts = policy.param_counts();
 
     let window = synthetic_window(config);
-    for _ in 0..2 {
-        policy.act(&window)?;
+    let mut latency = Vec::new();
+    let mut chunks = Vec::new();
+    for precision in Precision::ALL {
+        policy.set_inference_precision(precision);
+        latency.push(Latency::measure(
+            &policy,
+            &window,
+            options.infer_iterations,
+        )?);
+        let batch = policy.window_batch(&window)?;
+        tch::manual_seed(1);
+        chunks.push(tch::no_grad(|| {
+            policy.sample_chunk(&batch, config.diffusion.inference_steps)
+        }));
     }
-    let mut latencies: Vec<f64> = (0..options.infer_iterations)
-        .map(|_| {
-            let start = Instant::now();
-            policy
-                .act(&window)
-                .map(|_| start.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<Result<_>>()?;
-    latencies.sort_by(f64::total_cmp);
-    let percentile = |p: f64| latencies[((latencies.len() - 1) as f64 * p).round() as usize];
+    let bf16_chunk_max_abs_diff = f64::try_from((&chunks[0] - &chunks[1]).abs().max())?;
+    drop(policy);
 
     let batch = synthetic_batch(config, options.train_batch as i64, device);
+    let policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
     let ddpm = Trainer::new(policy, None, Method::Ddpm)?;
     let train_samples_per_s = throughput(ddpm, &batch, options)?;
     let policy = DiffusionPolicy::new(config.clone(), normalizers, device)?;
@@ -87,14 +100,45 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         params_total: counts.total,
         params_unet: counts.unet,
         params_encoders: counts.encoders,
-        infer_ms_median: percentile(0.5),
-        infer_ms_p95: percentile(0.95),
+        infer_ms_median: latency[0].median_ms,
+        infer_ms_p95: latency[0].p95_ms,
+        infer_ms_median_bf16: latency[1].median_ms,
+        infer_ms_p95_bf16: latency[1].p95_ms,
+        bf16_chunk_max_abs_diff,
         ddim_steps: config.diffusion.inference_steps,
         train_batch: options.train_batch,
         train_samples_per_s,
         train_samples_per_s_rko,
         device: crate::device::describe(device),
     })
+}
+
+/// Median and 95th percentile of `act` on one window, after two warm-up calls.
+struct Latency {
+    median_ms: f64,
+    p95_ms: f64,
+}
+
+impl Latency {
+    fn measure(policy: &DiffusionPolicy, window: &[ObservationStep], n: usize) -> Result<Self> {
+        for _ in 0..2 {
+            policy.act(window)?;
+        }
+        let mut ms: Vec<f64> = (0..n.max(1))
+            .map(|_| {
+                let start = Instant::now();
+                policy
+                    .act(window)
+                    .map(|_| start.elapsed().as_secs_f64() * 1e3)
+            })
+            .collect::<Result<_>>()?;
+        ms.sort_by(f64::total_cmp);
+        let percentile = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+        Ok(Latency {
+            median_ms: percentile(0.5),
+            p95_ms: percentile(0.95),
+        })
+    }
 }
 
 fn throughput(mut trainer: Trainer, batch: &TrainBatch, options: &BenchOptions) -> Result<f64> {
@@ -203,6 +247,13 @@ mod tests {
             report.params_unet + report.params_encoders
         );
         assert!(report.infer_ms_median > 0.0 && report.infer_ms_p95 >= report.infer_ms_median);
+        assert!(report.infer_ms_median_bf16 > 0.0);
+        // Random weights: bfloat16 rounding moves the chunk, but clipped sampling bounds it.
+        assert!(
+            report.bf16_chunk_max_abs_diff > 0.0 && report.bf16_chunk_max_abs_diff <= 2.0,
+            "{}",
+            report.bf16_chunk_max_abs_diff
+        );
         assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
         assert_eq!(report.ddim_steps, 10);
     }

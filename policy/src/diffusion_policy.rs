@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use tch::{Device, Kind, Tensor};
 
 use crate::config::{ObservationConfig, PolicyConfig};
-use crate::model::{Network, NoiseSchedule, ObservationBatch, action_noise};
+use crate::model::{Network, NoiseSchedule, ObservationBatch, Precision, action_noise};
 use crate::normalizer::Normalizers;
 
 /// One observation step as the policy reads it.
@@ -175,10 +175,25 @@ impl DiffusionPolicy {
             .collect())
     }
 
+    /// Casts the EMA weights, which inference uses, to `precision`. The trained weights stay
+    /// f32; a policy kept for training should stay f32, since the EMA update mixes the two.
+    pub fn set_inference_precision(&mut self, precision: Precision) {
+        self.ema.vs.set_kind(precision.kind());
+    }
+
+    /// The number format inference runs in.
+    pub fn inference_precision(&self) -> Precision {
+        self.ema.precision()
+    }
+
     /// A normalised action chunk (B, H, Da) for a batch of windows with the EMA weights.
     pub fn sample_chunk(&self, batch: &ObservationBatch, steps: usize) -> Tensor {
         let model = &self.ema.model;
-        let cond = model.encoder.global_cond(batch, false);
+        let prepared = model
+            .encoder
+            .prepare(batch, false)
+            .to_kind(self.inference_precision().kind());
+        let cond = model.encoder.encode(&prepared);
         let noise = action_noise(&self.config, batch.batch_size(), self.device());
         model.sample(
             &cond,
@@ -269,6 +284,24 @@ pub(crate) mod tests {
         // Clipped x0 and a unit normaliser keep every action in [-1, 1].
         assert!(actions.iter().flatten().all(|a| a.abs() <= 1.0 + 1e-6));
         assert!(actions.iter().all(|a| a.len() == 10));
+    }
+
+    #[test]
+    fn bf16_inference_samples_close_to_f32_from_the_same_noise() {
+        let mut policy = tiny_policy();
+        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
+        let sample = |policy: &DiffusionPolicy| {
+            tch::manual_seed(5);
+            tch::no_grad(|| policy.sample_chunk(&batch, 10))
+        };
+        let f32_chunk = sample(&policy);
+        policy.set_inference_precision(Precision::Bf16);
+        assert_eq!(policy.inference_precision(), Precision::Bf16);
+        let bf16_chunk = sample(&policy);
+        assert_eq!(bf16_chunk.kind(), Kind::Float, "DDIM runs in f32");
+        let diff = f64::try_from((&bf16_chunk - &f32_chunk).abs().max()).unwrap();
+        // bf16 keeps 8 bits of mantissa: the chunk moves, but by rounding, not by a mistake.
+        assert!(diff > 0.0 && diff < 0.1, "{diff}");
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub mod trainer;
 
 pub use config::{EncoderConfig, ObservationConfig, PolicyConfig, UnetConfig};
 pub use diffusion_policy::{DiffusionPolicy, Image, ObservationStep, ParamCounts};
-pub use model::{DiffusionModel, Network, NoiseSchedule, ObservationBatch};
+pub use model::{DiffusionModel, Network, NoiseSchedule, ObservationBatch, Precision};
 pub use normalizer::{MinMaxNormalizer, Normalizers};
 
 /// The tch crate this policy is built on, for callers that need its types (devices, tensors).

@@ -5,7 +5,8 @@
 //! relabelling keeps history; the current label of an episode for a preference is its newest.
 //! Commits are synchronous (`synchronous = FULL`): a label acknowledged to the annotator survives
 //! a crash or power loss. The GUI and the CLI may write at once; a writer waits up to
-//! [`BUSY_TIMEOUT`] for the other. Nothing here ever deletes a row.
+//! [`BUSY_TIMEOUT`] for the other. Nothing here ever deletes a row. Trained checkpoints and
+//! their evaluations are recorded too (`crate::checkpoints`).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -20,7 +21,7 @@ use crate::error::{RecorderError, Result};
 pub const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The schema migrations, in order: `MIGRATIONS[i]` takes the catalog from version `i` to `i + 1`.
-/// Later issues (training runs, checkpoints) append here; never edit a released step.
+/// New tables append a step here; never edit a released one.
 const MIGRATIONS: &[&str] = &[
     // 1: episodes, their segments, preferences and labels.
     "CREATE TABLE episodes (
@@ -65,6 +66,38 @@ const MIGRATIONS: &[&str] = &[
         FOREIGN KEY (garment, preference) REFERENCES preferences(garment, name)
     );
     CREATE INDEX labels_by_episode ON labels(episode_id, preference, id);",
+    // 2: trained checkpoints, the episodes they learnt from, their simulator evaluations.
+    "CREATE TABLE checkpoints (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        path TEXT NOT NULL,
+        method TEXT NOT NULL,
+        garment TEXT,
+        preference TEXT,
+        preset TEXT NOT NULL,
+        step INTEGER NOT NULL,
+        validation_loss REAL,
+        validation_reward_margin REAL,
+        registered_at TEXT NOT NULL
+    );
+    CREATE INDEX checkpoints_by_path ON checkpoints(path, id);
+    CREATE TABLE checkpoint_data (
+        checkpoint_id INTEGER NOT NULL REFERENCES checkpoints(id),
+        episode_id TEXT NOT NULL REFERENCES episodes(id),
+        takeover_segment INTEGER,
+        role TEXT NOT NULL CHECK (role IN ('training', 'validation'))
+    );
+    CREATE INDEX checkpoint_data_by_checkpoint ON checkpoint_data(checkpoint_id);
+    CREATE TABLE evaluations (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        checkpoint_id INTEGER NOT NULL REFERENCES checkpoints(id),
+        task TEXT NOT NULL,
+        runs INTEGER NOT NULL,
+        score_mean REAL NOT NULL,
+        score_std REAL NOT NULL,
+        success_rate REAL NOT NULL,
+        precision TEXT NOT NULL,
+        evaluated_at TEXT NOT NULL
+    );",
 ];
 
 /// The schema version this crease writes.
@@ -163,7 +196,7 @@ pub struct Preference {
 /// An open catalog.
 pub struct Catalog {
     path: PathBuf,
-    db: Connection,
+    pub(crate) db: Connection,
 }
 
 impl Catalog {
@@ -497,7 +530,7 @@ impl Catalog {
         rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
     }
 
-    fn sql(&self) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> {
+    pub(crate) fn sql(&self) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> {
         sql_at(&self.path)
     }
 }

@@ -53,6 +53,8 @@ pub enum RecorderError {
     Decode { path: PathBuf, detail: String },
     #[error("invalid {what}: {detail}")]
     Invalid { what: String, detail: String },
+    #[error("no checkpoint {path:?} in the catalog {catalog}")]
+    UnknownCheckpoint { path: String, catalog: PathBuf },
 }
 
 /// Shorthand for recorder results.

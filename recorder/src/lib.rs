@@ -68,6 +68,7 @@
 
 pub mod bench;
 pub mod catalog;
+pub mod checkpoints;
 pub mod dataset;
 pub mod episode;
 pub mod error;
@@ -78,6 +79,7 @@ pub mod schema;
 mod testing;
 
 pub use catalog::{Catalog, EpisodeRow, EpisodeStatus, Label, LabelOutcome, Preference};
+pub use checkpoints::{CheckpointRecord, CheckpointRow, DataRole, EvaluationRecord, TrainingData};
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,

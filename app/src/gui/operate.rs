@@ -198,6 +198,17 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     });
     let running = app.snapshot.rollout.is_some();
     ui.horizontal(|ui| {
+        ui.label("Inference in");
+        for precision in policy::Precision::ALL {
+            ui.radio_value(
+                &mut app.settings.inference_precision,
+                precision,
+                precision.name(),
+            );
+        }
+        ui.label(RichText::new("(bf16: faster on CPUs with bf16 units)").weak());
+    });
+    ui.horizontal(|ui| {
         let chosen = app.operate.selected.clone();
         if ui
             .add_enabled(
@@ -246,10 +257,14 @@ pub(super) fn selected(app: &CreaseApp) -> Option<&Path> {
 pub(super) fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
     let (done, result) = channel();
     let name = dir.display().to_string();
+    let precision = app.settings.inference_precision;
     std::thread::spawn(move || {
         let device = policy::device::select_device();
         let loaded = policy::checkpoint::load(&dir, device)
-            .map(|(policy, _)| (policy, purpose))
+            .map(|(mut policy, _)| {
+                policy.set_inference_precision(precision);
+                (policy, purpose)
+            })
             .map_err(|e| format!("{e:#}"));
         let _ = done.send(loaded);
     });

@@ -516,19 +516,20 @@ fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         app.retrain.evaluation = Some(Job::spawn(move |_, shared| {
             let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
             lock().runs = (0, EVAL_RUNS);
-            let result = eval_cli::evaluate(
-                &dir,
-                None,
-                &garment,
-                &preference,
-                EVAL_RUNS,
-                eval_cli::FIRST_SEED,
-                &mut |_| lock().runs.0 += 1,
-            )
-            .and_then(|report| {
-                train_cli::record_evaluation(&dir, &report)?;
-                Ok(report)
-            });
+            let plan = eval_cli::EvalPlan {
+                checkpoint: &dir,
+                assets: None,
+                garment: &garment,
+                pref: &preference,
+                runs: EVAL_RUNS,
+                first_seed: eval_cli::FIRST_SEED,
+                precision: policy::Precision::F32,
+            };
+            let result =
+                eval_cli::evaluate(&plan, &mut |_| lock().runs.0 += 1).and_then(|report| {
+                    train_cli::record_evaluation(&dir, &report)?;
+                    Ok(report)
+                });
             lock().outcome = Some(
                 result
                     .map(|r| format!("score {:.2} ± {:.2}", r.score_mean, r.score_std))

@@ -70,6 +70,8 @@ pub struct Settings {
     /// The Quest frame's calibration measured in the window (the simulated rig has no
     /// configuration file to keep it in); `None`: the rig's own or the default.
     pub quest_calibration: Option<teleop::calibration::Calibration>,
+    /// The number format checkpoints are loaded in for rollouts and deploys.
+    pub inference_precision: policy::Precision,
 }
 
 impl Default for Settings {
@@ -82,6 +84,7 @@ impl Default for Settings {
             quest_listen: format!("0.0.0.0:{}", teleop::quest::server::DEFAULT_PORT),
             jog_speed: 0.08,
             quest_calibration: None,
+            inference_precision: policy::Precision::F32,
         }
     }
 }

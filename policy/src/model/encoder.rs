@@ -125,11 +125,6 @@ impl ObservationEncoder {
     pub fn encode(&self, prepared: &PreparedObservation) -> Tensor {
         self.step_features(prepared).flatten(1, -1)
     }
-
-    /// The global condition (B, To * F), cropping as [`ObservationEncoder::prepare`] does.
-    pub fn global_cond(&self, batch: &ObservationBatch, train: bool) -> Tensor {
-        self.encode(&self.prepare(batch, train))
-    }
 }
 
 /// Observations ready for the encoders: normalised state, cropped float images in [-1, 1].
@@ -139,6 +134,16 @@ pub struct PreparedObservation {
     pub state: Tensor,
     /// (B, To, Ncam, 3, h, w) cropped images, `None` for low-dimensional observations.
     pub images: Option<Tensor>,
+}
+
+impl PreparedObservation {
+    /// The observations in number format `kind`, that of the encoder's weights.
+    pub fn to_kind(&self, kind: Kind) -> PreparedObservation {
+        PreparedObservation {
+            state: self.state.to_kind(kind),
+            images: self.images.as_ref().map(|i| i.to_kind(kind)),
+        }
+    }
 }
 
 fn center_crop(x: &Tensor, [ch, cw]: [i64; 2]) -> Tensor {
@@ -221,8 +226,10 @@ impl RgbEncoder {
     fn forward(&self, x: &Tensor) -> Tensor {
         let features = self.keypoints.forward(&self.backbone.forward(x));
         let n = features.size()[0];
-        let attention = features.flatten(2, 3).softmax(-1, Kind::Float);
-        let keypoints = attention.matmul(&self.pos_grid).view([n, -1]);
+        let attention = features.flatten(2, 3).softmax(-1, features.kind());
+        let keypoints = attention
+            .matmul(&self.pos_grid.to_kind(attention.kind()))
+            .view([n, -1]);
         self.out.forward(&keypoints).relu()
     }
 }
@@ -419,7 +426,7 @@ mod tests {
                 (Kind::Uint8, Device::Cpu),
             )),
         };
-        let cond = tch::no_grad(|| encoder.global_cond(&batch, false));
+        let cond = tch::no_grad(|| encoder.encode(&encoder.prepare(&batch, false)));
         assert_eq!(cond.size(), vec![1, config.global_cond_dim() as i64]);
     }
 

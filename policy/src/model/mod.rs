@@ -14,6 +14,44 @@ pub use unet::{ConditionalUnet1D, Conditioning};
 
 use crate::config::PolicyConfig;
 
+/// The number format a network computes in. Training is f32; inference can run in bfloat16,
+/// which halves the weight bytes each denoising step reads (the U-Net at batch 1 is bound by
+/// them) and uses the CPU's bf16 matrix units where it has them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    /// Both formats, f32 first.
+    pub const ALL: [Precision; 2] = [Precision::F32, Precision::Bf16];
+
+    /// The tensor kind of the format.
+    pub fn kind(self) -> Kind {
+        match self {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        }
+    }
+
+    /// The name used on the command line and in reports (`f32`, `bf16`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Encoder and denoiser, with variables named `obs_encoder.*` and `model.*` as in Chi et al.'s
 /// `DiffusionUnetHybridImagePolicy`.
 #[derive(Debug)]
@@ -37,7 +75,8 @@ impl DiffusionModel {
     }
 
     /// Denoises from Gaussian noise with DDIM: the observation condition is computed once,
-    /// the FiLM parameters of all steps in one batch, then one U-Net pass per step.
+    /// the FiLM parameters of all steps in one batch, then one U-Net pass per step. The U-Net
+    /// runs in the condition's number format, the DDIM update in f32.
     /// Returns normalised action sequences (B, H, Da).
     pub fn sample(
         &self,
@@ -61,7 +100,11 @@ impl DiffusionModel {
         for (index, &t) in timesteps.iter().enumerate() {
             let eps = self
                 .unet
-                .forward_conditioned(&x, &conditioning.rows(index as i64 * b, b));
+                .forward_conditioned(
+                    &x.to_kind(global_cond.kind()),
+                    &conditioning.rows(index as i64 * b, b),
+                )
+                .to_kind(Kind::Float);
             x = schedule.ddim_step(&x, &eps, t, stride, clip);
         }
         x
@@ -89,6 +132,14 @@ impl Network {
         let mut network = Network::new(config, source.vs.device());
         network.vs.copy(&source.vs)?;
         Ok(network)
+    }
+
+    /// The number format of the weights.
+    pub fn precision(&self) -> Precision {
+        match self.vs.kind() {
+            Kind::BFloat16 => Precision::Bf16,
+            _ => Precision::F32,
+        }
     }
 
     /// Number of parameters whose names start with `prefix`.

@@ -286,7 +286,8 @@ impl ConditionalUnet1D {
 
     /// The FiLM parameters of every block for (N,) timesteps and (N, G) global conditions.
     pub fn condition(&self, timesteps: &Tensor, global_cond: &Tensor) -> Conditioning {
-        let embedding = sinusoidal_embedding(timesteps, self.step_embed_dim);
+        let embedding =
+            sinusoidal_embedding(timesteps, self.step_embed_dim).to_kind(global_cond.kind());
         let step = self.step_encoder[1].forward(&self.step_encoder[0].forward(&embedding).mish());
         let cond = Tensor::cat(&[step, global_cond.shallow_clone()], -1);
         let films = self.blocks().map(|block| block.film(&cond)).collect();
