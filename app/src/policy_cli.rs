@@ -33,7 +33,7 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 20)]
     iterations: usize,
     /// Timed training steps per method.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 7)]
     train_steps: usize,
     /// Training batch size.
     #[arg(long, default_value_t = 8)]

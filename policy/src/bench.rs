@@ -21,7 +21,7 @@ use crate::trainer::{TrainBatch, Trainer};
 pub struct BenchOptions {
     /// Timed inference calls (after two warm-up calls).
     pub infer_iterations: usize,
-    /// Timed training steps per method (after one warm-up step).
+    /// Timed training steps per method (after one warm-up step); the median counts.
     pub train_steps: usize,
     /// Training batch size (the anchor's is 8).
     pub train_batch: usize,
@@ -31,7 +31,7 @@ impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
             infer_iterations: 20,
-            train_steps: 5,
+            train_steps: 7,
             train_batch: 8,
         }
     }
@@ -124,16 +124,8 @@ impl Latency {
         for _ in 0..2 {
             policy.act(window)?;
         }
-        let mut ms: Vec<f64> = (0..n.max(1))
-            .map(|_| {
-                let start = Instant::now();
-                policy
-                    .act(window)
-                    .map(|_| start.elapsed().as_secs_f64() * 1e3)
-            })
-            .collect::<Result<_>>()?;
-        ms.sort_by(f64::total_cmp);
-        let percentile = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+        let seconds = sorted_durations(n, || policy.act(window).map(drop))?;
+        let percentile = |p: f64| seconds[((seconds.len() - 1) as f64 * p).round() as usize] * 1e3;
         Ok(Latency {
             median_ms: percentile(0.5),
             p95_ms: percentile(0.95),
@@ -141,13 +133,24 @@ impl Latency {
     }
 }
 
+/// Samples per second at the median step time: one slow step (another process waking up on a
+/// 2-core machine) does not move it.
 fn throughput(mut trainer: Trainer, batch: &TrainBatch, options: &BenchOptions) -> Result<f64> {
     trainer.step(batch, 1e-5)?;
-    let start = Instant::now();
-    for _ in 0..options.train_steps {
-        trainer.step(batch, 1e-5)?;
-    }
-    Ok((options.train_steps * options.train_batch) as f64 / start.elapsed().as_secs_f64())
+    let seconds = sorted_durations(options.train_steps, || trainer.step(batch, 1e-5).map(drop))?;
+    Ok(options.train_batch as f64 / seconds[seconds.len() / 2])
+}
+
+/// The seconds each of `n` (at least one) calls of `f` took, shortest first.
+fn sorted_durations(n: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+    let mut seconds = (0..n.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            f().map(|()| start.elapsed().as_secs_f64())
+        })
+        .collect::<Result<Vec<f64>>>()?;
+    seconds.sort_by(f64::total_cmp);
+    Ok(seconds)
 }
 
 fn synthetic_normalizers(config: &PolicyConfig) -> Normalizers {
