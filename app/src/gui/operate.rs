@@ -98,8 +98,8 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         Some(rollout) => {
             ui.label(RichText::new(format!("takeovers: {}", rollout.takeovers)).size(20.0));
             ui.label(format!(
-                "running {} · {} chunks · {} actions queued",
-                rollout.checkpoint, rollout.chunks, rollout.queued
+                "running {} in {} · {} chunks · {} actions queued",
+                rollout.checkpoint, rollout.precision, rollout.chunks, rollout.queued
             ));
             if let Some(recording) = &snapshot.recording {
                 ui.label(
@@ -286,10 +286,12 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
         Ok((policy, Purpose::Rollout)) => {
             let cameras = policy.config.cameras().to_vec();
             let state_dim = policy.config.state_dim();
+            let precision = policy.inference_precision();
             let runner = PolicyRunner::start(policy, RunnerOptions::default(), false);
             app.request(Request::StartRollout {
                 runner: Box::new(runner),
                 checkpoint: name,
+                precision,
                 cameras,
                 state_dim,
                 plan: RecordingPlan {

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use policy::runner::{ActionSource, PolicyRunner};
-use policy::{DiffusionPolicy, Image, ObservationStep};
+use policy::{DiffusionPolicy, Image, ObservationStep, Precision};
 use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::{ArmSide, CameraFrame, FramePixels, RigCommand, RigDescription, RigState, SafetyFilter};
 use serde::{Deserialize, Serialize};
@@ -114,6 +114,8 @@ pub enum Request {
     StartRollout {
         runner: Box<PolicyRunner>,
         checkpoint: String,
+        /// The number format the runner's policy computes in.
+        precision: Precision,
         /// The policy's cameras and state length.
         cameras: Vec<String>,
         state_dim: usize,
@@ -168,6 +170,7 @@ pub struct FinishedEpisode {
 #[derive(Debug, Clone)]
 pub struct RolloutStatus {
     pub checkpoint: String,
+    pub precision: Precision,
     pub chunks: u64,
     pub takeovers: usize,
     /// Actions queued by the runner for the coming ticks.
@@ -178,6 +181,7 @@ pub struct RolloutStatus {
 struct Rollout {
     runner: Box<PolicyRunner>,
     checkpoint: String,
+    precision: Precision,
     takeover: TakeoverState,
     /// The policy's cameras, in the order it reads them.
     cameras: Vec<String>,
@@ -476,6 +480,7 @@ impl Loop {
             Request::StartRollout {
                 runner,
                 checkpoint,
+                precision,
                 cameras,
                 state_dim,
                 plan,
@@ -487,6 +492,7 @@ impl Loop {
                 self.rollout = Some(Rollout {
                     runner,
                     checkpoint,
+                    precision,
                     takeover: TakeoverState::new(),
                     cameras,
                     state_dim,
@@ -505,9 +511,13 @@ impl Loop {
                 }
             }
             Request::Deploy { policy, checkpoint } => match &mut self.rollout {
-                Some(rollout) => match rollout.runner.swap(*policy) {
-                    Ok(()) => rollout.checkpoint = checkpoint,
-                    Err(error) => {
+                Some(rollout) => match (policy.inference_precision(), rollout.runner.swap(*policy))
+                {
+                    (precision, Ok(())) => {
+                        rollout.checkpoint = checkpoint;
+                        rollout.precision = precision;
+                    }
+                    (_, Err(error)) => {
                         self.error = Some(format!(
                             "cannot deploy {checkpoint}: {error:#}. Pick a checkpoint trained \
                              on the same cameras."
@@ -995,6 +1005,7 @@ impl Loop {
             last_episode: self.last_episode.clone(),
             rollout: self.rollout.as_ref().map(|rollout| RolloutStatus {
                 checkpoint: rollout.checkpoint.clone(),
+                precision: rollout.precision,
                 chunks: rollout.runner.stats().chunks,
                 takeovers: rollout.takeover.segments().len(),
                 queued: rollout.runner.queued(),

@@ -263,11 +263,18 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
         Tab::Operate,
     );
     harness.get_by_label("checkpoints/best").click();
+    harness.get_by_label("bf16").click();
     harness.step();
     harness.get_by_label("Start rollout").click();
     step_until(&mut harness, "the policy commands", |app| {
         app.snapshot().in_control == super::service::InControl::Policy
     });
+    let running = harness.state().snapshot().rollout.clone().unwrap();
+    assert_eq!(
+        running.precision,
+        policy::Precision::Bf16,
+        "the chosen format"
+    );
     step_until(&mut harness, "the predicted chunk is drawn", |app| {
         app.snapshot()
             .chunk_in_scene
