@@ -14,6 +14,7 @@ use tch::{Device, Tensor};
 use crate::config::PolicyConfig;
 use crate::diffusion_policy::DiffusionPolicy;
 use crate::loss::Method;
+use crate::model::Precision;
 use crate::normalizer::Normalizers;
 use crate::optim::AdamW;
 
@@ -71,6 +72,13 @@ pub fn save(
     training: &TrainingRecord,
     optimizer: Option<&AdamW>,
 ) -> Result<()> {
+    if policy.inference_precision() != Precision::F32 {
+        bail!(
+            "{}: not saving weights cast to {} for inference; checkpoints keep f32",
+            dir.display(),
+            policy.inference_precision()
+        );
+    }
     let name = dir
         .file_name()
         .with_context(|| format!("checkpoint path {} has no folder name", dir.display()))?
@@ -267,6 +275,17 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(leftovers, vec![std::ffi::OsString::from("ckpt")]);
+        // Weights cast for inference are not written over the f32 checkpoint.
+        let mut inference_only = loaded;
+        inference_only.set_inference_precision(Precision::Bf16);
+        let error = save(&path, &inference_only, &record(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("bf16"), "{error}");
+        assert!(
+            load(&path, Device::Cpu).is_ok(),
+            "the checkpoint is untouched"
+        );
     }
 
     #[test]

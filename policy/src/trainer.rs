@@ -7,7 +7,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::diffusion_policy::DiffusionPolicy;
 use crate::loss::{self, LossOutput, Method, PreferenceTerms};
-use crate::model::{DiffusionModel, Network, ObservationBatch, PreparedObservation};
+use crate::model::{DiffusionModel, Network, ObservationBatch, Precision, PreparedObservation};
 use crate::optim::{AdamW, Ema};
 
 /// A training batch: observation windows, normalised action sequences and, for preference
@@ -79,6 +79,13 @@ impl Trainer {
     ) -> Result<Self> {
         if method.is_preference() && reference.is_none() {
             bail!("{method} needs a reference policy (--reference CHECKPOINT)");
+        }
+        if policy.inference_precision() != Precision::F32 {
+            bail!(
+                "training needs f32 weights; this policy's were cast to {} for inference \
+                 (load the checkpoint again)",
+                policy.inference_precision()
+            );
         }
         let reference = reference.map(|mut r| {
             r.vs.freeze();
@@ -316,6 +323,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(error.contains("reference"), "{error}");
+        let mut inference_only = tiny_policy();
+        inference_only.set_inference_precision(Precision::Bf16);
+        let error = Trainer::new(inference_only, None, Method::Ddpm)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("bf16"), "{error}");
         let mut trainer = trainer(Method::Kto);
         let mut batch = fixed_batch();
         batch.labels = None;
