@@ -64,11 +64,10 @@ impl Module for Conv1d {
         let cols = if k == 1 && self.stride == 1 {
             x.shallow_clone()
         } else {
-            // (B, C, L) -> (B, C, L', k) windows -> (B, C * k, L'), channel-major like the weight.
-            x.constant_pad_nd([self.padding, self.padding])
-                .unfold(2, k, self.stride)
-                .transpose(2, 3)
-                .flatten(1, 2)
+            // (B, C, L) -> (B, C * k, L') windows, channel-major like the weight, in one call.
+            let l = x.size()[2];
+            x.reshape([b, input, 1, l])
+                .im2col([1, k], [1, 1], [0, self.padding], [1, self.stride])
         };
         let l = cols.size()[2];
         let cols = if b == 1 {
