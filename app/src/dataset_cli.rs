@@ -149,13 +149,14 @@ fn checkpoints(dir: PathBuf, json: bool) -> Result<()> {
         "{:<8} {:<18} {:<6} {:>7} {:>9} {:>10} {:>14}  path",
         "method", "garment/pref", "preset", "step", "episodes", "val", "sim score"
     );
-    for c in &checkpoints {
+    for row in &checkpoints {
+        let c = &row.checkpoint;
         let validation = match (c.validation_reward_margin, c.validation_loss) {
             (Some(margin), _) => format!("{margin:+.4}"),
             (None, Some(loss)) => format!("{loss:.4}"),
             (None, None) => "-".into(),
         };
-        let score = c.evaluation.as_ref().map_or("-".into(), |e| {
+        let score = row.evaluation.as_ref().map_or("-".into(), |e| {
             format!("{:.2} ± {:.2} {}", e.score_mean, e.score_std, e.precision)
         });
         println!(
@@ -168,7 +169,7 @@ fn checkpoints(dir: PathBuf, json: bool) -> Result<()> {
             ),
             c.preset,
             c.step,
-            c.training_items,
+            row.training_items,
             validation,
             score,
             c.path

@@ -23,7 +23,7 @@ use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig};
 use recorder::{
-    Catalog, CheckpointRecord, DataRole, Dataset, EpisodeRow, EpisodeSource, EvaluationRecord,
+    Catalog, CheckpointEntry, DataRole, Dataset, EpisodeRow, EpisodeSource, EvaluationRecord,
     LabelOutcome, TrainingData,
 };
 use serde::{Deserialize, Serialize};
@@ -770,24 +770,24 @@ fn register(out: &Path, dir: &Path, catalog: &Catalog, garment: Option<&str>) ->
     let path =
         std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
     let training = &info.training;
-    let data = (training.training_episodes.iter())
+    let data: Vec<TrainingData> = (training.training_episodes.iter())
         .map(|id| training_data(id, DataRole::Training))
         .chain(
             (training.validation_episodes.iter()).map(|id| training_data(id, DataRole::Validation)),
         )
         .collect();
+    let entry = CheckpointEntry {
+        path: path.display().to_string(),
+        method: training.method.name().into(),
+        garment: garment.map(str::to_string),
+        preference: training.preference.clone(),
+        preset: info.policy.preset.clone(),
+        step: training.step as i64,
+        validation_loss: training.validation_loss,
+        validation_reward_margin: training.validation_reward_margin,
+    };
     catalog
-        .register_checkpoint(&CheckpointRecord {
-            path: path.display().to_string(),
-            method: training.method.name().into(),
-            garment: garment.map(str::to_string),
-            preference: training.preference.clone(),
-            preset: info.policy.preset.clone(),
-            step: training.step as i64,
-            validation_loss: training.validation_loss,
-            validation_reward_margin: training.validation_reward_margin,
-            data,
-        })
+        .register_checkpoint(&entry, &data)
         .with_context(|| format!("registering {} in the catalog", path.display()))?;
     let mut index = read_index(out)?;
     index.retain(|e| e.path != path);

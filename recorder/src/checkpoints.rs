@@ -13,7 +13,7 @@ use crate::error::{RecorderError, Result};
 
 /// A checkpoint as `crease train` registers it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct CheckpointRecord {
+pub struct CheckpointEntry {
     /// Absolute path of the checkpoint folder.
     pub path: String,
     /// Training method (`ddpm`, `dpo`, ... ).
@@ -28,8 +28,6 @@ pub struct CheckpointRecord {
     pub step: i64,
     pub validation_loss: Option<f64>,
     pub validation_reward_margin: Option<f64>,
-    /// What the weights learnt from, and what was held out.
-    pub data: Vec<TrainingData>,
 }
 
 /// One episode, or one takeover segment of a rollout, used by a checkpoint.
@@ -75,14 +73,8 @@ pub struct EvaluationRecord {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CheckpointRow {
     pub id: i64,
-    pub path: String,
-    pub method: String,
-    pub garment: Option<String>,
-    pub preference: Option<String>,
-    pub preset: String,
-    pub step: i64,
-    pub validation_loss: Option<f64>,
-    pub validation_reward_margin: Option<f64>,
+    #[serde(flatten)]
+    pub checkpoint: CheckpointEntry,
     pub registered_at: String,
     /// Episodes and takeover segments trained on.
     pub training_items: i64,
@@ -90,9 +82,13 @@ pub struct CheckpointRow {
 }
 
 impl Catalog {
-    /// Records a checkpoint and the data it learnt from, in one transaction; returns its row id.
-    /// Every episode must be in this catalog.
-    pub fn register_checkpoint(&self, record: &CheckpointRecord) -> Result<i64> {
+    /// Records a checkpoint and the data it learnt from and held out, in one transaction;
+    /// returns its row id. Every episode must be in this catalog.
+    pub fn register_checkpoint(
+        &self,
+        record: &CheckpointEntry,
+        data: &[TrainingData],
+    ) -> Result<i64> {
         let (sql, sql_commit, sql_begin) = (self.sql(), self.sql(), self.sql());
         let tx = self.db.unchecked_transaction().map_err(sql_begin)?;
         let id = (|| {
@@ -117,7 +113,7 @@ impl Catalog {
                 "INSERT INTO checkpoint_data (checkpoint_id, episode_id, takeover_segment, role)
                  VALUES (?1, ?2, ?3, ?4)",
             )?;
-            for item in &record.data {
+            for item in data {
                 insert.execute(params![
                     id,
                     item.episode_id,
@@ -178,14 +174,16 @@ impl Catalog {
             .query_map([], |r| {
                 Ok(CheckpointRow {
                     id: r.get("id")?,
-                    path: r.get("path")?,
-                    method: r.get("method")?,
-                    garment: r.get("garment")?,
-                    preference: r.get("preference")?,
-                    preset: r.get("preset")?,
-                    step: r.get("step")?,
-                    validation_loss: r.get("validation_loss")?,
-                    validation_reward_margin: r.get("validation_reward_margin")?,
+                    checkpoint: CheckpointEntry {
+                        path: r.get("path")?,
+                        method: r.get("method")?,
+                        garment: r.get("garment")?,
+                        preference: r.get("preference")?,
+                        preset: r.get("preset")?,
+                        step: r.get("step")?,
+                        validation_loss: r.get("validation_loss")?,
+                        validation_reward_margin: r.get("validation_reward_margin")?,
+                    },
                     registered_at: r.get("registered_at")?,
                     training_items: r.get("training_items")?,
                     evaluation: None,
@@ -275,8 +273,8 @@ mod tests {
         (catalog, meta.id.0)
     }
 
-    fn record(path: &str, step: i64, episode: &str) -> CheckpointRecord {
-        CheckpointRecord {
+    fn entry(path: &str, step: i64) -> CheckpointEntry {
+        CheckpointEntry {
             path: path.into(),
             method: "ddpm".into(),
             garment: Some("trousers".into()),
@@ -285,19 +283,22 @@ mod tests {
             step,
             validation_loss: Some(0.01),
             validation_reward_margin: None,
-            data: vec![
-                TrainingData {
-                    episode_id: episode.into(),
-                    takeover_segment: None,
-                    role: DataRole::Training,
-                },
-                TrainingData {
-                    episode_id: episode.into(),
-                    takeover_segment: Some(2),
-                    role: DataRole::Validation,
-                },
-            ],
         }
+    }
+
+    fn data(episode: &str) -> Vec<TrainingData> {
+        vec![
+            TrainingData {
+                episode_id: episode.into(),
+                takeover_segment: None,
+                role: DataRole::Training,
+            },
+            TrainingData {
+                episode_id: episode.into(),
+                takeover_segment: Some(2),
+                role: DataRole::Validation,
+            },
+        ]
     }
 
     fn evaluation(score: f64) -> EvaluationRecord {
@@ -316,20 +317,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (catalog, episode) = catalog_with_episode(dir.path());
         let first = catalog
-            .register_checkpoint(&record("/runs/best", 500, &episode))
+            .register_checkpoint(&entry("/runs/best", 500), &data(&episode))
             .unwrap();
         catalog
             .record_evaluation("/runs/best", &evaluation(0.4))
             .unwrap();
         catalog
-            .register_checkpoint(&record("/runs/last", 900, &episode))
+            .register_checkpoint(&entry("/runs/last", 900), &data(&episode))
             .unwrap();
         // Training overwrote `best` with better weights: a new row, not yet evaluated.
         let second = catalog
-            .register_checkpoint(&record("/runs/best", 800, &episode))
+            .register_checkpoint(&entry("/runs/best", 800), &data(&episode))
             .unwrap();
         let rows = catalog.checkpoints().unwrap();
-        let paths: Vec<(&str, i64)> = rows.iter().map(|r| (r.path.as_str(), r.step)).collect();
+        let paths: Vec<(&str, i64)> = (rows.iter())
+            .map(|r| (r.checkpoint.path.as_str(), r.checkpoint.step))
+            .collect();
         assert_eq!(paths, vec![("/runs/last", 900), ("/runs/best", 800)]);
         assert_eq!(rows[1].id, second);
         assert_eq!(rows[1].evaluation, None);
@@ -343,17 +346,20 @@ mod tests {
         let best = catalog.checkpoints().unwrap().remove(1);
         assert_eq!(best.evaluation.unwrap().score_mean, 0.8);
         // The first registration keeps its own data and score history.
-        let data = catalog.checkpoint_data(first).unwrap();
-        assert_eq!(data, record("", 0, &episode).data);
+        assert_eq!(catalog.checkpoint_data(first).unwrap(), data(&episode));
     }
 
     #[test]
     fn unknown_episodes_and_checkpoints_are_refused_and_nothing_is_half_written() {
         let dir = tempfile::tempdir().unwrap();
         let (catalog, episode) = catalog_with_episode(dir.path());
-        let mut broken = record("/runs/best", 1, &episode);
-        broken.data[1].episode_id = "no-such-episode".into();
-        assert!(catalog.register_checkpoint(&broken).is_err());
+        let mut broken = data(&episode);
+        broken[1].episode_id = "no-such-episode".into();
+        assert!(
+            catalog
+                .register_checkpoint(&entry("/runs/best", 1), &broken)
+                .is_err()
+        );
         assert!(catalog.checkpoints().unwrap().is_empty());
         let error = catalog
             .record_evaluation("/runs/elsewhere", &evaluation(0.5))

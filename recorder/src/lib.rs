@@ -79,7 +79,7 @@ pub mod schema;
 mod testing;
 
 pub use catalog::{Catalog, EpisodeRow, EpisodeStatus, Label, LabelOutcome, Preference};
-pub use checkpoints::{CheckpointRecord, CheckpointRow, DataRole, EvaluationRecord, TrainingData};
+pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord, TrainingData};
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,
