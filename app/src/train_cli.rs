@@ -491,9 +491,10 @@ fn data_id(episode: &str, takeover_segment: Option<usize>) -> String {
 
 /// The catalog's view of a training-record id: the episode and the takeover segment.
 fn training_data(id: &str, role: DataRole) -> TrainingData {
-    let (episode_id, takeover_segment) = match id.rsplit_once(TAKEOVER_MARK) {
-        Some((episode, k)) if k.parse::<i64>().is_ok() => (episode, k.parse().ok()),
-        _ => (id, None),
+    let segment = (id.rsplit_once(TAKEOVER_MARK)).and_then(|(e, k)| Some((e, k.parse().ok()?)));
+    let (episode_id, takeover_segment) = match segment {
+        Some((episode, k)) => (episode, Some(k)),
+        None => (id, None),
     };
     TrainingData {
         episode_id: episode_id.to_string(),
@@ -803,4 +804,30 @@ fn register(out: &Path, dir: &Path, catalog: &Catalog, garment: Option<&str>) ->
         evaluation: None,
     });
     write_index(out, &index)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn takeover_segment_ids_round_trip_into_catalog_rows() {
+        let segment = training_data(&data_id("ep-1", Some(3)), DataRole::Training);
+        assert_eq!(
+            (segment.episode_id.as_str(), segment.takeover_segment),
+            ("ep-1", Some(3))
+        );
+        let whole = training_data(&data_id("ep-2", None), DataRole::Validation);
+        assert_eq!(
+            (whole.episode_id.as_str(), whole.takeover_segment),
+            ("ep-2", None)
+        );
+        assert_eq!(whole.role, DataRole::Validation);
+        // An id that merely contains the mark is an episode id, not a segment.
+        let odd = training_data("ep#takeoverX", DataRole::Training);
+        assert_eq!(
+            (odd.episode_id.as_str(), odd.takeover_segment),
+            ("ep#takeoverX", None)
+        );
+    }
 }
