@@ -70,6 +70,7 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
     let window = synthetic_window(config);
     let mut latency = Vec::new();
     let mut chunks = Vec::new();
+    let noise = crate::model::action_noise(config, 1, device);
     for precision in Precision::ALL {
         policy.set_inference_precision(precision);
         latency.push(Latency::measure(
@@ -78,9 +79,12 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
             options.infer_iterations,
         )?);
         let batch = policy.window_batch(&window)?;
-        tch::manual_seed(1);
         chunks.push(tch::no_grad(|| {
-            policy.sample_chunk(&batch, config.diffusion.inference_steps)
+            policy.denoise(
+                &batch,
+                noise.shallow_clone(),
+                config.diffusion.inference_steps,
+            )
         }));
     }
     let bf16_chunk_max_abs_diff = f64::try_from((&chunks[0] - &chunks[1]).abs().max())?;
@@ -251,9 +255,10 @@ mod tests {
         );
         assert!(report.infer_ms_median > 0.0 && report.infer_ms_p95 >= report.infer_ms_median);
         assert!(report.infer_ms_median_bf16 > 0.0);
-        // Random weights: bfloat16 rounding moves the chunk, but clipped sampling bounds it.
+        // Random weights: bfloat16 rounding moves the chunk a little; a wrong cast would move it
+        // across the action range.
         assert!(
-            report.bf16_chunk_max_abs_diff > 0.0 && report.bf16_chunk_max_abs_diff <= 2.0,
+            report.bf16_chunk_max_abs_diff > 0.0 && report.bf16_chunk_max_abs_diff < 0.5,
             "{}",
             report.bf16_chunk_max_abs_diff
         );
