@@ -22,6 +22,33 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8(output.stdout).expect("UTF-8 output")
 }
 
+/// `crease eval` of `checkpoint` on trousers/pref_1, then `extra`.
+fn eval_args<'a>(checkpoint: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "eval",
+        "--checkpoint",
+        checkpoint,
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+    ];
+    args.extend(extra);
+    args
+}
+
+/// The row `crease dataset checkpoints` lists for the checkpoint folder named `name`.
+fn catalog_checkpoint(dataset: &str, name: &str) -> serde_json::Value {
+    let listed = ok(&["dataset", "checkpoints", dataset, "--json"]);
+    let rows: serde_json::Value = serde_json::from_str(&listed).unwrap();
+    rows.as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["path"].as_str().unwrap().ends_with(name))
+        .unwrap_or_else(|| panic!("no checkpoint {name} in {listed}"))
+        .clone()
+}
+
 #[test]
 fn presets_are_printed_with_parameter_counts() {
     let text = ok(&["policy", "presets", "--json"]);
@@ -112,17 +139,7 @@ fn a_corrupt_checkpoint_is_reported_with_its_file() {
     let ckpt = dir.path().join("ckpt");
     std::fs::create_dir(&ckpt).unwrap();
     std::fs::write(ckpt.join("config.json"), "{ not json").unwrap();
-    let output = crease(&[
-        "eval",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--garment",
-        "trousers",
-        "--pref",
-        "pref_1",
-        "--runs",
-        "1",
-    ]);
+    let output = crease(&eval_args(ckpt.to_str().unwrap(), &["--runs", "1"]));
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
@@ -222,12 +239,8 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     // The catalog keeps every registration; it lists each path's newest, with its data.
     let listed = ok(&["dataset", "checkpoints", data, "--json"]);
     let checkpoints: serde_json::Value = serde_json::from_str(&listed).unwrap();
-    let checkpoints = checkpoints.as_array().unwrap();
-    assert_eq!(checkpoints.len(), 2, "{listed}");
-    let last = checkpoints
-        .iter()
-        .find(|c| c["path"].as_str().unwrap().ends_with("last"))
-        .unwrap();
+    assert_eq!(checkpoints.as_array().unwrap().len(), 2, "{listed}");
+    let last = catalog_checkpoint(data, "last");
     assert_eq!(last["step"], 4);
     assert_eq!(last["method"], "ddpm");
     assert_eq!(last["preference"], "pref_1");
@@ -236,66 +249,12 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
 
     // One short evaluation episode with the trained checkpoint.
     let best = out.join("best");
-    let text = ok(&[
-        "eval",
-        "--checkpoint",
-        best.to_str().unwrap(),
-        "--garment",
-        "trousers",
-        "--pref",
-        "pref_1",
-        "--runs",
-        "1",
-        "--json",
-    ]);
+    let best_s = best.to_str().unwrap();
+    let text = ok(&eval_args(best_s, &["--runs", "1", "--json"]));
     let report: serde_json::Value = serde_json::from_str(&text).unwrap();
     let score = report["score_mean"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&score), "{score}");
     assert_eq!(report["precision"], "f32");
-    // The score lands in the catalog of the dataset the checkpoint was trained on.
-    let listed = ok(&["dataset", "checkpoints", data, "--json"]);
-    let checkpoints: serde_json::Value = serde_json::from_str(&listed).unwrap();
-    let evaluated = checkpoints
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|c| c["path"].as_str().unwrap().ends_with("best"))
-        .unwrap();
-    assert_eq!(evaluated["evaluation"]["score_mean"].as_f64(), Some(score));
-    assert_eq!(evaluated["evaluation"]["runs"], 1);
-    // bfloat16 inference runs the same episode and says so.
-    let text = ok(&[
-        "eval",
-        "--checkpoint",
-        best.to_str().unwrap(),
-        "--garment",
-        "trousers",
-        "--pref",
-        "pref_1",
-        "--runs",
-        "1",
-        "--precision",
-        "bf16",
-        "--json",
-    ]);
-    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(report["precision"], "bf16");
-    let output = crease(&[
-        "eval",
-        "--checkpoint",
-        best.to_str().unwrap(),
-        "--garment",
-        "trousers",
-        "--pref",
-        "pref_1",
-        "--precision",
-        "f16",
-    ]);
-    let error = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && error.contains("use f32 or bf16"),
-        "{error}"
-    );
     assert_eq!(report["runs"].as_array().unwrap().len(), 1);
     assert!(
         report["end_reasons"]
@@ -305,6 +264,24 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
             .map(|v| v.as_u64().unwrap())
             .sum::<u64>()
             == 1
+    );
+    // The score lands in the catalog of the dataset the checkpoint was trained on.
+    let evaluated = catalog_checkpoint(data, "best");
+    assert_eq!(evaluated["evaluation"]["score_mean"].as_f64(), Some(score));
+    assert_eq!(evaluated["evaluation"]["runs"], 1);
+    // bfloat16 inference runs the same episode and says so.
+    let text = ok(&eval_args(
+        best_s,
+        &["--runs", "1", "--precision", "bf16", "--json"],
+    ));
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(report["precision"], "bf16");
+    assert_eq!(report["runs"].as_array().unwrap().len(), 1);
+    let output = crease(&eval_args(best_s, &["--precision", "f16"]));
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && error.contains("use f32 or bf16"),
+        "{error}"
     );
 
     // RKO from the reference: pref_1 demonstrations win, the pref_2 one is labelled a loser.
