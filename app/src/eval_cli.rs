@@ -204,7 +204,7 @@ pub(crate) fn load_for_sim(
     let device = policy::device::select_device();
     let (mut policy, _) = checkpoint::load(checkpoint_dir, device)
         .with_context(|| format!("loading checkpoint {}", checkpoint_dir.display()))?;
-    policy.set_inference_precision(precision);
+    policy.prepare_for_inference(precision);
     let library = match assets {
         Some(dir) => TaskLibrary::load_dir(dir),
         None => TaskLibrary::load_default(),

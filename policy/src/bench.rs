@@ -72,7 +72,7 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
     let mut chunks = Vec::new();
     let noise = crate::model::action_noise(config, 1, device);
     for precision in Precision::ALL {
-        policy.set_inference_precision(precision);
+        policy.prepare_for_inference(precision);
         latency.push(Latency::measure(
             &policy,
             &window,

@@ -101,8 +101,8 @@ pub fn save(
         training: training.clone(),
     };
     std::fs::write(staging.join(CONFIG), serde_json::to_string_pretty(&info)?)?;
-    policy.network.vs.save(staging.join(MODEL))?;
-    policy.ema.vs.save(staging.join(EMA))?;
+    write_weights(&policy.network.vs, &staging.join(MODEL))?;
+    write_weights(&policy.ema.vs, &staging.join(EMA))?;
     if let Some(optimizer) = optimizer {
         Tensor::write_safetensors(&optimizer.state(), staging.join(OPTIMIZER))?;
     }
@@ -178,6 +178,17 @@ pub fn load_optimizer(dir: &Path, optimizer: &mut AdamW) -> Result<bool> {
 /// The path of a checkpoint's EMA weights, for tools that read it directly.
 pub fn ema_path(dir: &Path) -> PathBuf {
     dir.join(EMA)
+}
+
+/// Writes a var store's weights as safetensors, in PyTorch's contiguous layout whatever layout
+/// inference gave them (see [`DiffusionPolicy::prepare_for_inference`]).
+fn write_weights(vs: &VarStore, path: &Path) -> Result<()> {
+    let weights: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(name, weight)| (name, weight.contiguous()))
+        .collect();
+    Tensor::write_safetensors(&weights, path).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Copies a safetensors file into a var store, checking that the names and shapes are exactly
@@ -275,9 +286,18 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(leftovers, vec![std::ffi::OsString::from("ckpt")]);
+        // A policy readied for f32 inference (channels-last trunks) saves the same weights.
+        let mut prepared = loaded;
+        prepared.prepare_for_inference(Precision::F32);
+        save(&path, &prepared, &record(), None).unwrap();
+        let (reloaded, _) = load(&path, Device::Cpu).unwrap();
+        let reloaded_ema = reloaded.ema.vs.variables();
+        for (name, weight) in policy.ema.vs.variables() {
+            assert!(reloaded_ema[&name].equal(&weight), "{name} differs");
+        }
         // Weights cast for inference are not written over the f32 checkpoint.
-        let mut inference_only = loaded;
-        inference_only.set_inference_precision(Precision::Bf16);
+        let mut inference_only = prepared;
+        inference_only.prepare_for_inference(Precision::Bf16);
         let error = save(&path, &inference_only, &record(), None)
             .unwrap_err()
             .to_string();

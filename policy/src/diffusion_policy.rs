@@ -175,10 +175,15 @@ impl DiffusionPolicy {
             .collect())
     }
 
-    /// Casts the EMA weights, which inference uses, to `precision`. The trained weights stay
-    /// f32; a policy kept for training should stay f32, since the EMA update mixes the two.
-    pub fn set_inference_precision(&mut self, precision: Precision) {
+    /// Readies the EMA weights, which inference uses: casts them to `precision` and, on the
+    /// CPU, lays the camera trunks' weights out channels-last. The trained weights stay as
+    /// they are; a policy kept for training should not be prepared, since the EMA update
+    /// mixes the two.
+    pub fn prepare_for_inference(&mut self, precision: Precision) {
         self.ema.vs.set_kind(precision.kind());
+        if self.device() == Device::Cpu {
+            self.ema.use_channels_last();
+        }
     }
 
     /// The number format inference runs in.
@@ -301,7 +306,7 @@ pub(crate) mod tests {
             tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
         };
         let f32_chunk = sample(&policy);
-        policy.set_inference_precision(Precision::Bf16);
+        policy.prepare_for_inference(Precision::Bf16);
         assert_eq!(policy.inference_precision(), Precision::Bf16);
         let bf16_chunk = sample(&policy);
         assert_eq!(bf16_chunk.kind(), Kind::Float, "DDIM runs in f32");
@@ -309,6 +314,33 @@ pub(crate) mod tests {
         // bf16 keeps 8 bits of mantissa: the chunk moves, but by rounding, not by a mistake.
         // Random weights here move it by 0.02 to 0.04.
         assert!(diff > 0.0 && diff < 0.2, "{diff}");
+    }
+
+    #[test]
+    fn f32_inference_on_channels_last_trunks_samples_the_same_chunk() {
+        let mut policy = tiny_policy();
+        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
+        let noise = action_noise(&policy.config, 1, Device::Cpu);
+        let sample = |policy: &DiffusionPolicy| {
+            tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
+        };
+        let before = sample(&policy);
+        policy.prepare_for_inference(Precision::F32);
+        let trunk_weights: Vec<Tensor> = policy
+            .ema
+            .vs
+            .variables()
+            .into_values()
+            // A 1x1 kernel's channels-last strides are also contiguous ones.
+            .filter(|w| w.dim() == 4 && w.size()[2] > 1)
+            .collect();
+        assert!(!trunk_weights.is_empty());
+        assert!(
+            trunk_weights.iter().all(|w| !w.is_contiguous()),
+            "laid out channels-last"
+        );
+        let diff = f64::try_from((sample(&policy) - before).abs().max()).unwrap();
+        assert!(diff < 1e-5, "{diff}");
     }
 
     #[test]

@@ -324,7 +324,7 @@ mod tests {
             .to_string();
         assert!(error.contains("reference"), "{error}");
         let mut inference_only = tiny_policy();
-        inference_only.set_inference_precision(Precision::Bf16);
+        inference_only.prepare_for_inference(Precision::Bf16);
         let error = Trainer::new(inference_only, None, Method::Ddpm)
             .unwrap_err()
             .to_string();

@@ -262,7 +262,7 @@ pub(super) fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
         let device = policy::device::select_device();
         let loaded = policy::checkpoint::load(&dir, device)
             .map(|(mut policy, _)| {
-                policy.set_inference_precision(precision);
+                policy.prepare_for_inference(precision);
                 (policy, purpose)
             })
             .map_err(|e| format!("{e:#}"));

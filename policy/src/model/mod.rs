@@ -142,6 +142,24 @@ impl Network {
         }
     }
 
+    /// Lays the 2-D convolution weights out channels-last (NHWC strides; same shapes and
+    /// values). oneDNN then runs the camera trunks without reordering the weights on every
+    /// call: the `paper` preset's encoders took half the time in f32 and two thirds in bf16
+    /// on the 2-core development machine.
+    pub fn use_channels_last(&mut self) {
+        tch::no_grad(|| {
+            for (_, mut weight) in self.vs.variables() {
+                if weight.dim() == 4 {
+                    let channels_last = weight
+                        .permute([0, 2, 3, 1])
+                        .contiguous()
+                        .permute([0, 3, 1, 2]);
+                    weight.set_data(&channels_last);
+                }
+            }
+        });
+    }
+
     /// Number of parameters whose names start with `prefix`.
     pub fn param_count(&self, prefix: &str) -> i64 {
         self.vs

@@ -44,9 +44,11 @@ fn conv1d(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> 
     }
 }
 
-/// `nn.Conv1d` computed as one matrix product over unfolded columns. At the U-Net's short
+/// `nn.Conv1d` computed as one matrix product over unfolded windows. At the U-Net's short
 /// sequences (4 to 16 steps) and small batches, libtorch's convolution kernels are several
-/// times slower than a GEMM that reads the weights once.
+/// times slower than a GEMM that reads the weights once. The product is taken as
+/// `windows (B * L', C * k) x weightᵀ`, the form of `nn.Linear`: with a handful of rows,
+/// oneDNN streams the weights about 1.3x faster in bf16 this way than as `weight x windows`.
 #[derive(Debug)]
 struct Conv1d {
     /// (out, in, kernel), PyTorch's layout.
@@ -61,25 +63,67 @@ impl Module for Conv1d {
         let size = self.weight.size();
         let (out, input, k) = (size[0], size[1], size[2]);
         let b = x.size()[0];
-        let cols = if k == 1 && self.stride == 1 {
+        let padded = if self.padding > 0 {
+            x.constant_pad_nd([self.padding, self.padding])
+        } else {
             x.shallow_clone()
-        } else {
-            // (B, C, L) -> (B, C * k, L') windows, channel-major like the weight, in one call.
-            let l = x.size()[2];
-            x.reshape([b, input, 1, l])
-                .im2col([1, k], [1, 1], [0, self.padding], [1, self.stride])
         };
-        let l = cols.size()[2];
-        let cols = if b == 1 {
-            cols.view([input * k, l])
-        } else {
-            cols.transpose(0, 1).reshape([input * k, b * l])
-        };
-        let y = self
-            .bias
-            .view([-1, 1])
-            .addmm(&self.weight.view([out, input * k]), &cols);
-        y.view([out, b, l]).transpose(0, 1)
+        // (B, C, L', k) windows as a view, then one copy to rows of (channel, tap), the
+        // order of the weight's columns.
+        let windows = padded.unfold(2, k, self.stride);
+        let l = windows.size()[2];
+        let rows = windows.permute([0, 2, 1, 3]).reshape([b * l, input * k]);
+        let y = rows.linear(&self.weight.view([out, input * k]), Some(&self.bias));
+        y.view([b, l, out]).transpose(1, 2)
+    }
+}
+
+/// `nn.ConvTranspose1d` as one matrix product and an overlap-add (`col2im`): every input
+/// step contributes `kernel` output steps. Three times faster than libtorch's transposed
+/// convolution at the U-Net's shapes.
+#[derive(Debug)]
+struct ConvTranspose1d {
+    /// (in, out, kernel), PyTorch's layout.
+    weight: Tensor,
+    bias: Tensor,
+    stride: i64,
+    padding: i64,
+}
+
+impl ConvTranspose1d {
+    fn new(path: nn::Path, channels: i64, k: i64, stride: i64, padding: i64) -> Self {
+        // PyTorch's fan-in for a transposed convolution is weight.size(1) * k.
+        let init = torch_default_init(channels * k);
+        ConvTranspose1d {
+            weight: path.var("weight", &[channels, channels, k], init),
+            bias: path.var("bias", &[channels], init),
+            stride,
+            padding,
+        }
+    }
+}
+
+impl Module for ConvTranspose1d {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let size = self.weight.size();
+        let (input, out, k) = (size[0], size[1], size[2]);
+        let l = x.size()[2];
+        let length = (l - 1) * self.stride - 2 * self.padding + k;
+        // (B, L, in) x (in, out * k) -> per input step, the k output steps of each channel.
+        let contributions = x
+            .transpose(1, 2)
+            .matmul(&self.weight.view([input, out * k]))
+            .transpose(1, 2);
+        contributions
+            .col2im(
+                [1, length],
+                [1, k],
+                [1, 1],
+                [0, self.padding],
+                [1, self.stride],
+            )
+            .squeeze_dim(2)
+            + self.bias.view([1, -1, 1])
     }
 }
 
@@ -191,7 +235,7 @@ pub struct ConditionalUnet1D {
     step_encoder: [nn::Linear; 2],
     down_modules: Vec<Level<Option<Conv1d>>>,
     mid_modules: Vec<ResidualBlock>,
-    up_modules: Vec<Level<nn::ConvTranspose1D>>,
+    up_modules: Vec<Level<ConvTranspose1d>>,
     final_block: Conv1dBlock,
     final_conv: Conv1d,
 }
@@ -248,20 +292,7 @@ impl ConditionalUnet1D {
                 let level = &up / index;
                 // Chi's `is_last` test never holds on the up path (it has one level fewer),
                 // so every up level upsamples.
-                let init = torch_default_init(dim_in * 4);
-                let upsample = nn::conv_transpose1d(
-                    &level / 2 / "conv",
-                    dim_in,
-                    dim_in,
-                    4,
-                    nn::ConvTransposeConfig {
-                        stride: 2,
-                        padding: 1,
-                        ws_init: init,
-                        bs_init: init,
-                        ..Default::default()
-                    },
-                );
+                let upsample = ConvTranspose1d::new(&level / 2 / "conv", dim_in, 4, 2, 1);
                 (
                     ResidualBlock::new(&level / 0, dim_out * 2, dim_in, cond_dim, k, groups),
                     ResidualBlock::new(&level / 1, dim_in, dim_in, cond_dim, k, groups),
@@ -421,6 +452,21 @@ mod tests {
             assert_eq!(got.size(), expected.size());
             let diff = f64::try_from((got - expected).abs().max()).unwrap();
             assert!(diff < 1e-5, "k {k} stride {stride}: {diff}");
+        }
+    }
+
+    #[test]
+    fn the_gemm_transposed_convolution_matches_libtorch() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let up = ConvTranspose1d::new(vs.root() / "up", 6, 4, 2, 1);
+        for (b, l) in [(1, 4), (3, 8)] {
+            let x = Tensor::randn([b, 6, l], (Kind::Float, Device::Cpu));
+            let expected = x.conv_transpose1d(&up.weight, Some(&up.bias), [2], [1], [0], 1, [1]);
+            let got = up.forward(&x);
+            assert_eq!(got.size(), vec![b, 6, 2 * l]);
+            let diff = f64::try_from((got - expected).abs().max()).unwrap();
+            assert!(diff < 1e-5, "batch {b}, length {l}: {diff}");
         }
     }
 
