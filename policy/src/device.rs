@@ -21,9 +21,28 @@ pub fn load_cuda_library() {
 /// shared with other jobs, where OpenMP threads that wait on each other lose most of their time).
 pub const THREADS_ENV: &str = "CREASE_TORCH_THREADS";
 
+/// Makes glibc's allocator keep freed memory for reuse rather than hand large blocks back to
+/// the kernel. libtorch frees and allocates the same large tensors on every training step;
+/// with glibc's defaults each block over the mmap threshold went back to the kernel and came
+/// back as fresh pages, zeroed on first touch: 12.8% of a `paper` training run's samples were
+/// kernel time, and the bench's training figures rose 8 to 16% without it. The process keeps
+/// its peak heap instead. Returns whether the allocator took the settings (only glibc has
+/// them).
+pub fn keep_freed_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes the allocator's thresholds; any value is valid.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0) == 1
+            && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    false
+}
+
 /// CUDA device 0 if available, else the CPU; sets torch's CPU threads to the core count (or to
-/// `$CREASE_TORCH_THREADS`).
+/// `$CREASE_TORCH_THREADS`) and keeps freed memory for reuse ([`keep_freed_memory`]).
 pub fn select_device() -> Device {
+    keep_freed_memory();
     load_cuda_library();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = std::env::var(THREADS_ENV)
@@ -44,5 +63,36 @@ pub fn describe(device: Device) -> String {
     match device {
         Device::Cuda(index) => format!("cuda:{index}"),
         _ => format!("cpu ({} threads)", tch::get_num_threads()),
+    }
+}
+
+#[cfg(all(test, target_os = "linux", target_env = "gnu"))]
+mod tests {
+    use super::*;
+
+    /// Minor page faults of the calling thread so far.
+    fn page_faults() -> i64 {
+        // SAFETY: getrusage fills the zeroed struct it is given.
+        unsafe {
+            let mut usage: libc::rusage = std::mem::zeroed();
+            libc::getrusage(libc::RUSAGE_THREAD, &mut usage);
+            usage.ru_minflt
+        }
+    }
+
+    #[test]
+    fn freed_large_blocks_are_reused_without_fresh_pages() {
+        assert!(keep_freed_memory(), "glibc takes the settings");
+        // Over glibc's largest automatic mmap threshold (32 MiB), so that its defaults would
+        // map and unmap the block every time, and under a thread arena's heap size (64 MiB),
+        // which glibc maps whatever the settings (tests run on threads).
+        const SIZE: usize = 48 << 20;
+        drop(std::hint::black_box(vec![1u8; SIZE]));
+        let before = page_faults();
+        let again = std::hint::black_box(vec![2u8; SIZE]);
+        let faults = page_faults() - before;
+        assert_eq!(again[SIZE - 1], 2);
+        // Fresh pages would fault once per 4 KiB page: 12288 times.
+        assert!(faults < (SIZE / 4096 / 4) as i64, "{faults} page faults");
     }
 }
