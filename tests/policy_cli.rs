@@ -98,6 +98,9 @@ fn bench_prints_every_figure_as_json() {
         "infer_ms_median_bf16",
         "infer_ms_p95_bf16",
         "bf16_chunk_max_abs_diff",
+        "infer_ms_median_int8",
+        "infer_ms_p95_int8",
+        "int8_chunk_max_abs_diff",
         "train_samples_per_s",
         "train_samples_per_s_rko",
     ] {
@@ -269,18 +272,20 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let evaluated = catalog_checkpoint(data, "best");
     assert_eq!(evaluated["evaluation"]["score_mean"].as_f64(), Some(score));
     assert_eq!(evaluated["evaluation"]["runs"], 1);
-    // bfloat16 inference runs the same episode and says so.
-    let text = ok(&eval_args(
-        best_s,
-        &["--runs", "1", "--precision", "bf16", "--json"],
-    ));
-    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(report["precision"], "bf16");
-    assert_eq!(report["runs"].as_array().unwrap().len(), 1);
+    // bfloat16 and int8 inference run the same episode and say so.
+    for precision in ["bf16", "int8"] {
+        let text = ok(&eval_args(
+            best_s,
+            &["--runs", "1", "--precision", precision, "--json"],
+        ));
+        let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(report["precision"], precision);
+        assert_eq!(report["runs"].as_array().unwrap().len(), 1);
+    }
     let output = crease(&eval_args(best_s, &["--precision", "f16"]));
     let error = String::from_utf8_lossy(&output.stderr);
     assert!(
-        !output.status.success() && error.contains("use f32 or bf16"),
+        !output.status.success() && error.contains("use f32, bf16 or int8"),
         "{error}"
     );
 

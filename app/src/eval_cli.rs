@@ -39,18 +39,18 @@ pub struct EvalArgs {
     /// Folder with garment files. Default: $CREASE_ASSETS, else ./assets, else built in.
     #[arg(long)]
     assets: Option<PathBuf>,
-    /// Number format of inference: f32 as trained, or bf16 (about twice as fast on CPUs with
-    /// bf16 units).
+    /// Number format of inference: f32 as trained; bf16 (about half the time on CPUs with bf16
+    /// units); int8, bf16 with int8 U-Net weights (faster again on the CPU).
     #[arg(long, default_value = "f32", value_parser = parse_precision)]
     precision: Precision,
 }
 
-/// Parses `f32` or `bf16`.
+/// Parses `f32`, `bf16` or `int8`.
 pub(crate) fn parse_precision(text: &str) -> Result<Precision, String> {
     Precision::ALL
         .into_iter()
         .find(|p| p.name() == text)
-        .ok_or_else(|| format!("`{text}` is not a precision: use f32 or bf16"))
+        .ok_or_else(|| format!("`{text}` is not a precision: use f32, bf16 or int8"))
 }
 
 /// What [`evaluate`] rolls out: a checkpoint on one task, `runs` seeds from `first_seed`.

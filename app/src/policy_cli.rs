@@ -115,6 +115,10 @@ fn run_bench(args: BenchArgs) -> Result<()> {
             report.infer_ms_median_bf16, report.infer_ms_p95_bf16, report.bf16_chunk_max_abs_diff
         );
         println!(
+            "inference in int8: {:.1} ms median, {:.1} ms p95; chunk within {:.4} of f32",
+            report.infer_ms_median_int8, report.infer_ms_p95_int8, report.int8_chunk_max_abs_diff
+        );
+        println!(
             "training at batch {}: {:.2} samples/s DDPM, {:.2} samples/s RKO",
             report.train_batch, report.train_samples_per_s, report.train_samples_per_s_rko
         );

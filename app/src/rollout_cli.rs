@@ -53,7 +53,7 @@ pub struct RolloutArgs {
     /// Garment assets directory (default: the built-in assets or CREASE_ASSETS).
     #[arg(long)]
     assets: Option<PathBuf>,
-    /// Number format of inference: f32 as trained, or bf16.
+    /// Number format of inference: f32 as trained, bf16 or int8 (see `crease eval --help`).
     #[arg(long, default_value = "f32", value_parser = crate::eval_cli::parse_precision)]
     precision: policy::Precision,
     #[arg(long)]

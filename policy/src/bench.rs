@@ -53,6 +53,11 @@ pub struct BenchReport {
     /// Largest difference between the f32 and bfloat16 chunks from the same noise, in
     /// normalised action units (actions span [-1, 1]).
     pub bf16_chunk_max_abs_diff: f64,
+    /// The chunk with bf16 weights and int8 U-Net products ([`Precision::Int8`]).
+    pub infer_ms_median_int8: f64,
+    pub infer_ms_p95_int8: f64,
+    /// As `bf16_chunk_max_abs_diff`, for the int8 chunk.
+    pub int8_chunk_max_abs_diff: f64,
     pub ddim_steps: usize,
     pub train_batch: usize,
     pub train_samples_per_s: f64,
@@ -87,7 +92,9 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
             )
         }));
     }
-    let bf16_chunk_max_abs_diff = f64::try_from((&chunks[0] - &chunks[1]).abs().max())?;
+    let from_f32 = |chunk: &Tensor| f64::try_from((&chunks[0] - chunk).abs().max());
+    let bf16_chunk_max_abs_diff = from_f32(&chunks[1])?;
+    let int8_chunk_max_abs_diff = from_f32(&chunks[2])?;
     drop(policy);
 
     let batch = synthetic_batch(config, options.train_batch as i64, device);
@@ -109,6 +116,9 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         infer_ms_median_bf16: latency[1].median_ms,
         infer_ms_p95_bf16: latency[1].p95_ms,
         bf16_chunk_max_abs_diff,
+        infer_ms_median_int8: latency[2].median_ms,
+        infer_ms_p95_int8: latency[2].p95_ms,
+        int8_chunk_max_abs_diff,
         ddim_steps: config.diffusion.inference_steps,
         train_batch: options.train_batch,
         train_samples_per_s,
@@ -254,14 +264,15 @@ mod tests {
             report.params_unet + report.params_encoders
         );
         assert!(report.infer_ms_median > 0.0 && report.infer_ms_p95 >= report.infer_ms_median);
-        assert!(report.infer_ms_median_bf16 > 0.0);
-        // Random weights: bfloat16 rounding moves the chunk a little; a wrong cast would move it
-        // across the action range.
-        assert!(
-            report.bf16_chunk_max_abs_diff > 0.0 && report.bf16_chunk_max_abs_diff < 0.5,
-            "{}",
-            report.bf16_chunk_max_abs_diff
-        );
+        assert!(report.infer_ms_median_bf16 > 0.0 && report.infer_ms_median_int8 > 0.0);
+        // Random weights: rounding moves the chunk a little; a wrong cast would move it across
+        // the action range.
+        for diff in [
+            report.bf16_chunk_max_abs_diff,
+            report.int8_chunk_max_abs_diff,
+        ] {
+            assert!(diff > 0.0 && diff < 0.5, "{diff}");
+        }
         assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
         assert_eq!(report.ddim_steps, 10);
     }

@@ -176,14 +176,19 @@ impl DiffusionPolicy {
     }
 
     /// Readies the EMA weights, which inference uses: casts them to `precision` and, on the
-    /// CPU, lays the camera trunks' weights out channels-last. The trained weights stay as
-    /// they are; a policy kept for training should not be prepared, since the EMA update
-    /// mixes the two.
+    /// CPU, lays the camera trunks' weights out channels-last (and for int8 rounds the U-Net's
+    /// convolution weights). The trained weights stay as they are; a policy kept for training
+    /// should not be prepared, since the EMA update mixes the two.
     pub fn prepare_for_inference(&mut self, precision: Precision) {
         self.ema.vs.set_kind(precision.kind());
-        if self.device() == Device::Cpu {
+        let on_cpu = self.device() == Device::Cpu;
+        if on_cpu {
             self.ema.use_channels_last();
         }
+        self.ema
+            .model
+            .unet
+            .use_int8_weights(on_cpu && precision == Precision::Int8);
     }
 
     /// The number format inference runs in.
@@ -314,6 +319,26 @@ pub(crate) mod tests {
         // bf16 keeps 8 bits of mantissa: the chunk moves, but by rounding, not by a mistake.
         // Random weights here move it by 0.02 to 0.04.
         assert!(diff > 0.0 && diff < 0.2, "{diff}");
+    }
+
+    #[test]
+    fn int8_inference_rounds_the_unet_weights_and_samples_close_to_bf16() {
+        let mut policy = tiny_policy();
+        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
+        let noise = action_noise(&policy.config, 1, Device::Cpu);
+        let sample = |policy: &DiffusionPolicy| {
+            tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
+        };
+        policy.prepare_for_inference(Precision::Bf16);
+        let bf16_chunk = sample(&policy);
+        policy.prepare_for_inference(Precision::Int8);
+        assert_eq!(policy.inference_precision(), Precision::Int8);
+        let diff = f64::try_from((sample(&policy) - &bf16_chunk).abs().max()).unwrap();
+        assert!(diff > 0.0 && diff < 0.2, "{diff}");
+        // Back to bf16, the int8 copies go and the bf16 chunk returns.
+        policy.prepare_for_inference(Precision::Bf16);
+        assert_eq!(policy.inference_precision(), Precision::Bf16);
+        assert!(sample(&policy).equal(&bf16_chunk));
     }
 
     #[test]

@@ -23,25 +23,31 @@ pub enum Precision {
     #[default]
     F32,
     Bf16,
+    /// bf16, with the U-Net's convolution weights also rounded to int8 per output channel for
+    /// the products of at most four rows (batch 1 at the U-Net's deepest levels, most of its
+    /// weights), where libtorch's weight-only int8 kernel reads half the bytes. CPU only;
+    /// elsewhere it is bf16.
+    Int8,
 }
 
 impl Precision {
-    /// Both formats, f32 first.
-    pub const ALL: [Precision; 2] = [Precision::F32, Precision::Bf16];
+    /// Every format, from the most exact.
+    pub const ALL: [Precision; 3] = [Precision::F32, Precision::Bf16, Precision::Int8];
 
-    /// The tensor kind of the format.
+    /// The tensor kind of the format's activations (and of its weights, bar int8 ones).
     pub fn kind(self) -> Kind {
         match self {
             Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
+            Precision::Bf16 | Precision::Int8 => Kind::BFloat16,
         }
     }
 
-    /// The name used on the command line and in reports (`f32`, `bf16`).
+    /// The name used on the command line and in reports (`f32`, `bf16`, `int8`).
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 }
@@ -137,6 +143,7 @@ impl Network {
     /// The number format of the weights.
     pub fn precision(&self) -> Precision {
         match self.vs.kind() {
+            Kind::BFloat16 if self.model.unet.uses_int8_weights() => Precision::Int8,
             Kind::BFloat16 => Precision::Bf16,
             _ => Precision::F32,
         }

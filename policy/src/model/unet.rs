@@ -41,6 +41,7 @@ fn conv1d(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> 
         bias: path.var("bias", &[o], init),
         stride,
         padding,
+        int8: None,
     }
 }
 
@@ -56,6 +57,35 @@ struct Conv1d {
     bias: Tensor,
     stride: i64,
     padding: i64,
+    /// The weight rounded for [`crate::Precision::Int8`], when inference uses it.
+    int8: Option<Int8Weight>,
+}
+
+/// Products with at most this many rows use the int8 weight. libtorch's int8 kernel took 0.6
+/// to 0.7 of bf16's time at four rows and 0.4 at one, but longer than bf16 from eight rows on
+/// (a 1024 x 5120 weight, both threads).
+const INT8_MAX_ROWS: i64 = 4;
+
+/// A convolution weight rounded to int8 per output channel (symmetric, scale max |w| / 127),
+/// as libtorch's `_weight_int8pack_mm` takes it: (out, in * k) values and (out,) scales.
+#[derive(Debug)]
+struct Int8Weight {
+    values: Tensor,
+    scales: Tensor,
+}
+
+impl Int8Weight {
+    fn of(weight: &Tensor) -> Self {
+        tch::no_grad(|| {
+            let w = weight.reshape([weight.size()[0], -1]).to_kind(Kind::Float);
+            // A zero row keeps a tiny scale (and zero values) rather than dividing by zero.
+            let scales = (w.abs().amax([1i64].as_slice(), true) / 127.0).clamp_min(1e-30);
+            Int8Weight {
+                values: (&w / &scales).round().to_kind(Kind::Int8).contiguous(),
+                scales: scales.view([-1]).to_kind(weight.kind()),
+            }
+        })
+    }
 }
 
 impl Module for Conv1d {
@@ -73,7 +103,14 @@ impl Module for Conv1d {
         let windows = padded.unfold(2, k, self.stride);
         let l = windows.size()[2];
         let rows = windows.permute([0, 2, 1, 3]).reshape([b * l, input * k]);
-        let y = rows.linear(&self.weight.view([out, input * k]), Some(&self.bias));
+        let y = match &self.int8 {
+            Some(int8) if b * l <= INT8_MAX_ROWS && rows.kind() == int8.scales.kind() => {
+                rows.contiguous()
+                    .internal_weight_int8pack_mm(&int8.values, &int8.scales)
+                    + &self.bias
+            }
+            _ => rows.linear(&self.weight.view([out, input * k]), Some(&self.bias)),
+        };
         y.view([b, l, out]).transpose(1, 2)
     }
 }
@@ -170,6 +207,13 @@ impl ResidualBlock {
             residual_conv: (i != o).then(|| conv1d(&path / "residual_conv", i, o, 1, 1, 0)),
             out_channels: o,
         }
+    }
+
+    fn convs_mut(&mut self) -> impl Iterator<Item = &mut Conv1d> {
+        let [first, second] = &mut self.blocks;
+        [&mut first.conv, &mut second.conv]
+            .into_iter()
+            .chain(self.residual_conv.as_mut())
     }
 
     /// FiLM parameters for a batch of conditions: (scale, bias), each (N, C, 1).
@@ -358,6 +402,36 @@ impl ConditionalUnet1D {
         self.forward_conditioned(sample, &self.condition(timesteps, global_cond))
     }
 
+    /// Rounds (`true`) or drops (`false`) the int8 copies of the convolution weights that
+    /// [`crate::Precision::Int8`] multiplies with.
+    pub fn use_int8_weights(&mut self, on: bool) {
+        for conv in self.convs_mut() {
+            conv.int8 = on.then(|| Int8Weight::of(&conv.weight));
+        }
+    }
+
+    /// Whether the convolutions hold int8 weights.
+    pub fn uses_int8_weights(&self) -> bool {
+        self.final_conv.int8.is_some()
+    }
+
+    fn convs_mut(&mut self) -> Vec<&mut Conv1d> {
+        let mut convs = Vec::new();
+        for (first, second, downsample) in &mut self.down_modules {
+            convs.extend(first.convs_mut().chain(second.convs_mut()));
+            convs.extend(downsample.as_mut());
+        }
+        for block in &mut self.mid_modules {
+            convs.extend(block.convs_mut());
+        }
+        for (first, second, _) in &mut self.up_modules {
+            convs.extend(first.convs_mut().chain(second.convs_mut()));
+        }
+        convs.push(&mut self.final_block.conv);
+        convs.push(&mut self.final_conv);
+        convs
+    }
+
     fn blocks(&self) -> impl Iterator<Item = &ResidualBlock> {
         let down = self.down_modules.iter().flat_map(|(a, b, _)| [a, b]);
         let up = self.up_modules.iter().flat_map(|(a, b, _)| [a, b]);
@@ -453,6 +527,30 @@ mod tests {
             let diff = f64::try_from((got - expected).abs().max()).unwrap();
             assert!(diff < 1e-5, "k {k} stride {stride}: {diff}");
         }
+    }
+
+    #[test]
+    fn int8_products_use_the_weight_rounded_per_output_channel_up_to_four_rows() {
+        tch::manual_seed(6);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut conv = conv1d(vs.root() / "c", 6, 4, 5, 1, 2);
+        let exact =
+            |x: &Tensor, weight: &Tensor| x.conv1d(weight, Some(&conv.bias), [1], [2], [1], 1);
+        conv.int8 = Some(Int8Weight::of(&conv.weight));
+        let int8 = conv.int8.as_ref().unwrap();
+        let rounded =
+            (int8.values.to_kind(Kind::Float) * int8.scales.view([-1, 1])).view([4, 6, 5]);
+        let diff = |a: Tensor, b: Tensor| f64::try_from((a - b).abs().max()).unwrap();
+        tch::no_grad(|| {
+            let short = Tensor::randn([1, 6, 4], (Kind::Float, Device::Cpu));
+            let got = conv.forward(&short);
+            assert!(diff(got.shallow_clone(), exact(&short, &rounded)) < 1e-4);
+            let rounding = diff(got, exact(&short, &conv.weight));
+            assert!(rounding > 0.0 && rounding < 0.05, "{rounding}");
+            // Eight rows take the f32 weight.
+            let long = Tensor::randn([1, 6, 8], (Kind::Float, Device::Cpu));
+            assert!(diff(conv.forward(&long), exact(&long, &conv.weight)) < 1e-5);
+        });
     }
 
     #[test]
