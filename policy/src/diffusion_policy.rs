@@ -302,14 +302,20 @@ pub(crate) mod tests {
         assert!(actions.iter().all(|a| a.len() == 10));
     }
 
+    /// Samples a chunk for `policy`'s tiny window from one fixed noise tensor, for comparing
+    /// inference formats (seeding torch's global generator would race other tests).
+    fn fixed_noise_sampler(
+        policy: &DiffusionPolicy,
+    ) -> impl Fn(&DiffusionPolicy) -> Tensor + use<> {
+        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
+        let noise = action_noise(&policy.config, 1, Device::Cpu);
+        move |policy| tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
+    }
+
     #[test]
     fn bf16_inference_samples_close_to_f32_from_the_same_noise() {
         let mut policy = tiny_policy();
-        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
-        let noise = action_noise(&policy.config, 1, Device::Cpu);
-        let sample = |policy: &DiffusionPolicy| {
-            tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
-        };
+        let sample = fixed_noise_sampler(&policy);
         let f32_chunk = sample(&policy);
         policy.prepare_for_inference(Precision::Bf16);
         assert_eq!(policy.inference_precision(), Precision::Bf16);
@@ -324,11 +330,7 @@ pub(crate) mod tests {
     #[test]
     fn int8_inference_rounds_the_unet_weights_and_samples_close_to_bf16() {
         let mut policy = tiny_policy();
-        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
-        let noise = action_noise(&policy.config, 1, Device::Cpu);
-        let sample = |policy: &DiffusionPolicy| {
-            tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
-        };
+        let sample = fixed_noise_sampler(&policy);
         policy.prepare_for_inference(Precision::Bf16);
         let bf16_chunk = sample(&policy);
         policy.prepare_for_inference(Precision::Int8);
@@ -344,11 +346,7 @@ pub(crate) mod tests {
     #[test]
     fn f32_inference_on_channels_last_trunks_samples_the_same_chunk() {
         let mut policy = tiny_policy();
-        let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
-        let noise = action_noise(&policy.config, 1, Device::Cpu);
-        let sample = |policy: &DiffusionPolicy| {
-            tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
-        };
+        let sample = fixed_noise_sampler(&policy);
         let before = sample(&policy);
         policy.prepare_for_inference(Precision::F32);
         let trunk_weights: Vec<Tensor> = policy
