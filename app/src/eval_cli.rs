@@ -39,8 +39,8 @@ pub struct EvalArgs {
     /// Folder with garment files. Default: $CREASE_ASSETS, else ./assets, else built in.
     #[arg(long)]
     assets: Option<PathBuf>,
-    /// Number format of inference: f32 as trained; bf16 (about half the time on CPUs with bf16
-    /// units); int8, bf16 with int8 U-Net weights (faster again on the CPU).
+    /// Number format of inference: f32 as trained; bf16 (for the paper preset about half the
+    /// time on CPUs with bf16 units); int8, bf16 with int8 U-Net weights (faster again there).
     #[arg(long, default_value = "f32", value_parser = parse_precision)]
     precision: Precision,
 }

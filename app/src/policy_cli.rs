@@ -110,14 +110,25 @@ fn run_bench(args: BenchArgs) -> Result<()> {
             "inference: {:.1} ms median, {:.1} ms p95 per chunk ({} DDIM steps)",
             report.infer_ms_median, report.infer_ms_p95, report.ddim_steps
         );
-        println!(
-            "inference in bf16: {:.1} ms median, {:.1} ms p95; chunk within {:.4} of f32",
-            report.infer_ms_median_bf16, report.infer_ms_p95_bf16, report.bf16_chunk_max_abs_diff
-        );
-        println!(
-            "inference in int8: {:.1} ms median, {:.1} ms p95; chunk within {:.4} of f32",
-            report.infer_ms_median_int8, report.infer_ms_p95_int8, report.int8_chunk_max_abs_diff
-        );
+        let reduced = [
+            (
+                "bf16",
+                report.infer_ms_median_bf16,
+                report.infer_ms_p95_bf16,
+                report.bf16_chunk_max_abs_diff,
+            ),
+            (
+                "int8",
+                report.infer_ms_median_int8,
+                report.infer_ms_p95_int8,
+                report.int8_chunk_max_abs_diff,
+            ),
+        ];
+        for (format, median, p95, diff) in reduced {
+            println!(
+                "inference in {format}: {median:.1} ms median, {p95:.1} ms p95; chunk within {diff:.4} of f32"
+            );
+        }
         println!(
             "training at batch {}: {:.2} samples/s DDPM, {:.2} samples/s RKO",
             report.train_batch, report.train_samples_per_s, report.train_samples_per_s_rko

@@ -206,7 +206,7 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 precision.name(),
             );
         }
-        ui.label(RichText::new("(bf16, int8: faster on CPUs with bf16 units)").weak());
+        ui.label(RichText::new("(bf16, int8: faster for the paper preset)").weak());
     });
     ui.horizontal(|ui| {
         let chosen = app.operate.selected.clone();
