@@ -25,9 +25,9 @@ pub const THREADS_ENV: &str = "CREASE_TORCH_THREADS";
 /// the kernel. libtorch frees and allocates the same large tensors on every training step;
 /// with glibc's defaults each block over the mmap threshold went back to the kernel and came
 /// back as fresh pages, zeroed on first touch: 12.8% of a `paper` training run's samples were
-/// kernel time, and the bench's training figures rose 8 to 16% without it. The process keeps
-/// its peak heap instead. Returns whether the allocator took the settings (only glibc has
-/// them).
+/// kernel time. With these settings the bench's DDPM throughput rose 12 to 27% and RKO's 6 to
+/// 11% (three alternating pairs). The process keeps its peak heap instead. Returns whether the
+/// allocator took the settings (only glibc has them).
 pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes the allocator's thresholds; any value is valid.
