@@ -1,5 +1,6 @@
 """LeRobot DiffusionPolicy with crease's `paper` shapes: inference latency of one chunk at batch 1
-(10 DDIM steps, encoders included) and training samples/s at batch 8 with its own Adam preset."""
+(10 DDIM steps, encoders included) and training samples/s at batch 8 with its own Adam preset, in
+f32 and with its `use_amp` (bf16 autocast on CPU)."""
 import json, time, sys, torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -42,13 +43,19 @@ optimizer = config.get_optimizer_preset().build(policy.parameters())
 batch = obs(8)
 batch["action"] = torch.rand(8, 16, 10) * 2 - 1
 batch["action_is_pad"] = torch.zeros(8, 16, dtype=torch.bool)
-def step():
-    loss, _ = policy.forward(dict(batch))
+def step(amp):
+    # LeRobot's `use_amp`: autocast around the forward pass, bf16 on CPU.
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+        loss, _ = policy.forward(dict(batch))
     optimizer.zero_grad(); loss.backward(); optimizer.step()
-step()
-seconds = []
-for _ in range(7):
-    t = time.perf_counter(); step(); seconds.append(time.perf_counter() - t)
+rates = {}
+for amp in (False, True):
+    step(amp)
+    seconds = []
+    for _ in range(7):
+        t = time.perf_counter(); step(amp); seconds.append(time.perf_counter() - t)
+    rates[amp] = 8 / median(seconds)
 print(json.dumps({"params_total": params, "infer_ms_median": median(ms), "infer_ms_p95": ms[round(0.95 * (len(ms) - 1))],
-                  "train_samples_per_s": 8 / median(seconds), "optimizer": type(optimizer).__name__,
+                  "train_samples_per_s": rates[False], "train_samples_per_s_amp": rates[True],
+                  "optimizer": type(optimizer).__name__,
                   "torch": torch.__version__, "threads": torch.get_num_threads()}, indent=2))

@@ -103,6 +103,8 @@ fn bench_prints_every_figure_as_json() {
         "int8_chunk_max_abs_diff",
         "train_samples_per_s",
         "train_samples_per_s_rko",
+        "train_samples_per_s_bf16",
+        "train_samples_per_s_rko_bf16",
     ] {
         assert!(
             report[key].as_f64().unwrap() > 0.0,
@@ -134,6 +136,20 @@ fn unknown_presets_and_methods_are_refused_clearly() {
     ]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("rko-norw"));
+    let output = crease(&[
+        "train",
+        "--dataset",
+        "nowhere",
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--precision",
+        "int8",
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("`int8` is an inference format"), "{stderr}");
 }
 
 #[test]
@@ -204,6 +220,7 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
         serde_json::from_str(&std::fs::read_to_string(out.join("last/config.json")).unwrap())
             .unwrap();
     assert_eq!(info["training"]["step"], 2);
+    assert_eq!(info["training"]["precision"], "f32");
     assert_eq!(
         info["training"]["training_episodes"]
             .as_array()
@@ -323,11 +340,14 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
         "2",
         "--out",
         tuned.to_str().unwrap(),
+        "--precision",
+        "bf16",
     ]);
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tuned.join("best/config.json")).unwrap())
             .unwrap();
     assert_eq!(info["training"]["method"], "rko");
+    assert_eq!(info["training"]["precision"], "bf16");
     assert_eq!(
         info["policy"],
         serde_json::from_str::<serde_json::Value>(

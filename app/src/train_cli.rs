@@ -21,7 +21,7 @@ use policy::loss::{self, Method};
 use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
-use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig};
+use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig, Precision};
 use recorder::{
     Catalog, CheckpointEntry, DataRole, Dataset, EpisodeRow, EpisodeSource, EvaluationRecord,
     LabelOutcome, TrainingData,
@@ -78,6 +78,18 @@ pub struct TrainArgs {
     pub resume: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Number format of training: f32, or bf16 (mixed precision: bf16 activations over the
+    /// f32 weights; faster for the paper preset on CPUs with bf16 units).
+    #[arg(long, default_value = "f32", value_parser = parse_training_precision)]
+    pub precision: Precision,
+}
+
+/// Parses `f32` or `bf16`; int8 is an inference format.
+fn parse_training_precision(text: &str) -> Result<Precision, String> {
+    match crate::eval_cli::parse_precision(text)? {
+        Precision::Int8 => Err("`int8` is an inference format: train in f32 or bf16".into()),
+        precision => Ok(precision),
+    }
 }
 
 /// The checkpoint index `crease train` keeps in its output folder.
@@ -409,6 +421,7 @@ pub fn train_dataset(
         _ => None,
     };
     let mut trainer = Trainer::new(policy, reference, args.method)?;
+    trainer.set_precision(args.precision)?;
     if let Some(beta) = args.beta {
         trainer.beta = beta;
     }
@@ -417,12 +430,13 @@ pub fn train_dataset(
     }
     let counts = trainer.policy.param_counts();
     log(&format!(
-        "policy: preset {}, {} parameters ({} U-Net, {} encoders), cameras [{}]",
+        "policy: preset {}, {} parameters ({} U-Net, {} encoders), cameras [{}], training in {}",
         config.preset,
         counts.total,
         counts.unet,
         counts.encoders,
-        config.cameras().join(", ")
+        config.cameras().join(", "),
+        args.precision
     ));
 
     let fine_tuning = start_from.is_some();
@@ -468,6 +482,7 @@ pub fn train_dataset(
         validation_loss: None,
         validation_reward_margin: None,
         validation_action_mse: None,
+        precision: args.precision,
     };
 
     let summary = train::train(&mut trainer, &data, &options, record, progress)?;

@@ -1,7 +1,8 @@
 //! `crease policy bench`: parameter counts, inference latency of one action chunk at batch 1
-//! (observation encoding and DDIM included) in f32 and in bfloat16, how far the bfloat16 chunk
-//! lies from the f32 one, and training throughput for DDPM and for RKO (which also runs the
-//! frozen reference), on synthetic data of the preset's shapes.
+//! (observation encoding and DDIM included) in each number format, how far the reduced formats'
+//! chunks lie from the f32 one, and training throughput for DDPM and for RKO (which also runs
+//! the frozen reference) in f32 and in bf16 mixed precision, on synthetic data of the preset's
+//! shapes.
 
 use std::time::Instant;
 
@@ -62,6 +63,9 @@ pub struct BenchReport {
     pub train_batch: usize,
     pub train_samples_per_s: f64,
     pub train_samples_per_s_rko: f64,
+    /// The same in bf16 mixed precision (`crease train --precision bf16`).
+    pub train_samples_per_s_bf16: f64,
+    pub train_samples_per_s_rko_bf16: f64,
     pub device: String,
 }
 
@@ -99,12 +103,14 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
 
     let batch = synthetic_batch(config, options.train_batch as i64, device);
     let policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
-    let ddpm = Trainer::new(policy, None, Method::Ddpm)?;
-    let train_samples_per_s = throughput(ddpm, &batch, options)?;
+    let mut ddpm = Trainer::new(policy, None, Method::Ddpm)?;
+    let [train_samples_per_s, train_samples_per_s_bf16] = throughput(&mut ddpm, &batch, options)?;
+    drop(ddpm);
     let policy = DiffusionPolicy::new(config.clone(), normalizers, device)?;
     let reference = Network::copy_of(config, &policy.network)?;
-    let rko = Trainer::new(policy, Some(reference), Method::Rko)?;
-    let train_samples_per_s_rko = throughput(rko, &batch, options)?;
+    let mut rko = Trainer::new(policy, Some(reference), Method::Rko)?;
+    let [train_samples_per_s_rko, train_samples_per_s_rko_bf16] =
+        throughput(&mut rko, &batch, options)?;
 
     Ok(BenchReport {
         preset: config.preset.clone(),
@@ -123,6 +129,8 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         train_batch: options.train_batch,
         train_samples_per_s,
         train_samples_per_s_rko,
+        train_samples_per_s_bf16,
+        train_samples_per_s_rko_bf16,
         device: crate::device::describe(device),
     })
 }
@@ -147,12 +155,22 @@ impl Latency {
     }
 }
 
-/// Samples per second at the median step time: one slow step (another process waking up on a
-/// 2-core machine) does not move it.
-fn throughput(mut trainer: Trainer, batch: &TrainBatch, options: &BenchOptions) -> Result<f64> {
-    trainer.step(batch, 1e-5)?;
-    let seconds = sorted_durations(options.train_steps, || trainer.step(batch, 1e-5).map(drop))?;
-    Ok(options.train_batch as f64 / seconds[seconds.len() / 2])
+/// Samples per second in f32 and in bf16, each at the median step time: one slow step
+/// (another process waking up on a 2-core machine) does not move it.
+fn throughput(
+    trainer: &mut Trainer,
+    batch: &TrainBatch,
+    options: &BenchOptions,
+) -> Result<[f64; 2]> {
+    let mut rates = [0.0; 2];
+    for (rate, precision) in rates.iter_mut().zip([Precision::F32, Precision::Bf16]) {
+        trainer.set_precision(precision)?;
+        trainer.step(batch, 1e-5)?;
+        let seconds =
+            sorted_durations(options.train_steps, || trainer.step(batch, 1e-5).map(drop))?;
+        *rate = options.train_batch as f64 / seconds[seconds.len() / 2];
+    }
+    Ok(rates)
 }
 
 /// The seconds each of `n` (at least one) calls of `f` took, shortest first.
@@ -274,6 +292,7 @@ mod tests {
             assert!(diff > 0.0 && diff < 0.5, "{diff}");
         }
         assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
+        assert!(report.train_samples_per_s_bf16 > 0.0 && report.train_samples_per_s_rko_bf16 > 0.0);
         assert_eq!(report.ddim_steps, 10);
     }
 }

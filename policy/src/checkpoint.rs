@@ -63,6 +63,10 @@ pub struct TrainingRecord {
     /// has learnt the data.
     #[serde(default)]
     pub validation_action_mse: Option<f64>,
+    /// The number format the training steps computed in; records written before it existed
+    /// were f32.
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 /// Writes a checkpoint folder atomically, replacing one already at `dir`.
@@ -249,6 +253,7 @@ mod tests {
             validation_loss: Some(0.4),
             validation_reward_margin: None,
             validation_action_mse: None,
+            precision: Precision::F32,
         }
     }
 

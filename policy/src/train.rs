@@ -339,6 +339,7 @@ mod tests {
             validation_loss: None,
             validation_reward_margin: None,
             validation_action_mse: None,
+            precision: crate::Precision::F32,
         }
     }
 

@@ -1,6 +1,7 @@
 //! One optimisation step of any method: noise the action sequences, run the policy (and the
 //! frozen reference for preference losses) on the same crops, noise and timesteps, take the
-//! loss, update the weights and their EMA.
+//! loss, update the weights and their EMA. Steps compute in f32 or, with f32 weights, in
+//! bfloat16 (mixed precision); the losses always take f32 predictions.
 
 use anyhow::{Result, bail};
 use tch::{Device, Kind, Tensor};
@@ -8,7 +9,7 @@ use tch::{Device, Kind, Tensor};
 use crate::diffusion_policy::DiffusionPolicy;
 use crate::loss::{self, LossOutput, Method, PreferenceTerms};
 use crate::model::{DiffusionModel, Network, ObservationBatch, Precision, PreparedObservation};
-use crate::optim::{AdamW, Ema};
+use crate::optim::AdamW;
 
 /// A training batch: observation windows, normalised action sequences and, for preference
 /// methods, labels.
@@ -57,16 +58,17 @@ pub struct StepStats {
     pub implicit_accuracy: f64,
 }
 
-/// The policy being trained, its optimiser and EMA, and the frozen reference.
+/// The policy being trained, its optimiser (which also keeps the EMA), and the frozen reference.
 #[derive(Debug)]
 pub struct Trainer {
     pub policy: DiffusionPolicy,
     pub reference: Option<Network>,
     pub optimizer: AdamW,
-    ema: Ema,
     pub method: Method,
     pub beta: f64,
     pub tau: f64,
+    /// The number format of a training step's activations ([`Trainer::set_precision`]).
+    precision: Precision,
 }
 
 impl Trainer {
@@ -91,17 +93,34 @@ impl Trainer {
             r.vs.freeze();
             r
         });
-        let optimizer = AdamW::new(&policy.network.vs);
-        let ema = Ema::new(&policy.ema.vs, &policy.network.vs)?;
+        let optimizer = AdamW::new(&policy.network.vs).averaging_into(&policy.ema.vs)?;
         Ok(Trainer {
             policy,
             reference,
             optimizer,
-            ema,
             method,
             beta: method.default_beta(),
             tau: loss::TAU,
+            precision: Precision::F32,
         })
+    }
+
+    /// Trains in `precision`: f32, or bf16 activations over the f32 weights, whose products
+    /// then use the CPU's bf16 matrix units (the `paper` preset's DDPM steps ran 1.14 to 1.47
+    /// times as fast as f32 in eight bench runs on the 2-core development machine, almost all
+    /// of it in the camera encoders). Held-out evaluation stays f32. int8 is an inference
+    /// format only.
+    pub fn set_precision(&mut self, precision: Precision) -> Result<()> {
+        if precision == Precision::Int8 {
+            bail!("int8 is an inference format; train in f32 or bf16");
+        }
+        self.precision = precision;
+        Ok(())
+    }
+
+    /// The number format training steps compute in.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// One optimiser step at learning rate `lr`.
@@ -113,7 +132,6 @@ impl Trainer {
         );
         let output = self.loss(&self.policy.network.model, batch, &t, &eps, true)?;
         self.optimizer.backward_step(&output.loss, lr);
-        self.ema.update(self.optimizer.steps_taken() - 1);
         Ok(StepStats {
             loss: f64::try_from(&output.loss)?,
             reward_margin: output.reward_margin,
@@ -121,7 +139,9 @@ impl Trainer {
         })
     }
 
-    /// The loss of `model` (the trained weights or their EMA) on a batch with given noise.
+    /// The loss of `model` (the trained weights or their EMA) on a batch with given noise, as a
+    /// training step takes it (`train`: random crops, the trainer's precision) or as held-out
+    /// evaluation does (centre crops, f32).
     pub fn loss(
         &self,
         model: &DiffusionModel,
@@ -130,8 +150,20 @@ impl Trainer {
         eps: &Tensor,
         train: bool,
     ) -> Result<LossOutput> {
-        let prepared = model.encoder.prepare(&batch.observations, train);
-        let noisy = self.policy.schedule.add_noise(&batch.actions, eps, t);
+        let kind = if train {
+            self.precision.kind()
+        } else {
+            Kind::Float
+        };
+        let prepared = model
+            .encoder
+            .prepare(&batch.observations, train)
+            .to_kind(kind);
+        let noisy = self
+            .policy
+            .schedule
+            .add_noise(&batch.actions, eps, t)
+            .to_kind(kind);
         let prediction = predict(model, &prepared, &noisy, t);
         if !self.method.is_preference() {
             return Ok(LossOutput {
@@ -146,8 +178,11 @@ impl Trainer {
         let reference = &self.reference.as_ref().expect("checked in new").model;
         let (r, embeddings) = tch::no_grad(|| {
             let cond = reference.encoder.encode(&prepared);
-            let pred = reference.unet.forward(&noisy, t, &cond);
-            (loss::per_sample_mse(&pred, eps), cond)
+            let pred = reference
+                .unet
+                .forward(&noisy, t, &cond)
+                .to_kind(Kind::Float);
+            (loss::per_sample_mse(&pred, eps), cond.to_kind(Kind::Float))
         });
         let terms = PreferenceTerms {
             m: loss::per_sample_mse(&prediction, eps),
@@ -185,6 +220,7 @@ impl Trainer {
     }
 }
 
+/// The predicted noise, in f32 whatever the format of the observations and noisy actions.
 fn predict(
     model: &DiffusionModel,
     prepared: &PreparedObservation,
@@ -192,7 +228,7 @@ fn predict(
     t: &Tensor,
 ) -> Tensor {
     let cond = model.encoder.encode(prepared);
-    model.unet.forward(noisy, t, &cond)
+    model.unet.forward(noisy, t, &cond).to_kind(Kind::Float)
 }
 
 #[cfg(test)]
@@ -240,14 +276,19 @@ mod tests {
     #[test]
     fn one_step_of_each_preference_loss_raises_winner_rewards_and_lowers_loser_rewards() {
         let batch = fixed_batch();
-        for method in [
+        let methods = [
             Method::Dpo,
             Method::Rpo,
             Method::Kto,
             Method::Rko,
             Method::RkoNoRw,
-        ] {
+        ];
+        for (method, precision) in methods
+            .into_iter()
+            .flat_map(|m| [(m, Precision::F32), (m, Precision::Bf16)])
+        {
             let mut trainer = trainer(method);
+            trainer.set_precision(precision).unwrap();
             tch::manual_seed(11);
             let (t, eps) = draw_noise(method, &batch.actions, 100);
             let before = trainer
@@ -257,13 +298,14 @@ mod tests {
                 f64::try_from(before.abs().max()).unwrap() < 1e-6,
                 "policy starts equal to the reference"
             );
-            // The step uses the same fixed noise as the measurement.
+            // The step uses the same fixed noise as the measurement, and the images are
+            // uniform, so its random crops equal the measurement's centre crops.
             let output = trainer
-                .loss(&trainer.policy.network.model, &batch, &t, &eps, false)
+                .loss(&trainer.policy.network.model, &batch, &t, &eps, true)
                 .unwrap();
             assert_eq!(
                 output.implicit_accuracy, 0.0,
-                "{method}: accuracy reads 0 at initialisation"
+                "{method} in {precision}: accuracy reads 0 at initialisation"
             );
             trainer.optimizer.backward_step(&output.loss, 1e-3);
             let after = trainer
@@ -271,17 +313,30 @@ mod tests {
                 .unwrap();
             let winners = f64::try_from(after.narrow(0, 0, 4).mean(Kind::Float)).unwrap();
             let losers = f64::try_from(after.narrow(0, 4, 4).mean(Kind::Float)).unwrap();
-            assert!(winners > 0.0, "{method}: winner reward {winners}");
-            assert!(losers < 0.0, "{method}: loser reward {losers}");
+            assert!(
+                winners > 0.0,
+                "{method} in {precision}: winner reward {winners}"
+            );
+            assert!(
+                losers < 0.0,
+                "{method} in {precision}: loser reward {losers}"
+            );
         }
     }
 
     #[test]
     fn ddpm_steps_lower_the_loss_on_a_fixed_batch_and_move_the_ema() {
+        for precision in [Precision::F32, Precision::Bf16] {
+            ddpm_steps_lower_the_loss_in(precision);
+        }
+    }
+
+    fn ddpm_steps_lower_the_loss_in(precision: Precision) {
         let mut trainer = {
             tch::manual_seed(5);
             Trainer::new(tiny_policy(), None, Method::Ddpm).unwrap()
         };
+        trainer.set_precision(precision).unwrap();
         let batch = fixed_batch();
         tch::manual_seed(2);
         let (t, eps) = draw_noise(Method::Ddpm, &batch.actions, 100);
@@ -296,14 +351,17 @@ mod tests {
         };
         let before = measure(&trainer);
         for _ in 0..20 {
+            // A training step's loss (the trainer's precision); the measurement is f32.
             let output = trainer
-                .loss(&trainer.policy.network.model, &batch, &t, &eps, false)
+                .loss(&trainer.policy.network.model, &batch, &t, &eps, true)
                 .unwrap();
             trainer.optimizer.backward_step(&output.loss, 1e-3);
-            trainer.ema.update(trainer.optimizer.steps_taken() - 1);
         }
         let after = measure(&trainer);
-        assert!(after < 0.7 * before, "loss {before} -> {after}");
+        assert!(
+            after < 0.7 * before,
+            "{precision}: loss {before} -> {after}"
+        );
         let ema_loss = f64::try_from(
             trainer
                 .loss(&trainer.policy.ema.model, &batch, &t, &eps, false)
@@ -313,7 +371,7 @@ mod tests {
         .unwrap();
         assert!(
             ema_loss < before,
-            "EMA follows the weights: {ema_loss} vs {before}"
+            "{precision}: EMA follows the weights: {ema_loss} vs {before}"
         );
     }
 
@@ -329,6 +387,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(error.contains("bf16"), "{error}");
+        let error = trainer(Method::Ddpm)
+            .set_precision(Precision::Int8)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("inference format"), "{error}");
         let mut trainer = trainer(Method::Kto);
         let mut batch = fixed_batch();
         batch.labels = None;

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, RichText};
 use egui_plot::{Legend, Line, Plot, PlotPoints};
+use policy::Precision;
 use policy::loss::Method;
 use policy::train::Progress;
 use recorder::Catalog;
@@ -51,6 +52,8 @@ pub struct RetrainTab {
     pub preset: String,
     pub steps: usize,
     pub batch: usize,
+    /// Number format of training (f32 or bf16).
+    pub precision: Precision,
     pub start_from: StartFrom,
     /// Frozen reference of a preference method (a checkpoint folder).
     pub reference: String,
@@ -69,6 +72,7 @@ impl Default for RetrainTab {
             preset: "lite".into(),
             steps: 2000,
             batch: policy::loss::BATCH_SIZE,
+            precision: Precision::F32,
             start_from: StartFrom::Scratch,
             reference: String::new(),
             counts: None,
@@ -251,6 +255,14 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             ui.label("Batch");
             ui.add(egui::DragValue::new(&mut app.retrain.batch).range(1..=1024));
             ui.end_row();
+            ui.label("Precision");
+            ui.horizontal(|ui| {
+                for precision in [Precision::F32, Precision::Bf16] {
+                    ui.radio_value(&mut app.retrain.precision, precision, precision.name());
+                }
+                ui.label(RichText::new("(bf16: faster for the paper preset)").weak());
+            });
+            ui.end_row();
         });
     });
     data_counts(app, ui, &garment, &preference);
@@ -389,6 +401,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         out,
         resume: false,
         seed: 0,
+        precision: tab.precision,
     };
     app.retrain.job = Some(Job::spawn(move |stop, shared| {
         let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());

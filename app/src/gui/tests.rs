@@ -237,6 +237,7 @@ fn untrained_checkpoint(dir: &Path) {
         validation_loss: None,
         validation_reward_margin: None,
         validation_action_mse: None,
+        precision: policy::Precision::F32,
     };
     let best = dir.join("best");
     policy::checkpoint::save(&best, &policy, &record, None).unwrap();

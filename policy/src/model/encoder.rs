@@ -6,7 +6,7 @@
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::unet::{linear, torch_default_init};
+use super::layers::{Conv2d, GroupNorm, Linear, torch_default_init};
 use crate::config::{EncoderConfig, ObservationConfig};
 
 /// Encodes an observation window into the U-Net's global condition.
@@ -174,10 +174,10 @@ fn random_crop(x: &Tensor, [ch, cw]: [i64; 2]) -> Tensor {
 struct RgbEncoder {
     backbone: Backbone,
     /// `pool.nets`: 1x1 convolution to the keypoint maps.
-    keypoints: nn::Conv2D,
+    keypoints: Conv2d,
     /// (h * w, 2) coordinate grid in [-1, 1], x varying fastest (LeRobot's `pos_grid`).
     pos_grid: Tensor,
-    out: nn::Linear,
+    out: Linear,
 }
 
 impl RgbEncoder {
@@ -195,16 +195,12 @@ impl RgbEncoder {
         });
         let (fh, fw) = (probe.size()[2], probe.size()[3]);
         let init = torch_default_init(channels);
-        let keypoints = nn::conv2d(
+        let keypoints = Conv2d::new(
             &path / "pool" / "nets",
-            channels,
-            num_keypoints,
-            1,
-            nn::ConvConfig {
-                ws_init: init,
-                bs_init: init,
-                ..Default::default()
-            },
+            [channels, num_keypoints, 1],
+            [1, 0],
+            init,
+            Some(init),
         );
         let options = (Kind::Float, device);
         let xs = Tensor::linspace(-1.0, 1.0, fw, options)
@@ -218,7 +214,7 @@ impl RgbEncoder {
             backbone,
             keypoints,
             pos_grid,
-            out: linear(&path / "out", 2 * num_keypoints, 2 * num_keypoints),
+            out: Linear::new(&path / "out", 2 * num_keypoints, 2 * num_keypoints),
         }
     }
 
@@ -243,8 +239,8 @@ struct Backbone {
 
 #[derive(Debug)]
 enum Layer {
-    Conv(nn::Conv2D),
-    Norm(nn::GroupNorm),
+    Conv(Conv2d),
+    Norm(GroupNorm),
     Relu,
     MaxPool,
     Block(Box<BasicBlock>),
@@ -328,11 +324,11 @@ impl Backbone {
 /// torchvision's `BasicBlock` with GroupNorm.
 #[derive(Debug)]
 struct BasicBlock {
-    conv1: nn::Conv2D,
-    bn1: nn::GroupNorm,
-    conv2: nn::Conv2D,
-    bn2: nn::GroupNorm,
-    downsample: Option<(nn::Conv2D, nn::GroupNorm)>,
+    conv1: Conv2d,
+    bn1: GroupNorm,
+    conv2: Conv2d,
+    bn2: GroupNorm,
+    downsample: Option<(Conv2d, GroupNorm)>,
 }
 
 impl BasicBlock {
@@ -365,26 +361,15 @@ impl BasicBlock {
 }
 
 /// A bias-free convolution with torchvision's init (Kaiming normal, fan out, ReLU gain).
-fn resnet_conv(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> nn::Conv2D {
+fn resnet_conv(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> Conv2d {
     let stdev = (2.0 / (o * k * k) as f64).sqrt();
-    nn::conv2d(
-        path,
-        i,
-        o,
-        k,
-        nn::ConvConfig {
-            stride,
-            padding,
-            bias: false,
-            ws_init: nn::Init::Randn { mean: 0.0, stdev },
-            ..Default::default()
-        },
-    )
+    let init = nn::Init::Randn { mean: 0.0, stdev };
+    Conv2d::new(path, [i, o, k], [stride, padding], init, None)
 }
 
 /// GroupNorm with channels / 16 groups (at least one), as Chi et al. replace BatchNorm.
-fn group_norm(path: nn::Path, channels: i64) -> nn::GroupNorm {
-    nn::group_norm(path, (channels / 16).max(1), channels, Default::default())
+fn group_norm(path: nn::Path, channels: i64) -> GroupNorm {
+    GroupNorm::new(path, (channels / 16).max(1), channels)
 }
 
 #[cfg(test)]

@@ -2,6 +2,7 @@
 //! schedule that trains and samples it.
 
 pub mod encoder;
+mod layers;
 pub mod schedule;
 pub mod unet;
 

@@ -9,30 +9,8 @@
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
+use super::layers::{GroupNorm, Linear, cast_like, torch_default_init};
 use crate::config::UnetConfig;
-
-/// PyTorch's default init for Conv/Linear weights and biases: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-pub(crate) fn torch_default_init(fan_in: i64) -> nn::Init {
-    let bound = 1.0 / (fan_in as f64).sqrt();
-    nn::Init::Uniform {
-        lo: -bound,
-        up: bound,
-    }
-}
-
-pub(crate) fn linear(path: nn::Path, i: i64, o: i64) -> nn::Linear {
-    let init = torch_default_init(i);
-    nn::linear(
-        path,
-        i,
-        o,
-        nn::LinearConfig {
-            ws_init: init,
-            bs_init: Some(init),
-            bias: true,
-        },
-    )
-}
 
 fn conv1d(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64) -> Conv1d {
     let init = torch_default_init(i * k);
@@ -109,7 +87,10 @@ impl Module for Conv1d {
                     .internal_weight_int8pack_mm(&int8.values, &int8.scales)
                     + &self.bias
             }
-            _ => rows.linear(&self.weight.view([out, input * k]), Some(&self.bias)),
+            _ => rows.linear(
+                &cast_like(&self.weight, &rows).view([out, input * k]),
+                Some(cast_like(&self.bias, &rows)),
+            ),
         };
         y.view([b, l, out]).transpose(1, 2)
     }
@@ -149,7 +130,7 @@ impl Module for ConvTranspose1d {
         // (B, L, in) x (in, out * k) -> per input step, the k output steps of each channel.
         let contributions = x
             .transpose(1, 2)
-            .matmul(&self.weight.view([input, out * k]))
+            .matmul(&cast_like(&self.weight, x).view([input, out * k]))
             .transpose(1, 2);
         contributions
             .col2im(
@@ -160,7 +141,7 @@ impl Module for ConvTranspose1d {
                 [1, self.stride],
             )
             .squeeze_dim(2)
-            + self.bias.view([1, -1, 1])
+            + cast_like(&self.bias, x).view([1, -1, 1])
     }
 }
 
@@ -168,7 +149,7 @@ impl Module for ConvTranspose1d {
 #[derive(Debug)]
 struct Conv1dBlock {
     conv: Conv1d,
-    norm: nn::GroupNorm,
+    norm: GroupNorm,
 }
 
 impl Conv1dBlock {
@@ -176,7 +157,7 @@ impl Conv1dBlock {
         let block = &path / "block";
         Conv1dBlock {
             conv: conv1d(&block / 0, i, o, k, 1, k / 2),
-            norm: nn::group_norm(&block / 1, groups, o, Default::default()),
+            norm: GroupNorm::new(&block / 1, groups, o),
         }
     }
 
@@ -190,7 +171,7 @@ impl Conv1dBlock {
 struct ResidualBlock {
     blocks: [Conv1dBlock; 2],
     /// Linear(Mish(cond)) -> (scale, bias), `cond_encoder.1`.
-    cond_encoder: nn::Linear,
+    cond_encoder: Linear,
     residual_conv: Option<Conv1d>,
     out_channels: i64,
 }
@@ -203,7 +184,7 @@ impl ResidualBlock {
                 Conv1dBlock::new(&blocks / 0, i, o, k, groups),
                 Conv1dBlock::new(&blocks / 1, o, o, k, groups),
             ],
-            cond_encoder: linear(&path / "cond_encoder" / 1, cond_dim, 2 * o),
+            cond_encoder: Linear::new(&path / "cond_encoder" / 1, cond_dim, 2 * o),
             residual_conv: (i != o).then(|| conv1d(&path / "residual_conv", i, o, 1, 1, 0)),
             out_channels: o,
         }
@@ -276,7 +257,7 @@ type Level<U> = (ResidualBlock, ResidualBlock, U);
 pub struct ConditionalUnet1D {
     step_embed_dim: i64,
     /// `diffusion_step_encoder.1` and `.3` (0 is the sinusoidal embedding, 2 is Mish).
-    step_encoder: [nn::Linear; 2],
+    step_encoder: [Linear; 2],
     down_modules: Vec<Level<Option<Conv1d>>>,
     mid_modules: Vec<ResidualBlock>,
     up_modules: Vec<Level<ConvTranspose1d>>,
@@ -302,8 +283,8 @@ impl ConditionalUnet1D {
 
         let step = &path / "diffusion_step_encoder";
         let step_encoder = [
-            linear(&step / 1, dsed, dsed * 4),
-            linear(&step / 3, dsed * 4, dsed),
+            Linear::new(&step / 1, dsed, dsed * 4),
+            Linear::new(&step / 3, dsed * 4, dsed),
         ];
 
         let down = &path / "down_modules";
