@@ -103,14 +103,12 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
 
     let batch = synthetic_batch(config, options.train_batch as i64, device);
     let policy = DiffusionPolicy::new(config.clone(), normalizers.clone(), device)?;
-    let mut ddpm = Trainer::new(policy, None, Method::Ddpm)?;
-    let [train_samples_per_s, train_samples_per_s_bf16] = throughput(&mut ddpm, &batch, options)?;
-    drop(ddpm);
+    let ddpm = Trainer::new(policy, None, Method::Ddpm)?;
+    let [train_samples_per_s, train_samples_per_s_bf16] = throughput(ddpm, &batch, options)?;
     let policy = DiffusionPolicy::new(config.clone(), normalizers, device)?;
     let reference = Network::copy_of(config, &policy.network)?;
-    let mut rko = Trainer::new(policy, Some(reference), Method::Rko)?;
-    let [train_samples_per_s_rko, train_samples_per_s_rko_bf16] =
-        throughput(&mut rko, &batch, options)?;
+    let rko = Trainer::new(policy, Some(reference), Method::Rko)?;
+    let [train_samples_per_s_rko, train_samples_per_s_rko_bf16] = throughput(rko, &batch, options)?;
 
     Ok(BenchReport {
         preset: config.preset.clone(),
@@ -158,7 +156,7 @@ impl Latency {
 /// Samples per second in f32 and in bf16, each at the median step time: one slow step
 /// (another process waking up on a 2-core machine) does not move it.
 fn throughput(
-    trainer: &mut Trainer,
+    mut trainer: Trainer,
     batch: &TrainBatch,
     options: &BenchOptions,
 ) -> Result<[f64; 2]> {

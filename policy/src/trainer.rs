@@ -118,11 +118,6 @@ impl Trainer {
         Ok(())
     }
 
-    /// The number format training steps compute in.
-    pub fn precision(&self) -> Precision {
-        self.precision
-    }
-
     /// One optimiser step at learning rate `lr`.
     pub fn step(&mut self, batch: &TrainBatch, lr: f64) -> Result<StepStats> {
         let (t, eps) = draw_noise(
