@@ -96,7 +96,7 @@ fn parse_training_precision(text: &str) -> Result<Precision, String> {
 pub const CHECKPOINT_INDEX: &str = "checkpoints.json";
 
 /// One line of `checkpoints.json`: the checkpoint index kept next to the checkpoints (the
-/// catalog has no checkpoint table yet).
+/// dataset's catalog records them too, see `register`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct IndexEntry {
     /// Absolute path of the checkpoint folder.

@@ -317,13 +317,7 @@ impl<'a> Slot<'a> {
         let (g0, g1) = self.g.split_at(mid);
         let (m0, m1) = self.m.split_at_mut(mid);
         let (v0, v1) = self.v.split_at_mut(mid);
-        let (a0, a1) = match self.average {
-            Some(a) => {
-                let (a0, a1) = a.split_at_mut(mid);
-                (Some(a0), Some(a1))
-            }
-            None => (None, None),
-        };
+        let (a0, a1) = self.average.map(|a| a.split_at_mut(mid)).unzip();
         (
             Slot {
                 p: p0,
