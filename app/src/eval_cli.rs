@@ -1,18 +1,20 @@
 //! `crease eval`: rolls a checkpoint out in the simulated rig and reports the paper's step-wise
 //! score (mean and standard deviation over runs) with the end reason of every run.
 //!
-//! The loop runs at the policy rate (10 Hz, the sim's control rate): observe, and when the
-//! executed slice of the last chunk is used up, sample a new chunk. Simulated time stands still
-//! while the policy thinks, so results do not depend on the machine's speed.
+//! The loop runs at the policy rate (10 Hz, the sim's control rate) through the same executor
+//! and observation builder as `crease rollout` and the window: observe, and when no action of
+//! the last chunk is due, sample a new chunk. Simulated time stands still while the policy
+//! thinks, so results do not depend on the machine's speed.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep, Precision, checkpoint};
-use rig::{ACTION_DIM, RigCommand, Robot, SafetyFilter};
+use policy::executor::{SteppedExecutor, check_fits};
+use policy::{ObservationConfig, Precision, checkpoint};
+use rig::{CameraFrame, Robot, SafetyFilter};
 use serde::Serialize;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
 
@@ -164,9 +166,12 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
         plan.pref,
         plan.precision,
     )?;
+    let device = policy.device();
+    let precision = policy.inference_precision();
+    let mut executor = SteppedExecutor::new(policy);
     let runs: Vec<Run> = (0..runs)
         .map(|k| {
-            let run = rollout(&policy, &task, first_seed + k, image_size)?;
+            let run = rollout(&mut executor, &task, first_seed + k, image_size)?;
             on_run(&run);
             Ok(run)
         })
@@ -186,14 +191,14 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
         score_mean: mean,
         score_std: std,
         end_reasons,
-        device: policy::device::describe(policy.device()),
-        precision: policy.inference_precision(),
+        device: policy::device::describe(device),
+        precision,
     })
 }
 
 /// Loads a checkpoint for inference in `precision` and the simulated task it will run on,
-/// checking that the task has every camera the policy reads; returns the square image size to
-/// render.
+/// refusing a policy that does not fit the task's rig (actions, cameras, state); returns the
+/// square image size to render.
 pub(crate) fn load_for_sim(
     checkpoint_dir: &Path,
     assets: Option<&Path>,
@@ -215,9 +220,7 @@ pub(crate) fn load_for_sim(
         .with_context(|| format!("task {garment}/{pref}"))?;
     let image_size = match &policy.config.observation {
         ObservationConfig::Images {
-            image_size: [h, w],
-            cameras,
-            ..
+            image_size: [h, w], ..
         } => {
             if h != w {
                 bail!(
@@ -225,54 +228,52 @@ pub(crate) fn load_for_sim(
                     checkpoint_dir.display()
                 );
             }
-            if let Some(missing) = cameras.iter().find(|c| !task.cameras().contains(c)) {
-                bail!(
-                    "the policy reads camera {missing}; task {} has {}",
-                    task.key(),
-                    task.cameras().join(", ")
-                );
-            }
             *h as u32
         }
         ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
     };
+    let rig = SimRig::describe(&task, sim_options(image_size));
+    check_fits(&policy.config, &rig, task.garment.landmarks.len()).with_context(|| {
+        format!(
+            "{} cannot drive the simulated rig of {}",
+            checkpoint_dir.display(),
+            task.key()
+        )
+    })?;
     Ok((policy, task, image_size))
 }
 
-/// One episode driven by the policy.
-fn rollout(policy: &DiffusionPolicy, task: &Task, seed: u64, image_size: u32) -> Result<Run> {
-    let options = SimOptions {
+/// The simulator's options for square images of `image_size` pixels.
+pub(crate) fn sim_options(image_size: u32) -> SimOptions {
+    SimOptions {
         image_width: image_size,
         image_height: image_size,
-    };
+    }
+}
+
+/// One episode driven by the policy, through the stepped executor: simulated time stands still
+/// while it infers.
+fn rollout(executor: &mut SteppedExecutor, task: &Task, seed: u64, image_size: u32) -> Result<Run> {
     // The sampler's noise is drawn from the run's seed too, so a run repeats exactly.
     policy::tch::manual_seed(seed as i64);
-    let mut rig = SimRig::new(task, seed, options);
+    executor.reset();
+    let mut rig = SimRig::new(task, seed, sim_options(image_size));
     let mut filter = SafetyFilter::new(rig.description());
-    let to = policy.config.n_obs_steps;
-    let mut history: VecDeque<ObservationStep> = VecDeque::with_capacity(to);
-    let mut queue: VecDeque<Vec<f64>> = VecDeque::new();
     loop {
-        let observation = observe(&rig, policy)?;
-        if history.is_empty() {
-            // The first window repeats the first observation, as in training.
-            history.extend(std::iter::repeat_n(observation.clone(), to - 1));
-        }
-        history.push_back(observation);
-        while history.len() > to {
-            history.pop_front();
-        }
+        let now = rig.time_ns();
+        let frames = render(&rig, executor.builder().cameras())?;
+        let observation = executor
+            .builder()
+            .build(&rig.state(), &rig.landmarks(), &frames)?;
+        executor.observe(now, observation);
         if rig.is_done() {
             break;
         }
-        if queue.is_empty() {
-            let window: Vec<ObservationStep> = history.iter().cloned().collect();
-            queue.extend(policy.act(&window)?);
-        }
-        let action = queue.pop_front().expect("a chunk has at least one action");
-        let mut v = [0.0; ACTION_DIM];
-        v.copy_from_slice(&action[..ACTION_DIM]);
-        rig.drive(&mut filter, &RigCommand::from_vector(&v));
+        let command = executor
+            .act(now)?
+            .command
+            .expect("an observation was just made");
+        rig.drive(&mut filter, &command);
     }
     let report = rig.score();
     Ok(Run {
@@ -284,31 +285,16 @@ fn rollout(policy: &DiffusionPolicy, task: &Task, seed: u64, image_size: u32) ->
     })
 }
 
-/// The policy's view of the rig now: state (plus landmarks for low-dimensional policies) and
-/// the images of its cameras.
-fn observe(rig: &SimRig, policy: &DiffusionPolicy) -> Result<ObservationStep> {
-    let mut state: Vec<f64> = rig.state().to_vector().to_vec();
-    let images = match &policy.config.observation {
-        ObservationConfig::LowDim { .. } => {
-            state.extend(rig.landmarks().iter().flat_map(|(_, p)| *p));
-            Vec::new()
-        }
-        ObservationConfig::Images { cameras, .. } => {
-            let size = rig.options().image_width;
-            cameras
-                .iter()
-                .map(|name| {
-                    let rgb = rig
-                        .render(name, size, size)
-                        .with_context(|| format!("rendering camera {name}"))?;
-                    Ok(Image {
-                        width: size as usize,
-                        height: size as usize,
-                        rgb,
-                    })
-                })
-                .collect::<Result<_>>()?
-        }
-    };
-    Ok(ObservationStep { state, images })
+/// The named cameras' views now, rendered at the rig's image size.
+fn render(rig: &SimRig, cameras: &[String]) -> Result<Vec<CameraFrame>> {
+    let (width, height) = (rig.options().image_width, rig.options().image_height);
+    cameras
+        .iter()
+        .map(|name| {
+            let rgb = rig
+                .render(name, width, height)
+                .with_context(|| format!("rendering camera {name}"))?;
+            Ok(CameraFrame::rgb(name, rig.time_ns(), width, height, rgb))
+        })
+        .collect()
 }

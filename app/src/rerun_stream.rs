@@ -30,7 +30,7 @@ fn arm_color(side: ArmSide, alpha: u8) -> rerun::Color {
 pub struct RigStream {
     rec: rerun::RecordingStream,
     /// Who commanded at the last logged tick, so only changes become log lines.
-    last_control: Option<String>,
+    last_control: Option<ControlSource>,
 }
 
 impl RigStream {
@@ -80,7 +80,7 @@ impl RigStream {
         &mut self,
         state: &RigState,
         command: &RigCommand,
-        control: &str,
+        control: ControlSource,
         chunk: &[RigCommand],
     ) -> Result<()> {
         self.at(state.time_ns);
@@ -115,12 +115,12 @@ impl RigStream {
                 )?;
             }
         }
-        if self.last_control.as_deref() != Some(control) {
+        if self.last_control != Some(control) {
             self.rec.log(
                 "control",
-                &rerun::TextLog::new(format!("{control} in control")),
+                &rerun::TextLog::new(format!("{} in control", control.as_str())),
             )?;
-            self.last_control = Some(control.to_string());
+            self.last_control = Some(control);
         }
         Ok(())
     }
@@ -212,14 +212,12 @@ pub fn log_episode(
     stream.flush()
 }
 
-/// The commanding source at `time_ns`, as a word.
-fn latest_source(sources: &[(u64, ControlSource)], time_ns: u64) -> &'static str {
+/// The commanding source at `time_ns` (holding before the first).
+fn latest_source(sources: &[(u64, ControlSource)], time_ns: u64) -> ControlSource {
     let index = sources.partition_point(|(t, _)| *t <= time_ns);
-    match index.checked_sub(1).map(|i| sources[i].1) {
-        Some(ControlSource::Operator) => "operator",
-        Some(ControlSource::Policy) => "policy",
-        Some(ControlSource::Hold) | None => "hold",
-    }
+    index
+        .checked_sub(1)
+        .map_or(ControlSource::Hold, |i| sources[i].1)
 }
 
 fn position(p: [f64; 3]) -> [f32; 3] {
@@ -238,7 +236,7 @@ mod tests {
         let state = RigState::default();
         let command = RigCommand::hold(&state);
         stream
-            .log_tick(&state, &command, "policy", &[command, command])
+            .log_tick(&state, &command, ControlSource::Policy, &[command, command])
             .unwrap();
         let frame = CameraFrame::rgb("birdseye", 5, 4, 4, vec![200; 48]);
         stream.log_frame(&frame).unwrap();

@@ -3,25 +3,26 @@
 //! expert takes over when the policy stalls or goes wrong, and the takeover segments are marked
 //! in the episode.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use policy::{DiffusionPolicy, Image, ObservationConfig, ObservationStep};
+use policy::DiffusionPolicy;
+use policy::executor::{POLICY_RATE_HZ, SteppedExecutor};
 use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
-use rig::{ACTION_DIM, FramePixels, RigCommand, Robot};
+use rig::{ACTION_DIM, RigCommand, Robot};
 use serde::Serialize;
-use sim::{Expert, SimOptions, SimRig};
+use sim::driver::SimDriver;
+use sim::{Expert, SimRig};
 use teleop::arbiter::{PolicySource, TickContext};
-use teleop::control::{ControlLoop, Pacing};
-use teleop::simulation::{AutoTakeover, AutoTakeoverConfig, SimDriver, sim_loop_config};
+use teleop::control::{ControlLoop, LoopConfig, Pacing};
+use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
 use crate::teleop_cli::EpisodeSink;
-use crate::train_cli::POLICY_RATE_HZ;
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -113,10 +114,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         let rig = SimDriver::new(SimRig::new(
             &task,
             seed,
-            SimOptions {
-                image_width: image_size,
-                image_height: image_size,
-            },
+            crate::eval_cli::sim_options(image_size),
         ));
         let mut meta = EpisodeMeta::new(
             &args.garment,
@@ -141,9 +139,12 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .reset(writer.clone());
-        let mut control = ControlLoop::new(rig, sim_loop_config(Pacing::Stepped))
-            .with_policy(Box::new(policy.clone()))
-            .with_sink(Box::new(EpisodeSink::new(writer.clone())));
+        let mut control = ControlLoop::new(
+            rig,
+            LoopConfig::fixed_periods(sim::CONTROL_RATE_HZ, Pacing::Stepped),
+        )
+        .with_policy(Box::new(policy.clone()))
+        .with_sink(Box::new(EpisodeSink::new(writer.clone())));
         if args.auto_takeover {
             let supervisor = AutoTakeover::new(
                 Expert::new(&task, seed),
@@ -193,7 +194,11 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             sim_seconds: sim.time_s(),
             ticks,
             takeovers: segments,
-            inferences: policy.lock().unwrap_or_else(|e| e.into_inner()).inferences,
+            inferences: policy
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .executor
+                .inferences(),
             episode: summary.path.display().to_string(),
         });
     }
@@ -216,13 +221,11 @@ pub fn run(args: RolloutArgs) -> Result<()> {
     Ok(())
 }
 
-/// The diffusion policy run synchronously, chunk by chunk, on the loop's observations: on a
-/// stepped simulation the loop waits for each inference instead of running ahead of it.
+/// The diffusion policy in the stepped executor, on the loop's observations: on a stepped
+/// simulation the loop waits for each inference instead of running ahead of it. Each predicted
+/// chunk is recorded into the episode.
 struct ChunkPolicy {
-    policy: DiffusionPolicy,
-    history: VecDeque<ObservationStep>,
-    queue: VecDeque<Vec<f64>>,
-    inferences: u64,
+    executor: SteppedExecutor,
     error: Option<String>,
     /// The episode each predicted chunk is recorded into (`/policy/action_chunk`).
     writer: Option<Arc<Mutex<Option<EpisodeWriter>>>>,
@@ -231,10 +234,7 @@ struct ChunkPolicy {
 impl ChunkPolicy {
     fn new(policy: DiffusionPolicy) -> Self {
         ChunkPolicy {
-            policy,
-            history: VecDeque::new(),
-            queue: VecDeque::new(),
-            inferences: 0,
+            executor: SteppedExecutor::new(policy),
             error: None,
             writer: None,
         }
@@ -242,9 +242,7 @@ impl ChunkPolicy {
 
     /// Forgets everything of the previous episode; chunks go into `writer` from now on.
     fn reset(&mut self, writer: Arc<Mutex<Option<EpisodeWriter>>>) {
-        self.history.clear();
-        self.queue.clear();
-        self.inferences = 0;
+        self.executor.reset();
         self.writer = Some(writer);
     }
 
@@ -259,86 +257,40 @@ impl ChunkPolicy {
         };
         let actions: Vec<[f32; ACTION_DIM]> = chunk
             .iter()
-            .map(|a| std::array::from_fn(|k| a[k] as f32))
+            .map(|a| std::array::from_fn(|k| a.get(k).map_or(f32::NAN, |v| *v as f32)))
             .collect();
         if let Err(error) = writer.record_action_chunk(time_ns, 1.0 / POLICY_RATE_HZ, &actions) {
             self.error = Some(format!("recording the action chunk: {error}"));
         }
     }
-
-    /// The policy's view of this tick: state (plus landmarks for a low-dimensional policy) and
-    /// its cameras' newest frames.
-    fn observation(&self, context: &TickContext<'_, SimDriver>) -> Result<ObservationStep, String> {
-        let mut state = context.state.to_vector().to_vec();
-        let images = match &self.policy.config.observation {
-            ObservationConfig::LowDim { .. } => {
-                state.extend(context.rig.sim().landmarks().iter().flat_map(|(_, p)| *p));
-                Vec::new()
-            }
-            ObservationConfig::Images { cameras, .. } => cameras
-                .iter()
-                .map(|name| {
-                    let frame = context
-                        .frames
-                        .iter()
-                        .find(|f| &f.camera == name)
-                        .ok_or_else(|| format!("no frame from camera {name} yet"))?;
-                    match &frame.pixels {
-                        FramePixels::Rgb8(rgb) => Ok(Image {
-                            width: frame.width as usize,
-                            height: frame.height as usize,
-                            rgb: rgb.clone(),
-                        }),
-                        FramePixels::Jpeg(_) => Err(format!(
-                            "camera {name} delivered JPEG; the policy reads RGB"
-                        )),
-                    }
-                })
-                .collect::<Result<_, String>>()?,
-        };
-        Ok(ObservationStep { state, images })
-    }
 }
 
 impl PolicySource<SimDriver> for ChunkPolicy {
     fn observe(&mut self, context: &TickContext<'_, SimDriver>) {
-        match self.observation(context) {
-            Ok(step) => {
-                let window = self.policy.config.n_obs_steps;
-                if self.history.is_empty() {
-                    // The first window repeats the first observation, as in training.
-                    self.history
-                        .extend(std::iter::repeat_n(step.clone(), window.saturating_sub(1)));
-                }
-                self.history.push_back(step);
-                while self.history.len() > window {
-                    self.history.pop_front();
-                }
-            }
-            Err(e) => self.error = Some(e),
+        let observation = self.executor.builder().build(
+            context.state,
+            &context.rig.sim().landmarks(),
+            context.frames,
+        );
+        match observation {
+            Ok(step) => self.executor.observe(context.state.time_ns, step),
+            Err(e) => self.error = Some(e.to_string()),
         }
     }
 
     fn act(&mut self, context: &TickContext<'_, SimDriver>) -> Result<Option<RigCommand>, String> {
-        if self.queue.is_empty() {
-            let window: Vec<ObservationStep> = self.history.iter().cloned().collect();
-            let chunk = self.policy.act(&window).map_err(|e| {
-                let message = format!("{e:#}");
-                self.error = Some(message.clone());
-                message
-            })?;
-            self.inferences += 1;
-            self.record_chunk(context.state.time_ns, &chunk);
-            self.queue.extend(chunk);
+        let step = self.executor.act(context.state.time_ns).map_err(|e| {
+            let message = format!("{e:#}");
+            self.error = Some(message.clone());
+            message
+        })?;
+        if let Some((time_ns, chunk)) = &step.new_chunk {
+            self.record_chunk(*time_ns, chunk);
         }
-        Ok(self.queue.pop_front().map(|action| {
-            let mut v = [0.0; ACTION_DIM];
-            v.copy_from_slice(&action[..ACTION_DIM]);
-            RigCommand::from_vector(&v)
-        }))
+        Ok(step.command)
     }
 
     fn discard_pending(&mut self) {
-        self.queue.clear();
+        self.executor.discard_pending();
     }
 }

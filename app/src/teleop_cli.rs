@@ -14,16 +14,16 @@ use recorder::schema::proto::ControllerInput;
 use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::Robot;
 use serde::Serialize;
+use sim::driver::SimDriver;
 use sim::{SimOptions, SimRig, TaskLibrary};
 use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
 use teleop::clutch::{Clutch, ClutchConfig};
-use teleop::control::{ControlLoop, Pacing, TickRecord, TickSink};
+use teleop::control::{ControlLoop, LoopConfig, Pacing, TickRecord, TickSink};
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, HandState, HeadsetState, QuestEndpoint};
-use teleop::simulation::{SimDriver, sim_loop_config};
 use teleop::slot::LatestSlot;
-use teleop::takeover::{Controller, TakeoverEvent, TakeoverSegment};
+use teleop::takeover::{TakeoverEvent, TakeoverSegment};
 
 /// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
 #[derive(Args)]
@@ -294,8 +294,11 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         Clutch::new(ClutchConfig::default(), calibration),
         Some(endpoint.haptics()),
     );
-    let mut control =
-        ControlLoop::new(rig, sim_loop_config(Pacing::RealTime)).with_operator(Box::new(operator));
+    let mut control = ControlLoop::new(
+        rig,
+        LoopConfig::fixed_periods(sim::CONTROL_RATE_HZ, Pacing::RealTime),
+    )
+    .with_operator(Box::new(operator));
     if dataset.is_some() {
         let sink = EpisodeSink::new(episode.clone()).with_headset(endpoint.headset());
         control = control.with_sink(Box::new(sink));
@@ -304,7 +307,7 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     let operator_ticks = Arc::new(Mutex::new(0u64));
     let counted = operator_ticks.clone();
     let thread = control.spawn(move |tick, _| {
-        if tick.controller == Controller::Operator && tick.operator_engaged {
+        if tick.controller == ControlSource::Operator && tick.operator_engaged {
             *counted.lock().unwrap_or_else(|e| e.into_inner()) += 1;
         }
         true
@@ -491,11 +494,7 @@ impl TickSink for EpisodeSink {
         };
         let time = tick.state.time_ns;
         self.last_ns = time;
-        let source = match tick.controller {
-            Controller::Operator => ControlSource::Operator,
-            Controller::Policy => ControlSource::Policy,
-            Controller::Hold => ControlSource::Hold,
-        };
+        let source = tick.controller;
         let result = (|| -> recorder::Result<()> {
             match tick.event {
                 Some(TakeoverEvent::Started(segment)) => {

@@ -17,6 +17,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use policy::checkpoint::{self, TrainingRecord};
 use policy::data::{Episode, EpisodeSet, Outcome, Step, fit_normalizers};
+use policy::executor::POLICY_RATE_HZ;
 use policy::loss::{self, Method};
 use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
@@ -27,9 +28,6 @@ use recorder::{
     LabelOutcome, TrainingData,
 };
 use serde::{Deserialize, Serialize};
-
-/// Policy rate of every preset, Hz.
-pub(crate) const POLICY_RATE_HZ: f64 = 10.0;
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {

@@ -8,6 +8,7 @@ pub mod config;
 pub mod data;
 pub mod device;
 pub mod diffusion_policy;
+pub mod executor;
 pub mod loss;
 pub mod model;
 pub mod normalizer;

@@ -6,14 +6,14 @@
 //! runner can be paused, flushed (on takeover) and resumed, and swaps in a new checkpoint
 //! between two inferences without stopping.
 
-use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 use anyhow::{Result, bail};
-use rig::{ACTION_DIM, RigCommand};
+use rig::RigCommand;
 
 use crate::diffusion_policy::{DiffusionPolicy, ObservationStep};
+use crate::executor::{ActionSchedule, POLICY_RATE_HZ};
 
 /// What the control loop needs from an autonomous command source. The teleop crate drives it;
 /// `policy` knows nothing of teleop.
@@ -44,7 +44,7 @@ pub struct RunnerOptions {
 impl Default for RunnerOptions {
     fn default() -> Self {
         RunnerOptions {
-            rate_hz: 10.0,
+            rate_hz: POLICY_RATE_HZ,
             refill_at: 2,
         }
     }
@@ -66,7 +66,6 @@ pub struct PolicyRunner {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
     shape: (Vec<String>, usize),
-    period: u64,
 }
 
 struct Shared {
@@ -74,24 +73,14 @@ struct Shared {
     wake: Condvar,
 }
 
-struct Current {
-    time_ns: u64,
-    action: Vec<f64>,
-    /// Handed to the control loop at least once (else it was dropped).
-    executed: bool,
-}
-
 struct State {
-    history: VecDeque<(u64, ObservationStep)>,
-    queue: VecDeque<(u64, Vec<f64>)>,
-    /// The action being executed.
-    current: Option<Current>,
+    schedule: ActionSchedule,
     paused: bool,
     /// Bumped by flush and pause so a chunk computed before them is discarded.
     generation: u64,
     latest_now: u64,
     pending: Option<DiffusionPolicy>,
-    stats: RunnerStats,
+    swaps: u64,
     stop: bool,
     error: Option<String>,
 }
@@ -102,14 +91,12 @@ impl PolicyRunner {
         let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
-                history: VecDeque::new(),
-                queue: VecDeque::new(),
-                current: None,
+                schedule: ActionSchedule::new(options.rate_hz),
                 paused,
                 generation: 0,
                 latest_now: 0,
                 pending: None,
-                stats: RunnerStats::default(),
+                swaps: 0,
                 stop: false,
                 error: None,
             }),
@@ -124,7 +111,6 @@ impl PolicyRunner {
             shared,
             thread: Some(thread),
             shape,
-            period: period_ns(options.rate_hz),
         }
     }
 
@@ -149,7 +135,12 @@ impl PolicyRunner {
 
     /// Counters so far.
     pub fn stats(&self) -> RunnerStats {
-        self.lock().stats
+        let state = self.lock();
+        RunnerStats {
+            chunks: state.schedule.chunks(),
+            dropped: state.schedule.dropped(),
+            swaps: state.swaps,
+        }
     }
 
     /// The error that stopped inference, if any (e.g. an observation of the wrong shape).
@@ -159,24 +150,18 @@ impl PolicyRunner {
 
     /// Number of actions queued for the future.
     pub fn queued(&self) -> usize {
-        self.lock().queue.len()
+        self.lock().schedule.queued()
     }
 
     /// What the policy will do next: the action in force and the queued ones, each with the
     /// rig time it is scheduled for (for drawing the predicted chunk and recording it).
     pub fn upcoming(&self) -> Vec<(u64, RigCommand)> {
-        let state = self.lock();
-        state
-            .current
-            .iter()
-            .map(|c| (c.time_ns, to_command(&c.action)))
-            .chain(state.queue.iter().map(|(t, a)| (*t, to_command(a))))
-            .collect()
+        self.lock().schedule.upcoming()
     }
 
     /// One policy period, nanoseconds.
     pub fn period_ns(&self) -> u64 {
-        self.period
+        self.lock().schedule.period_ns()
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -187,40 +172,16 @@ impl PolicyRunner {
 impl ActionSource for PolicyRunner {
     fn observe(&mut self, time_ns: u64, observation: ObservationStep) {
         let mut state = self.lock();
-        state.history.push_back((time_ns, observation));
-        // One second of history is far more than To steps at the policy rate.
-        while state.history.len() > 64 {
-            state.history.pop_front();
-        }
+        state.schedule.observe(time_ns, observation);
         state.latest_now = state.latest_now.max(time_ns);
         drop(state);
         self.shared.wake.notify_all();
     }
 
     fn action_at(&mut self, now_ns: u64) -> Option<RigCommand> {
-        let period = self.period;
         let mut state = self.lock();
         state.latest_now = state.latest_now.max(now_ns);
-        while let Some(next) = state.queue.pop_front_if(|(t, _)| *t <= now_ns) {
-            let replaced = state.current.replace(Current {
-                time_ns: next.0,
-                action: next.1,
-                executed: false,
-            });
-            if replaced.is_some_and(|c| !c.executed) {
-                state.stats.dropped += 1;
-            }
-        }
-        let action = match &mut state.current {
-            Some(current) if now_ns - current.time_ns < period => {
-                current.executed = true;
-                Some(to_command(&current.action))
-            }
-            _ => None,
-        };
-        if action.is_none() && state.current.take().is_some_and(|c| !c.executed) {
-            state.stats.dropped += 1;
-        }
+        let action = state.schedule.action_at(now_ns);
         drop(state);
         self.shared.wake.notify_all();
         action
@@ -236,7 +197,7 @@ impl ActionSource for PolicyRunner {
         let mut state = self.lock();
         state.paused = false;
         // Observations from before the pause do not describe the rig now.
-        state.history.clear();
+        state.schedule.clear();
         drop(state);
         self.shared.wake.notify_all();
     }
@@ -258,47 +219,11 @@ impl Drop for PolicyRunner {
 }
 
 fn clear(state: &mut State) {
-    state.queue.clear();
-    state.current = None;
+    state.schedule.clear_actions();
     state.generation += 1;
 }
 
-fn period_ns(rate_hz: f64) -> u64 {
-    (1e9 / rate_hz).round() as u64
-}
-
-fn to_command(action: &[f64]) -> RigCommand {
-    let mut v = [0.0; ACTION_DIM];
-    v.copy_from_slice(&action[..ACTION_DIM]);
-    RigCommand::from_vector(&v)
-}
-
-/// The To newest observations spaced one policy period apart, oldest first: for each offset
-/// the newest observation at least that much older than the newest one, else the oldest.
-fn window(
-    history: &VecDeque<(u64, ObservationStep)>,
-    n_obs_steps: usize,
-    period: u64,
-) -> Option<(u64, Vec<ObservationStep>)> {
-    let &(newest, _) = history.back()?;
-    let steps = (0..n_obs_steps)
-        .rev()
-        .map(|k| {
-            let wanted = newest.saturating_sub(k as u64 * period);
-            history
-                .iter()
-                .rev()
-                .find(|(t, _)| *t <= wanted)
-                .unwrap_or(&history[0])
-                .1
-                .clone()
-        })
-        .collect();
-    Some((newest, steps))
-}
-
 fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions) {
-    let period = period_ns(options.rate_hz);
     let mut state = shared.state.lock().expect("runner state poisoned");
     loop {
         if state.stop {
@@ -306,17 +231,14 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
         }
         if let Some(next) = state.pending.take() {
             policy = next;
-            state.stats.swaps += 1;
+            state.swaps += 1;
         }
-        // Actions whose time has passed are dropped, so they neither run nor delay the refill.
         let now = state.latest_now;
-        let before = state.queue.len();
-        state.queue.retain(|(t, _)| *t + period > now);
-        state.stats.dropped += (before - state.queue.len()) as u64;
+        state.schedule.drop_passed(now);
         let wanted =
-            !state.paused && state.error.is_none() && state.queue.len() <= options.refill_at;
+            !state.paused && state.error.is_none() && state.schedule.queued() <= options.refill_at;
         let observed = if wanted {
-            window(&state.history, policy.config.n_obs_steps, period)
+            state.schedule.window(policy.config.n_obs_steps)
         } else {
             None
         };
@@ -332,15 +254,7 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
             Err(error) => state.error = Some(format!("{error:#}")),
             Ok(actions) if generation == state.generation && !state.paused => {
                 let now = state.latest_now;
-                let before = actions.len() as u64;
-                state.queue = actions
-                    .into_iter()
-                    .enumerate()
-                    .map(|(k, a)| (time_ns + k as u64 * period, a))
-                    .filter(|(t, _)| *t + period > now)
-                    .collect();
-                state.stats.dropped += before - state.queue.len() as u64;
-                state.stats.chunks += 1;
+                state.schedule.accept(time_ns, actions, now);
             }
             // Flushed or paused while thinking: the chunk is stale.
             Ok(_) => {}
@@ -351,8 +265,8 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
         let woken_while_thinking =
             state.stop || state.pending.is_some() || generation != state.generation;
         if !woken_while_thinking
-            && (state.queue.len() > options.refill_at
-                || state.history.back().is_some_and(|(t, _)| *t == time_ns))
+            && (state.schedule.queued() > options.refill_at
+                || state.schedule.newest_observation_ns() == Some(time_ns))
         {
             state = shared.wake.wait(state).expect("runner state poisoned");
         }

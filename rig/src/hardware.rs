@@ -1,5 +1,5 @@
-//! The traits a robot and a camera implement: the simulated rig now, Lite6 arms and UVC cameras
-//! later. Both are driven from the control loop's thread, hence `Send`.
+//! The traits a robot, a camera and a whole rig implement: the simulated rig now, Lite6 arms and
+//! UVC cameras later. All are driven from the control loop's thread, hence `Send`.
 
 use crate::camera::CameraFrame;
 use crate::description::{CameraDescription, RigDescription};
@@ -43,4 +43,14 @@ pub trait Camera: Send {
 
     /// The next frame, with its capture time.
     fn capture(&mut self) -> Result<CameraFrame, RigError>;
+}
+
+/// A whole rig as the control loop drives it: the arms, the clock and the cameras. The
+/// simulated rig advances its clock when told; hardware's runs by itself.
+pub trait Rig: Robot {
+    /// Lets `dt_s` seconds pass: physics for a simulated rig, nothing for hardware.
+    fn advance(&mut self, dt_s: f64);
+
+    /// Camera frames that became available since the last call (each camera at its own rate).
+    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError>;
 }

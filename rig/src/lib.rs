@@ -1,6 +1,8 @@
 //! The vocabulary every other crease crate speaks: where an end effector is, what an arm is told
 //! to do, what a camera delivered, what a rig looks like, and the traits that hardware (the
-//! simulated rig, a Lite6 arm, a UVC camera) implements.
+//! simulated rig, a Lite6 arm, a UVC camera) implements: [`Robot`] and [`Camera`] for devices,
+//! [`Rig`] for a whole rig as the control loop drives it, and [`task`] for a rig that scores
+//! its own task (the simulator).
 //!
 //! Units: metres, radians, nanoseconds. The base frame of the rig is the table frame: x to the
 //! right as seen from the bird's-eye camera, y away from the operator, z up, origin at the table
@@ -14,12 +16,13 @@ pub mod hardware;
 pub mod pose;
 pub mod safety;
 pub mod state;
+pub mod task;
 
 pub use camera::{CameraFrame, FramePixels};
 pub use description::{
     ArmDescription, CameraDescription, CameraMount, MotionLimits, RigDescription, WorkspaceBox,
 };
-pub use hardware::{Camera, RigError, Robot};
+pub use hardware::{Camera, Rig, RigError, Robot};
 pub use pose::{ArmSide, EePose, PerArm};
 pub use safety::{Intervention, SafeCommand, SafetyFilter, SafetyOutput};
-pub use state::{ACTION_DIM, ArmCommand, ArmState, RigCommand, RigState};
+pub use state::{ACTION_DIM, ArmCommand, ArmState, ControlSource, RigCommand, RigState};

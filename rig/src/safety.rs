@@ -75,10 +75,7 @@ impl SafetyFilter {
     /// A filter for this rig's workspace boxes and motion limits, with the default watchdog.
     pub fn new(description: &RigDescription) -> Self {
         SafetyFilter {
-            arms: description.arms.map(|_, arm| ArmLimits {
-                workspace: arm.workspace,
-                motion: arm.limits,
-            }),
+            arms: arm_limits(description),
             watchdog_ns: DEFAULT_WATCHDOG_NS,
             last_output: None,
             last_proposal: None,
@@ -103,8 +100,22 @@ impl SafetyFilter {
     /// proposal newer than the clear, so a stale command cannot restart it.
     pub fn clear_estop(&mut self) {
         self.estop = None;
+        self.restart_motion();
+    }
+
+    /// Forgets the commands and proposals so far, e.g. when a new scene is laid out and the
+    /// arms are somewhere else: the next tick starts from where the rig is measured and holds
+    /// until a source proposes again. A latched e-stop stays latched.
+    pub fn restart_motion(&mut self) {
         self.last_output = None;
         self.last_proposal = None;
+    }
+
+    /// Takes on the limits of another rig (the rig was reopened, perhaps as another one) and
+    /// restarts motion. A latched e-stop stays latched: reopening is no way to clear it.
+    pub fn reconfigure(&mut self, description: &RigDescription) {
+        self.arms = arm_limits(description);
+        self.restart_motion();
     }
 
     /// Why the e-stop is latched, if it is.
@@ -248,6 +259,13 @@ impl SafetyFilter {
         };
         (command, new_velocity)
     }
+}
+
+fn arm_limits(description: &RigDescription) -> PerArm<ArmLimits> {
+    description.arms.map(|_, arm| ArmLimits {
+        workspace: arm.workspace,
+        motion: arm.limits,
+    })
 }
 
 /// The largest speed from which braking at `a` in ticks of `dt` (v, v - a dt, ..., then 0)
@@ -444,6 +462,34 @@ mod tests {
         let out = filter.filter(20 * TICK_NS, None, &measured);
         assert_eq!(*out.command.command(), RigCommand::hold(&measured));
         assert!(out.interventions.is_empty());
+    }
+
+    #[test]
+    fn restarting_motion_or_reconfiguring_keeps_the_estop_latched() {
+        let mut filter = SafetyFilter::new(&description());
+        let proposal = towards(0.5, 0.0, 0.2);
+        run(&mut filter, &proposal, 5);
+        filter.engage_estop("e-stop button");
+        filter.restart_motion();
+        let mut other = description();
+        other.arms.right.limits.max_speed = 0.1;
+        filter.reconfigure(&other);
+        let measured = at_rest();
+        for k in 0..10 {
+            let out = filter.filter(k * TICK_NS, Some(&proposal), &measured);
+            assert_eq!(*out.command.command(), RigCommand::hold(&measured));
+            assert!(matches!(
+                out.interventions[0],
+                Intervention::EStopHold { .. }
+            ));
+        }
+        assert_eq!(filter.estop_reason(), Some("e-stop button"));
+        // After the clear the new rig's limits apply.
+        filter.clear_estop();
+        let path = run(&mut filter, &proposal, 50);
+        let steps = path.windows(2).map(|w| norm(sub(w[1], w[0])));
+        let dt = TICK_NS as f64 * 1e-9;
+        assert!(steps.fold(0.0, f64::max) <= 0.1 * dt + 1e-12);
     }
 
     #[test]

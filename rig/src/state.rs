@@ -122,3 +122,26 @@ mod tests {
         assert_eq!(command.to_vector(), v);
     }
 }
+
+/// Who commands the rig on a tick, from the control loop to the episode file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlSource {
+    /// The live policy.
+    Policy,
+    /// A person (headset or keyboard) or, in simulation, the scripted expert standing in for one.
+    Operator,
+    /// Nobody: the rig holds.
+    Hold,
+}
+
+impl ControlSource {
+    /// The source as a word, for logs and viewers.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ControlSource::Policy => "policy",
+            ControlSource::Operator => "operator",
+            ControlSource::Hold => "hold",
+        }
+    }
+}

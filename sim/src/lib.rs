@@ -42,6 +42,7 @@
 pub mod arm;
 pub mod assets;
 pub mod cloth;
+pub mod driver;
 pub mod expert;
 pub mod geometry;
 pub mod render;

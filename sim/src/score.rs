@@ -104,12 +104,40 @@ pub struct ScoreReport {
     pub current_step: usize,
     /// Lifts of a landmark the current step does not pick (the sequence going wrong).
     pub wrong_lifts: usize,
+    /// The newest of them.
+    #[serde(default)]
+    pub last_wrong_lift: Option<WrongLift>,
     /// Why the episode ended, once it has.
     pub end: Option<EndReason>,
     /// The end, in words with its details (which arm, how far, what went wrong).
     pub end_detail: Option<String>,
     /// What the scorer saw, in order: `t=3.2s right lifted hem_left: ...`.
     pub events: Vec<String>,
+}
+
+/// A landmark lifted out of the preference's order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WrongLift {
+    pub arm: ArmSide,
+    /// The landmarks lifted, in words.
+    pub lifted: String,
+    /// The step (0-based) being worked on.
+    pub step: usize,
+    /// What that step wanted the arm to pick.
+    pub expected: String,
+}
+
+impl std::fmt::Display for WrongLift {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} lifted {}, but step {} wants {}",
+            self.arm,
+            self.lifted,
+            self.step + 1,
+            self.expected
+        )
+    }
 }
 
 /// What happened to a gripper during one control tick, as the scorer needs to know it.
@@ -236,6 +264,7 @@ impl Scorer {
                 steps,
                 current_step: 0,
                 wrong_lifts: 0,
+                last_wrong_lift: None,
                 end: None,
                 end_detail: None,
                 events: Vec::new(),
@@ -505,10 +534,14 @@ impl Scorer {
                         r.pick_reason = format!("lifted {names} instead of {expected}");
                     }
                 }
-                self.note(format!(
-                    "{arm} lifted {names}, but step {} wants {expected}",
-                    k + 1
-                ));
+                let wrong = WrongLift {
+                    arm,
+                    lifted: names,
+                    step: k,
+                    expected,
+                };
+                self.note(wrong.to_string());
+                self.report.last_wrong_lift = Some(wrong);
             }
             Role::Neutral => self.note(format!("{arm} lifted cloth without a landmark")),
         }

@@ -11,7 +11,9 @@ use rig::{CameraFrame, RigCommand, RigState};
 
 use crate::keyboard::SafetyRequest;
 use crate::slot::LatestSlot;
-use crate::takeover::{Controller, EngageSignal, TakeoverEvent, TakeoverSegment, TakeoverState};
+use rig::ControlSource;
+
+use crate::takeover::{EngageSignal, TakeoverEvent, TakeoverSegment, TakeoverState};
 
 /// What every source sees at the start of a tick.
 pub struct TickContext<'a, R> {
@@ -131,7 +133,7 @@ impl<R, P: PolicySource<R>> PolicySource<R> for Arc<std::sync::Mutex<P>> {
 /// Who commands, and what changed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
-    pub controller: Controller,
+    pub controller: ControlSource,
     pub event: Option<TakeoverEvent>,
 }
 
@@ -164,9 +166,9 @@ impl Arbiter {
     pub fn decide(&mut self, tick: u64, now_ns: u64, signal: Option<&EngageSignal>) -> Decision {
         if !self.supervised {
             let controller = if signal.is_some() {
-                Controller::Operator
+                ControlSource::Operator
             } else {
-                Controller::Hold
+                ControlSource::Hold
             };
             return Decision {
                 controller,
@@ -213,10 +215,10 @@ mod tests {
     #[test]
     fn teleop_gives_the_operator_control_and_holds_without_one() {
         let mut arbiter = Arbiter::teleop();
-        assert_eq!(arbiter.decide(0, 0, None).controller, Controller::Hold);
+        assert_eq!(arbiter.decide(0, 0, None).controller, ControlSource::Hold);
         assert_eq!(
             arbiter.decide(1, 1, Some(&engaged(false))).controller,
-            Controller::Operator
+            ControlSource::Operator
         );
         assert!(arbiter.segments().is_empty());
     }
@@ -224,13 +226,13 @@ mod tests {
     #[test]
     fn supervised_runs_the_policy_until_an_operator_engages() {
         let mut arbiter = Arbiter::supervised();
-        assert_eq!(arbiter.decide(0, 0, None).controller, Controller::Policy);
+        assert_eq!(arbiter.decide(0, 0, None).controller, ControlSource::Policy);
         assert_eq!(
             arbiter.decide(1, 1, Some(&engaged(false))).controller,
-            Controller::Policy
+            ControlSource::Policy
         );
         let d = arbiter.decide(2, 2, Some(&engaged(true)));
-        assert_eq!(d.controller, Controller::Operator);
+        assert_eq!(d.controller, ControlSource::Operator);
         assert!(matches!(d.event, Some(TakeoverEvent::Started(_))));
         let end = arbiter.finish(3, 3);
         assert!(matches!(end, Some(TakeoverEvent::Ended(ref s)) if s.end_tick == Some(3)));

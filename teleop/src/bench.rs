@@ -15,7 +15,9 @@ use crate::kinematic::KinematicRig;
 use crate::operator::QuestOperator;
 use crate::quest::headset::Keyframe;
 use crate::quest::{EndpointConfig, HeadsetOptions, HeadsetScript, QuestEndpoint, StandInHeadset};
-use crate::takeover::{Controller, TakeoverEvent};
+use rig::ControlSource;
+
+use crate::takeover::TakeoverEvent;
 use crate::waypoints::WaypointPolicy;
 use rig::{ArmSide, Robot};
 
@@ -166,7 +168,7 @@ fn run_one(rate_hz: f64, duration: Duration) -> std::io::Result<BenchRun> {
 
     let mut latencies: Vec<f64> = ticks
         .iter()
-        .filter(|t| t.controller == Controller::Operator)
+        .filter(|t| t.controller == ControlSource::Operator)
         .filter_map(|t| t.latency())
         .map(|d| d.as_secs_f64() * 1e6)
         .collect();

@@ -13,22 +13,13 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use rig::{
-    CameraFrame, Intervention, RigCommand, RigError, RigState, Robot, SafetyFilter, pose::norm,
-    pose::sub,
+    CameraFrame, ControlSource, Intervention, Rig, RigCommand, RigError, RigState, SafetyFilter,
+    pose::norm, pose::sub,
 };
 
 use crate::arbiter::{Arbiter, Doorbell, Operator, OperatorInput, PolicySource, TickContext};
 use crate::keyboard::SafetyRequest;
-use crate::takeover::{Controller, TakeoverEvent, TakeoverSegment};
-
-/// A rig the loop can drive: a [`Robot`] plus the clock and cameras the loop needs.
-pub trait RigDriver: Robot {
-    /// Lets `dt_s` seconds pass: physics for a simulated rig, nothing for hardware.
-    fn advance(&mut self, dt_s: f64);
-
-    /// Camera frames that became available since the last call (each camera at its own rate).
-    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError>;
-}
+use crate::takeover::{TakeoverEvent, TakeoverSegment};
 
 /// How the loop keeps time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,6 +43,19 @@ pub struct LoopConfig {
     pub wake_on_input: bool,
 }
 
+impl LoopConfig {
+    /// Settings for a rig whose every command advances one fixed period of `rate_hz` (the
+    /// simulated rig): no early wake on input, so every tick is one period.
+    pub fn fixed_periods(rate_hz: f64, pacing: Pacing) -> Self {
+        LoopConfig {
+            rate_hz,
+            pacing,
+            wake_on_input: false,
+            ..LoopConfig::default()
+        }
+    }
+}
+
 impl Default for LoopConfig {
     fn default() -> Self {
         LoopConfig {
@@ -71,7 +75,7 @@ pub struct TickRecord<'a> {
     pub state: &'a RigState,
     /// Frames that arrived this tick (not every tick has one for every camera).
     pub new_frames: &'a [CameraFrame],
-    pub controller: Controller,
+    pub controller: ControlSource,
     /// The commanding source's raw proposal, if it made one this tick.
     pub proposal: Option<&'a RigCommand>,
     /// What the filter let through and the rig was sent.
@@ -94,7 +98,7 @@ pub trait TickSink: Send {
 pub struct TickSummary {
     pub tick: u64,
     pub now_ns: u64,
-    pub controller: Controller,
+    pub controller: ControlSource,
     /// Whether an operator signalled engagement.
     pub operator_engaged: bool,
     pub proposal: Option<RigCommand>,
@@ -169,7 +173,7 @@ pub struct LoopControls {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct LoopStatus {
     pub tick: u64,
-    pub controller: Option<Controller>,
+    pub controller: Option<ControlSource>,
     pub estop: Option<String>,
     pub takeover_segments: usize,
     pub last_interventions: Vec<Intervention>,
@@ -217,7 +221,7 @@ impl LoopControls {
 }
 
 /// The loop and everything it drives.
-pub struct ControlLoop<R: RigDriver> {
+pub struct ControlLoop<R: Rig> {
     rig: R,
     config: LoopConfig,
     filter: SafetyFilter,
@@ -235,7 +239,7 @@ pub struct ControlLoop<R: RigDriver> {
     finished: bool,
 }
 
-impl<R: RigDriver + 'static> ControlLoop<R> {
+impl<R: Rig + 'static> ControlLoop<R> {
     /// A loop that holds the rig until an operator or a policy is added.
     pub fn new(rig: R, config: LoopConfig) -> Self {
         let filter = SafetyFilter::new(rig.description()).with_watchdog_ns(config.watchdog_ns);
@@ -376,14 +380,14 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
         }
 
         let (proposal, input_received_at) = match decision.controller {
-            Controller::Operator => {
+            ControlSource::Operator => {
                 let input = &inputs[leader.expect("an operator commands")];
                 (
                     input.proposal,
                     input.received_at.filter(|_| input.proposal.is_some()),
                 )
             }
-            Controller::Policy => {
+            ControlSource::Policy => {
                 let policy = self
                     .policy
                     .as_mut()
@@ -396,7 +400,7 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
                     }
                 }
             }
-            Controller::Hold => (None, None),
+            ControlSource::Hold => (None, None),
         };
 
         let output = self.filter.filter(now_ns, proposal.as_ref(), &state);
@@ -550,7 +554,7 @@ impl<R: RigDriver + 'static> ControlLoop<R> {
 }
 
 /// A loop running on its own thread.
-pub struct LoopThread<R: RigDriver> {
+pub struct LoopThread<R: Rig> {
     controls: Arc<LoopControls>,
     thread: std::thread::JoinHandle<LoopOutcome<R>>,
 }
@@ -558,7 +562,7 @@ pub struct LoopThread<R: RigDriver> {
 /// What a finished loop thread hands back.
 pub type LoopOutcome<R> = (ControlLoop<R>, Result<Vec<TakeoverSegment>, LoopError>);
 
-impl<R: RigDriver> LoopThread<R> {
+impl<R: Rig> LoopThread<R> {
     /// The loop's controls.
     pub fn controls(&self) -> Arc<LoopControls> {
         self.controls.clone()
@@ -591,6 +595,7 @@ mod tests {
     use crate::slot::LatestSlot;
     use crate::takeover::TakeoverReason;
     use crate::waypoints::WaypointPolicy;
+    use rig::Robot;
 
     const DT: f64 = 0.02;
 
@@ -665,7 +670,11 @@ mod tests {
             end
         );
         assert!((end[1] - start[1]).abs() < 1e-12 && (end[2] - start[2]).abs() < 1e-12);
-        assert!(steps.iter().all(|s| s.controller == Controller::Operator));
+        assert!(
+            steps
+                .iter()
+                .all(|s| s.controller == ControlSource::Operator)
+        );
     }
 
     #[test]
@@ -769,7 +778,7 @@ mod tests {
             .with_operator(Box::new(KeyboardOperator::new(keyboard.clone())))
             .with_policy(Box::new(policy.clone()));
         for _ in 0..10 {
-            assert_eq!(control.tick().unwrap().controller, Controller::Policy);
+            assert_eq!(control.tick().unwrap().controller, ControlSource::Policy);
         }
         assert_eq!(
             policy.lock().unwrap().inferences,
@@ -780,7 +789,7 @@ mod tests {
         let first = control.tick().unwrap();
         assert_eq!(
             first.controller,
-            Controller::Operator,
+            ControlSource::Operator,
             "operator from the next tick"
         );
         assert!(
@@ -789,7 +798,7 @@ mod tests {
         assert_eq!(policy.lock().unwrap().discarded, 1, "pending chunk dropped");
         for _ in 0..5 {
             let s = control.tick().unwrap();
-            assert_eq!(s.controller, Controller::Operator);
+            assert_eq!(s.controller, ControlSource::Operator);
             assert!(
                 s.command_step_m() < 0.02,
                 "the operator holds (braking from the policy's motion)"
@@ -797,7 +806,7 @@ mod tests {
         }
         keyboard.lock().unwrap().key_up(Key::Space);
         let back = control.tick().unwrap();
-        assert_eq!(back.controller, Controller::Policy);
+        assert_eq!(back.controller, ControlSource::Policy);
         assert!(matches!(back.event, Some(TakeoverEvent::Ended(ref s)) if s.end_tick == Some(16)));
         assert_eq!(
             policy.lock().unwrap().inferences,

@@ -3,11 +3,9 @@
 //! dry runs of a headset set-up) and accepts only [`SafeCommand`]s like any rig.
 
 use rig::{
-    ArmDescription, ArmState, CameraFrame, MotionLimits, PerArm, RigDescription, RigError,
+    ArmDescription, ArmState, CameraFrame, MotionLimits, PerArm, Rig, RigDescription, RigError,
     RigState, Robot, SafeCommand, WorkspaceBox,
 };
-
-use crate::control::RigDriver;
 
 /// Arms that track commands exactly.
 #[derive(Debug, Clone)]
@@ -97,7 +95,7 @@ impl Robot for KinematicRig {
     }
 }
 
-impl RigDriver for KinematicRig {
+impl Rig for KinematicRig {
     fn advance(&mut self, dt_s: f64) {
         self.state.time_ns += (dt_s * 1e9) as u64;
     }

@@ -7,8 +7,8 @@
 //! - [`control`], [`arbiter`], [`takeover`]: the fixed-rate loop that asks who commands,
 //!   filters through [`rig::SafetyFilter`], sends to the rig and hands ticks to the recorder;
 //!   the takeover state machine and its segments.
-//! - [`operator`]: the headset and keyboard as operators; [`simulation`]: the simulated rig in
-//!   the loop and the auto-takeover supervisor; [`waypoints`]: a network-free chunked policy;
+//! - [`operator`]: the headset and keyboard as operators; [`supervisor`]: the auto-takeover
+//!   supervisor for rigs that score their task; [`waypoints`]: a network-free chunked policy;
 //!   [`kinematic`]: an ideal rig for benchmarks and dry runs; [`bench`]: `crease teleop bench`.
 //! - [`slot`]: the newest-value-wins slot between the network and the control loop.
 
@@ -21,7 +21,7 @@ pub mod keyboard;
 pub mod kinematic;
 pub mod operator;
 pub mod quest;
-pub mod simulation;
 pub mod slot;
+pub mod supervisor;
 pub mod takeover;
 pub mod waypoints;

@@ -5,19 +5,8 @@
 //! resumes from a fresh inference on the current observations. Each stretch of operator control
 //! is a [`TakeoverSegment`] (start, end, reason) that the recorder stores.
 
+use rig::ControlSource;
 use serde::{Deserialize, Serialize};
-
-/// Who commands the rig this tick.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Controller {
-    /// The live policy.
-    Policy,
-    /// A person (headset or keyboard) or, in simulation, the scripted expert standing in for one.
-    Operator,
-    /// Nobody: the rig holds.
-    Hold,
-}
 
 /// Why the operator took over.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -92,7 +81,7 @@ impl TakeoverState {
         tick: u64,
         now_ns: u64,
         signal: &EngageSignal,
-    ) -> (Controller, Option<TakeoverEvent>) {
+    ) -> (ControlSource, Option<TakeoverEvent>) {
         match (&mut self.open, signal.engaged) {
             (None, true) => {
                 let segment = TakeoverSegment {
@@ -105,14 +94,17 @@ impl TakeoverState {
                     detail: signal.detail.clone(),
                 };
                 self.open = Some(segment.clone());
-                (Controller::Operator, Some(TakeoverEvent::Started(segment)))
+                (
+                    ControlSource::Operator,
+                    Some(TakeoverEvent::Started(segment)),
+                )
             }
-            (Some(_), true) => (Controller::Operator, None),
+            (Some(_), true) => (ControlSource::Operator, None),
             (Some(_), false) => {
                 let event = self.close(tick, now_ns).map(TakeoverEvent::Ended);
-                (Controller::Policy, event)
+                (ControlSource::Policy, event)
             }
-            (None, false) => (Controller::Policy, None),
+            (None, false) => (ControlSource::Policy, None),
         }
     }
 
@@ -147,16 +139,19 @@ mod tests {
     #[test]
     fn engage_switches_on_the_same_tick_and_release_hands_back_with_a_closed_segment() {
         let mut state = TakeoverState::new();
-        assert_eq!(state.step(0, 0, &signal(false)), (Controller::Policy, None));
+        assert_eq!(
+            state.step(0, 0, &signal(false)),
+            (ControlSource::Policy, None)
+        );
         let (who, event) = state.step(1, 20, &signal(true));
-        assert_eq!(who, Controller::Operator);
+        assert_eq!(who, ControlSource::Operator);
         assert!(matches!(event, Some(TakeoverEvent::Started(ref s)) if s.start_tick == 1));
         assert_eq!(
             state.step(2, 40, &signal(true)),
-            (Controller::Operator, None)
+            (ControlSource::Operator, None)
         );
         let (who, event) = state.step(3, 60, &signal(false));
-        assert_eq!(who, Controller::Policy);
+        assert_eq!(who, ControlSource::Policy);
         let Some(TakeoverEvent::Ended(segment)) = event else {
             panic!("no end event")
         };

@@ -8,6 +8,7 @@ use std::sync::mpsc::{Receiver, channel};
 use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, Key, RichText};
+use rig::ControlSource;
 
 use super::GuiArgs;
 use super::annotate::AnnotateTab;
@@ -15,7 +16,7 @@ use super::live_rig::{self, RigChoice};
 use super::operate::OperateTab;
 use super::record::RecordTab;
 use super::retrain::RetrainTab;
-use super::service::{InControl, Request, RigService, Snapshot};
+use super::service::{Request, RigService, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
 use crate::rerun_stream::RigStream;
@@ -404,12 +405,12 @@ pub fn control_badge(snapshot: &Snapshot) -> (String, Color32) {
         return ("  E-STOP: HOLD  ".into(), Color32::from_rgb(230, 60, 60));
     }
     match snapshot.in_control {
-        InControl::Operator => (
+        ControlSource::Operator => (
             format!("  OPERATOR ({})  ", snapshot.mode.label()),
             Color32::from_rgb(90, 200, 110),
         ),
-        InControl::Policy => ("  POLICY  ".into(), Color32::from_rgb(90, 160, 255)),
-        InControl::Hold => ("  HOLD  ".into(), Color32::from_rgb(230, 200, 70)),
+        ControlSource::Policy => ("  POLICY  ".into(), Color32::from_rgb(90, 160, 255)),
+        ControlSource::Hold => ("  HOLD  ".into(), Color32::from_rgb(230, 200, 70)),
     }
 }
 

@@ -284,16 +284,14 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
     app.operate.loading = None;
     match loaded {
         Ok((policy, Purpose::Rollout)) => {
-            let cameras = policy.config.cameras().to_vec();
-            let state_dim = policy.config.state_dim();
+            let config = Box::new(policy.config.clone());
             let precision = policy.inference_precision();
             let runner = PolicyRunner::start(policy, RunnerOptions::default(), false);
             app.request(Request::StartRollout {
                 runner: Box::new(runner),
                 checkpoint: name,
                 precision,
-                cameras,
-                state_dim,
+                config,
                 plan: RecordingPlan {
                     dataset: app.settings.dataset.clone(),
                     operator: app.settings.operator.clone(),

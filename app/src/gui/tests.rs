@@ -162,23 +162,33 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
     );
 }
 
+/// Presses `B` and waits for the take to start.
+fn start_take(harness: &mut Harness<'_, CreaseApp>) -> super::service::RecordingStatus {
+    harness.key_press(egui::Key::B);
+    step_until(harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    harness.state().snapshot().recording.clone().unwrap()
+}
+
+/// Presses `X` and waits for the take after `discarded` to start.
+fn discard_take(harness: &mut Harness<'_, CreaseApp>, discarded: &super::service::RecordingStatus) {
+    harness.key_press(egui::Key::X);
+    step_until(harness, "the take is discarded and recorded again", |app| {
+        app.snapshot()
+            .recording
+            .as_ref()
+            .is_some_and(|r| r.id != discarded.id)
+    });
+}
+
 #[test]
 fn discard_deletes_the_take_and_records_it_again() {
     let dir = tempfile::tempdir().unwrap();
     let mut harness = window(dir.path(), Tab::Record);
-    harness.key_press(egui::Key::B);
-    step_until(&mut harness, "recording starts", |app| {
-        app.snapshot().recording.is_some()
-    });
-    let first = harness.state().snapshot().recording.clone().unwrap();
+    let first = start_take(&mut harness);
     run_for(&mut harness, 0.5);
-    harness.key_press(egui::Key::X);
-    step_until(&mut harness, "the second take starts", |app| {
-        app.snapshot()
-            .recording
-            .as_ref()
-            .is_some_and(|r| r.id != first.id)
-    });
+    discard_take(&mut harness, &first);
     assert!(!first.path.exists(), "the discarded take's file is gone");
     let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
     let discarded = catalog.episode(&first.id).unwrap();
@@ -195,13 +205,33 @@ fn discard_deletes_the_take_and_records_it_again() {
 }
 
 #[test]
-fn the_estop_key_latches_a_hold_until_cleared() {
+fn the_estop_key_latches_through_discard_and_next_episode_until_cleared() {
     let dir = tempfile::tempdir().unwrap();
     let mut harness = window(dir.path(), Tab::Record);
+    let first = start_take(&mut harness);
     harness.key_press(egui::Key::Escape);
     step_until(&mut harness, "the e-stop latches", |app| {
         app.snapshot().estop.is_some()
     });
+    discard_take(&mut harness, &first);
+    run_for(&mut harness, 0.3);
+    assert!(
+        harness.state().snapshot().estop.is_some(),
+        "discard cleared it"
+    );
+    harness.key_press(egui::Key::K);
+    step_until(&mut harness, "the take is kept", |app| {
+        app.snapshot().recording.is_none()
+    });
+    harness.key_press(egui::Key::N);
+    step_until(&mut harness, "the next episode records", |app| {
+        app.snapshot().recording.is_some()
+    });
+    run_for(&mut harness, 0.3);
+    assert!(
+        harness.state().snapshot().estop.is_some(),
+        "next cleared it"
+    );
     assert!(harness.query_by_label("E-STOPPED").is_some());
     harness.get_by_label("Clear e-stop  (Enter)").click();
     step_until(&mut harness, "the e-stop clears", |app| {
@@ -213,17 +243,7 @@ fn the_estop_key_latches_a_hold_until_cleared() {
 /// index `crease train` writes, so the Operate tab lists it.
 fn untrained_checkpoint(dir: &Path) {
     use policy::checkpoint::TrainingRecord;
-    use policy::{DiffusionPolicy, MinMaxNormalizer, Normalizers, PolicyConfig};
-    let config = PolicyConfig::preset("lite")
-        .unwrap()
-        .with_cameras(vec!["birdseye".into(), "right_wrist".into()]);
-    let rows: Vec<Vec<f64>> = vec![vec![-0.5; 10], vec![0.5; 10]];
-    let fit = || MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())).unwrap();
-    let normalizers = Normalizers {
-        state: fit(),
-        action: fit(),
-    };
-    let policy = DiffusionPolicy::new(config, normalizers, policy::tch::Device::Cpu).unwrap();
+    let policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
     let record = TrainingRecord {
         method: policy::loss::Method::Ddpm,
         step: 0,
@@ -268,7 +288,7 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     harness.step();
     harness.get_by_label("Start rollout").click();
     step_until(&mut harness, "the policy commands", |app| {
-        app.snapshot().in_control == super::service::InControl::Policy
+        app.snapshot().in_control == rig::ControlSource::Policy
     });
     let running = harness.state().snapshot().rollout.clone().unwrap();
     assert_eq!(
@@ -284,7 +304,7 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     });
     harness.key_down(egui::Key::Space);
     step_until(&mut harness, "the operator takes over", |app| {
-        app.snapshot().in_control == super::service::InControl::Operator
+        app.snapshot().in_control == rig::ControlSource::Operator
     });
     assert!(
         harness
@@ -296,7 +316,7 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     run_for(&mut harness, 0.3);
     harness.key_up(egui::Key::Space);
     step_until(&mut harness, "the policy is back in control", |app| {
-        app.snapshot().in_control != super::service::InControl::Operator
+        app.snapshot().in_control != rig::ControlSource::Operator
     });
     assert_eq!(
         harness
@@ -413,16 +433,16 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         .get_by_label("Start a rollout with the best checkpoint")
         .click();
     step_until(&mut harness, "the policy commands", |app| {
-        app.snapshot().in_control == super::service::InControl::Policy
+        app.snapshot().in_control == rig::ControlSource::Policy
     });
     harness.key_down(egui::Key::Space);
     step_until(&mut harness, "the operator takes over", |app| {
-        app.snapshot().in_control == super::service::InControl::Operator
+        app.snapshot().in_control == rig::ControlSource::Operator
     });
     run_for(&mut harness, 0.3);
     harness.key_up(egui::Key::Space);
     step_until(&mut harness, "the policy is back in control", |app| {
-        app.snapshot().in_control != super::service::InControl::Operator
+        app.snapshot().in_control != rig::ControlSource::Operator
     });
 
     // Retrain from this loop: warm-start from the deployed policy, then deploy the result.
@@ -528,7 +548,7 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
         ],
     );
     step_until(&mut harness, "the operator drives", |app| {
-        app.snapshot().in_control == super::service::InControl::Operator
+        app.snapshot().in_control == rig::ControlSource::Operator
     });
     run_for(&mut harness, 2.0);
     headset.join();
@@ -546,7 +566,7 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
     assert_eq!(left, left_start);
     assert_eq!(
         harness.state().snapshot().in_control,
-        super::service::InControl::Hold
+        rig::ControlSource::Hold
     );
 }
 

@@ -71,13 +71,7 @@ impl Default for WriterOptions {
     }
 }
 
-/// Who commanded the rig on one control tick.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ControlSource {
-    Operator,
-    Policy,
-    Hold,
-}
+pub use rig::ControlSource;
 
 /// Severity of an event written to the episode's `/log` channel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -11,17 +11,20 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
+use policy::executor::{ObservationBuilder, check_fits};
 use policy::runner::{ActionSource, PolicyRunner};
-use policy::{DiffusionPolicy, Image, ObservationStep, Precision};
-use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
-use rig::{ArmSide, CameraFrame, FramePixels, RigCommand, RigDescription, RigState, SafetyFilter};
+use policy::{DiffusionPolicy, PolicyConfig, Precision};
+use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
+use rig::{
+    ArmSide, CameraFrame, ControlSource, RigCommand, RigDescription, RigState, SafetyFilter,
+};
 use serde::{Deserialize, Serialize};
 use teleop::calibration::Calibration;
 use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::keyboard::{Key, KeyBindings, KeyboardTeleop, SafetyRequest};
 use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
-use teleop::takeover::{Controller, EngageSignal, TakeoverEvent, TakeoverReason, TakeoverState};
+use teleop::takeover::{EngageSignal, TakeoverEvent, TakeoverReason, TakeoverState};
 
 use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
 use crate::rerun_stream::RigStream;
@@ -68,25 +71,6 @@ impl ControlMode {
     }
 }
 
-/// Who commanded the rig on the last tick.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum InControl {
-    Operator,
-    Policy,
-    Hold,
-}
-
-impl InControl {
-    /// As the recorder stores it.
-    fn source(self) -> ControlSource {
-        match self {
-            InControl::Operator => ControlSource::Operator,
-            InControl::Policy => ControlSource::Policy,
-            InControl::Hold => ControlSource::Hold,
-        }
-    }
-}
-
 /// What the GUI asks the rig service to do.
 pub enum Request {
     EStop(String),
@@ -116,9 +100,8 @@ pub enum Request {
         checkpoint: String,
         /// The number format the runner's policy computes in.
         precision: Precision,
-        /// The policy's cameras and state length.
-        cameras: Vec<String>,
-        state_dim: usize,
+        /// The runner's policy configuration: what it reads and commands.
+        config: Box<PolicyConfig>,
         plan: RecordingPlan,
     },
     /// Ends the rollout and keeps its recording.
@@ -183,10 +166,8 @@ struct Rollout {
     checkpoint: String,
     precision: Precision,
     takeover: TakeoverState,
-    /// The policy's cameras, in the order it reads them.
-    cameras: Vec<String>,
-    /// Length of the policy's state vector: above 10, garment landmarks follow the arm state.
-    state_dim: usize,
+    /// Builds the policy's observations from the rig's state and frames.
+    builder: ObservationBuilder,
     /// Chunks already written to the recording's `/policy/action_chunk`.
     chunks_recorded: u64,
 }
@@ -201,7 +182,7 @@ pub struct Snapshot {
     pub state: RigState,
     pub command: RigCommand,
     pub mode: ControlMode,
-    pub in_control: InControl,
+    pub in_control: ControlSource,
     pub estop: Option<String>,
     /// The newest frame of every camera, in the rig's camera order.
     pub frames: Vec<Arc<CameraFrame>>,
@@ -238,7 +219,7 @@ impl Snapshot {
             state: RigState::default(),
             command: RigCommand::default(),
             mode: ControlMode::Hold,
-            in_control: InControl::Hold,
+            in_control: ControlSource::Hold,
             estop: None,
             frames: Vec::new(),
             camera_fps: Vec::new(),
@@ -318,7 +299,7 @@ struct Loop {
     /// When the window last said the keyboard is live.
     keyboard_alive: Option<Instant>,
     last_command: Option<RigCommand>,
-    in_control: InControl,
+    in_control: ControlSource,
     frames: Vec<Arc<CameraFrame>>,
     scene: Option<Arc<CameraFrame>>,
     camera_times: Vec<VecDeque<Instant>>,
@@ -356,7 +337,7 @@ impl Loop {
             keyboard: KeyboardTeleop::new(KeyBindings::default()),
             keyboard_alive: None,
             last_command: None,
-            in_control: InControl::Hold,
+            in_control: ControlSource::Hold,
             frames: Vec::new(),
             scene: None,
             camera_times: Vec::new(),
@@ -380,17 +361,21 @@ impl Loop {
         self.finish_recording(true);
         match live_rig::open(choice) {
             Ok(rig) => {
-                self.filter = Some(SafetyFilter::new(rig.description()));
+                // One filter for the service's life: reopening never clears a latched e-stop.
+                match &mut self.filter {
+                    Some(filter) => filter.reconfigure(rig.description()),
+                    None => self.filter = Some(SafetyFilter::new(rig.description())),
+                }
                 self.camera_times = vec![VecDeque::new(); rig.description().cameras.len()];
                 self.rig = Some(rig);
                 self.error = None;
             }
             Err(error) => {
                 self.rig = None;
-                self.filter = None;
                 self.error = Some(format!("{error:#}"));
             }
         }
+        self.release_operators();
         self.frames.clear();
         self.scene = None;
         self.last_command = None;
@@ -428,16 +413,8 @@ impl Loop {
 
     fn handle(&mut self, request: Request) {
         match request {
-            Request::EStop(reason) => {
-                if let Some(filter) = &mut self.filter {
-                    filter.engage_estop(reason);
-                }
-            }
-            Request::ClearEStop => {
-                if let Some(filter) = &mut self.filter {
-                    filter.clear_estop();
-                }
-            }
+            Request::EStop(reason) => self.engage_estop(reason),
+            Request::ClearEStop => self.clear_estop(),
             Request::SetMode(mode) => {
                 if mode != ControlMode::Policy {
                     self.stop_rollout();
@@ -466,10 +443,11 @@ impl Loop {
             Request::StopRecording { keep } => self.finish_recording(keep),
             Request::ResetScene { seed } => {
                 self.finish_recording(true);
-                if let Some(rig) = &mut self.rig {
+                if let (Some(rig), Some(filter)) = (&mut self.rig, &mut self.filter) {
                     rig.reset(seed);
                     self.expert_command = None;
-                    self.filter = Some(SafetyFilter::new(rig.description()));
+                    // The arms start elsewhere; an e-stop stays latched.
+                    filter.restart_motion();
                 }
                 self.last_command = None;
             }
@@ -481,11 +459,17 @@ impl Loop {
                 runner,
                 checkpoint,
                 precision,
-                cameras,
-                state_dim,
+                config,
                 plan,
             } => {
                 self.stop_rollout();
+                if let Err(mismatch) = self.fits(&config) {
+                    self.error = Some(format!(
+                        "cannot roll out {checkpoint}: {mismatch}. Pick a checkpoint trained on \
+                         this rig."
+                    ));
+                    return;
+                }
                 if let Err(error) = self.start_recording(&plan) {
                     self.error = Some(format!("{error:#}"));
                 }
@@ -494,8 +478,7 @@ impl Loop {
                     checkpoint,
                     precision,
                     takeover: TakeoverState::new(),
-                    cameras,
-                    state_dim,
+                    builder: ObservationBuilder::new(&config),
                     chunks_recorded: 0,
                 });
                 self.mode = ControlMode::Policy;
@@ -509,6 +492,12 @@ impl Loop {
                 if self.headset.is_none() && self.mode == ControlMode::Quest {
                     self.mode = ControlMode::Hold;
                 }
+            }
+            Request::Deploy { policy, checkpoint } if self.fits(&policy.config).is_err() => {
+                let mismatch = self.fits(&policy.config).unwrap_err();
+                self.error = Some(format!(
+                    "cannot deploy {checkpoint}: {mismatch}. Pick a checkpoint trained on this rig."
+                ));
             }
             Request::Deploy { policy, checkpoint } => match &mut self.rollout {
                 Some(rollout) => match (policy.inference_precision(), rollout.runner.swap(*policy))
@@ -533,6 +522,14 @@ impl Loop {
     }
 
     fn tick(&mut self) {
+        if self.mode == ControlMode::Keyboard {
+            for request in self.keyboard.take_requests() {
+                match request {
+                    SafetyRequest::EngageEStop => self.engage_estop("e-stop key".into()),
+                    SafetyRequest::ClearEStop => self.clear_estop(),
+                }
+            }
+        }
         let (Some(rig), Some(filter)) = (&mut self.rig, &mut self.filter) else {
             return;
         };
@@ -570,24 +567,20 @@ impl Loop {
         };
         let quest_engaged = quest.as_ref().is_some_and(|q| q.any_engaged());
         let (proposal, in_control) = match self.mode {
-            ControlMode::Hold => (self.last_command, InControl::Hold),
+            ControlMode::Hold => (self.last_command, ControlSource::Hold),
             ControlMode::Quest => match &quest {
-                Some(output) if output.any_engaged() => (Some(output.command), InControl::Operator),
-                _ => (self.last_command, InControl::Hold),
+                Some(output) if output.any_engaged() => {
+                    (Some(output.command), ControlSource::Operator)
+                }
+                _ => (self.last_command, ControlSource::Hold),
             },
             ControlMode::ScriptedExpert => {
                 if camera_tick || self.expert_command.is_none() {
                     self.expert_command = rig.scripted_command();
                 }
-                (self.expert_command, InControl::Operator)
+                (self.expert_command, ControlSource::Operator)
             }
             ControlMode::Keyboard => {
-                for request in self.keyboard.take_requests() {
-                    match request {
-                        SafetyRequest::EngageEStop => filter.engage_estop("e-stop key"),
-                        SafetyRequest::ClearEStop => filter.clear_estop(),
-                    }
-                }
                 let alive = self
                     .keyboard_alive
                     .is_some_and(|at| at.elapsed() < KEYBOARD_TIMEOUT);
@@ -598,11 +591,11 @@ impl Loop {
                         .unwrap_or_else(|| RigCommand::hold(&state));
                     (
                         Some(self.keyboard.command(&commanded, dt)),
-                        InControl::Operator,
+                        ControlSource::Operator,
                     )
                 } else {
                     self.keyboard = KeyboardTeleop::new(KeyBindings::default());
-                    (None, InControl::Hold)
+                    (None, ControlSource::Hold)
                 }
             }
             ControlMode::Policy => {
@@ -613,7 +606,7 @@ impl Loop {
                     .last_command
                     .unwrap_or_else(|| RigCommand::hold(&state));
                 match &mut self.rollout {
-                    None => (None, InControl::Hold),
+                    None => (None, ControlSource::Hold),
                     Some(Rollout {
                         runner, takeover, ..
                     }) => {
@@ -652,18 +645,18 @@ impl Loop {
                             None => {}
                         }
                         match controller {
-                            Controller::Operator => (
+                            ControlSource::Operator => (
                                 match &quest {
                                     Some(output) if quest_engaged => Some(output.command),
                                     _ => Some(self.keyboard.command(&commanded, dt)),
                                 },
-                                InControl::Operator,
+                                ControlSource::Operator,
                             ),
-                            Controller::Policy => match runner.action_at(state.time_ns) {
-                                Some(action) => (Some(action), InControl::Policy),
-                                None => (None, InControl::Hold),
+                            ControlSource::Policy => match runner.action_at(state.time_ns) {
+                                Some(action) => (Some(action), ControlSource::Policy),
+                                None => (None, ControlSource::Hold),
                             },
-                            Controller::Hold => (None, InControl::Hold),
+                            ControlSource::Hold => (None, ControlSource::Hold),
                         }
                     }
                 }
@@ -671,7 +664,7 @@ impl Loop {
         };
         let output = filter.filter(state.time_ns, proposal.as_ref(), &state);
         let in_control = if filter.estop_reason().is_some() {
-            InControl::Hold
+            ControlSource::Hold
         } else {
             in_control
         };
@@ -734,36 +727,52 @@ impl Loop {
         self.scene = rig.scene_view().map(Arc::new);
     }
 
+    /// Latches the e-stop. The scripted expert and a policy rollout end with it, so that after
+    /// the clear the rig holds until someone chooses who drives again.
+    fn engage_estop(&mut self, reason: String) {
+        if let Some(filter) = &mut self.filter {
+            filter.engage_estop(reason);
+        }
+        self.release_operators();
+        match self.mode {
+            ControlMode::ScriptedExpert => self.mode = ControlMode::Hold,
+            ControlMode::Policy => self.stop_rollout(),
+            ControlMode::Hold | ControlMode::Keyboard | ControlMode::Quest => {}
+        }
+    }
+
+    /// Clears a latched e-stop; the rig holds where it is until an operator engages afresh.
+    fn clear_estop(&mut self) {
+        if let Some(filter) = &mut self.filter {
+            filter.clear_estop();
+        }
+        self.release_operators();
+    }
+
+    /// Drops what the operators held (the clutch's anchors, the keys down), so that no old
+    /// anchor or held key moves an arm: each must engage afresh.
+    fn release_operators(&mut self) {
+        if let Some((_, clutch)) = &mut self.headset {
+            clutch.release_all();
+        }
+        self.keyboard = KeyboardTeleop::new(KeyBindings::default());
+    }
+
+    /// Whether a policy of `config` can drive the open rig.
+    fn fits(&self, config: &PolicyConfig) -> Result<(), String> {
+        let rig = self.rig.as_ref().ok_or("no rig is open")?;
+        check_fits(config, rig.description(), rig.landmarks().len()).map_err(|m| m.to_string())
+    }
+
     /// Hands the newest frames and state to the policy runner.
     fn observe_for_policy(&mut self, state: &RigState) {
         let (Some(rollout), Some(rig)) = (&mut self.rollout, &self.rig) else {
             return;
         };
-        let images = rollout
-            .cameras
-            .iter()
-            .filter_map(|camera| self.frames.iter().find(|f| &f.camera == camera))
-            .filter_map(|frame| match &frame.pixels {
-                FramePixels::Rgb8(rgb) => Some(Image {
-                    width: frame.width as usize,
-                    height: frame.height as usize,
-                    rgb: rgb.clone(),
-                }),
-                FramePixels::Jpeg(_) => None,
-            })
-            .collect();
-        let mut vector = state.to_vector().to_vec();
-        // Low-dimensional policies read the garment landmarks after the state.
-        if rollout.state_dim > vector.len() {
-            vector.extend(rig.landmarks().iter().flat_map(|(_, p)| *p));
+        match rollout.builder.build(state, &rig.landmarks(), &self.frames) {
+            Ok(observation) => rollout.runner.observe(state.time_ns, observation),
+            Err(error) => self.error = Some(format!("the policy cannot see: {error}")),
         }
-        rollout.runner.observe(
-            state.time_ns,
-            ObservationStep {
-                state: vector,
-                images,
-            },
-        );
     }
 
     /// Ends the rollout: closes an open takeover, keeps the recording, stops the runner.
@@ -789,7 +798,7 @@ impl Loop {
             return;
         };
         let chunk: Vec<RigCommand> = match (&self.rollout, self.in_control) {
-            (Some(rollout), InControl::Policy) => rollout
+            (Some(rollout), ControlSource::Policy) => rollout
                 .runner
                 .upcoming()
                 .into_iter()
@@ -797,12 +806,7 @@ impl Loop {
                 .collect(),
             _ => Vec::new(),
         };
-        let control = match self.in_control {
-            InControl::Operator => "operator",
-            InControl::Policy => "policy",
-            InControl::Hold => "hold",
-        };
-        let mut sent = stream.log_tick(state, command, control, &chunk);
+        let mut sent = stream.log_tick(state, command, self.in_control, &chunk);
         if new_frames {
             for frame in &self.frames {
                 sent = sent.and_then(|()| stream.log_frame(frame));
@@ -817,7 +821,7 @@ impl Loop {
         }
     }
 
-    fn record_tick(&mut self, state: &RigState, command: &RigCommand, in_control: InControl) {
+    fn record_tick(&mut self, state: &RigState, command: &RigCommand, in_control: ControlSource) {
         if let Some((writer, _)) = &mut self.writer {
             // A chunk computed since the last tick is kept as the policy predicted it.
             let chunk = self.rollout.as_mut().and_then(|rollout| {
@@ -831,7 +835,7 @@ impl Loop {
             let written = writer
                 .record_state(state)
                 .and_then(|()| writer.record_command(state.time_ns, command))
-                .and_then(|()| writer.record_control(state.time_ns, in_control.source()))
+                .and_then(|()| writer.record_control(state.time_ns, in_control))
                 .and_then(|()| match chunk {
                     Some((step_s, actions)) if !actions.is_empty() => {
                         let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
@@ -982,7 +986,7 @@ impl Loop {
                 None => Vec::new(),
             },
             chunk_in_scene: match (&self.rollout, rig) {
-                (Some(rollout), Some(rig)) if self.in_control == InControl::Policy => {
+                (Some(rollout), Some(rig)) if self.in_control == ControlSource::Policy => {
                     let upcoming = rollout.runner.upcoming();
                     ArmSide::BOTH
                         .into_iter()
@@ -1057,3 +1061,6 @@ fn rate_of(times: &VecDeque<Instant>) -> f64 {
 pub fn default_dataset() -> PathBuf {
     PathBuf::from("dataset")
 }
+
+#[cfg(test)]
+pub(crate) mod tests;

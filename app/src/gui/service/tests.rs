@@ -1,0 +1,297 @@
+//! The e-stop latch on every path through the rig service: whatever the window asks for (a new
+//! scene, the next episode, a discarded take, another rig, the end of a rollout), only an
+//! explicit clear releases it, and after the clear no key held before it moves an arm.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use recorder::EpisodeSource;
+use rig::ArmSide;
+use teleop::keyboard::Key;
+
+use super::*;
+
+/// Jog speed the tests drive the keyboard at, m/s.
+const JOG_SPEED: f64 = 0.1;
+
+fn start() -> RigService {
+    let service = RigService::start(RigChoice::default(), || {}).unwrap();
+    wait_for(&service, "the rig's first tick", |s| s.rig.is_some());
+    service
+}
+
+/// Waits until the newest snapshot satisfies `done`, failing after 20 s with `what`.
+fn wait_for(service: &RigService, what: &str, done: impl Fn(&Snapshot) -> bool) -> Arc<Snapshot> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let (snapshot, _) = service.latest();
+        if done(&snapshot) {
+            return snapshot;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting for {what}; error: {:?}",
+            snapshot.error
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Presses (`down`) or releases `key`, as the window does.
+fn key(service: &RigService, key: Key, down: bool) {
+    service.send(Request::Keys {
+        events: vec![(key, down)],
+        speed: JOG_SPEED,
+        at: Instant::now(),
+    });
+}
+
+/// The window's per-frame heartbeat while the keyboard drives.
+fn heartbeat(service: &RigService) {
+    service.send(Request::Keys {
+        events: Vec::new(),
+        speed: JOG_SPEED,
+        at: Instant::now(),
+    });
+}
+
+/// A service driven by the keyboard with `d` (+x) held down, e-stopped, and `d` pressed again
+/// after the stop, so that the rig would move the moment the latch let go.
+fn latched_with_a_key_held() -> RigService {
+    let service = start();
+    service.send(Request::SetMode(ControlMode::Keyboard));
+    service.send(Request::EStop("test".into()));
+    wait_for(&service, "the e-stop", |s| s.estop.is_some());
+    key(&service, Key::Char('d'), true);
+    service
+}
+
+/// Where the arms' end effectors are.
+fn arm_positions(snapshot: &Snapshot) -> [[f64; 3]; 2] {
+    ArmSide::BOTH.map(|side| snapshot.state.arms.get(side).pose.position)
+}
+
+fn distance(a: [[f64; 3]; 2], b: [[f64; 3]; 2]) -> f64 {
+    (0..2)
+        .map(|k| {
+            let d: f64 = (0..3).map(|i| (a[k][i] - b[k][i]).powi(2)).sum();
+            d.sqrt()
+        })
+        .fold(0.0, f64::max)
+}
+
+/// For `seconds`, with the keyboard's heartbeat going: the e-stop stays latched, the command
+/// sent to the arms does not change, and neither arm moves more than its own braking allows
+/// (it settles on the held target: 2 mm).
+fn holds_still_and_latched(service: &RigService, seconds: f64) {
+    let first = wait_for(service, "a tick", |_| true);
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    while Instant::now() < end {
+        heartbeat(service);
+        let (now, _) = service.latest();
+        assert!(now.estop.is_some(), "the e-stop came undone");
+        assert_eq!(now.command, first.command, "a new command while e-stopped");
+        assert!(
+            distance(arm_positions(&first), arm_positions(&now)) < 2e-3,
+            "an arm moved while e-stopped: {:?} -> {:?}",
+            arm_positions(&first),
+            arm_positions(&now)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Whether the arms move by more than 5 mm within `seconds`, heartbeat going.
+fn moves_within(service: &RigService, seconds: f64) -> bool {
+    let first = wait_for(service, "a tick", |_| true);
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    while Instant::now() < end {
+        heartbeat(service);
+        let (now, _) = service.latest();
+        if distance(arm_positions(&first), arm_positions(&now)) > 5e-3 {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    false
+}
+
+fn plan(dataset: &Path, source: EpisodeSource) -> RecordingPlan {
+    RecordingPlan {
+        dataset: dataset.to_path_buf(),
+        operator: "tester".into(),
+        source,
+    }
+}
+
+#[test]
+fn the_latched_keyboard_would_move_the_arm_once_cleared() {
+    // The premise of the tests below: without the latch, the held key moves the arm.
+    let service = latched_with_a_key_held();
+    holds_still_and_latched(&service, 0.3);
+    service.send(Request::ClearEStop);
+    wait_for(&service, "the clear", |s| s.estop.is_none());
+    assert!(
+        !moves_within(&service, 0.4),
+        "a key held through the clear moved the arm"
+    );
+    key(&service, Key::Char('d'), true);
+    assert!(moves_within(&service, 2.0), "a fresh press moves the arm");
+}
+
+#[test]
+fn a_scene_reset_keeps_the_estop_latched() {
+    let service = latched_with_a_key_held();
+    service.send(Request::ResetScene { seed: 1 });
+    holds_still_and_latched(&service, 0.4);
+}
+
+#[test]
+fn the_next_episode_keeps_the_estop_latched() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = latched_with_a_key_held();
+    let plan = plan(dir.path(), EpisodeSource::Demonstration);
+    service.send(Request::StartRecording(plan.clone()));
+    wait_for(&service, "recording", |s| s.recording.is_some());
+    // What `N` sends after a kept take.
+    service.send(Request::StopRecording { keep: true });
+    service.send(Request::ResetScene { seed: 1 });
+    service.send(Request::StartRecording(plan));
+    wait_for(&service, "the next take", |s| {
+        s.recording.is_some() && s.last_episode.is_some()
+    });
+    holds_still_and_latched(&service, 0.4);
+}
+
+#[test]
+fn a_discarded_take_keeps_the_estop_latched() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = latched_with_a_key_held();
+    let plan = plan(dir.path(), EpisodeSource::Demonstration);
+    service.send(Request::StartRecording(plan.clone()));
+    wait_for(&service, "recording", |s| s.recording.is_some());
+    // What `X` sends.
+    service.send(Request::StopRecording { keep: false });
+    service.send(Request::ResetScene { seed: 0 });
+    service.send(Request::StartRecording(plan));
+    wait_for(&service, "the new take", |s| {
+        s.recording.is_some() && s.last_episode.as_ref().is_some_and(|e| !e.kept)
+    });
+    holds_still_and_latched(&service, 0.4);
+}
+
+#[test]
+fn reopening_the_rig_keeps_the_estop_latched_even_through_a_rig_that_fails_to_open() {
+    let service = latched_with_a_key_held();
+    service.send(Request::Reopen(RigChoice::Simulated {
+        garment: "tshirt".into(),
+        preference: "pref_1".into(),
+        seed: 3,
+    }));
+    wait_for(&service, "the t-shirt", |s| {
+        s.task.as_ref().is_some_and(|t| t.garment == "tshirt")
+    });
+    holds_still_and_latched(&service, 0.3);
+    service.send(Request::Reopen(RigChoice::Hardware {
+        config: "no-such-rig.toml".into(),
+    }));
+    wait_for(&service, "the failed open", |s| s.rig.is_none());
+    assert!(service.latest().0.estop.is_some());
+    service.send(Request::Reopen(RigChoice::default()));
+    wait_for(&service, "the rig again", |s| s.rig.is_some());
+    holds_still_and_latched(&service, 0.3);
+}
+
+/// An untrained `lite` image policy reading `cameras`.
+pub(crate) fn untrained_policy(cameras: &[&str]) -> DiffusionPolicy {
+    use policy::{MinMaxNormalizer, Normalizers};
+    let config = PolicyConfig::preset("lite")
+        .unwrap()
+        .with_cameras(cameras.iter().map(|c| c.to_string()).collect());
+    let rows: Vec<Vec<f64>> = vec![vec![-0.5; 10], vec![0.5; 10]];
+    let fit = || MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())).unwrap();
+    let normalizers = Normalizers {
+        state: fit(),
+        action: fit(),
+    };
+    DiffusionPolicy::new(config, normalizers, policy::tch::Device::Cpu).unwrap()
+}
+
+/// That policy, running.
+fn untrained_runner(cameras: &[&str]) -> (PolicyRunner, PolicyConfig) {
+    let policy = untrained_policy(cameras);
+    let config = policy.config.clone();
+    let runner = PolicyRunner::start(policy, policy::runner::RunnerOptions::default(), false);
+    (runner, config)
+}
+
+#[test]
+fn an_estop_ends_a_rollout_and_stays_latched_after_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = start();
+    let (runner, config) = untrained_runner(&["birdseye", "right_wrist"]);
+    service.send(Request::StartRollout {
+        runner: Box::new(runner),
+        checkpoint: "untrained".into(),
+        precision: Precision::F32,
+        config: Box::new(config),
+        plan: plan(dir.path(), EpisodeSource::Rollout),
+    });
+    wait_for(&service, "the policy in control", |s| {
+        s.in_control == ControlSource::Policy
+    });
+    service.send(Request::EStop("test".into()));
+    let stopped = wait_for(&service, "the rollout's end", |s| {
+        s.rollout.is_none() && s.last_episode.is_some()
+    });
+    assert!(stopped.estop.is_some());
+    assert_eq!(stopped.mode, ControlMode::Hold);
+    assert!(stopped.last_episode.as_ref().unwrap().kept);
+    // A stop pressed afterwards changes nothing, and a key held does not move the arm.
+    service.send(Request::StopRollout);
+    service.send(Request::SetMode(ControlMode::Keyboard));
+    key(&service, Key::Char('d'), true);
+    holds_still_and_latched(&service, 0.4);
+}
+
+#[test]
+fn after_the_clear_the_scripted_expert_does_not_resume_by_itself() {
+    let service = start();
+    service.send(Request::SetMode(ControlMode::ScriptedExpert));
+    wait_for(&service, "the expert", |s| {
+        s.mode == ControlMode::ScriptedExpert
+    });
+    assert!(moves_within(&service, 5.0), "the expert moves the arms");
+    service.send(Request::EStop("test".into()));
+    wait_for(&service, "the e-stop", |s| {
+        s.estop.is_some() && s.mode == ControlMode::Hold
+    });
+    service.send(Request::ClearEStop);
+    wait_for(&service, "the clear", |s| s.estop.is_none());
+    assert!(
+        !moves_within(&service, 0.5),
+        "the arm moved after the clear"
+    );
+}
+
+#[test]
+fn a_policy_for_other_cameras_is_refused_with_the_camera_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = start();
+    let (runner, config) = untrained_runner(&["birdseye", "ceiling"]);
+    service.send(Request::StartRollout {
+        runner: Box::new(runner),
+        checkpoint: "ceiling-policy".into(),
+        precision: Precision::F32,
+        config: Box::new(config),
+        plan: plan(dir.path(), EpisodeSource::Rollout),
+    });
+    let refused = wait_for(&service, "the refusal", |s| s.error.is_some());
+    let error = refused.error.as_deref().unwrap();
+    assert!(
+        error.contains("ceiling-policy") && error.contains("`ceiling`"),
+        "{error}"
+    );
+    assert!(refused.rollout.is_none() && refused.recording.is_none());
+}

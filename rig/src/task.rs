@@ -1,0 +1,32 @@
+//! What a supervisor needs from a rig that scores its own task (the simulated rig): how far the
+//! task has come, and a demonstrator that can do the rest. Real rigs have neither; the traits
+//! keep the control loop's crate free of the simulator.
+
+use crate::state::RigCommand;
+
+/// How far the task on the table has come.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskProgress {
+    /// The step being worked on (0-based); the number of steps once complete.
+    pub step: usize,
+    /// The task's score so far, 0..1.
+    pub score: f64,
+    /// Landmarks lifted out of the preference's order so far.
+    pub wrong_lifts: usize,
+    /// The newest of them, in words (which arm lifted what, and what the step wanted).
+    pub last_wrong_lift: Option<String>,
+}
+
+/// A rig that scores the task on it.
+pub trait ScoredTask {
+    /// The progress now.
+    fn progress(&self) -> TaskProgress;
+}
+
+/// A scripted demonstrator of the task on rig `R`.
+pub trait Demonstrator<R>: Send {
+    /// What it would command now.
+    fn act(&mut self, rig: &R) -> RigCommand;
+    /// Whether it has nothing left to do (the task is complete or has ended).
+    fn is_done(&self, rig: &R) -> bool;
+}

@@ -1,0 +1,251 @@
+//! The simulated rig as the control loop drives it ([`rig::Rig`]): physics in whole control
+//! periods, every camera once per frame period, and the task's progress and scripted expert for
+//! the auto-takeover supervisor ([`rig::task`]).
+//!
+//! The simulation's expert and scorer count in its own control periods (10 Hz,
+//! [`CONTROL_RATE_HZ`]), so a loop driving it runs at that rate, one period a tick.
+
+use rig::task::{Demonstrator, ScoredTask, TaskProgress};
+use rig::{CameraFrame, Rig, RigCommand, RigDescription, RigError, RigState, Robot, SafeCommand};
+
+use crate::{CONTROL_RATE_HZ, Expert, SimRig};
+
+/// A [`SimRig`] as the control loop drives it.
+pub struct SimDriver {
+    rig: SimRig,
+    next_capture_ns: u64,
+    /// Time owed to the physics, run in whole control periods (the scorer and expert count in
+    /// them, and the cloth solver is tuned for them).
+    pending_s: f64,
+}
+
+impl SimDriver {
+    /// Drives `rig`.
+    pub fn new(rig: SimRig) -> Self {
+        SimDriver {
+            rig,
+            next_capture_ns: 0,
+            pending_s: 0.0,
+        }
+    }
+
+    /// The simulated rig (score, landmarks, cloth).
+    pub fn sim(&self) -> &SimRig {
+        &self.rig
+    }
+
+    /// The simulated rig, taken back.
+    pub fn into_sim(self) -> SimRig {
+        self.rig
+    }
+}
+
+impl Robot for SimDriver {
+    fn description(&self) -> &RigDescription {
+        self.rig.description()
+    }
+
+    fn read_state(&mut self) -> Result<RigState, RigError> {
+        self.rig.read_state()
+    }
+
+    fn send(&mut self, command: &SafeCommand) -> Result<(), RigError> {
+        self.rig.send(command)
+    }
+}
+
+impl Rig for SimDriver {
+    fn advance(&mut self, dt_s: f64) {
+        let period = 1.0 / CONTROL_RATE_HZ;
+        self.pending_s += dt_s;
+        // A little slack so a real-time tick that comes a hair early still steps.
+        while self.pending_s >= period * 0.98 {
+            self.rig.advance(period);
+            self.pending_s -= period;
+        }
+    }
+
+    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
+        let now = self.rig.time_ns();
+        if now < self.next_capture_ns {
+            return Ok(Vec::new());
+        }
+        let fps = self
+            .rig
+            .description()
+            .cameras
+            .iter()
+            .map(|c| c.fps)
+            .fold(0.0, f64::max);
+        let period_ns = if fps > 0.0 {
+            (1e9 / fps) as u64
+        } else {
+            u64::MAX
+        };
+        // Stay on the frame grid, skipping frames if the loop fell behind.
+        self.next_capture_ns = (now / period_ns.max(1) + 1).saturating_mul(period_ns);
+        Ok(self.rig.render_all())
+    }
+}
+
+impl ScoredTask for SimDriver {
+    fn progress(&self) -> TaskProgress {
+        let report = self.rig.score();
+        TaskProgress {
+            step: report.current_step,
+            score: report.score,
+            wrong_lifts: report.wrong_lifts,
+            last_wrong_lift: report.last_wrong_lift.as_ref().map(ToString::to_string),
+        }
+    }
+}
+
+impl Demonstrator<SimDriver> for Expert {
+    fn act(&mut self, rig: &SimDriver) -> RigCommand {
+        Expert::act(self, &rig.rig)
+    }
+
+    fn is_done(&self, rig: &SimDriver) -> bool {
+        Expert::is_done(self, &rig.rig)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Expert, SimOptions};
+    use std::sync::Arc;
+    use std::time::Instant;
+    use teleop::arbiter::TickContext;
+    use teleop::calibration::Calibration;
+    use teleop::clutch::{Clutch, ClutchConfig};
+    use teleop::control::{ControlLoop, LoopConfig, Pacing};
+    use teleop::operator::QuestOperator;
+    use teleop::quest::{ControllerPose, HeadsetState};
+    use teleop::slot::LatestSlot;
+    use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
+    use teleop::takeover::TakeoverReason;
+
+    fn task() -> crate::Task {
+        crate::TaskLibrary::load_default()
+            .unwrap()
+            .task("trousers", "pref_1")
+            .unwrap()
+    }
+
+    /// A policy that goes for the wrong hem: trousers/pref_1 picks hem_left first, this one
+    /// grasps and lifts hem_right. Each plan entry: right gripper position, gripper, ticks.
+    struct WrongHem {
+        plan: std::collections::VecDeque<([f64; 3], f64)>,
+    }
+
+    impl WrongHem {
+        fn new(hem: [f64; 3]) -> Self {
+            let (x, y) = (hem[0], hem[1]);
+            let segments = [
+                ([x, y, 0.05], 1.0, 15),
+                ([x, y, 0.0], 1.0, 8),
+                ([x, y, 0.0], 0.0, 5),
+                ([x, y, 0.12], 0.0, 30),
+            ];
+            WrongHem {
+                plan: segments
+                    .into_iter()
+                    .flat_map(|(p, g, n)| std::iter::repeat_n((p, g), n))
+                    .collect(),
+            }
+        }
+    }
+
+    impl teleop::arbiter::PolicySource<SimDriver> for WrongHem {
+        fn act(
+            &mut self,
+            context: &TickContext<'_, SimDriver>,
+        ) -> Result<Option<rig::RigCommand>, String> {
+            let Some((p, gripper)) = self.plan.pop_front() else {
+                return Ok(None);
+            };
+            let mut command = rig::RigCommand::hold(context.state);
+            command.arms.right.target = rig::EePose::new(p[0], p[1], p[2], std::f64::consts::PI);
+            command.arms.right.gripper = gripper;
+            Ok(Some(command))
+        }
+
+        fn discard_pending(&mut self) {
+            self.plan.clear();
+        }
+    }
+
+    #[test]
+    fn a_wrong_lift_hands_control_to_the_expert_at_once() {
+        let task = task();
+        let mut sim = SimRig::new(&task, 2, SimOptions::default());
+        sim.set_grasp_chances(crate::GraspChances {
+            miss: 0.0,
+            slip: 0.0,
+            slip_few: 0.0,
+            slip_jerk: 0.0,
+            slip_acceleration: 1e9,
+        });
+        let hem = sim
+            .landmarks()
+            .iter()
+            .find(|(name, _)| name == "hem_right")
+            .unwrap()
+            .1;
+        let supervisor = AutoTakeover::new(Expert::new(&task, 2), AutoTakeoverConfig::default());
+        let mut control = ControlLoop::new(
+            SimDriver::new(sim),
+            LoopConfig::fixed_periods(CONTROL_RATE_HZ, Pacing::Stepped),
+        )
+        .with_policy(Box::new(WrongHem::new(hem)))
+        .with_operator(Box::new(supervisor));
+        let took_over_at =
+            (0..60).find(|_| control.tick().unwrap().controller == rig::ControlSource::Operator);
+        // Within 60 ticks, well before the stall clock (8 s = 80 ticks), and before the end.
+        took_over_at.expect("the expert takes over");
+        assert!(!control.rig().sim().is_done());
+        let segment = &control.segments()[0];
+        assert_eq!(segment.reason, TakeoverReason::WentWrong);
+        assert!(segment.detail.contains("hem_right"), "{}", segment.detail);
+        assert_eq!(control.rig().sim().score().wrong_lifts, 1);
+    }
+
+    #[test]
+    fn the_headset_moves_the_simulated_arm() {
+        let slot = Arc::new(LatestSlot::new(HeadsetState::default()));
+        let operator = QuestOperator::new(
+            slot.clone(),
+            Clutch::new(ClutchConfig::default(), Calibration::default()),
+            None,
+        );
+        let rig = SimDriver::new(SimRig::new(&task(), 1, SimOptions::default()));
+        let mut control = ControlLoop::new(
+            rig,
+            LoopConfig::fixed_periods(CONTROL_RATE_HZ, Pacing::Stepped),
+        )
+        .with_operator(Box::new(operator));
+        let start = control.rig().sim().state().arms.right.pose.position;
+        for k in 0..30 {
+            slot.update(|h| {
+                h.client = Some("127.0.0.1:1".parse().unwrap());
+                h.hands.right.pose = Some(ControllerPose {
+                    position: [0.005 * k as f64, 1.0, 0.0],
+                    orientation: [0.0, 0.0, 0.0, 1.0],
+                    received: Instant::now(),
+                });
+                h.hands.right.inputs.press_middle = 1.0;
+            });
+            let summary = control.tick().unwrap();
+            assert!(summary.operator_engaged);
+        }
+        let end = control.rig().sim().state().arms.right.pose.position;
+        assert!(end[0] - start[0] > 0.1, "{start:?} -> {end:?}");
+        assert!((end[1] - start[1]).abs() < 0.01, "{start:?} -> {end:?}");
+        assert_eq!(
+            control.rig().sim().time_ns(),
+            3_000_000_000,
+            "30 ticks of 0.1 s"
+        );
+    }
+}
