@@ -2,6 +2,7 @@
 //! line that scripts, tests and benchmarks use. Each subcommand lives in its own module.
 
 mod dataset_cli;
+mod episode_sink;
 mod eval_cli;
 mod gui;
 mod policy_cli;

@@ -22,7 +22,7 @@ use teleop::control::{ControlLoop, LoopConfig, Pacing};
 use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
-use crate::teleop_cli::EpisodeSink;
+use crate::episode_sink::EpisodeSink;
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]

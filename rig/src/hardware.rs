@@ -54,3 +54,29 @@ pub trait Rig: Robot {
     /// Camera frames that became available since the last call (each camera at its own rate).
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError>;
 }
+
+/// A boxed robot is a robot, so a loop can drive whichever rig was opened at run time.
+impl<R: Robot + ?Sized> Robot for Box<R> {
+    fn description(&self) -> &RigDescription {
+        (**self).description()
+    }
+
+    fn read_state(&mut self) -> Result<RigState, RigError> {
+        (**self).read_state()
+    }
+
+    fn send(&mut self, command: &SafeCommand) -> Result<(), RigError> {
+        (**self).send(command)
+    }
+}
+
+/// A boxed rig is a rig.
+impl<R: Rig + ?Sized> Rig for Box<R> {
+    fn advance(&mut self, dt_s: f64) {
+        (**self).advance(dt_s)
+    }
+
+    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
+        (**self).capture()
+    }
+}

@@ -98,6 +98,8 @@ pub trait TickSink: Send {
 pub struct TickSummary {
     pub tick: u64,
     pub now_ns: u64,
+    /// The rig's state as measured at the start of the tick.
+    pub state: RigState,
     pub controller: ControlSource,
     /// Whether an operator signalled engagement.
     pub operator_engaged: bool,
@@ -301,6 +303,68 @@ impl<R: Rig + 'static> ControlLoop<R> {
         self.arbiter.segments()
     }
 
+    /// The newest frame of every camera.
+    pub fn latest_frames(&self) -> &[CameraFrame] {
+        &self.latest_frames
+    }
+
+    /// Latches the e-stop now (see also [`LoopControls`] from other threads). Operators forget
+    /// their anchors, so none moves an arm after the clear without engaging afresh.
+    pub fn engage_estop(&mut self, reason: impl Into<String>) {
+        self.filter.engage_estop(reason);
+        self.operators.iter_mut().for_each(|o| o.release());
+    }
+
+    /// Clears a latched e-stop now; the rig holds until a source proposes afresh.
+    pub fn clear_estop(&mut self) {
+        self.filter.clear_estop();
+        self.operators.iter_mut().for_each(|o| o.release());
+    }
+
+    /// Why the e-stop is latched, if it is.
+    pub fn estop_reason(&self) -> Option<&str> {
+        self.filter.estop_reason()
+    }
+
+    /// Replaces who may command: the operators and, for a rollout, the policy. An open takeover
+    /// of the previous sources is dropped (the caller closes it in its recording); the rig holds
+    /// until a new source speaks.
+    pub fn set_sources(
+        &mut self,
+        operators: Vec<Box<dyn Operator<R>>>,
+        policy: Option<Box<dyn PolicySource<R>>>,
+    ) {
+        self.arbiter = if policy.is_some() {
+            Arbiter::supervised()
+        } else {
+            Arbiter::teleop()
+        };
+        self.operators = operators;
+        self.policy = policy;
+        self.filter.forget_proposal();
+    }
+
+    /// The scene changed under the loop (a simulated rig was reset): motion restarts from where
+    /// the rig is measured, and old frames are forgotten. A latched e-stop stays latched.
+    pub fn restart_motion(&mut self) {
+        self.filter.restart_motion();
+        self.commanded = None;
+        self.latest_frames.clear();
+        self.operators.iter_mut().for_each(|o| o.release());
+        if let Some(policy) = self.policy.as_mut() {
+            policy.discard_pending();
+        }
+    }
+
+    /// Drives another rig from the next tick (the rig was reopened), returning the old one. The
+    /// safety filter takes the new rig's limits and keeps a latched e-stop.
+    pub fn replace_rig(&mut self, rig: R) -> R {
+        self.filter.reconfigure(rig.description());
+        let old = std::mem::replace(&mut self.rig, rig);
+        self.restart_motion();
+        old
+    }
+
     /// One tick.
     pub fn tick(&mut self) -> Result<TickSummary, LoopError> {
         let started_at = Instant::now();
@@ -338,6 +402,8 @@ impl<R: Rig + 'static> ControlLoop<R> {
             .collect();
         let mut requests = self.controls.take();
         requests.extend(inputs.iter().flat_map(|i| i.safety.iter().copied()));
+        // The context borrows the rig, so the filter and operators are reached field by field
+        // here (what `engage_estop` and `clear_estop` do).
         for request in &requests {
             match request {
                 SafetyRequest::EngageEStop => self.filter.engage_estop("e-stop requested"),
@@ -449,6 +515,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
         let summary = TickSummary {
             tick: self.tick,
             now_ns,
+            state,
             controller: decision.controller,
             operator_engaged: leader.is_some_and(|i| inputs[i].signal.engaged),
             proposal,

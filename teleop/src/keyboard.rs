@@ -147,6 +147,12 @@ impl KeyboardTeleop {
         }
     }
 
+    /// Forgets the keys held and the mouse drag, so that only a fresh press moves an arm.
+    pub fn release_all(&mut self) {
+        self.held.clear();
+        self.drag = [0.0; 2];
+    }
+
     /// E-stop requests since the last call.
     pub fn take_requests(&mut self) -> Vec<SafetyRequest> {
         std::mem::take(&mut self.requests)

@@ -127,4 +127,11 @@ impl<R> Operator<R> for KeyboardOperator {
             safety: keyboard.take_requests(),
         }
     }
+
+    fn release(&mut self) {
+        self.keyboard
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .release_all();
+    }
 }

@@ -1,9 +1,12 @@
-//! The rig the window drives: the simulated rig now, hardware once drivers exist. The rig service
-//! owns it on its own thread; nothing here runs on the GUI thread.
+//! The rig the window drives: the simulated rig now, hardware once drivers exist. The rig
+//! service's control loop drives it on its own thread; nothing here runs on the GUI thread.
 
 use anyhow::{Context as _, bail};
-use rig::{CameraFrame, RigCommand, RigDescription, Robot};
+use std::sync::OnceLock;
+
+use rig::{CameraFrame, Rig};
 use serde::{Deserialize, Serialize};
+use sim::driver::SimDriver;
 
 /// Size of the large scene view rendered next to the policy-sized cameras, pixels.
 pub const SCENE_VIEW_SIZE: u32 = 288;
@@ -31,23 +34,17 @@ impl Default for RigChoice {
     }
 }
 
-/// What the rig service needs from a rig, beyond [`Robot`].
-pub trait LiveRig: Send {
-    /// The arms and cameras.
-    fn robot(&mut self) -> &mut dyn Robot;
-    /// What this rig is.
-    fn description(&self) -> &RigDescription;
-    /// Lets `dt_s` seconds pass: physics on the simulated rig, nothing on hardware.
-    fn advance(&mut self, dt_s: f64);
-    /// One frame from every camera, stamped with the rig clock.
-    fn capture(&mut self) -> anyhow::Result<Vec<CameraFrame>>;
+/// What the window shows of a rig beyond what the control loop drives ([`Rig`]): the scene view,
+/// the simulator's task, score and landmarks. Hardware answers with nothing for the
+/// simulator's parts.
+pub trait LiveRig: Rig {
     /// The large overview image (square RGB, [`SCENE_VIEW_SIZE`]), if the rig can make one
     /// apart from its cameras.
     fn scene_view(&mut self) -> Option<CameraFrame>;
     /// Where a point of the rig frame lands in the scene view, pixels from its top-left corner.
     fn project_to_scene(&self, point: [f64; 3]) -> Option<[f32; 2]>;
-    /// The scripted demonstrator's proposal for this tick; `None` where there is none (hardware).
-    fn scripted_command(&mut self) -> Option<RigCommand>;
+    /// The simulated rig, for its scripted expert; `None` on hardware.
+    fn sim(&self) -> Option<&SimDriver>;
     /// Named garment landmarks in the rig frame (simulated rigs; empty on hardware), for
     /// low-dimensional policies.
     fn landmarks(&self) -> Vec<(String, [f64; 3])>;
@@ -77,7 +74,7 @@ pub fn open(choice: &RigChoice) -> anyhow::Result<Box<dyn LiveRig>> {
             garment,
             preference,
             seed,
-        } => Ok(Box::new(SimulatedRig::new(garment, preference, *seed)?)),
+        } => Ok(Box::new(open_simulated(garment, preference, *seed)?)),
         RigChoice::Hardware { config } => bail!(
             "cannot open the rig described by {}: this build has no Lite6 or UVC camera \
              driver yet. Choose \"Simulated rig\" in the connection panel.",
@@ -110,65 +107,40 @@ fn load_assets() -> anyhow::Result<sim::TaskLibrary> {
     sim::TaskLibrary::load_default().context("loading the simulator's garments")
 }
 
-/// The simulated rig with its scripted expert.
-struct SimulatedRig {
-    task: sim::Task,
-    rig: sim::SimRig,
-    expert: sim::Expert,
-    seed: u64,
-    /// The scene view's camera, for drawing rig-frame points over it.
-    scene_camera: sim::render::CameraModel,
+/// Opens the simulated rig on one task.
+fn open_simulated(garment: &str, preference: &str, seed: u64) -> anyhow::Result<SimDriver> {
+    let task = load_assets()?
+        .task(garment, preference)
+        .with_context(|| format!("choosing the simulated task {garment}/{preference}"))?;
+    Ok(SimDriver::new(sim::SimRig::new(
+        &task,
+        seed,
+        sim::SimOptions::default(),
+    )))
 }
 
-impl SimulatedRig {
-    fn new(garment: &str, preference: &str, seed: u64) -> anyhow::Result<Self> {
-        let task = load_assets()?
-            .task(garment, preference)
-            .with_context(|| format!("choosing the simulated task {garment}/{preference}"))?;
-        let rig = sim::SimRig::new(&task, seed, sim::SimOptions::default());
-        let expert = sim::Expert::new(&task, seed);
+/// The scene view's camera, for rendering it and drawing rig-frame points over it.
+fn scene_camera() -> &'static sim::render::CameraModel {
+    static CAMERA: OnceLock<sim::render::CameraModel> = OnceLock::new();
+    CAMERA.get_or_init(|| {
         let table = sim::render::Table {
             half_size_m: sim::simrig::TABLE_HALF_SIZE,
             ..sim::render::Table::default()
         };
-        let scene_camera =
-            sim::render::CameraModel::birds_eye(&table, SCENE_VIEW_SIZE, SCENE_VIEW_SIZE)
-                .context("setting up the scene view camera")?;
-        Ok(SimulatedRig {
-            task,
-            rig,
-            expert,
-            seed,
-            scene_camera,
-        })
-    }
+        sim::render::CameraModel::birds_eye(&table, SCENE_VIEW_SIZE, SCENE_VIEW_SIZE)
+            .expect("the scene view's size is valid")
+    })
 }
 
-impl LiveRig for SimulatedRig {
-    fn robot(&mut self) -> &mut dyn Robot {
-        &mut self.rig
-    }
-
-    fn description(&self) -> &RigDescription {
-        Robot::description(&self.rig)
-    }
-
-    fn advance(&mut self, dt_s: f64) {
-        self.rig.advance(dt_s);
-    }
-
-    fn capture(&mut self) -> anyhow::Result<Vec<CameraFrame>> {
-        Ok(self.rig.render_all())
-    }
-
+impl LiveRig for SimDriver {
     fn scene_view(&mut self) -> Option<CameraFrame> {
-        let rgb = self
-            .rig
+        let sim = self.sim();
+        let rgb = sim
             .render("birdseye", SCENE_VIEW_SIZE, SCENE_VIEW_SIZE)
             .ok()?;
         Some(CameraFrame::rgb(
             "scene",
-            self.rig.time_ns(),
+            sim.time_ns(),
             SCENE_VIEW_SIZE,
             SCENE_VIEW_SIZE,
             rgb,
@@ -176,35 +148,37 @@ impl LiveRig for SimulatedRig {
     }
 
     fn project_to_scene(&self, point: [f64; 3]) -> Option<[f32; 2]> {
-        self.scene_camera.project(point.map(|v| v as f32))
+        scene_camera().project(point.map(|v| v as f32))
     }
 
-    fn scripted_command(&mut self) -> Option<RigCommand> {
-        Some(self.expert.act(&self.rig))
+    fn sim(&self) -> Option<&SimDriver> {
+        Some(self)
     }
 
     fn landmarks(&self) -> Vec<(String, [f64; 3])> {
-        self.rig.landmarks()
+        SimDriver::sim(self).landmarks()
     }
 
     fn task(&self) -> TaskInfo {
+        let sim = SimDriver::sim(self);
+        let task = sim.task();
         TaskInfo {
-            garment: self.task.garment.name.clone(),
-            preference: self.task.pref().name.clone(),
-            preference_description: self.task.pref().description.clone(),
-            seed: Some(self.seed),
-            bimanual: self.task.garment.is_bimanual(),
+            garment: task.garment.name.clone(),
+            preference: task.pref().name.clone(),
+            preference_description: task.pref().description.clone(),
+            seed: Some(sim.seed()),
+            bimanual: task.garment.is_bimanual(),
         }
     }
 
     fn score(&self) -> Option<f64> {
-        Some(self.rig.score().score)
+        Some(SimDriver::sim(self).score().score)
     }
 
     fn reset(&mut self, seed: u64) {
-        self.seed = seed;
-        self.rig = sim::SimRig::new(&self.task, seed, sim::SimOptions::default());
-        self.expert = sim::Expert::new(&self.task, seed);
+        let sim = SimDriver::sim(self);
+        let rig = sim::SimRig::new(sim.task(), seed, *sim.options());
+        *self = SimDriver::new(rig);
     }
 }
 

@@ -38,6 +38,8 @@ pub struct RecordTab {
     pub phase: Phase,
     /// Episodes kept in this session.
     pub kept: u32,
+    /// The episode being recorded, as the rig service last showed it.
+    recording_id: Option<String>,
     quest: Option<QuestEndpoint>,
     quest_error: Option<String>,
     /// The guided calibration of the Quest frame, while it runs.
@@ -367,8 +369,31 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
     }
 }
 
+/// Moves to the reset phase when the simulated episode on the table has ended: the one being
+/// recorded (its recording is then kept by the rig service), or one ended before recording.
+fn follow_episode_end(app: &mut CreaseApp) {
+    let snapshot = app.snapshot.clone();
+    if let Some(status) = &snapshot.recording {
+        app.record.recording_id = Some(status.id.clone());
+        return;
+    }
+    let ours_ended = snapshot
+        .last_episode
+        .as_ref()
+        .is_some_and(|last| last.end.is_some() && app.record.recording_id == Some(last.id.clone()));
+    let ended_before = snapshot.episode_end.is_some() && app.record.phase == Phase::Ready;
+    if ours_ended && app.record.phase == Phase::Recording {
+        app.record.kept += 1;
+    }
+    if (ours_ended && app.record.phase == Phase::Recording) || ended_before {
+        app.record.phase = Phase::Reset;
+        app.record.recording_id = None;
+    }
+}
+
 /// The start / stop / discard / next controls and the recording indicator.
 fn recording_bar(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    follow_episode_end(app);
     let snapshot = app.snapshot.clone();
     let recording = snapshot.recording.is_some();
     ui.horizontal(|ui| {
@@ -447,6 +472,7 @@ fn recording_bar(app: &mut CreaseApp, ui: &mut egui::Ui) {
                         .color(Color32::YELLOW),
                 );
             }
+
             (None, _) => {
                 ui.label(RichText::new("Not recording").size(18.0).weak());
             }
@@ -464,8 +490,12 @@ fn recording_bar(app: &mut CreaseApp, ui: &mut egui::Ui) {
     if let Some(last) = &snapshot.last_episode {
         ui.label(
             RichText::new(format!(
-                "Last episode {}: {:.1} s, {} frames{} — {}",
+                "Last episode {}: {}{:.1} s, {} frames{} — {}",
                 last.id,
+                last.end.as_ref().map_or(String::new(), |end| format!(
+                    "ended ({}: {}, score {:.2}), ",
+                    end.reason, end.detail, end.score
+                )),
                 last.duration_s,
                 last.frames_written,
                 if last.frames_dropped > 0 {

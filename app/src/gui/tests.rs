@@ -38,7 +38,17 @@ fn window_with(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
 
 /// Steps the window until `done` holds, failing after 20 s with `what`.
 fn step_until(harness: &mut Harness<'_, CreaseApp>, what: &str, done: impl Fn(&CreaseApp) -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(20);
+    step_until_within(harness, 20.0, what, done)
+}
+
+/// Steps the window until `done` holds, failing after `seconds` with `what`.
+fn step_until_within(
+    harness: &mut Harness<'_, CreaseApp>,
+    seconds: f64,
+    what: &str,
+    done: impl Fn(&CreaseApp) -> bool,
+) {
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
     loop {
         harness.step();
         if done(harness.state()) {
@@ -159,6 +169,61 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
         catalog.label_history(&row.id).unwrap().len(),
         3,
         "relabelling keeps history"
+    );
+}
+
+#[test]
+fn the_scripted_expert_in_the_window_folds_the_episode_that_sim_run_folds() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Record);
+    harness.get_by_label("Scripted expert").click();
+    step_until(&mut harness, "the expert drives", |app| {
+        app.snapshot().mode == super::service::ControlMode::ScriptedExpert
+    });
+    let take = start_take(&mut harness);
+    // The rig runs in real time, and the expert needs some 16 simulated seconds.
+    step_until_within(&mut harness, 120.0, "the episode ends", |app| {
+        app.snapshot()
+            .last_episode
+            .as_ref()
+            .is_some_and(|e| e.id == take.id && e.end.is_some())
+    });
+    let ended = harness.state().snapshot().last_episode.clone().unwrap();
+    let end = ended.end.clone().unwrap();
+    // What `crease sim run --garment trousers --pref pref_1 --seed 0` runs.
+    let task = sim::TaskLibrary::load_default()
+        .unwrap()
+        .task("trousers", "pref_1")
+        .unwrap();
+    let reference = sim::run_expert_episode(&task, 0, sim::SimOptions::default(), &mut |_, _| {});
+    assert_eq!(Some(end.reason), reference.score.end, "{end:?}");
+    assert!(
+        (end.score - reference.score.score).abs() <= 0.05,
+        "window {} against sim run {}",
+        end.score,
+        reference.score.score
+    );
+    harness.step();
+    assert!(
+        harness
+            .query_by_label_contains("ended (completed")
+            .is_some(),
+        "the window says how it ended"
+    );
+    assert!(harness.query_by_label_contains("RESET").is_some());
+    assert!(
+        harness.state().snapshot().recording.is_none(),
+        "recording stopped"
+    );
+    let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+    assert_eq!(
+        catalog.episode(&take.id).unwrap().status,
+        EpisodeStatus::Complete
+    );
+    let reader = EpisodeReader::open(&ended.path).unwrap();
+    assert_eq!(
+        reader.outcome().get("end_reason").map(String::as_str),
+        Some("completed")
     );
 }
 

@@ -1,38 +1,41 @@
-//! The rig service: a thread that runs the control loop at the rig's rate in real time, renders
-//! the cameras, writes the recording, and publishes the newest [`Snapshot`] into a latest-value
-//! slot. The GUI only sends [`Request`]s and reads snapshots, so a slow frame never slows the rig
-//! and a slow rig never freezes the window.
+//! The rig service: a thread that runs the one control loop ([`teleop::control::ControlLoop`],
+//! the same as `crease teleop` and `crease rollout`) in real time with the sources of the chosen
+//! mode, records through the same episode sink, and publishes the newest [`Snapshot`] into a
+//! latest-value slot. The GUI only sends [`Request`]s and reads snapshots, so a slow frame never
+//! slows the rig and a slow rig never freezes the window.
+
+mod sources;
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use policy::executor::{ObservationBuilder, check_fits};
-use policy::runner::{ActionSource, PolicyRunner};
+use policy::runner::PolicyRunner;
 use policy::{DiffusionPolicy, PolicyConfig, Precision};
 use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
-use rig::{
-    ArmSide, CameraFrame, ControlSource, RigCommand, RigDescription, RigState, SafetyFilter,
-};
+use rig::{ArmSide, CameraFrame, ControlSource, RigCommand, RigDescription, RigState, Robot};
 use serde::{Deserialize, Serialize};
+use teleop::arbiter::{Operator, PolicySource};
 use teleop::calibration::Calibration;
 use teleop::clutch::{Clutch, ClutchConfig};
-use teleop::keyboard::{Key, KeyBindings, KeyboardTeleop, SafetyRequest};
+use teleop::control::{ControlLoop, LoopConfig, LoopError, Pacing, TickSummary};
+use teleop::keyboard::{Key, KeyBindings, KeyboardTeleop};
+use teleop::operator::{KeyboardOperator, QuestOperator};
 use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
-use teleop::takeover::{EngageSignal, TakeoverEvent, TakeoverReason, TakeoverState};
 
+use self::sources::{ExpertOperator, RunnerSource, SharedRunner, WindowRig};
 use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
+use crate::episode_sink::{EpisodeSink, close_open_takeover};
 use crate::rerun_stream::RigStream;
 
 /// Control ticks per second of the rig service.
 pub const CONTROL_HZ: f64 = 50.0;
-/// Cameras are read, and the scripted expert asked, every this many ticks (10 Hz).
-const CAMERA_EVERY: u64 = 5;
 
 /// The catalog's note on an episode the demonstrator discarded.
 pub const DISCARDED: &str = "discarded by the demonstrator; file deleted";
@@ -147,6 +150,30 @@ pub struct FinishedEpisode {
     pub frames_dropped: u64,
     /// False when it was discarded (its file deleted).
     pub kept: bool,
+    /// How the simulated episode ended, when it ended by itself (and so stopped recording).
+    pub end: Option<EpisodeEnd>,
+}
+
+/// How a simulated episode ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeEnd {
+    pub reason: sim::EndReason,
+    /// The end in words, with its details.
+    pub detail: String,
+    /// The simulator's step-wise score.
+    pub score: f64,
+}
+
+impl EpisodeEnd {
+    /// How the simulated rig's episode ended, once it has; `None` while it runs and on hardware.
+    fn of(rig: &dyn LiveRig) -> Option<Self> {
+        let report = rig.sim()?.sim().score();
+        Some(EpisodeEnd {
+            reason: report.end?,
+            detail: report.end_detail.clone().unwrap_or_default(),
+            score: report.score,
+        })
+    }
 }
 
 /// A policy rollout in progress.
@@ -160,14 +187,11 @@ pub struct RolloutStatus {
     pub queued: usize,
 }
 
-/// The live policy and who holds control during its rollout.
+/// The live policy of a rollout.
 struct Rollout {
-    runner: Box<PolicyRunner>,
+    runner: SharedRunner,
     checkpoint: String,
     precision: Precision,
-    takeover: TakeoverState,
-    /// Builds the policy's observations from the rig's state and frames.
-    builder: ObservationBuilder,
     /// Chunks already written to the recording's `/policy/action_chunk`.
     chunks_recorded: u64,
 }
@@ -199,6 +223,8 @@ pub struct Snapshot {
     /// Measured control ticks per second.
     pub loop_hz: f64,
     pub score: Option<f64>,
+    /// How the simulated episode on the table ended, once it has.
+    pub episode_end: Option<EpisodeEnd>,
     pub recording: Option<RecordingStatus>,
     pub last_episode: Option<FinishedEpisode>,
     /// The running policy's checkpoint, chunks computed and takeovers so far.
@@ -229,6 +255,7 @@ impl Snapshot {
             chunk_in_scene: Vec::new(),
             loop_hz: 0.0,
             score: None,
+            episode_end: None,
             recording: None,
             last_episode: None,
             rollout: None,
@@ -292,23 +319,24 @@ struct Loop {
     inbox: Receiver<Request>,
     published: Arc<LatestSlot<Arc<Snapshot>>>,
     repaint: Box<dyn Fn() + Send>,
-    rig: Option<Box<dyn LiveRig>>,
-    filter: Option<SafetyFilter>,
+    /// The control loop and the rig in it. Once a rig has opened it lives as long as the
+    /// service: reopening swaps the rig inside it, so its safety filter, the one place the e-stop
+    /// latches, carries over.
+    control: Option<ControlLoop<WindowRig>>,
+    /// Whether the loop's rig is open; a failed reopen leaves it closed and unticked.
+    rig_open: bool,
     mode: ControlMode,
-    keyboard: KeyboardTeleop,
+    keyboard: Arc<Mutex<KeyboardTeleop>>,
     /// When the window last said the keyboard is live.
     keyboard_alive: Option<Instant>,
-    last_command: Option<RigCommand>,
-    in_control: ControlSource,
+    last_tick: Option<TickSummary>,
     frames: Vec<Arc<CameraFrame>>,
     scene: Option<Arc<CameraFrame>>,
     camera_times: Vec<VecDeque<Instant>>,
     tick_times: VecDeque<Instant>,
-    state: RigState,
-    ticks: u64,
-    /// The scripted expert's newest proposal, held between its 10 Hz updates.
-    expert_command: Option<RigCommand>,
-    writer: Option<(EpisodeWriter, RecordingStatus)>,
+    /// The episode being written, shared with the control loop's episode sink.
+    writer: Arc<Mutex<Option<EpisodeWriter>>>,
+    recording: Option<RecordingStatus>,
     rollout: Option<Rollout>,
     /// The dataset recorded into, opened on the first recording.
     dataset: Option<Dataset>,
@@ -316,8 +344,8 @@ struct Loop {
     error: Option<String>,
     /// The live stream to a Rerun viewer, while one is on.
     rerun: Option<Box<RigStream>>,
-    /// The Quest headset, read through its clutch, while the endpoint runs.
-    headset: Option<(Arc<LatestSlot<HeadsetState>>, Clutch)>,
+    /// The Quest endpoint's headset state and the calibration to drive with, while it runs.
+    headset: Option<(Arc<LatestSlot<HeadsetState>>, Calibration)>,
 }
 
 impl Loop {
@@ -331,21 +359,18 @@ impl Loop {
             inbox,
             published,
             repaint,
-            rig: None,
-            filter: None,
+            control: None,
+            rig_open: false,
             mode: ControlMode::Hold,
-            keyboard: KeyboardTeleop::new(KeyBindings::default()),
+            keyboard: Arc::new(Mutex::new(KeyboardTeleop::new(KeyBindings::default()))),
             keyboard_alive: None,
-            last_command: None,
-            in_control: ControlSource::Hold,
+            last_tick: None,
             frames: Vec::new(),
             scene: None,
             camera_times: Vec::new(),
             tick_times: VecDeque::new(),
-            state: RigState::default(),
-            ticks: 0,
-            expert_command: None,
-            writer: None,
+            writer: Arc::new(Mutex::new(None)),
+            recording: None,
             rollout: None,
             dataset: None,
             last_episode: None,
@@ -361,24 +386,27 @@ impl Loop {
         self.finish_recording(true);
         match live_rig::open(choice) {
             Ok(rig) => {
-                // One filter for the service's life: reopening never clears a latched e-stop.
-                match &mut self.filter {
-                    Some(filter) => filter.reconfigure(rig.description()),
-                    None => self.filter = Some(SafetyFilter::new(rig.description())),
-                }
                 self.camera_times = vec![VecDeque::new(); rig.description().cameras.len()];
-                self.rig = Some(rig);
+                match &mut self.control {
+                    Some(control) => drop(control.replace_rig(rig)),
+                    None => {
+                        let sink = EpisodeSink::new(self.writer.clone());
+                        self.control =
+                            Some(ControlLoop::new(rig, loop_config()).with_sink(Box::new(sink)));
+                    }
+                }
+                self.rig_open = true;
                 self.error = None;
             }
             Err(error) => {
-                self.rig = None;
+                self.rig_open = false;
                 self.error = Some(format!("{error:#}"));
             }
         }
-        self.release_operators();
         self.frames.clear();
         self.scene = None;
-        self.last_command = None;
+        self.last_tick = None;
+        self.apply_mode();
     }
 
     fn run(mut self) {
@@ -413,23 +441,35 @@ impl Loop {
 
     fn handle(&mut self, request: Request) {
         match request {
-            Request::EStop(reason) => self.engage_estop(reason),
-            Request::ClearEStop => self.clear_estop(),
+            Request::EStop(reason) => {
+                if let Some(control) = &mut self.control {
+                    control.engage_estop(reason);
+                }
+                self.end_autonomous_runs();
+            }
+            Request::ClearEStop => {
+                if let Some(control) = &mut self.control {
+                    control.clear_estop();
+                }
+            }
             Request::SetMode(mode) => {
                 if mode != ControlMode::Policy {
                     self.stop_rollout();
                 }
                 self.mode = mode;
+                self.apply_mode();
             }
             Request::Keys { events, speed, at } => {
+                let mut keyboard = self.keyboard();
                 for (key, down) in events {
                     if down {
-                        self.keyboard.key_down(key);
+                        keyboard.key_down(key);
                     } else {
-                        self.keyboard.key_up(key);
+                        keyboard.key_up(key);
                     }
                 }
-                self.keyboard.speed = speed;
+                keyboard.speed = speed;
+                drop(keyboard);
                 self.keyboard_alive = Some(at);
             }
             Request::StartRecording(plan) => {
@@ -441,16 +481,7 @@ impl Loop {
                 }
             }
             Request::StopRecording { keep } => self.finish_recording(keep),
-            Request::ResetScene { seed } => {
-                self.finish_recording(true);
-                if let (Some(rig), Some(filter)) = (&mut self.rig, &mut self.filter) {
-                    rig.reset(seed);
-                    self.expert_command = None;
-                    // The arms start elsewhere; an e-stop stays latched.
-                    filter.restart_motion();
-                }
-                self.last_command = None;
-            }
+            Request::ResetScene { seed } => self.reset_scene(seed),
             Request::Reopen(choice) => {
                 self.stop_rollout();
                 self.open(&choice);
@@ -461,344 +492,332 @@ impl Loop {
                 precision,
                 config,
                 plan,
-            } => {
-                self.stop_rollout();
-                if let Err(mismatch) = self.fits(&config) {
-                    self.error = Some(format!(
-                        "cannot roll out {checkpoint}: {mismatch}. Pick a checkpoint trained on \
-                         this rig."
-                    ));
-                    return;
-                }
-                if let Err(error) = self.start_recording(&plan) {
-                    self.error = Some(format!("{error:#}"));
-                }
-                self.rollout = Some(Rollout {
-                    runner,
-                    checkpoint,
-                    precision,
-                    takeover: TakeoverState::new(),
-                    builder: ObservationBuilder::new(&config),
-                    chunks_recorded: 0,
-                });
-                self.mode = ControlMode::Policy;
-            }
+            } => self.start_rollout(*runner, checkpoint, precision, &config, &plan),
             Request::StopRollout => self.stop_rollout(),
             Request::Rerun(stream) => self.rerun = stream,
             Request::Headset(headset) => {
-                self.headset = headset.map(|(slot, calibration)| {
-                    (slot, Clutch::new(ClutchConfig::default(), calibration))
-                });
+                self.headset = headset;
                 if self.headset.is_none() && self.mode == ControlMode::Quest {
                     self.mode = ControlMode::Hold;
                 }
+                self.apply_mode();
             }
-            Request::Deploy { policy, checkpoint } if self.fits(&policy.config).is_err() => {
-                let mismatch = self.fits(&policy.config).unwrap_err();
-                self.error = Some(format!(
-                    "cannot deploy {checkpoint}: {mismatch}. Pick a checkpoint trained on this rig."
-                ));
-            }
-            Request::Deploy { policy, checkpoint } => match &mut self.rollout {
-                Some(rollout) => match (policy.inference_precision(), rollout.runner.swap(*policy))
-                {
-                    (precision, Ok(())) => {
-                        rollout.checkpoint = checkpoint;
-                        rollout.precision = precision;
-                    }
-                    (_, Err(error)) => {
-                        self.error = Some(format!(
-                            "cannot deploy {checkpoint}: {error:#}. Pick a checkpoint trained \
-                             on the same cameras."
-                        ))
+            Request::Deploy { policy, checkpoint } => self.deploy(*policy, checkpoint),
+        }
+    }
+
+    /// Gives the control loop the sources of the current mode: fresh ones, so that no anchor,
+    /// held key or expert plan of an earlier mode, scene or rig carries over.
+    fn apply_mode(&mut self) {
+        let Some(control) = &self.control else {
+            return;
+        };
+        let keyboard = || -> Box<dyn Operator<WindowRig>> {
+            Box::new(KeyboardOperator::new(self.keyboard.clone()))
+        };
+        let quest = self.headset.as_ref().map(|(slot, calibration)| {
+            let clutch = Clutch::new(ClutchConfig::default(), *calibration);
+            Box::new(QuestOperator::new(slot.clone(), clutch, None)) as Box<dyn Operator<_>>
+        });
+        let expert = ExpertOperator::for_rig(control.rig());
+        self.keyboard().release_all();
+        let (operators, policy): (Vec<_>, Option<Box<dyn PolicySource<WindowRig>>>) =
+            match (self.mode, &self.rollout) {
+                (ControlMode::Hold, _) => (Vec::new(), None),
+                (ControlMode::Keyboard, _) => (vec![keyboard()], None),
+                (ControlMode::ScriptedExpert, _) => match expert {
+                    Some(expert) => (vec![Box::new(expert) as Box<dyn Operator<_>>], None),
+                    None => {
+                        self.error = Some("this rig has no scripted expert".into());
+                        self.mode = ControlMode::Hold;
+                        (Vec::new(), None)
                     }
                 },
-                None => {
-                    self.error =
-                        Some("No rollout is running: start one in the Operate tab first.".into())
-                }
-            },
+                (ControlMode::Quest, _) => (quest.into_iter().collect(), None),
+                (ControlMode::Policy, Some(rollout)) => (
+                    std::iter::once(keyboard()).chain(quest).collect(),
+                    Some(Box::new(rollout.runner.clone())),
+                ),
+                (ControlMode::Policy, None) => (Vec::new(), None),
+            };
+        if let Some(control) = &mut self.control {
+            control.set_sources(operators, policy);
         }
     }
 
-    fn tick(&mut self) {
-        if self.mode == ControlMode::Keyboard {
-            for request in self.keyboard.take_requests() {
-                match request {
-                    SafetyRequest::EngageEStop => self.engage_estop("e-stop key".into()),
-                    SafetyRequest::ClearEStop => self.clear_estop(),
-                }
-            }
-        }
-        let (Some(rig), Some(filter)) = (&mut self.rig, &mut self.filter) else {
-            return;
-        };
-        let state = match rig.robot().read_state() {
-            Ok(state) => state,
-            Err(error) => {
-                self.error = Some(format!(
-                    "cannot read the arms: {error}. Check the arms' power and cables, then \
-                     reopen the rig in the connection panel."
-                ));
-                return;
-            }
-        };
-        let dt = 1.0 / CONTROL_HZ;
-        let camera_tick = self.ticks.is_multiple_of(CAMERA_EVERY);
-        self.ticks += 1;
-        // The headset through its clutch, from what is commanded now (so engaging never jumps
-        // the arm); only in the modes it drives, so a stale anchor never carries over.
-        let quest = match (&mut self.headset, self.mode) {
-            (Some((slot, clutch)), ControlMode::Quest | ControlMode::Policy) => {
-                let commanded = self
-                    .last_command
-                    .unwrap_or_else(|| RigCommand::hold(&state));
-                let (headset, _) = slot.get();
-                headset
-                    .client
-                    .is_some()
-                    .then(|| clutch.update(&headset, &commanded))
-            }
-            (Some((_, clutch)), _) => {
-                clutch.release_all();
-                None
-            }
-            (None, _) => None,
-        };
-        let quest_engaged = quest.as_ref().is_some_and(|q| q.any_engaged());
-        let (proposal, in_control) = match self.mode {
-            ControlMode::Hold => (self.last_command, ControlSource::Hold),
-            ControlMode::Quest => match &quest {
-                Some(output) if output.any_engaged() => {
-                    (Some(output.command), ControlSource::Operator)
-                }
-                _ => (self.last_command, ControlSource::Hold),
-            },
-            ControlMode::ScriptedExpert => {
-                if camera_tick || self.expert_command.is_none() {
-                    self.expert_command = rig.scripted_command();
-                }
-                (self.expert_command, ControlSource::Operator)
-            }
-            ControlMode::Keyboard => {
-                let alive = self
-                    .keyboard_alive
-                    .is_some_and(|at| at.elapsed() < KEYBOARD_TIMEOUT);
-                if alive {
-                    // From what is commanded now, so taking the keyboard never jumps the arm.
-                    let commanded = self
-                        .last_command
-                        .unwrap_or_else(|| RigCommand::hold(&state));
-                    (
-                        Some(self.keyboard.command(&commanded, dt)),
-                        ControlSource::Operator,
-                    )
-                } else {
-                    self.keyboard = KeyboardTeleop::new(KeyBindings::default());
-                    (None, ControlSource::Hold)
-                }
-            }
-            ControlMode::Policy => {
-                let alive = self
-                    .keyboard_alive
-                    .is_some_and(|at| at.elapsed() < KEYBOARD_TIMEOUT);
-                let commanded = self
-                    .last_command
-                    .unwrap_or_else(|| RigCommand::hold(&state));
-                match &mut self.rollout {
-                    None => (None, ControlSource::Hold),
-                    Some(Rollout {
-                        runner, takeover, ..
-                    }) => {
-                        let keyboard = alive && self.keyboard.engaged();
-                        let signal = EngageSignal {
-                            engaged: keyboard || quest_engaged,
-                            reason: if keyboard {
-                                TakeoverReason::Key
-                            } else {
-                                TakeoverReason::Grip
-                            },
-                            by: if keyboard { "keyboard" } else { "headset" }.into(),
-                            detail: String::new(),
-                        };
-                        let (controller, event) = takeover.step(self.ticks, state.time_ns, &signal);
-                        if let Some((writer, _)) = &mut self.writer {
-                            let written = match &event {
-                                Some(TakeoverEvent::Started(_)) => {
-                                    writer.begin_takeover(state.time_ns, &signal.by).map(|_| ())
-                                }
-                                Some(TakeoverEvent::Ended(_)) => {
-                                    writer.end_takeover(state.time_ns, "released")
-                                }
-                                None => Ok(()),
-                            };
-                            if let Err(error) = written {
-                                self.error =
-                                    Some(format!("recording the takeover failed: {error}"));
-                            }
-                        }
-                        match event {
-                            // The pending chunk is thrown away; the policy restarts from a
-                            // fresh inference on the observations after the hand-back.
-                            Some(TakeoverEvent::Started(_)) => runner.pause(),
-                            Some(TakeoverEvent::Ended(_)) => runner.resume(),
-                            None => {}
-                        }
-                        match controller {
-                            ControlSource::Operator => (
-                                match &quest {
-                                    Some(output) if quest_engaged => Some(output.command),
-                                    _ => Some(self.keyboard.command(&commanded, dt)),
-                                },
-                                ControlSource::Operator,
-                            ),
-                            ControlSource::Policy => match runner.action_at(state.time_ns) {
-                                Some(action) => (Some(action), ControlSource::Policy),
-                                None => (None, ControlSource::Hold),
-                            },
-                            ControlSource::Hold => (None, ControlSource::Hold),
-                        }
-                    }
-                }
-            }
-        };
-        let output = filter.filter(state.time_ns, proposal.as_ref(), &state);
-        let in_control = if filter.estop_reason().is_some() {
-            ControlSource::Hold
-        } else {
-            in_control
-        };
-        if let Err(error) = rig.robot().send(&output.command) {
-            self.error = Some(format!(
-                "the arms refused the command: {error}. Press the e-stop, check the arms, then \
-                 reopen the rig."
-            ));
-        }
-        rig.advance(dt);
-        let command = *output.command.command();
-        self.last_command = Some(command);
-        self.in_control = in_control;
-        self.state = state;
-
-        let now = Instant::now();
-        push_rate_sample(&mut self.tick_times, now);
-        if camera_tick {
-            self.capture(now);
-            self.observe_for_policy(&state);
-        }
-        self.record_tick(&state, &command, in_control);
-        self.stream_tick(&state, &command, camera_tick);
-    }
-
-    /// Reads every camera and the scene view, and records the frames.
-    fn capture(&mut self, now: Instant) {
-        let Some(rig) = &mut self.rig else {
-            return;
-        };
-        match rig.capture() {
-            Ok(frames) => {
-                for frame in frames {
-                    let index = rig
-                        .description()
-                        .cameras
-                        .iter()
-                        .position(|c| c.name == frame.camera);
-                    if let Some(index) = index {
-                        push_rate_sample(&mut self.camera_times[index], now);
-                        let frame = Arc::new(frame);
-                        if let Some((writer, status)) = &mut self.writer
-                            && writer.record_frame(&frame).is_ok()
-                        {
-                            status.frames += 1;
-                        }
-                        if self.frames.len() <= index {
-                            self.frames.resize(index + 1, frame.clone());
-                        }
-                        self.frames[index] = frame;
-                    }
-                }
-            }
-            Err(error) => {
-                self.error = Some(format!(
-                    "a camera failed: {error:#}. Check its cable, then reopen the rig."
-                ))
-            }
-        }
-        self.scene = rig.scene_view().map(Arc::new);
-    }
-
-    /// Latches the e-stop. The scripted expert and a policy rollout end with it, so that after
-    /// the clear the rig holds until someone chooses who drives again.
-    fn engage_estop(&mut self, reason: String) {
-        if let Some(filter) = &mut self.filter {
-            filter.engage_estop(reason);
-        }
-        self.release_operators();
+    /// The e-stop ends the scripted expert's run and a rollout, so that after the clear the rig
+    /// holds until someone chooses who drives again.
+    fn end_autonomous_runs(&mut self) {
         match self.mode {
-            ControlMode::ScriptedExpert => self.mode = ControlMode::Hold,
+            ControlMode::ScriptedExpert => {
+                self.mode = ControlMode::Hold;
+                self.apply_mode();
+            }
             ControlMode::Policy => self.stop_rollout(),
             ControlMode::Hold | ControlMode::Keyboard | ControlMode::Quest => {}
         }
     }
 
-    /// Clears a latched e-stop; the rig holds where it is until an operator engages afresh.
-    fn clear_estop(&mut self) {
-        if let Some(filter) = &mut self.filter {
-            filter.clear_estop();
+    fn keyboard(&self) -> MutexGuard<'_, KeyboardTeleop> {
+        self.keyboard.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A fresh garment on the table; an e-stop stays latched.
+    fn reset_scene(&mut self, seed: u64) {
+        self.finish_recording(true);
+        if let Some(control) = &mut self.control {
+            control.rig_mut().reset(seed);
+            control.restart_motion();
         }
-        self.release_operators();
+        self.frames.clear();
+        self.last_tick = None;
+        self.apply_mode();
     }
 
-    /// Drops what the operators held (the clutch's anchors, the keys down), so that no old
-    /// anchor or held key moves an arm: each must engage afresh.
-    fn release_operators(&mut self) {
-        if let Some((_, clutch)) = &mut self.headset {
-            clutch.release_all();
-        }
-        self.keyboard = KeyboardTeleop::new(KeyBindings::default());
-    }
-
-    /// Whether a policy of `config` can drive the open rig.
-    fn fits(&self, config: &PolicyConfig) -> Result<(), String> {
-        let rig = self.rig.as_ref().ok_or("no rig is open")?;
-        check_fits(config, rig.description(), rig.landmarks().len()).map_err(|m| m.to_string())
-    }
-
-    /// Hands the newest frames and state to the policy runner.
-    fn observe_for_policy(&mut self, state: &RigState) {
-        let (Some(rollout), Some(rig)) = (&mut self.rollout, &self.rig) else {
+    fn start_rollout(
+        &mut self,
+        runner: PolicyRunner,
+        checkpoint: String,
+        precision: Precision,
+        config: &PolicyConfig,
+        plan: &RecordingPlan,
+    ) {
+        self.stop_rollout();
+        if let Err(mismatch) = self.fits(config) {
+            self.error = Some(format!(
+                "cannot roll out {checkpoint}: {mismatch}. Pick a checkpoint trained on this rig."
+            ));
             return;
-        };
-        match rollout.builder.build(state, &rig.landmarks(), &self.frames) {
-            Ok(observation) => rollout.runner.observe(state.time_ns, observation),
-            Err(error) => self.error = Some(format!("the policy cannot see: {error}")),
         }
+        if let Err(error) = self.start_recording(plan) {
+            self.error = Some(format!("{error:#}"));
+        }
+        let source = RunnerSource::new(runner, ObservationBuilder::new(config));
+        self.rollout = Some(Rollout {
+            runner: Arc::new(Mutex::new(source)),
+            checkpoint,
+            precision,
+            chunks_recorded: 0,
+        });
+        self.mode = ControlMode::Policy;
+        self.apply_mode();
     }
 
     /// Ends the rollout: closes an open takeover, keeps the recording, stops the runner.
     fn stop_rollout(&mut self) {
-        let Some(mut rollout) = self.rollout.take() else {
+        if self.rollout.take().is_none() {
             return;
-        };
-        if rollout.takeover.is_taken_over() {
-            rollout.takeover.close(self.ticks, self.state.time_ns);
-            if let Some((writer, _)) = &mut self.writer {
-                let _ = writer.end_takeover(self.state.time_ns, "rollout stopped");
-            }
         }
         self.finish_recording(true);
         self.mode = ControlMode::Hold;
+        self.apply_mode();
     }
 
-    /// Records the tick's state, command and commanding source.
+    /// Hot-swaps the running policy, if the new one fits the rig and reads what the old one read.
+    fn deploy(&mut self, policy: DiffusionPolicy, checkpoint: String) {
+        if let Err(mismatch) = self.fits(&policy.config) {
+            self.error = Some(format!(
+                "cannot deploy {checkpoint}: {mismatch}. Pick a checkpoint trained on this rig."
+            ));
+            return;
+        }
+        let Some(rollout) = &mut self.rollout else {
+            self.error = Some("No rollout is running: start one in the Operate tab first.".into());
+            return;
+        };
+        let precision = policy.inference_precision();
+        let swapped = lock(&rollout.runner).runner.swap(policy);
+        match swapped {
+            Ok(()) => {
+                rollout.checkpoint = checkpoint;
+                rollout.precision = precision;
+            }
+            Err(error) => {
+                self.error = Some(format!(
+                    "cannot deploy {checkpoint}: {error:#}. Pick a checkpoint trained on the same \
+                     cameras."
+                ))
+            }
+        }
+    }
+
+    /// Whether a policy of `config` can drive the open rig.
+    fn fits(&self, config: &PolicyConfig) -> Result<(), String> {
+        let control = self
+            .control
+            .as_ref()
+            .filter(|_| self.rig_open)
+            .ok_or("no rig is open")?;
+        let rig = control.rig();
+        check_fits(config, rig.description(), rig.landmarks().len()).map_err(|m| m.to_string())
+    }
+
+    /// One control tick, then what the window shows of it.
+    fn tick(&mut self) {
+        let Some(control) = self.control.as_mut().filter(|_| self.rig_open) else {
+            return;
+        };
+        let alive = self
+            .keyboard_alive
+            .is_some_and(|at| at.elapsed() < KEYBOARD_TIMEOUT);
+        if !alive {
+            // A frozen window never leaves an arm moving on a held key.
+            self.keyboard
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .release_all();
+        }
+        let was_latched = control.estop_reason().is_some();
+        let summary = match control.tick() {
+            Ok(summary) => summary,
+            Err(LoopError::Sink(error)) => {
+                self.error = Some(format!(
+                    "recording stopped: {error}. Everything up to now is kept; free some disk \
+                     space or choose another dataset folder, then start a new episode."
+                ));
+                self.finish_recording(true);
+                return;
+            }
+            Err(LoopError::Rig(error)) => {
+                self.error = Some(format!(
+                    "the rig failed: {error}. Press the e-stop, check the arms' power and \
+                     cables, then reopen the rig in the connection panel."
+                ));
+                return;
+            }
+        };
+        let newly_latched = !was_latched && control.estop_reason().is_some();
+        let now = Instant::now();
+        push_rate_sample(&mut self.tick_times, now);
+        let new_frames = self.take_new_frames(now);
+        if new_frames > 0
+            && let Some(control) = &mut self.control
+        {
+            self.scene = control.rig_mut().scene_view().map(Arc::new);
+        }
+        if let Some(status) = &mut self.recording {
+            status.frames += new_frames as u64;
+        }
+        self.record_chunk();
+        self.stream_tick(&summary, new_frames > 0);
+        if let Some(rollout) = &self.rollout
+            && let Some(error) = lock(&rollout.runner).error.clone()
+        {
+            self.error = Some(format!("the policy cannot see: {error}"));
+        }
+        self.last_tick = Some(summary);
+        if newly_latched {
+            // A key latched it inside the loop.
+            self.end_autonomous_runs();
+        }
+        self.finish_ended_episode();
+    }
+
+    /// A simulated episode that ended (completed, the time limit, a failure) stops its
+    /// recording, kept with its score and end reason, and ends the run that drove it.
+    fn finish_ended_episode(&mut self) {
+        let Some(end) = self
+            .control
+            .as_ref()
+            .and_then(|c| EpisodeEnd::of(c.rig().as_ref()))
+        else {
+            return;
+        };
+        if self.recording.is_none() {
+            return;
+        }
+        if let Some(writer) = self
+            .writer
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_mut()
+        {
+            let outcome = [
+                ("score".to_string(), format!("{:.6}", end.score)),
+                ("end_reason".to_string(), end.reason.to_string()),
+            ];
+            if let Err(error) = writer.record_outcome(outcome.into_iter().collect()) {
+                self.error = Some(format!("recording the episode's outcome failed: {error}"));
+            }
+        }
+        self.finish_recording(true);
+        if let Some(last) = &mut self.last_episode {
+            last.end = Some(end);
+        }
+        match self.mode {
+            ControlMode::Policy => self.stop_rollout(),
+            ControlMode::ScriptedExpert => {
+                self.mode = ControlMode::Hold;
+                self.apply_mode();
+            }
+            ControlMode::Hold | ControlMode::Keyboard | ControlMode::Quest => {}
+        }
+    }
+
+    /// Takes the frames the loop received this tick into the window's views; returns how many.
+    fn take_new_frames(&mut self, now: Instant) -> usize {
+        let Some(control) = &self.control else {
+            return 0;
+        };
+        let cameras = &control.rig().description().cameras;
+        let mut new = 0;
+        for frame in control.latest_frames() {
+            let Some(index) = cameras.iter().position(|c| c.name == frame.camera) else {
+                continue;
+            };
+            let seen = self
+                .frames
+                .get(index)
+                .is_some_and(|f| f.capture_ns == frame.capture_ns && f.camera == frame.camera);
+            if seen {
+                continue;
+            }
+            new += 1;
+            push_rate_sample(&mut self.camera_times[index], now);
+            let frame = Arc::new(frame.clone());
+            if self.frames.len() <= index {
+                self.frames.resize(index + 1, frame.clone());
+            }
+            self.frames[index] = frame;
+        }
+        new
+    }
+
+    /// Keeps a chunk the policy computed since the last tick, as it predicted it.
+    fn record_chunk(&mut self) {
+        let Some(rollout) = &mut self.rollout else {
+            return;
+        };
+        let source = lock(&rollout.runner);
+        let chunks = source.runner.stats().chunks;
+        if chunks <= rollout.chunks_recorded {
+            return;
+        }
+        rollout.chunks_recorded = chunks;
+        let step_s = source.runner.period_ns() as f64 * 1e-9;
+        let actions = source.runner.upcoming();
+        drop(source);
+        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let (Some(writer), Some((first_ns, _))) = (guard.as_mut(), actions.first()) else {
+            return;
+        };
+        let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
+            .iter()
+            .map(|(_, a)| a.to_vector().map(|v| v as f32))
+            .collect();
+        if let Err(error) = writer.record_action_chunk(*first_ns, step_s, &vectors) {
+            self.error = Some(format!("recording the predicted chunk failed: {error}"));
+        }
+    }
+
     /// Sends the tick (and the frames that arrived with it) to the Rerun viewer, if streaming;
     /// a failed stream is stopped with the reason shown.
-    fn stream_tick(&mut self, state: &RigState, command: &RigCommand, new_frames: bool) {
+    fn stream_tick(&mut self, summary: &TickSummary, new_frames: bool) {
         let Some(stream) = &mut self.rerun else {
             return;
         };
-        let chunk: Vec<RigCommand> = match (&self.rollout, self.in_control) {
-            (Some(rollout), ControlSource::Policy) => rollout
+        let chunk: Vec<RigCommand> = match &self.rollout {
+            Some(rollout) if summary.controller == ControlSource::Policy => lock(&rollout.runner)
                 .runner
                 .upcoming()
                 .into_iter()
@@ -806,7 +825,8 @@ impl Loop {
                 .collect(),
             _ => Vec::new(),
         };
-        let mut sent = stream.log_tick(state, command, self.in_control, &chunk);
+        let mut sent =
+            stream.log_tick(&summary.state, &summary.command, summary.controller, &chunk);
         if new_frames {
             for frame in &self.frames {
                 sent = sent.and_then(|()| stream.log_frame(frame));
@@ -821,47 +841,14 @@ impl Loop {
         }
     }
 
-    fn record_tick(&mut self, state: &RigState, command: &RigCommand, in_control: ControlSource) {
-        if let Some((writer, _)) = &mut self.writer {
-            // A chunk computed since the last tick is kept as the policy predicted it.
-            let chunk = self.rollout.as_mut().and_then(|rollout| {
-                let chunks = rollout.runner.stats().chunks;
-                (chunks > rollout.chunks_recorded).then(|| {
-                    rollout.chunks_recorded = chunks;
-                    let step_s = rollout.runner.period_ns() as f64 * 1e-9;
-                    (step_s, rollout.runner.upcoming())
-                })
-            });
-            let written = writer
-                .record_state(state)
-                .and_then(|()| writer.record_command(state.time_ns, command))
-                .and_then(|()| writer.record_control(state.time_ns, in_control))
-                .and_then(|()| match chunk {
-                    Some((step_s, actions)) if !actions.is_empty() => {
-                        let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
-                            .iter()
-                            .map(|(_, a)| a.to_vector().map(|v| v as f32))
-                            .collect();
-                        writer.record_action_chunk(actions[0].0, step_s, &vectors)
-                    }
-                    _ => Ok(()),
-                });
-            if let Err(error) = written {
-                self.error = Some(format!(
-                    "recording stopped: {error}. Everything up to now is kept; free some disk \
-                     space or choose another dataset folder, then start a new episode."
-                ));
-                self.finish_recording(true);
-            }
-        }
-    }
-
     fn start_recording(&mut self, plan: &RecordingPlan) -> anyhow::Result<()> {
         self.finish_recording(true);
-        let rig = self
-            .rig
+        let control = self
+            .control
             .as_ref()
+            .filter(|_| self.rig_open)
             .context("no rig is open, so there is nothing to record")?;
+        let rig = control.rig();
         let task = rig.task();
         let mut meta = EpisodeMeta::new(
             &task.garment,
@@ -872,9 +859,9 @@ impl Loop {
         );
         meta.preference = Some(task.preference.clone());
         meta.seed = task.seed;
-        if let Some((_, clutch)) = &self.headset {
+        if let Some((_, calibration)) = &self.headset {
             // The controller-to-robot frame the demonstrator drove with.
-            meta.calibration = serde_json::json!({ "teleop": clutch.calibration() });
+            meta.calibration = serde_json::json!({ "teleop": calibration });
         }
         let id = meta.id.to_string();
         if self
@@ -899,29 +886,32 @@ impl Loop {
         let writer = dataset
             .begin_episode(meta, WriterOptions::default())
             .with_context(|| format!("cannot start recording episode {id}"))?;
-        let path = writer.path().to_path_buf();
-        self.writer = Some((
-            writer,
-            RecordingStatus {
-                id,
-                path,
-                started: Instant::now(),
-                frames: 0,
-            },
-        ));
+        self.recording = Some(RecordingStatus {
+            id,
+            path: writer.path().to_path_buf(),
+            started: Instant::now(),
+            frames: 0,
+        });
+        *self.writer.lock().unwrap_or_else(|e| e.into_inner()) = Some(writer);
         self.error = None;
         Ok(())
     }
 
-    /// Finishes the episode being recorded, if any. A discarded one (`keep: false`) loses its
-    /// file and stays in the catalog marked as discarded, since the catalog never forgets rows.
+    /// Finishes the episode being recorded, if any, closing an open takeover. A discarded one
+    /// (`keep: false`) loses its file and stays in the catalog marked as discarded, since the
+    /// catalog never forgets rows.
     fn finish_recording(&mut self, keep: bool) {
-        let Some((writer, status)) = self.writer.take() else {
+        let taken = self.writer.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let (Some(mut writer), Some(status)) = (taken, self.recording.take()) else {
             return;
         };
         let Some(dataset) = &mut self.dataset else {
             return;
         };
+        let now_ns = self.last_tick.as_ref().map_or(0, |t| t.state.time_ns);
+        if let Err(error) = close_open_takeover(&mut writer, now_ns, "recording stopped") {
+            self.error = Some(format!("closing the takeover segment failed: {error}"));
+        }
         match dataset.finish_episode(writer) {
             Ok(summary) => {
                 if !keep {
@@ -947,6 +937,7 @@ impl Loop {
                     frames_written: summary.frames_written,
                     frames_dropped: summary.frames_dropped,
                     kept: keep,
+                    end: None,
                 });
             }
             Err(error) => {
@@ -960,59 +951,49 @@ impl Loop {
     }
 
     fn publish(&mut self) {
-        let rig = self.rig.as_ref();
+        let rig = self
+            .control
+            .as_ref()
+            .filter(|_| self.rig_open)
+            .map(|c| c.rig().as_ref());
+        let estop = self
+            .control
+            .as_ref()
+            .and_then(|c| c.estop_reason().map(str::to_string));
+        let state = self.last_tick.as_ref().map(|t| t.state).unwrap_or_default();
+        let command = self.last_tick.as_ref().map(|t| t.command);
         let snapshot = Snapshot {
-            time_ns: self.state.time_ns,
+            time_ns: state.time_ns,
             rig: rig.map(|r| Arc::new(r.description().clone())),
             task: rig.map(|r| r.task()),
-            state: self.state,
-            command: self.last_command.unwrap_or_default(),
+            state,
+            command: command.unwrap_or_default(),
             mode: self.mode,
-            in_control: self.in_control,
-            estop: self
-                .filter
-                .as_ref()
-                .and_then(|f| f.estop_reason().map(str::to_string)),
+            in_control: self.in_control(estop.is_some()),
+            estop,
             frames: self.frames.clone(),
             camera_fps: self.camera_times.iter().map(rate_of).collect(),
             scene: self.scene.clone(),
-            arms_in_scene: project_arms(rig.map(|r| r.as_ref()), |side| {
-                self.state.arms.get(side).pose.position
-            }),
-            targets_in_scene: match self.last_command {
-                Some(command) => project_arms(rig.map(|r| r.as_ref()), |side| {
-                    command.arms.get(side).target.position
-                }),
+            arms_in_scene: project_arms(rig, |side| state.arms.get(side).pose.position),
+            targets_in_scene: match command {
+                Some(command) => project_arms(rig, |side| command.arms.get(side).target.position),
                 None => Vec::new(),
             },
-            chunk_in_scene: match (&self.rollout, rig) {
-                (Some(rollout), Some(rig)) if self.in_control == ControlSource::Policy => {
-                    let upcoming = rollout.runner.upcoming();
-                    ArmSide::BOTH
-                        .into_iter()
-                        .map(|side| {
-                            let points = upcoming
-                                .iter()
-                                .filter_map(|(_, c)| {
-                                    rig.project_to_scene(c.arms.get(side).target.position)
-                                })
-                                .collect();
-                            (side, points)
-                        })
-                        .collect()
-                }
-                _ => Vec::new(),
-            },
+            chunk_in_scene: self.chunk_in_scene(rig),
             loop_hz: rate_of(&self.tick_times),
             score: rig.and_then(|r| r.score()),
-            recording: self.writer.as_ref().map(|(_, status)| status.clone()),
+            episode_end: rig.and_then(EpisodeEnd::of),
+            recording: self.recording.clone(),
             last_episode: self.last_episode.clone(),
-            rollout: self.rollout.as_ref().map(|rollout| RolloutStatus {
-                checkpoint: rollout.checkpoint.clone(),
-                precision: rollout.precision,
-                chunks: rollout.runner.stats().chunks,
-                takeovers: rollout.takeover.segments().len(),
-                queued: rollout.runner.queued(),
+            rollout: self.rollout.as_ref().map(|rollout| {
+                let source = lock(&rollout.runner);
+                RolloutStatus {
+                    checkpoint: rollout.checkpoint.clone(),
+                    precision: rollout.precision,
+                    chunks: source.runner.stats().chunks,
+                    takeovers: self.control.as_ref().map_or(0, |c| c.segments().len()),
+                    queued: source.runner.queued(),
+                }
             }),
             rerun: self.rerun.is_some(),
             error: self.error.clone(),
@@ -1020,6 +1001,55 @@ impl Loop {
         self.published.update(|slot| *slot = Arc::new(snapshot));
         (self.repaint)();
     }
+
+    /// Who is in control, as the window shows it: an operator only while engaged (a released
+    /// clutch or an idle keyboard holds), and nobody while e-stopped.
+    fn in_control(&self, estopped: bool) -> ControlSource {
+        match &self.last_tick {
+            _ if estopped => ControlSource::Hold,
+            Some(t) if t.controller == ControlSource::Operator && !t.operator_engaged => {
+                ControlSource::Hold
+            }
+            Some(t) => t.controller,
+            None => ControlSource::Hold,
+        }
+    }
+
+    /// The policy's predicted targets for the coming ticks, per arm, in the scene view.
+    fn chunk_in_scene(&self, rig: Option<&dyn LiveRig>) -> Vec<(ArmSide, Vec<[f32; 2]>)> {
+        let (Some(rollout), Some(rig)) = (&self.rollout, rig) else {
+            return Vec::new();
+        };
+        if self.in_control(false) != ControlSource::Policy {
+            return Vec::new();
+        }
+        let upcoming = lock(&rollout.runner).runner.upcoming();
+        ArmSide::BOTH
+            .into_iter()
+            .map(|side| {
+                let points = upcoming
+                    .iter()
+                    .filter_map(|(_, c)| rig.project_to_scene(c.arms.get(side).target.position))
+                    .collect();
+                (side, points)
+            })
+            .collect()
+    }
+}
+
+/// The control loop of the window: real time at [`CONTROL_HZ`], ticking on its own schedule
+/// (the service thread serves the window's requests between ticks).
+fn loop_config() -> LoopConfig {
+    LoopConfig {
+        rate_hz: CONTROL_HZ,
+        pacing: Pacing::RealTime,
+        wake_on_input: false,
+        ..LoopConfig::default()
+    }
+}
+
+fn lock(runner: &SharedRunner) -> MutexGuard<'_, RunnerSource> {
+    runner.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Projects one point per arm into the scene view.

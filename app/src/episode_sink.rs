@@ -1,0 +1,161 @@
+//! The adapter that makes a recorder episode the control loop's tick sink, for every loop that
+//! records (`crease teleop`, `crease rollout`, the window).
+
+use std::sync::{Arc, Mutex};
+
+use recorder::EpisodeWriter;
+use recorder::schema::proto::ControllerInput;
+use teleop::control::{TickRecord, TickSink};
+use teleop::quest::{HandState, HeadsetState};
+use teleop::slot::LatestSlot;
+use teleop::takeover::{TakeoverEvent, TakeoverSegment};
+
+/// A recorder episode as the control loop's tick sink: state, command and commanding source
+/// every tick, camera frames as they arrive, and takeover boundaries. Times are the rig clock's.
+/// The writer stays shared so the caller can finish it into its dataset after the loop.
+pub struct EpisodeSink {
+    writer: Arc<Mutex<Option<EpisodeWriter>>>,
+    last_ns: u64,
+    /// The endpoint's headset slot and the last version written to `/teleop/input`.
+    headset: Option<(Arc<LatestSlot<HeadsetState>>, u64)>,
+}
+
+impl EpisodeSink {
+    /// Records into the writer in `writer` (left in place for the caller to finish).
+    pub fn new(writer: Arc<Mutex<Option<EpisodeWriter>>>) -> Self {
+        EpisodeSink {
+            writer,
+            last_ns: 0,
+            headset: None,
+        }
+    }
+
+    /// Also records the raw controller input of `headset` on every tick it changed, so an
+    /// episode keeps what the demonstrator's hands did, not only the filtered commands.
+    pub fn with_headset(mut self, headset: Arc<LatestSlot<HeadsetState>>) -> Self {
+        self.headset = Some((headset, u64::MAX));
+        self
+    }
+
+    /// The headset's controllers as recorded, if the slot changed since the last tick.
+    fn new_teleop_input(&mut self) -> Option<Vec<ControllerInput>> {
+        let (slot, seen) = self.headset.as_mut()?;
+        let (headset, version) = slot.get();
+        if version == *seen {
+            return None;
+        }
+        *seen = version;
+        headset.client?;
+        Some(
+            rig::ArmSide::BOTH
+                .into_iter()
+                .map(|hand| controller_input(hand, headset.hands.get(hand)))
+                .collect(),
+        )
+    }
+}
+
+/// One controller as the recorder's `/teleop/input` stores it (the app's frame, untransformed).
+fn controller_input(hand: rig::ArmSide, state: &HandState) -> ControllerInput {
+    let inputs = &state.inputs;
+    let (position, orientation) = state.pose.map_or(([0.0; 3], [0.0, 0.0, 0.0, 1.0]), |p| {
+        (p.position, p.orientation)
+    });
+    let pressed = [
+        (inputs.button_upper, "upper"),
+        (inputs.button_lower, "lower"),
+    ];
+    ControllerInput {
+        hand: hand.name().into(),
+        tracked: state.pose.is_some(),
+        x: position[0],
+        y: position[1],
+        z: position[2],
+        qx: orientation[0],
+        qy: orientation[1],
+        qz: orientation[2],
+        qw: orientation[3],
+        trigger: inputs.press_index,
+        grip: inputs.press_middle,
+        thumbstick_x: inputs.thumb_stick_horizontal,
+        thumbstick_y: inputs.thumb_stick_vertical,
+        pressed_buttons: pressed
+            .into_iter()
+            .filter(|(down, _)| *down)
+            .map(|(_, name)| name.to_string())
+            .collect(),
+    }
+}
+
+/// How a takeover segment's boundaries are labelled in the episode.
+fn takeover_label(segment: &TakeoverSegment) -> String {
+    let reason = serde_json::to_value(segment.reason)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default();
+    if segment.detail.is_empty() {
+        format!("{} by {}", reason, segment.by)
+    } else {
+        format!("{} by {}: {}", reason, segment.by, segment.detail)
+    }
+}
+
+impl TickSink for EpisodeSink {
+    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), String> {
+        let teleop_input = self.new_teleop_input();
+        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(writer) = guard.as_mut() else {
+            return Ok(());
+        };
+        let time = tick.state.time_ns;
+        self.last_ns = time;
+        let source = tick.controller;
+        let result = (|| -> recorder::Result<()> {
+            match tick.event {
+                Some(TakeoverEvent::Started(segment)) => {
+                    writer.begin_takeover(time, &takeover_label(segment))?;
+                }
+                Some(TakeoverEvent::Ended(segment)) => {
+                    writer.end_takeover(time, &format!("handed back by {}", segment.by))?
+                }
+                None => {}
+            }
+            if let Some(controllers) = &teleop_input {
+                writer.record_teleop_input(time, controllers)?;
+            }
+            writer.record_state(tick.state)?;
+            writer.record_command(time, tick.command)?;
+            writer.record_control(time, source)?;
+            for frame in tick.new_frames {
+                writer.record_frame(frame)?;
+            }
+            Ok(())
+        })();
+        result.map_err(|e| e.to_string())
+    }
+
+    fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), String> {
+        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
+        match guard.as_mut() {
+            Some(writer) => close_open_takeover(writer, self.last_ns, "episode ended")
+                .map_err(|e| e.to_string()),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Ends the episode's open takeover segment, if one is open, at `time_ns`.
+pub fn close_open_takeover(
+    writer: &mut EpisodeWriter,
+    time_ns: u64,
+    why: &str,
+) -> recorder::Result<()> {
+    if writer
+        .takeovers()
+        .last()
+        .is_some_and(|s| s.end_ns.is_none())
+    {
+        writer.end_takeover(time_ns, why)?;
+    }
+    Ok(())
+}
