@@ -49,7 +49,7 @@ fn a_stand_in_headset_drives_the_simulated_arm_and_the_episode_is_recorded() {
         .args([
             "teleop",
             "--rig",
-            "sim",
+            "sim:trousers/pref_1",
             "--listen",
             &listen,
             "--headless",

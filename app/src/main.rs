@@ -9,6 +9,7 @@ mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;
 mod rerun_stream;
+mod rig_spec;
 mod rollout_cli;
 mod sim_cli;
 mod teleop_cli;

@@ -23,20 +23,17 @@ use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
 use crate::episode_sink::EpisodeSink;
+use crate::rig_spec::RigSpec;
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
 pub struct RolloutArgs {
-    /// The rig; `sim` is the only one without hardware.
-    #[arg(long, default_value = "sim")]
-    rig: String,
+    /// The rig: `sim:GARMENT/PREFERENCE` (the task rolled out and scored), or a rig file.
+    #[arg(long)]
+    rig: RigSpec,
     /// Checkpoint directory (as written by `crease train`).
     #[arg(long)]
     checkpoint: PathBuf,
-    #[arg(long)]
-    garment: String,
-    #[arg(long)]
-    pref: String,
     #[arg(long, default_value_t = 1)]
     episodes: u64,
     /// Dataset directory the episodes are recorded into.
@@ -75,12 +72,7 @@ struct RolloutEpisode {
 }
 
 pub fn run(args: RolloutArgs) -> Result<()> {
-    if args.rig != "sim" {
-        bail!(
-            "--rig {}: only the simulated rig (`sim`) is available without hardware",
-            args.rig
-        );
-    }
+    let (garment, preference) = args.rig.simulated_task()?;
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -93,8 +85,8 @@ pub fn run(args: RolloutArgs) -> Result<()> {
     let (loaded, task, image_size) = crate::eval_cli::load_for_sim(
         &args.checkpoint,
         args.assets.as_deref(),
-        &args.garment,
-        &args.pref,
+        garment,
+        preference,
         args.precision,
     )?;
     let mut dataset = Dataset::create_or_open(&args.dataset)
@@ -117,7 +109,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             crate::eval_cli::sim_options(image_size),
         ));
         let mut meta = EpisodeMeta::new(
-            &args.garment,
+            garment,
             "fold",
             if args.auto_takeover {
                 "expert"
@@ -127,7 +119,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             EpisodeSource::Rollout,
             rig.description().clone(),
         );
-        meta.preference = Some(args.pref.clone());
+        meta.preference = Some(preference.to_string());
         meta.seed = Some(seed);
         // Stepped rollouts run faster than real time: the recorder must keep up, not drop.
         let options = WriterOptions {

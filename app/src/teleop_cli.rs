@@ -19,6 +19,7 @@ use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 
 use crate::episode_sink::EpisodeSink;
+use crate::rig_spec::RigSpec;
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
@@ -74,9 +75,9 @@ struct BenchArgs {
 
 #[derive(Args)]
 struct TeleopRunArgs {
-    /// The rig to drive; `sim` is the only one without hardware.
-    #[arg(long, default_value = "sim")]
-    rig: String,
+    /// The rig to drive: `sim:GARMENT/PREFERENCE`, or a rig file (`.toml`).
+    #[arg(long, default_value = "sim:trousers/pref_1")]
+    rig: RigSpec,
     /// Where the Quest2ROS app connects (the app's default port is 10000).
     #[arg(long, default_value = "0.0.0.0:10000")]
     listen: SocketAddr,
@@ -92,10 +93,7 @@ struct TeleopRunArgs {
     /// Seconds to run.
     #[arg(long)]
     duration: Option<f64>,
-    #[arg(long, default_value = "trousers")]
-    garment: String,
-    #[arg(long, default_value = "pref_1")]
-    pref: String,
+    /// Seed of the simulated garment's layout.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// A rig configuration file whose [calibration] table maps controller to robot frame.
@@ -225,12 +223,7 @@ struct TeleopSummary {
 }
 
 fn run_teleop(args: TeleopRunArgs) -> Result<()> {
-    if args.rig != "sim" {
-        bail!(
-            "--rig {}: only the simulated rig (`sim`) is available without hardware",
-            args.rig
-        );
-    }
+    let (garment, preference) = args.rig.simulated_task()?;
     if !args.headless {
         bail!(
             "interactive teleop runs in the window (`crease gui`); on the command line pass --headless --duration S"
@@ -246,8 +239,8 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     }
     .context("loading the garments")?;
     let task = library
-        .task(&args.garment, &args.pref)
-        .with_context(|| format!("task {}/{}", args.garment, args.pref))?;
+        .task(garment, preference)
+        .with_context(|| format!("task {garment}/{preference}"))?;
     let calibration = match &args.calibration {
         Some(path) => Calibration::load(path)?,
         None => Calibration::default(),
@@ -272,13 +265,13 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     let writer = match &dataset {
         Some(dataset) => {
             let mut meta = EpisodeMeta::new(
-                &args.garment,
+                garment,
                 "fold",
                 "headset",
                 EpisodeSource::Demonstration,
                 description,
             );
-            meta.preference = Some(args.pref.clone());
+            meta.preference = Some(preference.to_string());
             meta.seed = Some(args.seed);
             meta.calibration = serde_json::json!({ "teleop": calibration });
             Some(dataset.begin_episode(meta, WriterOptions::default())?)

@@ -66,17 +66,8 @@ impl CreaseApp {
         if let Some(dataset) = &args.dataset {
             settings.dataset = dataset.clone();
         }
-        if let (Some(garment), Some(preference)) = (&args.garment, &args.pref) {
-            settings.rig = RigChoice::Simulated {
-                garment: garment.clone(),
-                preference: preference.clone(),
-                seed: 0,
-            };
-        }
-        if let Some(config) = &args.rig {
-            settings.rig = RigChoice::Hardware {
-                config: config.clone(),
-            };
+        if let Some(spec) = &args.rig {
+            settings.rig = RigChoice::from(spec.clone());
         }
         let (tasks, tasks_error) = match live_rig::simulated_tasks() {
             Ok(tasks) => (tasks, None),

@@ -8,6 +8,8 @@ use rig::{CameraFrame, Rig};
 use serde::{Deserialize, Serialize};
 use sim::driver::SimDriver;
 
+use crate::rig_spec::RigSpec;
+
 /// Size of the large scene view rendered next to the policy-sized cameras, pixels.
 pub const SCENE_VIEW_SIZE: u32 = 288;
 
@@ -22,6 +24,23 @@ pub enum RigChoice {
     },
     /// Real arms and cameras described by a rig configuration file.
     Hardware { config: std::path::PathBuf },
+}
+
+impl From<RigSpec> for RigChoice {
+    /// The rig `--rig` names; a simulated one with its first garment layout.
+    fn from(spec: RigSpec) -> Self {
+        match spec {
+            RigSpec::Simulated {
+                garment,
+                preference,
+            } => RigChoice::Simulated {
+                garment,
+                preference,
+                seed: 0,
+            },
+            RigSpec::File(config) => RigChoice::Hardware { config },
+        }
+    }
 }
 
 impl Default for RigChoice {

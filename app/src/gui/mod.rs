@@ -22,20 +22,17 @@ use std::path::PathBuf;
 
 use anyhow::anyhow;
 
+use crate::rig_spec::RigSpec;
+
 pub use app::CreaseApp;
 
 /// `crease gui`: how to open the window.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct GuiArgs {
-    /// Open on the real rig described by this configuration file instead of the simulated rig.
+    /// The rig to open: `sim:GARMENT/PREFERENCE` (e.g. `sim:tshirt/pref_1`, three cameras) or
+    /// a rig file (`.toml`); the remembered one otherwise.
     #[arg(long)]
-    pub rig: Option<PathBuf>,
-    /// Garment on the simulated rig (e.g. `tshirt`, which has three cameras).
-    #[arg(long, requires = "pref")]
-    pub garment: Option<String>,
-    /// Folding preference of the simulated task, e.g. `pref_1`.
-    #[arg(long, requires = "garment")]
-    pub pref: Option<String>,
+    pub rig: Option<RigSpec>,
     /// Dataset folder to record into and annotate (remembered from the last run otherwise).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
