@@ -14,7 +14,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use policy::executor::{SteppedExecutor, check_fits};
 use policy::{ObservationConfig, Precision, checkpoint};
-use rig::{CameraFrame, Robot, SafetyFilter};
+use rig::{CameraFrame, RigCommand, Robot, SafetyFilter};
 use serde::Serialize;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
 
@@ -171,7 +171,13 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
     let mut executor = SteppedExecutor::new(policy);
     let runs: Vec<Run> = (0..runs)
         .map(|k| {
-            let run = rollout(&mut executor, &task, first_seed + k, image_size)?;
+            let run = rollout(
+                &mut executor,
+                &task,
+                first_seed + k,
+                image_size,
+                &mut |_, _| {},
+            )?;
             on_run(&run);
             Ok(run)
         })
@@ -252,8 +258,14 @@ pub(crate) fn sim_options(image_size: u32) -> SimOptions {
 }
 
 /// One episode driven by the policy, through the stepped executor: simulated time stands still
-/// while it infers.
-fn rollout(executor: &mut SteppedExecutor, task: &Task, seed: u64, image_size: u32) -> Result<Run> {
+/// while it infers. `on_action` sees each action with the rig time it is applied at.
+pub(crate) fn rollout(
+    executor: &mut SteppedExecutor,
+    task: &Task,
+    seed: u64,
+    image_size: u32,
+    on_action: &mut dyn FnMut(u64, &RigCommand),
+) -> Result<Run> {
     // The sampler's noise is drawn from the run's seed too, so a run repeats exactly.
     policy::tch::manual_seed(seed as i64);
     executor.reset();
@@ -273,6 +285,7 @@ fn rollout(executor: &mut SteppedExecutor, task: &Task, seed: u64, image_size: u
             .act(now)?
             .command
             .expect("an observation was just made");
+        on_action(now, &command);
         rig.drive(&mut filter, &command);
     }
     let report = rig.score();

@@ -158,9 +158,20 @@ impl DiffusionPolicy {
     /// The actions to execute for this window: `n_action_steps` unnormalised action vectors
     /// from index To - 1 of a sampled chunk, using the EMA weights.
     pub fn act(&self, window: &[ObservationStep]) -> Result<Vec<Vec<f64>>> {
+        let noise = action_noise(&self.config, 1, self.device());
+        self.act_from_noise(window, noise)
+    }
+
+    /// [`DiffusionPolicy::act`] from given starting noise (1, H, Da): the same noise gives the
+    /// same actions, whatever else draws from torch's generator.
+    pub fn act_from_noise(
+        &self,
+        window: &[ObservationStep],
+        noise: Tensor,
+    ) -> Result<Vec<Vec<f64>>> {
         let batch = self.window_batch(window)?;
-        let chunk =
-            tch::no_grad(|| self.sample_chunk(&batch, self.config.diffusion.inference_steps));
+        let steps = self.config.diffusion.inference_steps;
+        let chunk = tch::no_grad(|| self.denoise(&batch, noise.to_device(self.device()), steps));
         let start = self.config.n_obs_steps as i64 - 1;
         let executed = chunk
             .get(0)

@@ -327,6 +327,67 @@ pub fn to_command(action: &[f64]) -> RigCommand {
     RigCommand::from_vector(&vector)
 }
 
+/// Where each chunk's starting noise comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SamplerNoise {
+    /// Torch's global generator (live use: nothing needs to repeat).
+    Global,
+    /// A stream of its own from a seed: the same seed gives the same chunks in any executor,
+    /// on any thread, whatever else draws from torch's generator (comparisons, tests).
+    Seeded(NoiseStream),
+}
+
+impl SamplerNoise {
+    /// A seeded stream.
+    pub fn seeded(seed: u64) -> Self {
+        SamplerNoise::Seeded(NoiseStream { state: seed })
+    }
+
+    /// The next chunk's actions for `window`.
+    pub fn act(
+        &mut self,
+        policy: &DiffusionPolicy,
+        window: &[ObservationStep],
+    ) -> anyhow::Result<Vec<Vec<f64>>> {
+        match self {
+            SamplerNoise::Global => policy.act(window),
+            SamplerNoise::Seeded(stream) => {
+                let shape = [1, policy.config.horizon, policy.config.action_dim];
+                policy.act_from_noise(window, stream.normal_tensor(shape))
+            }
+        }
+    }
+}
+
+/// Standard normal numbers from a seed (SplitMix64 and the Box-Muller transform).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NoiseStream {
+    state: u64,
+}
+
+impl NoiseStream {
+    fn next_unit(&mut self) -> f64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        // 53 random bits in (0, 1]: never 0, so the logarithm below is finite.
+        ((z >> 11) + 1) as f64 / (1u64 << 53) as f64
+    }
+
+    fn normal_tensor(&mut self, shape: [usize; 3]) -> tch::Tensor {
+        let n = shape.iter().product::<usize>();
+        let values: Vec<f32> = (0..n)
+            .map(|_| {
+                let (u, v) = (self.next_unit(), self.next_unit());
+                ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+            })
+            .collect();
+        tch::Tensor::from_slice(&values).view(shape.map(|d| d as i64))
+    }
+}
+
 /// What one [`SteppedExecutor::act`] did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExecutorStep {
@@ -344,6 +405,7 @@ pub struct SteppedExecutor {
     policy: DiffusionPolicy,
     builder: ObservationBuilder,
     schedule: ActionSchedule,
+    noise: SamplerNoise,
 }
 
 impl SteppedExecutor {
@@ -353,7 +415,14 @@ impl SteppedExecutor {
             builder: ObservationBuilder::new(&policy.config),
             policy,
             schedule: ActionSchedule::new(POLICY_RATE_HZ),
+            noise: SamplerNoise::Global,
         }
+    }
+
+    /// Draws each chunk's starting noise from `noise`.
+    pub fn with_noise(mut self, noise: SamplerNoise) -> Self {
+        self.noise = noise;
+        self
     }
 
     /// The policy.
@@ -377,7 +446,7 @@ impl SteppedExecutor {
         if !self.schedule.has_action_at(now_ns)
             && let Some((time_ns, window)) = self.schedule.window(self.policy.config.n_obs_steps)
         {
-            let chunk = self.policy.act(&window)?;
+            let chunk = self.noise.act(&self.policy, &window)?;
             self.schedule.accept(time_ns, chunk.clone(), now_ns);
             new_chunk = Some((time_ns, chunk));
         }
@@ -520,6 +589,21 @@ mod tests {
                 policy: 16,
                 rig: 19
             })
+        );
+    }
+
+    #[test]
+    fn seeded_noise_gives_the_same_chunk_whatever_else_draws_from_torch() {
+        let policy = tiny_policy();
+        let window = tiny_window(&policy.config);
+        let (mut a, mut b) = (SamplerNoise::seeded(3), SamplerNoise::seeded(3));
+        let first = a.act(&policy, &window).unwrap();
+        let _ = tch::Tensor::randn([64], (tch::Kind::Float, tch::Device::Cpu));
+        assert_eq!(b.act(&policy, &window).unwrap(), first);
+        assert_ne!(
+            a.act(&policy, &window).unwrap(),
+            first,
+            "the stream moves on"
         );
     }
 

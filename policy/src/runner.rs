@@ -13,7 +13,7 @@ use anyhow::{Result, bail};
 use rig::RigCommand;
 
 use crate::diffusion_policy::{DiffusionPolicy, ObservationStep};
-use crate::executor::{ActionSchedule, POLICY_RATE_HZ};
+use crate::executor::{ActionSchedule, POLICY_RATE_HZ, SamplerNoise};
 
 /// What the control loop needs from an autonomous command source. The teleop crate drives it;
 /// `policy` knows nothing of teleop.
@@ -33,12 +33,14 @@ pub trait ActionSource: Send {
 }
 
 /// Settings of the runner.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct RunnerOptions {
     /// Policy rate, Hz (10 in the paper).
     pub rate_hz: f64,
     /// Start the next inference when this few actions remain queued.
     pub refill_at: usize,
+    /// Where each chunk's starting noise comes from.
+    pub noise: SamplerNoise,
 }
 
 impl Default for RunnerOptions {
@@ -46,6 +48,7 @@ impl Default for RunnerOptions {
         RunnerOptions {
             rate_hz: POLICY_RATE_HZ,
             refill_at: 2,
+            noise: SamplerNoise::Global,
         }
     }
 }
@@ -224,6 +227,7 @@ fn clear(state: &mut State) {
 }
 
 fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions) {
+    let mut noise = options.noise.clone();
     let mut state = shared.state.lock().expect("runner state poisoned");
     loop {
         if state.stop {
@@ -248,7 +252,7 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
         };
         let generation = state.generation;
         drop(state);
-        let result = tch::no_grad(|| policy.act(&steps));
+        let result = tch::no_grad(|| noise.act(&policy, &steps));
         state = shared.state.lock().expect("runner state poisoned");
         match result {
             Err(error) => state.error = Some(format!("{error:#}")),

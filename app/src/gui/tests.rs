@@ -306,7 +306,7 @@ fn the_estop_key_latches_through_discard_and_next_episode_until_cleared() {
 
 /// An untrained `lite` policy for the cameras of trousers/pref_1, saved as `DIR/best` with the
 /// index `crease train` writes, so the Operate tab lists it.
-fn untrained_checkpoint(dir: &Path) {
+pub(crate) fn untrained_checkpoint(dir: &Path) {
     use policy::checkpoint::TrainingRecord;
     let policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
     let record = TrainingRecord {

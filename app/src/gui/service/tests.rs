@@ -295,3 +295,76 @@ fn a_policy_for_other_cameras_is_refused_with_the_camera_named() {
     );
     assert!(refused.rollout.is_none() && refused.recording.is_none());
 }
+
+#[test]
+fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and_noise() {
+    use policy::executor::{SamplerNoise, SteppedExecutor};
+    use std::collections::BTreeMap;
+    const NOISE_SEED: u64 = 7;
+    // The first chunk's actions, before either executor infers its second (the runner refills
+    // when two actions are left, at 500 ms at the latest).
+    const FIRST_CHUNK_NS: u64 = 500_000_000;
+    let dir = tempfile::tempdir().unwrap();
+    super::super::tests::untrained_checkpoint(dir.path());
+    let best = dir.path().join("best");
+
+    // crease eval's first run: the stepped executor on trousers/pref_1, seed 0.
+    let (policy, task, image_size) =
+        crate::eval_cli::load_for_sim(&best, None, "trousers", "pref_1", Precision::F32).unwrap();
+    let mut executor = SteppedExecutor::new(policy).with_noise(SamplerNoise::seeded(NOISE_SEED));
+    let mut by_eval = BTreeMap::new();
+    crate::eval_cli::rollout(
+        &mut executor,
+        &task,
+        0,
+        image_size,
+        &mut |time_ns, action| {
+            if time_ns < FIRST_CHUNK_NS {
+                by_eval.insert(time_ns, *action);
+            }
+        },
+    )
+    .unwrap();
+
+    // The window's rollout: the same rig and seed, the runner behind the window's policy source,
+    // in the window's control loop.
+    let (mut policy, _) = policy::checkpoint::load(&best, policy::tch::Device::Cpu).unwrap();
+    policy.prepare_for_inference(Precision::F32);
+    let builder = ObservationBuilder::new(&policy.config);
+    let options = policy::runner::RunnerOptions {
+        noise: SamplerNoise::seeded(NOISE_SEED),
+        ..Default::default()
+    };
+    let runner = PolicyRunner::start(policy, options, false);
+    let source = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
+    let rig = live_rig::open(&RigChoice::default()).unwrap();
+    let mut control = ControlLoop::new(rig, loop_config());
+    control.set_sources(Vec::new(), Some(Box::new(source)));
+    let mut by_window = BTreeMap::new();
+    control
+        .run(|tick, _| {
+            if let (ControlSource::Policy, Some(action)) = (tick.controller, tick.proposal) {
+                by_window.entry(tick.state.time_ns).or_insert(action);
+            }
+            tick.state.time_ns < FIRST_CHUNK_NS
+        })
+        .unwrap();
+
+    let both: Vec<u64> = by_window
+        .keys()
+        .filter(|t| by_eval.contains_key(t))
+        .copied()
+        .collect();
+    assert!(
+        both.len() >= 3,
+        "too few actions at common times: eval {:?}, window {:?}",
+        by_eval.keys().collect::<Vec<_>>(),
+        by_window.keys().collect::<Vec<_>>()
+    );
+    for t in both {
+        assert_eq!(
+            by_window[&t], by_eval[&t],
+            "the actions due at {t} ns differ"
+        );
+    }
+}
