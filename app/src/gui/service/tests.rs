@@ -301,9 +301,9 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     use policy::executor::{SamplerNoise, SteppedExecutor};
     use std::collections::BTreeMap;
     const NOISE_SEED: u64 = 7;
-    // The first chunk's actions, before either executor infers its second (the runner refills
-    // when two actions are left, at 500 ms at the latest).
-    const FIRST_CHUNK_NS: u64 = 500_000_000;
+    // The first chunk's eight actions (0 to 700 ms): the runner below refills only when its
+    // queue is empty, as the stepped executor does.
+    const FIRST_CHUNK_NS: u64 = 800_000_000;
     let dir = tempfile::tempdir().unwrap();
     super::super::tests::untrained_checkpoint(dir.path());
     let best = dir.path().join("best");
@@ -333,16 +333,28 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     let builder = ObservationBuilder::new(&policy.config);
     let options = policy::runner::RunnerOptions {
         noise: SamplerNoise::seeded(NOISE_SEED),
+        refill_at: 0,
         ..Default::default()
     };
     let runner = PolicyRunner::start(policy, options, false);
     let source = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
     let rig = live_rig::open(&RigChoice::default()).unwrap();
-    let mut control = ControlLoop::new(rig, loop_config());
-    control.set_sources(Vec::new(), Some(Box::new(source)));
+    // On a stepped clock, waiting for the first chunk after the first tick (as simulated time
+    // stands still) makes the comparison independent of how fast this machine infers.
+    let config = LoopConfig {
+        pacing: Pacing::Stepped,
+        ..loop_config()
+    };
+    let mut control = ControlLoop::new(rig, config);
+    control.set_sources(Vec::new(), Some(Box::new(source.clone())));
     let mut by_window = BTreeMap::new();
     control
         .run(|tick, _| {
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while lock(&source).runner.stats().chunks == 0 {
+                assert!(Instant::now() < deadline, "no chunk from the runner");
+                std::thread::sleep(Duration::from_millis(2));
+            }
             if let (ControlSource::Policy, Some(action)) = (tick.controller, tick.proposal) {
                 by_window.entry(tick.state.time_ns).or_insert(action);
             }
@@ -356,7 +368,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
         .copied()
         .collect();
     assert!(
-        both.len() >= 3,
+        both.len() >= 7,
         "too few actions at common times: eval {:?}, window {:?}",
         by_eval.keys().collect::<Vec<_>>(),
         by_window.keys().collect::<Vec<_>>()
