@@ -5,6 +5,7 @@ use std::sync::{Arc, Mutex};
 
 use recorder::EpisodeWriter;
 use recorder::schema::proto::ControllerInput;
+use teleop::arbiter::SourceError;
 use teleop::control::{TickRecord, TickSink};
 use teleop::quest::{HandState, HeadsetState};
 use teleop::slot::LatestSlot;
@@ -101,7 +102,7 @@ fn takeover_label(segment: &TakeoverSegment) -> String {
 }
 
 impl TickSink for EpisodeSink {
-    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), String> {
+    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), SourceError> {
         let teleop_input = self.new_teleop_input();
         let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
         let Some(writer) = guard.as_mut() else {
@@ -131,14 +132,15 @@ impl TickSink for EpisodeSink {
             }
             Ok(())
         })();
-        result.map_err(|e| e.to_string())
+        result.map_err(Into::into)
     }
 
-    fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), String> {
+    fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), SourceError> {
         let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
         match guard.as_mut() {
-            Some(writer) => close_open_takeover(writer, self.last_ns, "episode ended")
-                .map_err(|e| e.to_string()),
+            Some(writer) => {
+                close_open_takeover(writer, self.last_ns, "episode ended").map_err(Into::into)
+            }
             None => Ok(()),
         }
     }

@@ -17,7 +17,7 @@ use rig::{ACTION_DIM, RigCommand, Robot};
 use serde::Serialize;
 use sim::driver::SimDriver;
 use sim::{Expert, SimRig};
-use teleop::arbiter::{PolicySource, TickContext};
+use teleop::arbiter::{PolicySource, SourceError, TickContext};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
@@ -270,12 +270,14 @@ impl PolicySource<SimDriver> for ChunkPolicy {
         }
     }
 
-    fn act(&mut self, context: &TickContext<'_, SimDriver>) -> Result<Option<RigCommand>, String> {
-        let step = self.executor.act(context.state.time_ns).map_err(|e| {
-            let message = format!("{e:#}");
-            self.error = Some(message.clone());
-            message
-        })?;
+    fn act(
+        &mut self,
+        context: &TickContext<'_, SimDriver>,
+    ) -> Result<Option<RigCommand>, SourceError> {
+        let step = self
+            .executor
+            .act(context.state.time_ns)
+            .inspect_err(|e| self.error = Some(format!("{e:#}")))?;
         if let Some((time_ns, chunk)) = &step.new_chunk {
             self.record_chunk(*time_ns, chunk);
         }

@@ -161,7 +161,7 @@ mod tests {
         fn act(
             &mut self,
             context: &TickContext<'_, SimDriver>,
-        ) -> Result<Option<rig::RigCommand>, String> {
+        ) -> Result<Option<rig::RigCommand>, teleop::arbiter::SourceError> {
             let Some((p, gripper)) = self.plan.pop_front() else {
                 return Ok(None);
             };

@@ -15,6 +15,10 @@ use rig::ControlSource;
 
 use crate::takeover::{EngageSignal, TakeoverEvent, TakeoverSegment, TakeoverState};
 
+/// Why a source or sink behind the loop failed, with its own error as the source: the loop's
+/// crate knows nothing of the policy's or the recorder's error types.
+pub type SourceError = Box<dyn std::error::Error + Send + Sync>;
+
 /// What every source sees at the start of a tick.
 pub struct TickContext<'a, R> {
     /// The rig, for sources that need more than the state (the simulation's expert).
@@ -91,7 +95,7 @@ pub trait PolicySource<R>: Send {
     }
 
     /// The action for this tick, or `None` to keep the previous one in force.
-    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, String>;
+    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, SourceError>;
 
     /// Drops any queued actions, so the next `act` infers afresh from current observations.
     fn discard_pending(&mut self);
@@ -119,7 +123,7 @@ impl<R, P: PolicySource<R>> PolicySource<R> for Arc<std::sync::Mutex<P>> {
         self.lock().unwrap_or_else(|e| e.into_inner()).resume()
     }
 
-    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, String> {
+    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, SourceError> {
         self.lock().unwrap_or_else(|e| e.into_inner()).act(context)
     }
 

@@ -17,7 +17,9 @@ use rig::{
     pose::norm, pose::sub,
 };
 
-use crate::arbiter::{Arbiter, Doorbell, Operator, OperatorInput, PolicySource, TickContext};
+use crate::arbiter::{
+    Arbiter, Doorbell, Operator, OperatorInput, PolicySource, SourceError, TickContext,
+};
 use crate::keyboard::SafetyRequest;
 use crate::takeover::{TakeoverEvent, TakeoverSegment};
 
@@ -87,10 +89,10 @@ pub struct TickRecord<'a> {
 /// Where ticks go: the recorder's episode writer, behind an adapter.
 pub trait TickSink: Send {
     /// Stores one tick.
-    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), String>;
+    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), SourceError>;
 
     /// The loop ended; `segments` are every takeover segment, all closed.
-    fn finish(&mut self, segments: &[TakeoverSegment]) -> Result<(), String>;
+    fn finish(&mut self, segments: &[TakeoverSegment]) -> Result<(), SourceError>;
 }
 
 /// What one tick did, for callers, tests and the benchmark.
@@ -160,7 +162,7 @@ pub enum LoopError {
     #[error("rig: {0}")]
     Rig(#[from] RigError),
     #[error("recorder: {0}")]
-    Sink(String),
+    Sink(#[source] SourceError),
 }
 
 /// Requests from other threads (GUI buttons, a terminal): e-stop, clear, stop.
@@ -892,7 +894,7 @@ mod tests {
     struct NanPolicy;
 
     impl<R> PolicySource<R> for NanPolicy {
-        fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, String> {
+        fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, SourceError> {
             let mut command = *context.commanded;
             command.arms.left.target.position[1] = f64::NAN;
             Ok(Some(command))

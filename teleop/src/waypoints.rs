@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 
 use rig::{ArmSide, PerArm, RigCommand};
 
-use crate::arbiter::{PolicySource, TickContext};
+use crate::arbiter::{PolicySource, SourceError, TickContext};
 
 /// Cycles one arm through waypoints, planning `horizon` actions per inference.
 #[derive(Debug, Clone)]
@@ -68,7 +68,7 @@ impl WaypointPolicy {
 }
 
 impl<R> PolicySource<R> for WaypointPolicy {
-    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, String> {
+    fn act(&mut self, context: &TickContext<'_, R>) -> Result<Option<RigCommand>, SourceError> {
         if self.chunk.is_empty() {
             let start = RigCommand {
                 arms: PerArm::default()

@@ -8,7 +8,7 @@ use policy::executor::ObservationBuilder;
 use policy::runner::{ActionSource, PolicyRunner};
 use rig::RigCommand;
 use rig::task::Demonstrator;
-use teleop::arbiter::{Operator, OperatorInput, PolicySource, TickContext};
+use teleop::arbiter::{Operator, OperatorInput, PolicySource, SourceError, TickContext};
 use teleop::takeover::{EngageSignal, TakeoverReason};
 
 use super::super::live_rig::LiveRig;
@@ -100,7 +100,10 @@ impl PolicySource<WindowRig> for RunnerSource {
         }
     }
 
-    fn act(&mut self, context: &TickContext<'_, WindowRig>) -> Result<Option<RigCommand>, String> {
+    fn act(
+        &mut self,
+        context: &TickContext<'_, WindowRig>,
+    ) -> Result<Option<RigCommand>, SourceError> {
         Ok(self.runner.action_at(context.state.time_ns))
     }
 
