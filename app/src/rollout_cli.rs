@@ -110,7 +110,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         ));
         let mut meta = EpisodeMeta::new(
             garment,
-            "fold",
+            task.key(),
             if args.auto_takeover {
                 "expert"
             } else {

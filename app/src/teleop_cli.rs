@@ -266,7 +266,7 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         Some(dataset) => {
             let mut meta = EpisodeMeta::new(
                 garment,
-                "fold",
+                task.key(),
                 "headset",
                 EpisodeSource::Demonstration,
                 description,

@@ -73,7 +73,7 @@ pub struct EpisodeMeta {
     pub id: EpisodeId,
     /// Garment name, e.g. `trousers`.
     pub garment: String,
-    /// Task name, e.g. `fold`.
+    /// The task, `GARMENT/PREFERENCE` (e.g. `trousers/pref_1`), as the simulator keys it.
     pub task: String,
     /// The preference the episode demonstrates, if known when recording.
     pub preference: Option<String>,

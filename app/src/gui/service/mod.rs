@@ -852,7 +852,7 @@ impl Loop {
         let task = rig.task();
         let mut meta = EpisodeMeta::new(
             &task.garment,
-            "fold",
+            format!("{}/{}", task.garment, task.preference),
             &plan.operator,
             plan.source,
             rig.description().clone(),
