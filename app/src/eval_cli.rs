@@ -1,22 +1,26 @@
 //! `crease eval`: rolls a checkpoint out in the simulated rig and reports the paper's step-wise
 //! score (mean and standard deviation over runs) with the end reason of every run.
 //!
-//! The loop runs at the policy rate (10 Hz, the sim's control rate) through the same executor
-//! and observation builder as `crease rollout` and the window: observe, and when no action of
-//! the last chunk is due, sample a new chunk. Simulated time stands still while the policy
-//! thinks, so results do not depend on the machine's speed.
+//! Each run is `crease rollout`'s episode without the recording: the control loop on a stepped
+//! clock at the simulator's rate, the safety filter, and the stepped executor with the same
+//! observation builder and action schedule as the window's runner. Simulated time stands still
+//! while the policy thinks, so results do not depend on the machine's speed.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use policy::executor::{SteppedExecutor, check_fits};
 use policy::{ObservationConfig, Precision, checkpoint};
-use rig::{CameraFrame, RigCommand, Robot, SafetyFilter};
+use rig::{ControlSource, RigCommand};
 use serde::Serialize;
+use sim::driver::SimDriver;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
+
+use crate::stepped_policy::{self, SharedPolicy, SteppedPolicy};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -168,16 +172,10 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
     )?;
     let device = policy.device();
     let precision = policy.inference_precision();
-    let mut executor = SteppedExecutor::new(policy);
+    let policy = Arc::new(Mutex::new(SteppedPolicy::new(SteppedExecutor::new(policy))));
     let runs: Vec<Run> = (0..runs)
         .map(|k| {
-            let run = rollout(
-                &mut executor,
-                &task,
-                first_seed + k,
-                image_size,
-                &mut |_, _| {},
-            )?;
+            let run = rollout(&policy, &task, first_seed + k, image_size, &mut |_, _| {})?;
             on_run(&run);
             Ok(run)
         })
@@ -257,10 +255,11 @@ pub(crate) fn sim_options(image_size: u32) -> SimOptions {
     }
 }
 
-/// One episode driven by the policy, through the stepped executor: simulated time stands still
-/// while it infers. `on_action` sees each action with the rig time it is applied at.
+/// One episode driven by the policy: the same stepped control loop and policy source as
+/// `crease rollout`, with nothing recorded; simulated time stands still while it infers.
+/// `on_action` sees each action of the policy with the rig time it was due at.
 pub(crate) fn rollout(
-    executor: &mut SteppedExecutor,
+    policy: &SharedPolicy,
     task: &Task,
     seed: u64,
     image_size: u32,
@@ -268,46 +267,25 @@ pub(crate) fn rollout(
 ) -> Result<Run> {
     // The sampler's noise is drawn from the run's seed too, so a run repeats exactly.
     policy::tch::manual_seed(seed as i64);
-    executor.reset();
-    let mut rig = SimRig::new(task, seed, sim_options(image_size));
-    let mut filter = SafetyFilter::new(rig.description());
-    loop {
-        let now = rig.time_ns();
-        let frames = render(&rig, executor.builder().cameras())?;
-        let observation = executor
-            .builder()
-            .build(&rig.state(), &rig.landmarks(), &frames)?;
-        executor.observe(now, observation);
-        if rig.is_done() {
-            break;
-        }
-        let command = executor
-            .act(now)?
-            .command
-            .expect("an observation was just made");
-        on_action(now, &command);
-        rig.drive(&mut filter, &command);
-    }
-    let report = rig.score();
+    let rig = SimDriver::new(SimRig::new(task, seed, sim_options(image_size)));
+    let (control, _) = stepped_policy::run_episode(
+        policy,
+        rig,
+        None,
+        |c| c,
+        |tick| {
+            if let (ControlSource::Policy, Some(action)) = (tick.controller, &tick.proposal) {
+                on_action(tick.state.time_ns, action);
+            }
+        },
+    )?;
+    let sim = control.rig().sim();
+    let report = sim.score();
     Ok(Run {
         seed,
         score: report.score,
         end_reason: report.end.map_or("none".into(), |r| r.to_string()),
         end_detail: report.end_detail.clone(),
-        sim_seconds: rig.time_s(),
+        sim_seconds: sim.time_s(),
     })
-}
-
-/// The named cameras' views now, rendered at the rig's image size.
-fn render(rig: &SimRig, cameras: &[String]) -> Result<Vec<CameraFrame>> {
-    let (width, height) = (rig.options().image_width, rig.options().image_height);
-    cameras
-        .iter()
-        .map(|name| {
-            let rgb = rig
-                .render(name, width, height)
-                .with_context(|| format!("rendering camera {name}"))?;
-            Ok(CameraFrame::rgb(name, rig.time_ns(), width, height, rgb))
-        })
-        .collect()
 }

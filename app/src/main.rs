@@ -12,6 +12,7 @@ mod rerun_stream;
 mod rig_spec;
 mod rollout_cli;
 mod sim_cli;
+mod stepped_policy;
 mod teleop_cli;
 mod train_cli;
 

@@ -10,20 +10,18 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use policy::DiffusionPolicy;
-use policy::executor::{POLICY_RATE_HZ, SteppedExecutor};
-use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
-use rig::{ACTION_DIM, RigCommand, Robot};
+use policy::executor::SteppedExecutor;
+use recorder::{Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
+use rig::Robot;
 use serde::Serialize;
 use sim::driver::SimDriver;
 use sim::{Expert, SimRig};
-use teleop::arbiter::{PolicySource, SourceError, TickContext};
-use teleop::control::{ControlLoop, LoopConfig, Pacing};
 use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
 use crate::episode_sink::EpisodeSink;
 use crate::rig_spec::RigSpec;
+use crate::stepped_policy::{self, SteppedPolicy};
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -91,7 +89,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
     )?;
     let mut dataset = Dataset::create_or_open(&args.dataset)
         .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
-    let policy = Arc::new(Mutex::new(ChunkPolicy::new(loaded)));
+    let policy = Arc::new(Mutex::new(SteppedPolicy::new(SteppedExecutor::new(loaded))));
 
     let bar = ProgressBar::new(args.episodes);
     bar.set_style(
@@ -127,38 +125,28 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             ..WriterOptions::default()
         };
         let writer = Arc::new(Mutex::new(Some(dataset.begin_episode(meta, options)?)));
-        policy
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .reset(writer.clone());
-        let mut control = ControlLoop::new(
-            rig,
-            LoopConfig::fixed_periods(sim::CONTROL_RATE_HZ, Pacing::Stepped),
-        )
-        .with_policy(Box::new(policy.clone()))
-        .with_sink(Box::new(EpisodeSink::new(writer.clone())));
-        if args.auto_takeover {
-            let supervisor = AutoTakeover::new(
-                Expert::new(&task, seed),
-                AutoTakeoverConfig {
-                    stall_s: args.stall_s,
-                },
-            );
-            control = control.with_operator(Box::new(supervisor));
-        }
+        let sink = EpisodeSink::new(writer.clone());
+        let supervisor = args.auto_takeover.then(|| {
+            let config = AutoTakeoverConfig {
+                stall_s: args.stall_s,
+            };
+            AutoTakeover::new(Expert::new(&task, seed), config)
+        });
         let mut ticks = 0;
-        let segments = control.run(|_, rig| {
-            ticks += 1;
-            !rig.sim().is_done()
-        })?;
-        if let Some(error) = policy
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .error
-            .take()
-        {
-            bail!("episode {seed}: the policy failed: {error}");
-        }
+        let (control, segments) = stepped_policy::run_episode(
+            &policy,
+            rig,
+            Some(writer.clone()),
+            |control| {
+                let control = control.with_sink(Box::new(sink));
+                match supervisor {
+                    Some(supervisor) => control.with_operator(Box::new(supervisor)),
+                    None => control,
+                }
+            },
+            |_| ticks += 1,
+        )
+        .with_context(|| format!("episode {seed}"))?;
         let sim = control.rig().sim();
         let report = sim.score().clone();
         let end_reason = report.end.map_or("none".into(), |r| r.to_string());
@@ -186,11 +174,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             sim_seconds: sim.time_s(),
             ticks,
             takeovers: segments,
-            inferences: policy
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .executor
-                .inferences(),
+            inferences: stepped_policy::lock(&policy).executor.inferences(),
             episode: summary.path.display().to_string(),
         });
     }
@@ -211,80 +195,4 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// The diffusion policy in the stepped executor, on the loop's observations: on a stepped
-/// simulation the loop waits for each inference instead of running ahead of it. Each predicted
-/// chunk is recorded into the episode.
-struct ChunkPolicy {
-    executor: SteppedExecutor,
-    error: Option<String>,
-    /// The episode each predicted chunk is recorded into (`/policy/action_chunk`).
-    writer: Option<Arc<Mutex<Option<EpisodeWriter>>>>,
-}
-
-impl ChunkPolicy {
-    fn new(policy: DiffusionPolicy) -> Self {
-        ChunkPolicy {
-            executor: SteppedExecutor::new(policy),
-            error: None,
-            writer: None,
-        }
-    }
-
-    /// Forgets everything of the previous episode; chunks go into `writer` from now on.
-    fn reset(&mut self, writer: Arc<Mutex<Option<EpisodeWriter>>>) {
-        self.executor.reset();
-        self.writer = Some(writer);
-    }
-
-    /// Keeps a predicted chunk in the episode, one action per policy period from `time_ns`.
-    fn record_chunk(&mut self, time_ns: u64, chunk: &[Vec<f64>]) {
-        let Some(writer) = &self.writer else {
-            return;
-        };
-        let mut guard = writer.lock().unwrap_or_else(|e| e.into_inner());
-        let Some(writer) = guard.as_mut() else {
-            return;
-        };
-        let actions: Vec<[f32; ACTION_DIM]> = chunk
-            .iter()
-            .map(|a| std::array::from_fn(|k| a.get(k).map_or(f32::NAN, |v| *v as f32)))
-            .collect();
-        if let Err(error) = writer.record_action_chunk(time_ns, 1.0 / POLICY_RATE_HZ, &actions) {
-            self.error = Some(format!("recording the action chunk: {error}"));
-        }
-    }
-}
-
-impl PolicySource<SimDriver> for ChunkPolicy {
-    fn observe(&mut self, context: &TickContext<'_, SimDriver>) {
-        let observation = self.executor.builder().build(
-            context.state,
-            &context.rig.sim().landmarks(),
-            context.frames,
-        );
-        match observation {
-            Ok(step) => self.executor.observe(context.state.time_ns, step),
-            Err(e) => self.error = Some(e.to_string()),
-        }
-    }
-
-    fn act(
-        &mut self,
-        context: &TickContext<'_, SimDriver>,
-    ) -> Result<Option<RigCommand>, SourceError> {
-        let step = self
-            .executor
-            .act(context.state.time_ns)
-            .inspect_err(|e| self.error = Some(format!("{e:#}")))?;
-        if let Some((time_ns, chunk)) = &step.new_chunk {
-            self.record_chunk(*time_ns, chunk);
-        }
-        Ok(step.command)
-    }
-
-    fn discard_pending(&mut self) {
-        self.executor.discard_pending();
-    }
 }
