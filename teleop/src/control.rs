@@ -328,19 +328,22 @@ impl<R: Rig + 'static> ControlLoop<R> {
         self.filter.estop_reason()
     }
 
-    /// Replaces who may command: the operators and, for a rollout, the policy. An open takeover
-    /// of the previous sources is dropped (the caller closes it in its recording); the rig holds
-    /// until a new source speaks.
+    /// Replaces who may command: the operators and, for a rollout, the policy; the rig holds
+    /// until a new source speaks. Going from teleop to a rollout or back starts a fresh arbiter
+    /// (an open takeover is dropped: the caller closes it in its recording); within a rollout
+    /// (an operator added) the takeover segments so far are kept.
     pub fn set_sources(
         &mut self,
         operators: Vec<Box<dyn Operator<R>>>,
         policy: Option<Box<dyn PolicySource<R>>>,
     ) {
-        self.arbiter = if policy.is_some() {
-            Arbiter::supervised()
-        } else {
-            Arbiter::teleop()
-        };
+        if policy.is_some() != self.policy.is_some() {
+            self.arbiter = if policy.is_some() {
+                Arbiter::supervised()
+            } else {
+                Arbiter::teleop()
+            };
+        }
         self.operators = operators;
         self.policy = policy;
         self.filter.forget_proposal();
@@ -888,6 +891,36 @@ mod tests {
             (segments[0].start_tick, segments[0].end_tick),
             (10, Some(16))
         );
+    }
+
+    #[test]
+    fn new_sources_within_a_rollout_keep_its_takeover_segments_and_leaving_it_drops_them() {
+        let keyboard = Arc::new(Mutex::new(KeyboardTeleop::new(KeyBindings::default())));
+        let policy = || {
+            Box::new(Arc::new(Mutex::new(WaypointPolicy::new(
+                rig::ArmSide::Right,
+                vec![[0.3, 0.2, 0.15]],
+                0.005,
+                16,
+            )))) as Box<dyn PolicySource<KinematicRig>>
+        };
+        let operator = || Box::new(KeyboardOperator::new(keyboard.clone())) as Box<dyn Operator<_>>;
+        let mut control = ControlLoop::new(KinematicRig::tabletop(), stepped())
+            .with_operator(operator())
+            .with_policy(policy());
+        control.tick().unwrap();
+        keyboard.lock().unwrap().key_down(Key::Space);
+        control.tick().unwrap();
+        keyboard.lock().unwrap().key_up(Key::Space);
+        control.tick().unwrap();
+        assert_eq!(control.segments().len(), 1);
+        // An operator joins the rollout (a headset connected): the segment so far stays.
+        control.set_sources(vec![operator(), operator()], Some(policy()));
+        assert_eq!(control.segments().len(), 1);
+        // The rollout ends: teleop has no segments.
+        control.set_sources(vec![operator()], None);
+        assert!(control.segments().is_empty());
+        assert_eq!(control.tick().unwrap().controller, ControlSource::Operator);
     }
 
     /// A policy whose network output turned to NaN.

@@ -496,11 +496,15 @@ impl Loop {
             Request::StopRollout => self.stop_rollout(),
             Request::Rerun(stream) => self.rerun = stream,
             Request::Headset(headset) => {
+                // Only the modes the headset drives in get it (or lose it) now.
+                let drives = matches!(self.mode, ControlMode::Quest | ControlMode::Policy);
                 self.headset = headset;
                 if self.headset.is_none() && self.mode == ControlMode::Quest {
                     self.mode = ControlMode::Hold;
                 }
-                self.apply_mode();
+                if drives {
+                    self.apply_mode();
+                }
             }
             Request::Deploy { policy, checkpoint } => self.deploy(*policy, checkpoint),
         }
