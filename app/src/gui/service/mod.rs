@@ -523,13 +523,13 @@ impl Loop {
             let clutch = Clutch::new(ClutchConfig::default(), *calibration);
             Box::new(QuestOperator::new(slot.clone(), clutch, None)) as Box<dyn Operator<_>>
         });
-        let expert = ExpertOperator::for_rig(control.rig());
+        let rig = control.rig();
         self.keyboard().release_all();
         let (operators, policy): (Vec<_>, Option<Box<dyn PolicySource<WindowRig>>>) =
             match (self.mode, &self.rollout) {
                 (ControlMode::Hold, _) => (Vec::new(), None),
                 (ControlMode::Keyboard, _) => (vec![keyboard()], None),
-                (ControlMode::ScriptedExpert, _) => match expert {
+                (ControlMode::ScriptedExpert, _) => match ExpertOperator::for_rig(rig) {
                     Some(expert) => (vec![Box::new(expert) as Box<dyn Operator<_>>], None),
                     None => {
                         self.error = Some("this rig has no scripted expert".into());
@@ -772,6 +772,7 @@ impl Loop {
             let seen = self
                 .frames
                 .get(index)
+                // A slot filled by `resize` below may hold another camera's frame.
                 .is_some_and(|f| f.capture_ns == frame.capture_ns && f.camera == frame.camera);
             if seen {
                 continue;
