@@ -66,8 +66,16 @@ fn sim_run_writes_frames_and_a_summary_and_prints_the_score() {
         "{steps:?}"
     );
 
-    // Trousers are single-arm: bird's-eye and right wrist cameras only, one frame per tick.
+    // Trousers are single-arm: bird's-eye and right wrist cameras only. The loop runs at
+    // 50 Hz, the cameras at 10 Hz from t = 0.
     let ticks = summary["ticks"].as_u64().unwrap() as usize;
+    assert_eq!(summary["control_rate_hz"], 50.0);
+    let seconds = summary["sim_seconds"].as_f64().unwrap();
+    assert!(
+        (ticks as f64 - seconds * 50.0).abs() < 0.5,
+        "{ticks} ticks in {seconds} s"
+    );
+    let expected_frames = ticks.div_ceil(5);
     for camera in ["birdseye", "right_wrist"] {
         let dir = out.path().join(camera);
         let mut frames: Vec<_> = std::fs::read_dir(&dir)
@@ -75,8 +83,8 @@ fn sim_run_writes_frames_and_a_summary_and_prints_the_score() {
             .map(|e| e.unwrap().path())
             .collect();
         frames.sort();
-        assert_eq!(frames.len(), ticks, "{camera}");
-        assert_eq!(summary["frames"][camera], ticks);
+        assert_eq!(frames.len(), expected_frames, "{camera}");
+        assert_eq!(summary["frames"][camera], expected_frames);
         assert_eq!(png_size(&frames[0]), (48, 48));
         // The scene changes over the episode.
         assert_ne!(

@@ -20,7 +20,7 @@ use serde::Serialize;
 use sim::driver::SimDriver;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
 
-use crate::stepped_policy::{self, SharedPolicy, SteppedPolicy};
+use workflows::stepped_policy::{self, SharedPolicy, SteppedPolicy};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -236,7 +236,7 @@ pub(crate) fn load_for_sim(
         }
         ObservationConfig::LowDim { .. } => sim::DEFAULT_IMAGE_SIZE,
     };
-    let rig = SimRig::describe(&task, sim_options(image_size));
+    let rig = SimRig::describe(&task, SimOptions::with_image_size(image_size));
     check_fits(&policy.config, &rig, task.garment.landmarks.len()).with_context(|| {
         format!(
             "{} cannot drive the simulated rig of {}",
@@ -245,14 +245,6 @@ pub(crate) fn load_for_sim(
         )
     })?;
     Ok((policy, task, image_size))
-}
-
-/// The simulator's options for square images of `image_size` pixels.
-pub(crate) fn sim_options(image_size: u32) -> SimOptions {
-    SimOptions {
-        image_width: image_size,
-        image_height: image_size,
-    }
 }
 
 /// One episode driven by the policy: the same stepped control loop and policy source as
@@ -267,7 +259,11 @@ pub(crate) fn rollout(
 ) -> Result<Run> {
     // The sampler's noise is drawn from the run's seed too, so a run repeats exactly.
     policy::tch::manual_seed(seed as i64);
-    let rig = SimDriver::new(SimRig::new(task, seed, sim_options(image_size)));
+    let rig = SimDriver::new(SimRig::new(
+        task,
+        seed,
+        SimOptions::with_image_size(image_size),
+    ));
     let (control, _) = stepped_policy::run_episode(
         policy,
         rig,

@@ -2,7 +2,6 @@
 //! line that scripts, tests and benchmarks use. Each subcommand lives in its own module.
 
 mod dataset_cli;
-mod episode_sink;
 mod eval_cli;
 mod gui;
 mod policy_cli;
@@ -12,7 +11,6 @@ mod rerun_stream;
 mod rig_spec;
 mod rollout_cli;
 mod sim_cli;
-mod stepped_policy;
 mod teleop_cli;
 mod train_cli;
 

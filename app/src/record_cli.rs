@@ -1,20 +1,18 @@
 //! `crease record ...`: record expert episodes of the simulated rig into a dataset, and benchmark
 //! the recorder with synthetic cameras.
 
-use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use recorder::bench::{BenchOptions, run_bench};
-use recorder::{
-    ControlSource, Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, LogLevel, Preference,
-    WriterOptions,
-};
-use rig::Robot;
-use sim::{Expert, SimOptions, SimRig, Task, TaskLibrary};
+use recorder::{Dataset, EpisodeMeta, EpisodeSource, LogLevel, Preference, WriterOptions};
+use sim::{SimOptions, SimRig, Task, TaskLibrary};
+use workflows::episode::run_expert;
+use workflows::episode_sink::EpisodeSink;
 
 #[derive(Subcommand)]
 pub enum RecordCommand {
@@ -107,10 +105,7 @@ fn record_sim(args: SimArgs) -> Result<()> {
     );
     progress.set_prefix(format!("recording {}", task.key()));
     for seed in args.seed..args.seed + args.episodes {
-        let options = SimOptions {
-            image_width: args.image_size,
-            image_height: args.image_size,
-        };
+        let options = SimOptions::with_image_size(args.image_size);
         let (id, score) = record_sim_episode(&mut dataset, &task, seed, options)?;
         progress.set_message(format!("{id}: score {score:.2}"));
         progress.inc(1);
@@ -125,8 +120,9 @@ fn record_sim(args: SimArgs) -> Result<()> {
     Ok(())
 }
 
-/// Runs the expert for one episode, recording every tick: frames, state and landmarks before each
-/// command, then the filtered command and its source. Returns the episode id and the score.
+/// Runs the expert for one episode on the control loop, recording every tick (state, command,
+/// source; frames and landmarks at the cameras' rate), then its outcome. Returns the episode id
+/// and the score.
 fn record_sim_episode(
     dataset: &mut Dataset,
     task: &Task,
@@ -138,7 +134,7 @@ fn record_sim_episode(
         task.key(),
         "expert",
         EpisodeSource::Demonstration,
-        SimRig::new(task, seed, options).description().clone(),
+        SimRig::describe(task, options),
     );
     meta.preference = Some(task.preference_name().to_string());
     meta.seed = Some(seed);
@@ -147,57 +143,34 @@ fn record_sim_episode(
         block_when_full: true,
         ..WriterOptions::default()
     };
-    let writer = RefCell::new(dataset.begin_episode(meta, options_out)?);
-    // The closures cannot return errors: the first one stops the recording and is reported.
-    let failure: RefCell<Option<recorder::RecorderError>> = RefCell::new(None);
-    let keep = |result: recorder::Result<()>| {
-        if let Err(e) = result {
-            failure.borrow_mut().get_or_insert(e);
+    let writer = Arc::new(Mutex::new(Some(dataset.begin_episode(meta, options_out)?)));
+    let sink = EpisodeSink::new(writer.clone());
+    let result = run_expert(task, seed, options, vec![Box::new(sink)]);
+    let mut writer = writer
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .take()
+        .expect("the sink leaves the writer in place");
+    let outcome = match result {
+        Ok(outcome) => outcome,
+        Err(error) => {
+            // Salvage what was written before reporting the error.
+            let _ = dataset.finish_episode(writer);
+            return Err(error.context(format!("recording {} seed {seed}", task.key())));
         }
     };
-    let mut expert = Expert::new(task, seed);
-    let issued_ns = std::cell::Cell::new(0);
-    let result = sim::run_episode(
-        task,
-        seed,
-        options,
-        &mut |rig| {
-            issued_ns.set(rig.time_ns());
-            if failure.borrow().is_none() {
-                keep(record_observation(&mut writer.borrow_mut(), rig));
-            }
-            expert.act(rig)
-        },
-        &mut |rig, sent| {
-            if failure.borrow().is_some() {
-                return;
-            }
-            let mut writer = writer.borrow_mut();
-            keep(writer.record_command(issued_ns.get(), sent.command()));
-            keep(writer.record_control(issued_ns.get(), ControlSource::Operator));
-            if rig.is_done() {
-                keep(record_observation(&mut writer, rig));
-            }
-        },
-    );
-    let mut writer = writer.into_inner();
-    if let Some(error) = failure.into_inner() {
-        // Salvage what was written before reporting the error.
-        let _ = dataset.finish_episode(writer);
-        return Err(error.into());
-    }
-    let report = &result.score;
-    let mut outcome = BTreeMap::new();
-    outcome.insert("score".to_string(), report.score.to_string());
+    let report = &outcome.score;
+    let mut fields = BTreeMap::new();
+    fields.insert("score".to_string(), report.score.to_string());
     let end_reason = report
         .end
         .as_ref()
         .map_or("none".to_string(), |e| format!("{e:?}"));
-    outcome.insert("end_reason".to_string(), end_reason.clone());
-    outcome.insert("ticks".to_string(), result.ticks.to_string());
-    outcome.insert("duration_s".to_string(), result.duration_s.to_string());
-    writer.record_outcome(outcome)?;
-    let end_ns = (result.duration_s * 1e9) as u64;
+    fields.insert("end_reason".to_string(), end_reason.clone());
+    fields.insert("ticks".to_string(), outcome.ticks.to_string());
+    fields.insert("duration_s".to_string(), outcome.duration_s.to_string());
+    writer.record_outcome(fields)?;
+    let end_ns = (outcome.duration_s * 1e9) as u64;
     writer.log(
         end_ns,
         LogLevel::Info,
@@ -205,14 +178,6 @@ fn record_sim_episode(
     )?;
     let summary = dataset.finish_episode(writer)?;
     Ok((summary.id.0, report.score))
-}
-
-fn record_observation(writer: &mut EpisodeWriter, rig: &SimRig) -> recorder::Result<()> {
-    writer.record_state(&rig.state())?;
-    for frame in rig.render_all() {
-        writer.record_frame(&frame)?;
-    }
-    writer.record_landmarks(rig.time_ns(), &rig.landmarks())
 }
 
 fn bench(args: BenchArgs) -> Result<()> {

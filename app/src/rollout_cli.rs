@@ -19,9 +19,9 @@ use sim::{Expert, SimRig};
 use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
-use crate::episode_sink::EpisodeSink;
 use crate::rig_spec::RigSpec;
-use crate::stepped_policy::{self, SteppedPolicy};
+use workflows::episode_sink::EpisodeSink;
+use workflows::stepped_policy::{self, SteppedPolicy};
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -104,7 +104,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         let rig = SimDriver::new(SimRig::new(
             &task,
             seed,
-            crate::eval_cli::sim_options(image_size),
+            sim::SimOptions::with_image_size(image_size),
         ));
         let mut meta = EpisodeMeta::new(
             garment,

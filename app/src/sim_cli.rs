@@ -1,14 +1,20 @@
 //! `crease sim ...`: run one scripted episode of the simulated rig and write what its cameras saw,
 //! or benchmark the simulator and its experts over every task.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use serde::Serialize;
-use sim::{CAMERA_NAMES, SimOptions, TaskLibrary, run_expert_episode};
+use sim::{SimOptions, TaskLibrary};
+use teleop::arbiter::SourceError;
+use teleop::control::{TickRecord, TickSink};
+use teleop::takeover::TakeoverSegment;
+use workflows::episode::run_expert;
 
 #[derive(Subcommand)]
 pub enum SimCommand {
@@ -87,11 +93,39 @@ struct Summary<'a> {
     steps: &'a [sim::StepResult],
     events: &'a [String],
     sim_seconds: f64,
+    /// Control-loop ticks, at `control_rate_hz`.
     ticks: u64,
+    control_rate_hz: f64,
     image_size: u32,
-    /// Frames written per camera.
-    frames: std::collections::BTreeMap<String, usize>,
+    /// Frames written per camera (at the cameras' 10 Hz).
+    frames: BTreeMap<String, usize>,
     grasp: sim::GraspStats,
+}
+
+/// Writes every camera frame the loop hands on as `CAMERA/NNNNN.png`, numbered per camera.
+struct PngSink {
+    out: PathBuf,
+    frames: Arc<Mutex<BTreeMap<String, usize>>>,
+}
+
+impl TickSink for PngSink {
+    fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), SourceError> {
+        let mut frames = self.frames.lock().unwrap_or_else(|e| e.into_inner());
+        for frame in tick.new_frames {
+            let count = frames.entry(frame.camera.clone()).or_default();
+            let path = self.out.join(&frame.camera).join(format!("{count:05}.png"));
+            let rig::FramePixels::Rgb8(rgb) = &frame.pixels else {
+                return Err(format!("camera {} does not deliver RGB", frame.camera).into());
+            };
+            write_png(&path, frame.width, frame.height, rgb).map_err(|e| format!("{e:#}"))?;
+            *count += 1;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), SourceError> {
+        Ok(())
+    }
 }
 
 fn run_episode(args: RunArgs) -> Result<()> {
@@ -109,32 +143,14 @@ fn run_episode(args: RunArgs) -> Result<()> {
         let dir = args.out.join(camera);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let options = SimOptions {
-        image_width: args.image_size,
-        image_height: args.image_size,
+    let options = SimOptions::with_image_size(args.image_size);
+    let frames = Arc::new(Mutex::new(BTreeMap::new()));
+    let sink = PngSink {
+        out: args.out.clone(),
+        frames: frames.clone(),
     };
-    let mut frames = std::collections::BTreeMap::<String, usize>::new();
-    let mut error: Option<anyhow::Error> = None;
-    let outcome = run_expert_episode(&task, args.seed, options, &mut |rig, _| {
-        if error.is_some() {
-            return;
-        }
-        let tick = rig.tick();
-        for frame in rig.render_all() {
-            let path = args.out.join(&frame.camera).join(format!("{tick:05}.png"));
-            let rig::FramePixels::Rgb8(rgb) = &frame.pixels else {
-                unreachable!("the sim renders RGB")
-            };
-            if let Err(e) = write_png(&path, frame.width, frame.height, rgb) {
-                error = Some(e);
-                return;
-            }
-            *frames.entry(frame.camera.clone()).or_default() += 1;
-        }
-    });
-    if let Some(e) = error {
-        return Err(e);
-    }
+    let outcome = run_expert(&task, args.seed, options, vec![Box::new(sink)])?;
+    let frames = std::mem::take(&mut *frames.lock().unwrap_or_else(|e| e.into_inner()));
     let report = &outcome.score;
     let summary = Summary {
         task: task.key(),
@@ -149,6 +165,7 @@ fn run_episode(args: RunArgs) -> Result<()> {
         events: &report.events,
         sim_seconds: outcome.duration_s,
         ticks: outcome.ticks,
+        control_rate_hz: options.control_rate_hz,
         image_size: args.image_size,
         frames,
         grasp: outcome.grasp,
@@ -193,9 +210,12 @@ fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<()> {
 
 #[derive(Serialize)]
 struct BenchReport {
-    /// Simulated seconds per wall-clock second: physics, grasping, scoring and three 96x96
-    /// cameras rendered at 10 Hz, on one thread.
+    /// Simulated seconds per wall-clock second of the expert's episodes on the control loop at
+    /// `control_rate_hz`: physics, grasping, scoring, the safety filter, and the task's 96x96
+    /// cameras rendered at `camera_rate_hz`, on one thread.
     realtime_factor: f64,
+    control_rate_hz: f64,
+    camera_rate_hz: f64,
     episodes: u64,
     seeds_per_task: u64,
     sim_seconds: f64,
@@ -225,6 +245,8 @@ fn bench(args: BenchArgs) -> Result<()> {
     let (mut sim_seconds, mut wall_seconds) = (0.0, 0.0);
     let mut report = BenchReport {
         realtime_factor: 0.0,
+        control_rate_hz: options.control_rate_hz,
+        camera_rate_hz: sim::CAMERA_RATE_HZ,
         episodes: 0,
         seeds_per_task: args.seeds,
         sim_seconds: 0.0,
@@ -233,24 +255,17 @@ fn bench(args: BenchArgs) -> Result<()> {
         min_expert_score: Default::default(),
         completed: Default::default(),
     };
-    let mut checksum = 0u64;
     for task in &tasks {
         bar.set_message(task.key());
         let (mut sum, mut min, mut done) = (0.0, f64::INFINITY, 0u64);
         for seed in 0..args.seeds {
             let start = Instant::now();
-            let outcome = run_expert_episode(task, seed, options, &mut |rig, _| {
-                // Every episode renders the rig's three cameras, whether or not the task uses them.
-                for name in CAMERA_NAMES {
-                    let rgb = rig.render(name, 96, 96).expect("render");
-                    checksum = checksum.wrapping_add(rgb[rgb.len() / 2] as u64);
-                }
-            });
+            let outcome = run_expert(task, seed, options, Vec::new())?;
             wall_seconds += start.elapsed().as_secs_f64();
             sim_seconds += outcome.duration_s;
             sum += outcome.score.score;
             min = min.min(outcome.score.score);
-            done += matches!(outcome.score.end, Some(sim::EndReason::Completed)) as u64;
+            done += outcome.completed() as u64;
             report.episodes += 1;
             bar.inc(1);
         }
@@ -263,7 +278,6 @@ fn bench(args: BenchArgs) -> Result<()> {
             .insert(task.key(), round(done as f64 / args.seeds as f64));
     }
     bar.finish_and_clear();
-    std::hint::black_box(checksum);
     report.sim_seconds = round(sim_seconds);
     report.wall_seconds = round(wall_seconds);
     report.realtime_factor = round(sim_seconds / wall_seconds.max(1e-9));
@@ -273,8 +287,14 @@ fn bench(args: BenchArgs) -> Result<()> {
     } else {
         writeln!(
             out,
-            "{} episodes ({} seeds per task), {:.0} s simulated in {:.1} s: {:.0}x real time (three 96x96 cameras at 10 Hz, one thread)",
-            report.episodes, args.seeds, sim_seconds, wall_seconds, report.realtime_factor
+            "{} episodes ({} seeds per task), {:.0} s simulated in {:.1} s: {:.0}x real time (control loop at {} Hz, the task's 96x96 cameras at {} Hz, one thread)",
+            report.episodes,
+            args.seeds,
+            sim_seconds,
+            wall_seconds,
+            report.realtime_factor,
+            report.control_rate_hz,
+            report.camera_rate_hz
         )?;
         writeln!(
             out,

@@ -18,11 +18,11 @@ use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
 use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 
-use crate::episode_sink::EpisodeSink;
 use crate::rig_spec::RigSpec;
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
+use workflows::episode_sink::EpisodeSink;
 
 /// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
 #[derive(Args)]
@@ -285,11 +285,9 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         Clutch::new(ClutchConfig::default(), calibration),
         Some(endpoint.haptics()),
     );
-    let mut control = ControlLoop::new(
-        rig,
-        LoopConfig::fixed_periods(sim::CONTROL_RATE_HZ, Pacing::RealTime),
-    )
-    .with_operator(Box::new(operator));
+    let rate_hz = rig.description().control_rate_hz;
+    let mut control = ControlLoop::new(rig, LoopConfig::fixed_periods(rate_hz, Pacing::RealTime))
+        .with_operator(Box::new(operator));
     if dataset.is_some() {
         let sink = EpisodeSink::new(episode.clone()).with_headset(endpoint.headset());
         control = control.with_sink(Box::new(sink));

@@ -53,6 +53,12 @@ pub trait Rig: Robot {
 
     /// Camera frames that became available since the last call (each camera at its own rate).
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError>;
+
+    /// Named points of the scene, table frame, metres, in a fixed order: the simulated garment's
+    /// landmarks (a low-dimensional policy's input). None on a rig that tracks none.
+    fn landmarks(&self) -> Vec<(String, [f64; 3])> {
+        Vec::new()
+    }
 }
 
 /// A boxed robot is a robot, so a loop can drive whichever rig was opened at run time.
@@ -74,6 +80,10 @@ impl<R: Robot + ?Sized> Robot for Box<R> {
 impl<R: Rig + ?Sized> Rig for Box<R> {
     fn advance(&mut self, dt_s: f64) {
         (**self).advance(dt_s)
+    }
+
+    fn landmarks(&self) -> Vec<(String, [f64; 3])> {
+        (**self).landmarks()
     }
 
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {

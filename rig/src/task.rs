@@ -25,8 +25,9 @@ pub trait ScoredTask {
 
 /// A scripted demonstrator of the task on rig `R`.
 pub trait Demonstrator<R>: Send {
-    /// What it would command now.
-    fn act(&mut self, rig: &R) -> RigCommand;
+    /// What it would command now; `None` when it cannot command this rig (the rig is not the
+    /// one it was made for), so the rig holds.
+    fn act(&mut self, rig: &R) -> Option<RigCommand>;
     /// Whether it has nothing left to do (the task is complete or has ended).
     fn is_done(&self, rig: &R) -> bool;
 }

@@ -19,6 +19,10 @@ pub const WORKSPACE_FLOOR_Z: f64 = -0.005;
 /// filtered command that brakes at the limit and overshoots it, e.g. into the table.
 pub const DRIVE_ACCELERATION_HEADROOM: f64 = 3.0;
 
+/// The window an arm's acceleration is measured over, seconds: the grasp model's period, so a
+/// faster control rate does not see jerks in what is one smooth motion at 10 Hz.
+pub const ACCELERATION_WINDOW_S: f64 = crate::simrig::GRASP_PERIOD_S;
+
 /// The geometry of one simulated arm.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmGeometry {
@@ -117,10 +121,11 @@ pub struct Arm {
     pub gripper: f64,
     /// The target it is following.
     pub target: ArmCommand,
-    /// The mean acceleration over the last control tick, m/s^2.
+    /// The mean acceleration over the last [`ACCELERATION_WINDOW_S`] (at least one tick), m/s^2.
     pub peak_acceleration: f64,
     setpoint_from: [f64; 3],
-    tick_start_velocity: [f64; 3],
+    /// The recent ticks, oldest first: each one's length and the velocity it started with.
+    recent_ticks: std::collections::VecDeque<(f64, [f64; 3])>,
 }
 
 impl Arm {
@@ -137,7 +142,7 @@ impl Arm {
             },
             peak_acceleration: 0.0,
             setpoint_from: geometry.home.position,
-            tick_start_velocity: [0.0; 3],
+            recent_ticks: std::collections::VecDeque::new(),
         }
     }
 
@@ -146,15 +151,24 @@ impl Arm {
     pub fn begin_tick(&mut self, command: ArmCommand) {
         self.setpoint_from = self.target.target.position;
         self.target = command;
-        self.tick_start_velocity = self.velocity;
     }
 
-    /// Ends a control tick: records the tick's mean acceleration; the setpoint now rests at the
-    /// target until the next one.
-    pub fn end_tick(&mut self, period: f64) {
+    /// Ends a control tick of `period` seconds that started at `start_velocity`: updates the
+    /// mean acceleration over the window; the setpoint now rests at the target until the next
+    /// tick.
+    pub fn end_tick(&mut self, period: f64, start_velocity: [f64; 3]) {
         self.setpoint_from = self.target.target.position;
-        let dv = [0, 1, 2].map(|k| self.velocity[k] - self.tick_start_velocity[k]);
-        self.peak_acceleration = (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]).sqrt() / period;
+        self.recent_ticks.push_back((period, start_velocity));
+        let mut span: f64 = self.recent_ticks.iter().map(|(dt, _)| dt).sum();
+        while let Some(&(oldest, _)) = self.recent_ticks.front()
+            && span - oldest >= ACCELERATION_WINDOW_S - 1e-9
+        {
+            self.recent_ticks.pop_front();
+            span -= oldest;
+        }
+        let from = self.recent_ticks.front().map_or(self.velocity, |(_, v)| *v);
+        let dv = [0, 1, 2].map(|k| self.velocity[k] - from[k]);
+        self.peak_acceleration = (dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]).sqrt() / span;
     }
 
     /// Moves for `dt` seconds, a fraction `alpha` (0..1) through a control tick of `period`

@@ -2,20 +2,23 @@
 //! periods, every camera once per frame period, and the task's progress and scripted expert for
 //! the auto-takeover supervisor ([`rig::task`]).
 //!
-//! The simulation's expert and scorer count in its own control periods (10 Hz,
-//! [`CONTROL_RATE_HZ`]), so a loop driving it runs at that rate, one period a tick.
+//! The expert, the scorer and the grasp model count in seconds, so a loop may drive the rig at
+//! any rate; its physics then runs in periods of [`SimOptions::control_rate_hz`] (50 Hz by
+//! default, a real rig's rate), and its cameras deliver at [`crate::CAMERA_RATE_HZ`].
 
 use rig::task::{Demonstrator, ScoredTask, TaskProgress};
 use rig::{CameraFrame, Rig, RigCommand, RigDescription, RigError, RigState, Robot, SafeCommand};
 
-use crate::{CONTROL_RATE_HZ, Expert, SimRig};
+#[cfg(doc)]
+use crate::SimOptions;
+use crate::{Expert, SimRig};
 
 /// A [`SimRig`] as the control loop drives it.
 pub struct SimDriver {
     rig: SimRig,
     next_capture_ns: u64,
-    /// Time owed to the physics, run in whole control periods (the scorer and expert count in
-    /// them, and the cloth solver is tuned for them).
+    /// Time owed to the physics, run in whole control periods so that a real-time loop's
+    /// uneven ticks still step the cloth by the period it is tuned for.
     pending_s: f64,
 }
 
@@ -56,13 +59,17 @@ impl Robot for SimDriver {
 
 impl Rig for SimDriver {
     fn advance(&mut self, dt_s: f64) {
-        let period = 1.0 / CONTROL_RATE_HZ;
+        let period = self.rig.control_period_s();
         self.pending_s += dt_s;
         // A little slack so a real-time tick that comes a hair early still steps.
         while self.pending_s >= period * 0.98 {
             self.rig.advance(period);
             self.pending_s -= period;
         }
+    }
+
+    fn landmarks(&self) -> Vec<(String, [f64; 3])> {
+        self.rig.landmarks()
     }
 
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
@@ -101,8 +108,8 @@ impl ScoredTask for SimDriver {
 }
 
 impl Demonstrator<SimDriver> for Expert {
-    fn act(&mut self, rig: &SimDriver) -> RigCommand {
-        Expert::act(self, &rig.rig)
+    fn act(&mut self, rig: &SimDriver) -> Option<RigCommand> {
+        Some(Expert::act(self, &rig.rig))
     }
 
     fn is_done(&self, rig: &SimDriver) -> bool {
@@ -133,8 +140,16 @@ mod tests {
             .unwrap()
     }
 
+    /// The loop rate of these tests, Hz.
+    const RATE_HZ: f64 = crate::DEFAULT_CONTROL_RATE_HZ;
+
+    /// Ticks of the test loop in `seconds`.
+    fn ticks(seconds: f64) -> usize {
+        (seconds * RATE_HZ).round() as usize
+    }
+
     /// A policy that goes for the wrong hem: trousers/pref_1 picks hem_left first, this one
-    /// grasps and lifts hem_right. Each plan entry: right gripper position, gripper, ticks.
+    /// grasps and lifts hem_right. Each plan segment: right gripper position, gripper, seconds.
     struct WrongHem {
         plan: std::collections::VecDeque<([f64; 3], f64)>,
     }
@@ -143,15 +158,15 @@ mod tests {
         fn new(hem: [f64; 3]) -> Self {
             let (x, y) = (hem[0], hem[1]);
             let segments = [
-                ([x, y, 0.05], 1.0, 15),
-                ([x, y, 0.0], 1.0, 8),
-                ([x, y, 0.0], 0.0, 5),
-                ([x, y, 0.12], 0.0, 30),
+                ([x, y, 0.05], 1.0, 1.5),
+                ([x, y, 0.0], 1.0, 0.8),
+                ([x, y, 0.0], 0.0, 0.5),
+                ([x, y, 0.12], 0.0, 3.0),
             ];
             WrongHem {
                 plan: segments
                     .into_iter()
-                    .flat_map(|(p, g, n)| std::iter::repeat_n((p, g), n))
+                    .flat_map(|(p, g, s)| std::iter::repeat_n((p, g), ticks(s)))
                     .collect(),
             }
         }
@@ -196,13 +211,13 @@ mod tests {
         let supervisor = AutoTakeover::new(Expert::new(&task, 2), AutoTakeoverConfig::default());
         let mut control = ControlLoop::new(
             SimDriver::new(sim),
-            LoopConfig::fixed_periods(CONTROL_RATE_HZ, Pacing::Stepped),
+            LoopConfig::fixed_periods(RATE_HZ, Pacing::Stepped),
         )
         .with_policy(Box::new(WrongHem::new(hem)))
         .with_operator(Box::new(supervisor));
-        let took_over_at =
-            (0..60).find(|_| control.tick().unwrap().controller == rig::ControlSource::Operator);
-        // Within 60 ticks, well before the stall clock (8 s = 80 ticks), and before the end.
+        let took_over_at = (0..ticks(6.0))
+            .find(|_| control.tick().unwrap().controller == rig::ControlSource::Operator);
+        // Within 6 s, well before the stall clock (8 s), and before the end.
         took_over_at.expect("the expert takes over");
         assert!(!control.rig().sim().is_done());
         let segment = &control.segments()[0];
@@ -220,17 +235,17 @@ mod tests {
             None,
         );
         let rig = SimDriver::new(SimRig::new(&task(), 1, SimOptions::default()));
-        let mut control = ControlLoop::new(
-            rig,
-            LoopConfig::fixed_periods(CONTROL_RATE_HZ, Pacing::Stepped),
-        )
-        .with_operator(Box::new(operator));
+        let mut control =
+            ControlLoop::new(rig, LoopConfig::fixed_periods(RATE_HZ, Pacing::Stepped))
+                .with_operator(Box::new(operator));
         let start = control.rig().sim().state().arms.right.pose.position;
-        for k in 0..30 {
+        let n = ticks(3.0);
+        for k in 0..n {
             slot.update(|h| {
                 h.client = Some("127.0.0.1:1".parse().unwrap());
                 h.hands.right.pose = Some(ControllerPose {
-                    position: [0.005 * k as f64, 1.0, 0.0],
+                    // 0.15 m in 3 s.
+                    position: [0.15 * k as f64 / n as f64, 1.0, 0.0],
                     orientation: [0.0, 0.0, 0.0, 1.0],
                     received: Instant::now(),
                 });
@@ -245,7 +260,7 @@ mod tests {
         assert_eq!(
             control.rig().sim().time_ns(),
             3_000_000_000,
-            "30 ticks of 0.1 s"
+            "{n} ticks of {RATE_HZ} Hz"
         );
     }
 }

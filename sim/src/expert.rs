@@ -2,18 +2,23 @@
 //! reads the current cloth state and the scorer's progress every tick, so it can also finish a fold
 //! from whatever state a policy left behind (takeover demonstrations).
 //!
-//! Every pick-and-place is a human-like sequence at 10 Hz: approach above the landmark, descend,
+//! Every pick-and-place is a human-like sequence, timed in seconds: approach above the landmark, descend,
 //! grasp, lift, carry over the fold, lower, release, retract. Segments follow minimum-jerk
 //! profiles with a seeded sideways bow; durations, heights, yaw and the exact pick and place
 //! points vary with the seed (an episode-wide style plus per-action noise), so demonstrations of
 //! one preference are varied but consistent. A missed or slipped grasp, or a place that landed
 //! outside the tolerance, is simply tried again.
 
-use rig::{ArmSide, EePose, RigCommand, SafeCommand};
+use rig::{ArmSide, EePose, RigCommand};
 
 use crate::assets::Task;
 use crate::rng::Rng;
-use crate::simrig::{CONTROL_RATE_HZ, EpisodeResult, SimOptions, SimRig, run_episode};
+use crate::simrig::SimRig;
+
+/// The shortest phase, seconds (one step of the paper's 10 Hz demonstrations).
+const MIN_PHASE_S: f64 = 0.1;
+/// The pause a person sometimes makes after a motion, seconds.
+const PAUSE_S: f64 = 0.1;
 
 /// How many times the expert retries one step before giving up.
 pub const MAX_ATTEMPTS: u32 = 8;
@@ -74,9 +79,10 @@ pub struct Expert {
     rng: Rng,
     style: Style,
     phase: Phase,
-    phase_tick: u64,
-    duration: u64,
-    pause: u64,
+    /// When the phase began (sim time), how long its motion takes and the pause after it.
+    phase_start_s: f64,
+    duration_s: f64,
+    pause_s: f64,
     plans: Vec<ArmPlan>,
     segments: [Segment; 2],
     step: usize,
@@ -108,9 +114,9 @@ impl Expert {
             rng,
             style,
             phase: Phase::Decide,
-            phase_tick: 0,
-            duration: 0,
-            pause: 0,
+            phase_start_s: 0.0,
+            duration_s: 0.0,
+            pause_s: 0.0,
             plans: Vec::new(),
             segments: [Segment {
                 from: [0.0; 4],
@@ -148,16 +154,17 @@ impl Expert {
         rig.is_done() || self.phase == Phase::Done
     }
 
-    fn ticks(&mut self, seconds: f64) -> u64 {
+    /// How long a motion of `seconds` takes in this expert's tempo, with a little jitter.
+    fn duration(&mut self, seconds: f64) -> f64 {
         let jitter = self.rng.range(0.9, 1.1);
-        ((seconds * self.style.tempo * jitter * CONTROL_RATE_HZ).round() as u64).max(1)
+        (seconds * self.style.tempo * jitter).max(MIN_PHASE_S)
     }
 
     fn enter(&mut self, rig: &SimRig, phase: Phase, seconds: f64) {
         self.phase = phase;
-        self.phase_tick = rig.tick();
-        self.duration = self.ticks(seconds);
-        self.pause = if self.rng.chance(0.3) { 1 } else { 0 };
+        self.phase_start_s = rig.time_s();
+        self.duration_s = self.duration(seconds);
+        self.pause_s = if self.rng.chance(0.3) { PAUSE_S } else { 0.0 };
         let cmd = self.current_command(rig);
         for side in ArmSide::BOTH {
             let a = cmd.arms.get(side);
@@ -191,8 +198,9 @@ impl Expert {
                 self.goal[side.index()] = [a.position[0], a.position[1], a.position[2], a.yaw];
             }
         }
-        let elapsed = rig.tick().saturating_sub(self.phase_tick);
-        let finished = elapsed >= self.duration + self.pause;
+        let elapsed_s = rig.time_s() - self.phase_start_s;
+        // A hair of slack so that float sums of control periods end a phase on time.
+        let finished = elapsed_s >= self.duration_s + self.pause_s - 1e-6;
         let task = rig.task();
         let steps = task.pref().steps.len();
         let scorer = rig.scorer();
@@ -219,7 +227,7 @@ impl Expert {
                         self.plan(rig, k);
                         self.enter(rig, Phase::Approach, 0.0);
                         let d = self.max_distance_to_pick(rig);
-                        self.duration = self.ticks(0.5 + d / 0.3);
+                        self.duration_s = self.duration(0.5 + d / 0.3);
                     }
                 }
             }
@@ -387,14 +395,13 @@ impl Expert {
             .fold(0.0, f64::max)
     }
 
-    /// Where each arm should be this tick.
+    /// Where each arm should be at the end of this control period.
     fn motion(&mut self, rig: &SimRig) -> RigCommand {
         let mut command = self.current_command(rig);
-        let elapsed = rig.tick().saturating_sub(self.phase_tick) + 1;
-        let s = min_jerk(elapsed as f64 / self.duration.max(1) as f64);
-        let bow_s = (std::f64::consts::PI
-            * (elapsed as f64 / self.duration.max(1) as f64).clamp(0.0, 1.0))
-        .sin();
+        let progress =
+            (rig.time_s() + rig.control_period_s() - self.phase_start_s) / self.duration_s;
+        let s = min_jerk(progress);
+        let bow_s = (std::f64::consts::PI * progress.clamp(0.0, 1.0)).sin();
         let gripper_closed = matches!(
             self.phase,
             Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower
@@ -508,21 +515,33 @@ fn surface_height(rig: &SimRig, xy: [f64; 2], skip_held: bool) -> f64 {
     top
 }
 
-/// Runs the expert of `task` for one episode from `seed` (see [`run_episode`]).
-pub fn run_expert_episode(
-    task: &Task,
-    seed: u64,
-    options: SimOptions,
-    on_tick: &mut dyn FnMut(&SimRig, &SafeCommand),
-) -> EpisodeResult {
-    let mut expert = Expert::new(task, seed);
-    run_episode(task, seed, options, &mut |rig| expert.act(rig), on_tick)
-}
-
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use crate::SimOptions;
+    use crate::assets::Task;
     use crate::assets::TaskLibrary;
+    use rig::SafeCommand;
+
+    /// Runs the expert of `task` for one episode from `seed` with the rig's scripted-driver step
+    /// ([`SimRig::drive`]), `on_tick` seeing the rig and what was sent after each tick. The
+    /// control loop runs it in the workflows crate; these tests need only the simulator.
+    pub(crate) fn run_expert_episode(
+        task: &Task,
+        seed: u64,
+        options: SimOptions,
+        on_tick: &mut dyn FnMut(&SimRig, &SafeCommand),
+    ) -> SimRig {
+        let mut rig = SimRig::new(task, seed, options);
+        let mut filter = rig::SafetyFilter::new(rig::Robot::description(&rig));
+        let mut expert = Expert::new(task, seed);
+        while !rig.is_done() {
+            let proposal = expert.act(&rig);
+            let sent = rig.drive(&mut filter, &proposal);
+            on_tick(&rig, &sent);
+        }
+        rig
+    }
 
     /// `crease sim bench` reports 20 seeds per task; the tests run the first few of every task.
     const SEEDS: u64 = 4;
@@ -533,7 +552,7 @@ mod tests {
             let scores: Vec<f64> = (0..SEEDS)
                 .map(|seed| {
                     run_expert_episode(&task, seed, SimOptions::default(), &mut |_, _| {})
-                        .score
+                        .score()
                         .score
                 })
                 .collect();

@@ -11,9 +11,10 @@
 //! sim::TaskLibrary::load_default() -> Result<TaskLibrary, SimError>  // $CREASE_ASSETS, ./assets, or built in
 //! library.task("trousers", "pref_1") -> Result<Task, SimError>       // trousers, sleeves, tshirt x pref_1..3
 //! task.garment_name(), task.preference_name(), task.is_bimanual(), task.cameras() -> &[String]
-//! sim::SimOptions { image_width: u32, image_height: u32 }             // Default: 96x96
+//! sim::SimOptions { image_width, image_height, control_rate_hz }  // Default: 96x96, 50 Hz
 //! sim::SimRig::new(&task, seed, options) -> SimRig                    // impl rig::Robot
 //! rig.advance(dt_s)               // physics towards the targets last sent; sim clock starts at 0 ns
+//! sim::driver::SimDriver::new(rig)   // impl rig::Rig: what the control loop drives
 //! rig.time_ns() -> u64
 //! rig.render_all() -> Vec<rig::CameraFrame>  // the task's cameras, RGB, capture_ns = sim time
 //! rig.render(camera, width, height)          // any camera at any size (512x512 for people)
@@ -21,17 +22,18 @@
 //! rig.score() -> ScoreReport                 // { score, steps, end, end_detail, events, .. }
 //! rig.end_reason() -> Option<EndReason>      // Completed, TableCollision{arm}, Singularity{arm}, Unrecoverable, Timeout
 //! sim::Expert::new(&task, seed); expert.act(&rig) -> RigCommand; expert.is_done(&rig)
-//! sim::run_episode(&task, seed, options, &mut controller, &mut on_tick) -> EpisodeResult
 //! ```
 //! - [`TaskLibrary`]: garments and preferences from `assets/garments/*.toml`
 //!   ([`TaskLibrary::load_dir`]) or compiled in ([`TaskLibrary::builtin`]), validated on load with
 //!   [`SimError`]s that name file, garment, preference and field.
 //! - [`SimRig`]: one episode of one task from a seed. As a [`rig::Robot`], commands arrive only as
 //!   [`rig::SafeCommand`]s ([`rig::Robot::send`] sets the targets) and [`SimRig::advance`] runs the
-//!   physics; [`SimRig::drive`] does filter, send and one 10 Hz advance for scripted drivers.
+//!   physics; [`SimRig::drive`] does filter, send and one control period's advance for tests.
+//!   [`driver::SimDriver`] is the rig as the control loop drives it (the `workflows` crate runs
+//!   whole episodes so); cameras deliver at [`CAMERA_RATE_HZ`], whatever the control rate.
 //! - [`Expert`]: the scripted, closed-loop expert: [`Expert::act`] reads the rig (cloth, arms,
-//!   scorer progress) every tick, so it can take over from any state. [`run_episode`] runs any
-//!   controller for one episode; [`run_expert_episode`] the expert.
+//!   scorer progress) every tick, so it can take over from any state. It, the scorer and the
+//!   grasp model count in seconds, so the control rate changes none of them.
 //! - [`score`]: the paper's step-wise score ([`Scorer`], [`ScoreReport`], [`EndReason`]).
 //! - [`cloth`]: the XPBD particle cloth; [`arm`]: arm kinematics and limits; [`render`]: the CPU
 //!   rasteriser behind the cameras.
@@ -51,9 +53,9 @@ pub mod score;
 pub mod simrig;
 
 pub use assets::{Garment, Preference, SimError, Target, Task, TaskLibrary};
-pub use expert::{Expert, run_expert_episode};
+pub use expert::Expert;
 pub use score::{ArmStepResult, EndReason, ScoreReport, Scorer, StepResult};
 pub use simrig::{
-    CAMERA_NAMES, CONTROL_RATE_HZ, DEFAULT_IMAGE_SIZE, EpisodeResult, GraspChances, GraspStats,
-    SimOptions, SimRig, run_episode,
+    CAMERA_NAMES, CAMERA_RATE_HZ, DEFAULT_CONTROL_RATE_HZ, DEFAULT_IMAGE_SIZE, GraspChances,
+    GraspStats, SimOptions, SimRig,
 };

@@ -13,14 +13,18 @@ use crate::render;
 use crate::rng::Rng;
 use crate::score::{EndReason, GraspEvent, ScoreReport, Scorer};
 
-/// Control rate of the simulated rig, Hz (the paper's demonstrations run at 10 Hz).
-pub const CONTROL_RATE_HZ: f64 = 10.0;
-/// Physics substeps per control tick.
-pub const SUBSTEPS: u32 = 10;
+/// Default control rate of the simulated rig, Hz: the real rig's, so the loop, the safety
+/// filter and the policy executor run on it as they would on hardware.
+pub const DEFAULT_CONTROL_RATE_HZ: f64 = 50.0;
+/// Frame rate of the simulated cameras, Hz: the rate of the paper's demonstrations and policy.
+pub const CAMERA_RATE_HZ: f64 = 10.0;
 /// Default camera image size (square), pixels.
 pub const DEFAULT_IMAGE_SIZE: u32 = 96;
-/// Physics substep, seconds: [`SimRig::advance`] splits its interval into steps this long.
-pub const SUBSTEP_S: f64 = 1.0 / (CONTROL_RATE_HZ * SUBSTEPS as f64);
+/// Physics substep, seconds: [`SimRig::advance`] splits its interval into steps about this long
+/// (the cloth solver is tuned for it, whatever the control rate).
+pub const SUBSTEP_S: f64 = 0.01;
+/// The period the grasp model's per-period chances are given for, seconds ([`GraspChances`]).
+pub const GRASP_PERIOD_S: f64 = 0.1;
 /// Simulated seconds of settling before an episode starts (not counted in its time).
 pub const SETTLE_S: f64 = 0.5;
 /// A closing gripper grasps particles within this horizontal distance of its pinch point, metres.
@@ -37,16 +41,18 @@ pub const TABLE_HALF_SIZE: [f32; 2] = [0.6, 0.4];
 /// The names of the cameras in rig order.
 pub const CAMERA_NAMES: [&str; 3] = ["birdseye", "left_wrist", "right_wrist"];
 
-/// Chances of the grasp model, per event or per control period (1 / [`CONTROL_RATE_HZ`]).
+/// Chances of the grasp model, per event or per [`GRASP_PERIOD_S`] (scaled to the control
+/// period, so the control rate does not change how often a grasp slips).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GraspChances {
     /// A closure on cloth that still misses (the cloth slides out of the closing fingers).
     pub miss: f64,
-    /// Per tick of holding.
+    /// Per period of holding.
     pub slip: f64,
-    /// Per tick of holding, extra when the grasp holds a single particle.
+    /// Per period of holding, extra when the grasp holds a single particle.
     pub slip_few: f64,
-    /// Per tick, extra when the arm accelerated harder than `slip_acceleration`.
+    /// Per period, extra when the arm accelerated harder than `slip_acceleration` (m/s^2, over
+    /// the last [`GRASP_PERIOD_S`]).
     pub slip_jerk: f64,
     pub slip_acceleration: f64,
 }
@@ -64,11 +70,24 @@ impl Default for GraspChances {
 }
 
 /// How a simulated rig is set up beyond its task and seed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimOptions {
     /// Size of every camera image, pixels.
     pub image_width: u32,
     pub image_height: u32,
+    /// The rate the rig is commanded at, Hz: one [`SimRig::drive`] or control-loop tick a period.
+    pub control_rate_hz: f64,
+}
+
+impl SimOptions {
+    /// The default options with square images of `size` pixels.
+    pub fn with_image_size(size: u32) -> Self {
+        SimOptions {
+            image_width: size,
+            image_height: size,
+            ..SimOptions::default()
+        }
+    }
 }
 
 impl Default for SimOptions {
@@ -76,6 +95,7 @@ impl Default for SimOptions {
         SimOptions {
             image_width: DEFAULT_IMAGE_SIZE,
             image_height: DEFAULT_IMAGE_SIZE,
+            control_rate_hz: DEFAULT_CONTROL_RATE_HZ,
         }
     }
 }
@@ -173,7 +193,7 @@ impl SimRig {
                 name: name.clone(),
                 width: options.image_width,
                 height: options.image_height,
-                fps: CONTROL_RATE_HZ,
+                fps: CAMERA_RATE_HZ,
                 mount: match name.as_str() {
                     "left_wrist" => CameraMount::Wrist(ArmSide::Left),
                     "right_wrist" => CameraMount::Wrist(ArmSide::Right),
@@ -188,7 +208,7 @@ impl SimRig {
                 right: ArmGeometry::standard(ArmSide::Right).description(),
             },
             cameras,
-            control_rate_hz: CONTROL_RATE_HZ,
+            control_rate_hz: options.control_rate_hz,
         }
     }
 
@@ -255,7 +275,7 @@ impl SimRig {
         self.end.is_some()
     }
 
-    /// Calls of [`SimRig::advance`] since the start (control ticks, when driven at 10 Hz).
+    /// Calls of [`SimRig::advance`] since the start (control ticks, when driven by a loop).
     pub fn tick(&self) -> u64 {
         self.tick
     }
@@ -285,13 +305,18 @@ impl SimRig {
         }
     }
 
-    /// One control tick for scripted drivers (experts, tests): filters `proposal` through
-    /// `filter`, sends the safe command and advances one control period. Returns what was sent.
+    /// One control period, seconds (1 / [`SimOptions::control_rate_hz`]).
+    pub fn control_period_s(&self) -> f64 {
+        1.0 / self.options.control_rate_hz
+    }
+
+    /// One control tick for scripted drivers in tests: filters `proposal` through `filter`,
+    /// sends the safe command and advances one control period. Returns what was sent.
     pub fn drive(&mut self, filter: &mut SafetyFilter, proposal: &RigCommand) -> SafeCommand {
         let state = self.state();
         let out = filter.filter(self.time_ns(), Some(proposal), &state);
         self.set_targets(out.command.command());
-        self.advance(1.0 / CONTROL_RATE_HZ);
+        self.advance(self.control_period_s());
         out.command
     }
 
@@ -311,6 +336,7 @@ impl SimRig {
         let period = dt_s;
         let substeps = ((dt_s / SUBSTEP_S).round() as u32).max(1);
         let dt = period / substeps as f64;
+        let start_velocity = self.arms.each_ref().map(|arm| arm.velocity);
         for s in 0..substeps {
             let mut grips = [None, None];
             let alpha = (s + 1) as f64 / substeps as f64;
@@ -322,12 +348,12 @@ impl SimRig {
             }
             self.cloth.substep(dt as f32, grips);
         }
-        for arm in &mut self.arms {
-            arm.end_tick(period);
+        for (arm, start) in self.arms.iter_mut().zip(start_velocity) {
+            arm.end_tick(period, start);
         }
         self.tick += 1;
         self.time_ns += (dt_s * 1e9).round() as u64;
-        self.grasp_model(dt_s * CONTROL_RATE_HZ);
+        self.grasp_model(dt_s / GRASP_PERIOD_S);
         let events = std::mem::take(&mut self.events);
         self.scorer.update(&self.cloth, &events, self.time_ns);
         self.events = events;
@@ -335,7 +361,7 @@ impl SimRig {
         self.check_end();
     }
 
-    /// Grasps, misses, releases and slips since the last update, `periods` control periods ago.
+    /// Grasps, misses, releases and slips since the last update, `periods` grasp periods ago.
     fn grasp_model(&mut self, periods: f64) {
         let chances = self.grasp_chances;
         for side in ArmSide::BOTH {
@@ -555,48 +581,12 @@ impl rig::Robot for SimRig {
     }
 }
 
-/// The result of one episode.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct EpisodeResult {
-    pub score: ScoreReport,
-    /// Simulated seconds from the start to the end.
-    pub duration_s: f64,
-    /// Control ticks (10 Hz).
-    pub ticks: u64,
-    pub grasp: GraspStats,
-}
-
-/// Runs one episode of `task` from `seed` at 10 Hz until the rig ends it (the task complete, a
-/// collision, a singularity, an unrecoverable state or the time limit): each tick `controller`
-/// proposes a command, the [`SafetyFilter`] makes it safe, the rig takes it and advances one
-/// control period, then `on_tick` sees the rig and what was sent (render, record there).
-pub fn run_episode(
-    task: &Task,
-    seed: u64,
-    options: SimOptions,
-    controller: &mut dyn FnMut(&SimRig) -> RigCommand,
-    on_tick: &mut dyn FnMut(&SimRig, &SafeCommand),
-) -> EpisodeResult {
-    let mut rig = SimRig::new(task, seed, options);
-    let mut filter = SafetyFilter::new(rig::Robot::description(&rig));
-    while !rig.is_done() {
-        let proposal = controller(&rig);
-        let sent = rig.drive(&mut filter, &proposal);
-        on_tick(&rig, &sent);
-    }
-    EpisodeResult {
-        score: rig.score(),
-        duration_s: rig.time_s(),
-        ticks: rig.tick(),
-        grasp: rig.stats,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::assets::{TaskLibrary, parse_garment};
-    use crate::expert::{Expert, run_expert_episode};
+    use crate::expert::Expert;
+    use crate::expert::tests::run_expert_episode;
     use rig::Robot;
 
     /// A square cloth whose every preference folds one corner onto the opposite one (a little
@@ -670,39 +660,36 @@ damping = 0.5
 
     #[test]
     fn a_folded_layer_stays_on_the_layer_below() {
-        // The t-shirt folded bottom up: its lower half now lies on its upper half.
+        // The t-shirt folded bottom up: its lower half now lies on its upper half. Pooled over
+        // a few seeds, since one fold can leave a few particles of its edge tucked under.
         let task = TaskLibrary::builtin().task("tshirt", "pref_2").unwrap();
-        let mut rig = SimRig::new(&task, 0, SimOptions::default());
-        let mut expert = Expert::new(&task, 0);
-        let mut filter = SafetyFilter::new(rig.description());
-        while !rig.is_done() {
-            let c = expert.act(&rig);
-            rig.drive(&mut filter, &c);
-        }
-        assert_eq!(rig.end_reason(), Some(EndReason::Completed));
-        // Let it rest for two more seconds (the episode has ended, so step the cloth directly).
-        for _ in 0..200 {
-            rig.cloth.substep(SUBSTEP_S as f32, [None, None]);
-        }
-        let cloth = rig.cloth();
-        let h = cloth.params().thickness as f32;
         let (mut over, mut above) = (0, 0);
-        for i in (0..cloth.len()).filter(|&i| cloth.rest[i][1] < -0.08) {
-            let p = cloth.pos[i];
-            for j in (0..cloth.len()).filter(|&j| cloth.rest[j][1] > 0.0) {
-                let q = cloth.pos[j];
-                if (p[0] - q[0]).hypot(p[1] - q[1]) < 0.01 {
-                    over += 1;
-                    above += (p[2] > q[2] + 0.4 * h) as usize;
+        for seed in 0..3 {
+            let mut rig = run_expert_episode(&task, seed, SimOptions::default(), &mut |_, _| {});
+            assert_eq!(rig.end_reason(), Some(EndReason::Completed), "seed {seed}");
+            // Let it rest for two more seconds (the episode has ended, so step the cloth directly).
+            for _ in 0..200 {
+                rig.cloth.substep(SUBSTEP_S as f32, [None, None]);
+            }
+            let cloth = rig.cloth();
+            let h = cloth.params().thickness as f32;
+            for i in (0..cloth.len()).filter(|&i| cloth.rest[i][1] < -0.08) {
+                let p = cloth.pos[i];
+                for j in (0..cloth.len()).filter(|&j| cloth.rest[j][1] > 0.0) {
+                    let q = cloth.pos[j];
+                    if (p[0] - q[0]).hypot(p[1] - q[1]) < 0.01 {
+                        over += 1;
+                        above += (p[2] > q[2] + 0.4 * h) as usize;
+                    }
                 }
             }
         }
         assert!(
-            over > 15,
-            "only {over} particles of the folded half lie over the other half"
+            over > 45,
+            "only {over} particles of the folded halves lie over the other halves"
         );
         assert!(
-            above as f64 >= 0.9 * over as f64,
+            above as f64 >= 0.85 * over as f64,
             "{above} of {over} folded particles lie above the layer below"
         );
     }
@@ -715,7 +702,7 @@ damping = 0.5
             let r = run_expert_episode(&task, seed, SimOptions::default(), &mut |rig, _| {
                 last = rig.cloth().pos.clone()
             });
-            (r.score, r.ticks, last)
+            (r.score(), r.tick(), last)
         };
         let (a, b) = (run(11), run(11));
         assert_eq!(a, b);
@@ -831,17 +818,17 @@ damping = 0.5
             slip_acceleration: 1e9,
         });
         let mut filter = SafetyFilter::new(rig.description());
-        let mut go = |rig: &mut SimRig, p: [f64; 3], gripper: f64, ticks: usize| {
+        let mut go = |rig: &mut SimRig, p: [f64; 3], gripper: f64, seconds: f64| {
             let mut c = RigCommand::hold(&rig.state());
             c.arms.right.target = EePose::new(p[0], p[1], p[2], std::f64::consts::PI);
             c.arms.right.gripper = gripper;
-            for _ in 0..ticks {
+            for _ in 0..(seconds / rig.control_period_s()).round() as usize {
                 rig.drive(&mut filter, &c);
             }
         };
         // Above the table, far from the garment.
-        go(&mut rig, [0.38, 0.28, 0.002], 1.0, 25);
-        go(&mut rig, [0.38, 0.28, 0.002], 0.0, 5);
+        go(&mut rig, [0.38, 0.28, 0.002], 1.0, 2.5);
+        go(&mut rig, [0.38, 0.28, 0.002], 0.0, 0.5);
         assert!(
             !rig.holding(ArmSide::Right),
             "{:?} {:?}",
@@ -856,7 +843,7 @@ damping = 0.5
             rig.end_reason(),
             rig.score().events
         );
-        go(&mut rig, [0.38, 0.28, 0.05], 1.0, 5);
+        go(&mut rig, [0.38, 0.28, 0.05], 1.0, 0.5);
         // On the right hem.
         let hem = rig
             .landmarks()
@@ -864,11 +851,11 @@ damping = 0.5
             .find(|(n, _)| n == "hem_right")
             .unwrap()
             .1;
-        go(&mut rig, [hem[0], hem[1], 0.05], 1.0, 15);
-        go(&mut rig, [hem[0], hem[1], 0.0], 1.0, 8);
-        go(&mut rig, [hem[0], hem[1], 0.0], 0.0, 5);
+        go(&mut rig, [hem[0], hem[1], 0.05], 1.0, 1.5);
+        go(&mut rig, [hem[0], hem[1], 0.0], 1.0, 0.8);
+        go(&mut rig, [hem[0], hem[1], 0.0], 0.0, 0.5);
         assert!(rig.holding(ArmSide::Right));
-        go(&mut rig, [hem[0], hem[1], 0.1], 0.0, 10);
+        go(&mut rig, [hem[0], hem[1], 0.1], 0.0, 1.0);
         let lifted = rig
             .landmarks()
             .iter()
@@ -876,7 +863,7 @@ damping = 0.5
             .unwrap()
             .1;
         assert!(lifted[2] > 0.06, "{lifted:?}");
-        go(&mut rig, [hem[0], hem[1], 0.1], 1.0, 5);
+        go(&mut rig, [hem[0], hem[1], 0.1], 1.0, 0.5);
         assert!(!rig.holding(ArmSide::Right));
     }
 
@@ -889,6 +876,7 @@ damping = 0.5
             SimOptions {
                 image_width: 40,
                 image_height: 30,
+                ..SimOptions::default()
             },
         );
         let frames = rig.render_all();

@@ -28,6 +28,8 @@ pub struct TickContext<'a, R> {
     pub commanded: &'a RigCommand,
     /// The newest frame of every camera.
     pub frames: &'a [CameraFrame],
+    /// The rig's landmarks as seen with the newest frames ([`rig::Rig::landmarks`]).
+    pub landmarks: &'a [(String, [f64; 3])],
     pub tick: u64,
     /// The loop clock, nanoseconds since the loop started.
     pub now_ns: u64,

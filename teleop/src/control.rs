@@ -77,6 +77,8 @@ pub struct TickRecord<'a> {
     pub state: &'a RigState,
     /// Frames that arrived this tick (not every tick has one for every camera).
     pub new_frames: &'a [CameraFrame],
+    /// The rig's landmarks, read with the frames: empty on a tick without new frames.
+    pub new_landmarks: &'a [(String, [f64; 3])],
     pub controller: ControlSource,
     /// The commanding source's raw proposal, if it made one this tick.
     pub proposal: Option<&'a RigCommand>,
@@ -236,6 +238,7 @@ pub struct ControlLoop<R: Rig> {
     controls: Arc<LoopControls>,
     commanded: Option<RigCommand>,
     latest_frames: Vec<CameraFrame>,
+    latest_landmarks: Vec<(String, [f64; 3])>,
     tick: u64,
     started: Option<Instant>,
     last_ns: u64,
@@ -258,6 +261,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
             controls: Arc::new(LoopControls::default()),
             commanded: None,
             latest_frames: Vec::new(),
+            latest_landmarks: Vec::new(),
             tick: 0,
             started: None,
             last_ns: 0,
@@ -355,6 +359,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
         self.filter.restart_motion();
         self.commanded = None;
         self.latest_frames.clear();
+        self.latest_landmarks.clear();
         self.operators.iter_mut().for_each(|o| o.release());
         if let Some(policy) = self.policy.as_mut() {
             policy.discard_pending();
@@ -387,6 +392,10 @@ impl<R: Rig + 'static> ControlLoop<R> {
                 None => self.latest_frames.push(frame.clone()),
             }
         }
+        // Landmarks are an observation like the frames, so they are read with them.
+        if !new_frames.is_empty() {
+            self.latest_landmarks = self.rig.landmarks();
+        }
         let previous_command = self.commanded.unwrap_or_else(|| RigCommand::hold(&state));
 
         // One view of this tick for every source. Every operator is polled each tick so their
@@ -396,6 +405,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
             state: &state,
             commanded: &previous_command,
             frames: &self.latest_frames,
+            landmarks: &self.latest_landmarks,
             tick: self.tick,
             now_ns,
             dt_s,
@@ -485,6 +495,11 @@ impl<R: Rig + 'static> ControlLoop<R> {
             now_ns,
             state: &state,
             new_frames: &new_frames,
+            new_landmarks: if new_frames.is_empty() {
+                &[]
+            } else {
+                &self.latest_landmarks
+            },
             controller: decision.controller,
             proposal: proposal.as_ref(),
             command: &command,

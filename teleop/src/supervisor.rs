@@ -9,6 +9,35 @@ use rig::task::{Demonstrator, ScoredTask};
 use crate::arbiter::{Operator, OperatorInput, TickContext};
 use crate::takeover::{EngageSignal, TakeoverReason};
 
+/// A scripted demonstrator as an operator that is always engaged: it drives every tick, for
+/// scripted demonstrations (`crease sim run`, `crease record sim`, the window's expert mode).
+pub struct ScriptedOperator<D> {
+    demonstrator: D,
+}
+
+impl<D> ScriptedOperator<D> {
+    /// Drives with `demonstrator` (made for the same task and seed as the rig).
+    pub fn new(demonstrator: D) -> Self {
+        ScriptedOperator { demonstrator }
+    }
+}
+
+impl<R, D: Demonstrator<R>> Operator<R> for ScriptedOperator<D> {
+    fn poll(&mut self, context: &TickContext<'_, R>) -> OperatorInput {
+        OperatorInput {
+            signal: EngageSignal {
+                engaged: true,
+                reason: TakeoverReason::Key,
+                by: "expert".into(),
+                detail: String::new(),
+            },
+            proposal: self.demonstrator.act(context.rig),
+            received_at: None,
+            safety: Vec::new(),
+        }
+    }
+}
+
 /// When the supervisor steps in (besides a wrong lift, at once).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AutoTakeoverConfig {
@@ -84,12 +113,9 @@ impl<R: ScoredTask, D: Demonstrator<R>> Operator<R> for AutoTakeover<D> {
             }
         }
         let (engaged, reason, detail, proposal) = match &self.driving {
-            Some((_, reason, detail)) => (
-                true,
-                *reason,
-                detail.clone(),
-                Some(self.demonstrator.act(rig)),
-            ),
+            Some((_, reason, detail)) => {
+                (true, *reason, detail.clone(), self.demonstrator.act(rig))
+            }
             None => (false, TakeoverReason::Stalled, String::new(), None),
         };
         OperatorInput {

@@ -54,8 +54,7 @@ impl Default for RigChoice {
 }
 
 /// What the window shows of a rig beyond what the control loop drives ([`Rig`]): the scene view,
-/// the simulator's task, score and landmarks. Hardware answers with nothing for the
-/// simulator's parts.
+/// the simulator's task and score. Hardware answers with nothing for the simulator's parts.
 pub trait LiveRig: Rig {
     /// The large overview image (square RGB, [`SCENE_VIEW_SIZE`]), if the rig can make one
     /// apart from its cameras.
@@ -64,9 +63,6 @@ pub trait LiveRig: Rig {
     fn project_to_scene(&self, point: [f64; 3]) -> Option<[f32; 2]>;
     /// The simulated rig, for its scripted expert; `None` on hardware.
     fn sim(&self) -> Option<&SimDriver>;
-    /// Named garment landmarks in the rig frame (simulated rigs; empty on hardware), for
-    /// low-dimensional policies.
-    fn landmarks(&self) -> Vec<(String, [f64; 3])>;
     /// Garment, preference and seed of the episode on the table, for labels and metadata.
     fn task(&self) -> TaskInfo;
     /// The simulator's score of the episode so far, in 0..1; `None` on hardware.
@@ -172,10 +168,6 @@ impl LiveRig for SimDriver {
 
     fn sim(&self) -> Option<&SimDriver> {
         Some(self)
-    }
-
-    fn landmarks(&self) -> Vec<(String, [f64; 3])> {
-        SimDriver::sim(self).landmarks()
     }
 
     fn task(&self) -> TaskInfo {

@@ -195,7 +195,8 @@ fn the_scripted_expert_in_the_window_folds_the_episode_that_sim_run_folds() {
         .unwrap()
         .task("trousers", "pref_1")
         .unwrap();
-    let reference = sim::run_expert_episode(&task, 0, sim::SimOptions::default(), &mut |_, _| {});
+    let reference =
+        workflows::episode::run_expert(&task, 0, sim::SimOptions::default(), Vec::new()).unwrap();
     assert_eq!(Some(end.reason), reference.score.end, "{end:?}");
     assert!(
         (end.score - reference.score.score).abs() <= 0.05,

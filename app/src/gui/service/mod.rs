@@ -28,11 +28,12 @@ use teleop::keyboard::{Key, KeyBindings, KeyboardTeleop};
 use teleop::operator::{KeyboardOperator, QuestOperator};
 use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
+use teleop::supervisor::ScriptedOperator;
 
-use self::sources::{ExpertOperator, RunnerSource, SharedRunner, WindowRig};
+use self::sources::{RunnerSource, SharedRunner, WindowExpert, WindowRig};
 use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
-use crate::episode_sink::{EpisodeSink, close_open_takeover};
 use crate::rerun_stream::RigStream;
+use workflows::episode_sink::{EpisodeSink, close_open_takeover};
 
 /// Control ticks per second of the rig service.
 pub const CONTROL_HZ: f64 = 50.0;
@@ -529,8 +530,11 @@ impl Loop {
             match (self.mode, &self.rollout) {
                 (ControlMode::Hold, _) => (Vec::new(), None),
                 (ControlMode::Keyboard, _) => (vec![keyboard()], None),
-                (ControlMode::ScriptedExpert, _) => match ExpertOperator::for_rig(rig) {
-                    Some(expert) => (vec![Box::new(expert) as Box<dyn Operator<_>>], None),
+                (ControlMode::ScriptedExpert, _) => match WindowExpert::for_rig(rig) {
+                    Some(expert) => (
+                        vec![Box::new(ScriptedOperator::new(expert)) as Box<dyn Operator<_>>],
+                        None,
+                    ),
                     None => {
                         self.error = Some("this rig has no scripted expert".into());
                         self.mode = ControlMode::Hold;

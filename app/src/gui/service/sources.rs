@@ -1,6 +1,6 @@
-//! Who may command the window's rig in each [`ControlMode`]: teleop's own operators (keyboard,
-//! Quest headset), the simulator's scripted expert, and the live policy runner, all as sources
-//! of the one control loop.
+//! Who may command the window's rig in each control mode besides teleop's own operators
+//! (keyboard, Quest headset): the simulator's scripted expert and the live policy runner, as
+//! sources of the one control loop.
 
 use std::sync::{Arc, Mutex};
 
@@ -8,57 +8,33 @@ use policy::executor::ObservationBuilder;
 use policy::runner::{ActionSource, PolicyRunner};
 use rig::RigCommand;
 use rig::task::Demonstrator;
-use teleop::arbiter::{Operator, OperatorInput, PolicySource, SourceError, TickContext};
-use teleop::takeover::{EngageSignal, TakeoverReason};
+use teleop::arbiter::{PolicySource, SourceError, TickContext};
 
 use super::super::live_rig::LiveRig;
 
 /// The rig the window's control loop drives: whichever was opened.
 pub type WindowRig = Box<dyn LiveRig>;
 
-/// The simulator's scripted expert as an always-engaged operator. It is asked once per
-/// simulated control period (the period it counts in) and its answer holds in between.
-pub struct ExpertOperator {
-    expert: sim::Expert,
-    /// The simulated tick it last answered at, and its answer.
-    last: Option<(u64, RigCommand)>,
-}
+/// The simulator's scripted expert on the window's rig: the expert of the simulated rig's task
+/// and seed, as a [`teleop::supervisor::ScriptedOperator`] drives it.
+pub struct WindowExpert(sim::Expert);
 
-impl ExpertOperator {
+impl WindowExpert {
     /// The expert for the task and seed on `rig`; `None` on hardware.
     pub fn for_rig(rig: &WindowRig) -> Option<Self> {
         let sim = rig.sim()?.sim();
-        Some(ExpertOperator {
-            expert: sim::Expert::new(sim.task(), sim.seed()),
-            last: None,
-        })
+        Some(WindowExpert(sim::Expert::new(sim.task(), sim.seed())))
     }
 }
 
-impl Operator<WindowRig> for ExpertOperator {
-    fn poll(&mut self, context: &TickContext<'_, WindowRig>) -> OperatorInput {
-        let proposal = context.rig.sim().map(|driver| {
-            let tick = driver.sim().tick();
-            match self.last {
-                Some((asked, command)) if asked == tick => command,
-                _ => {
-                    let command = Demonstrator::act(&mut self.expert, driver);
-                    self.last = Some((tick, command));
-                    command
-                }
-            }
-        });
-        OperatorInput {
-            signal: EngageSignal {
-                engaged: true,
-                reason: TakeoverReason::Key,
-                by: "expert".into(),
-                detail: String::new(),
-            },
-            proposal,
-            received_at: None,
-            safety: Vec::new(),
-        }
+impl Demonstrator<WindowRig> for WindowExpert {
+    fn act(&mut self, rig: &WindowRig) -> Option<RigCommand> {
+        Demonstrator::act(&mut self.0, rig.sim()?)
+    }
+
+    fn is_done(&self, rig: &WindowRig) -> bool {
+        rig.sim()
+            .is_none_or(|driver| Demonstrator::is_done(&self.0, driver))
     }
 }
 
@@ -87,10 +63,9 @@ impl RunnerSource {
 
 impl PolicySource<WindowRig> for RunnerSource {
     fn observe(&mut self, context: &TickContext<'_, WindowRig>) {
-        let landmarks = context.rig.landmarks();
         match self
             .builder
-            .build(context.state, &landmarks, context.frames)
+            .build(context.state, context.landmarks, context.frames)
         {
             Ok(observation) => {
                 self.error = None;

@@ -312,7 +312,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     let (policy, task, image_size) =
         crate::eval_cli::load_for_sim(&best, None, "trousers", "pref_1", Precision::F32).unwrap();
     let executor = SteppedExecutor::new(policy).with_noise(SamplerNoise::seeded(NOISE_SEED));
-    let eval_policy = Arc::new(Mutex::new(crate::stepped_policy::SteppedPolicy::new(
+    let eval_policy = Arc::new(Mutex::new(workflows::stepped_policy::SteppedPolicy::new(
         executor,
     )));
     let mut by_eval = BTreeMap::new();

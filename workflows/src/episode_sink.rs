@@ -12,7 +12,7 @@ use teleop::slot::LatestSlot;
 use teleop::takeover::{TakeoverEvent, TakeoverSegment};
 
 /// A recorder episode as the control loop's tick sink: state, command and commanding source
-/// every tick, camera frames as they arrive, and takeover boundaries. Times are the rig clock's.
+/// every tick, camera frames and landmarks as they arrive, and takeover boundaries. Times are the rig clock's.
 /// The writer stays shared so the caller can finish it into its dataset after the loop.
 pub struct EpisodeSink {
     writer: Arc<Mutex<Option<EpisodeWriter>>>,
@@ -129,6 +129,9 @@ impl TickSink for EpisodeSink {
             writer.record_control(time, source)?;
             for frame in tick.new_frames {
                 writer.record_frame(frame)?;
+            }
+            if !tick.new_landmarks.is_empty() {
+                writer.record_landmarks(time, tick.new_landmarks)?;
             }
             Ok(())
         })();

@@ -1,5 +1,7 @@
 //! The policy of the simulated rig's stepped control loops (`crease eval`, `crease rollout`):
 //! the stepped executor behind the loop's policy interface, and the one way both run an episode.
+//! The loop runs at the rig's control rate (50 Hz by default); the executor applies each 10 Hz
+//! action at its timestamp and holds it until the next.
 
 use std::sync::{Arc, Mutex};
 
@@ -8,14 +10,14 @@ use recorder::EpisodeWriter;
 use rig::{ACTION_DIM, RigCommand};
 use sim::driver::SimDriver;
 use teleop::arbiter::{PolicySource, SourceError, TickContext};
-use teleop::control::{ControlLoop, LoopConfig, Pacing, TickSummary};
+use teleop::control::{ControlLoop, TickSummary};
 use teleop::takeover::TakeoverSegment;
 
 /// A policy shared between the loop that runs it and the caller that reads its counters.
 pub type SharedPolicy = Arc<Mutex<SteppedPolicy>>;
 
 /// Runs one simulated episode under `policy` (reset first, its chunks recorded into `writer`)
-/// until the simulator ends it: the control loop on a stepped clock at the simulator's rate,
+/// until the simulator ends it: the control loop on a stepped clock at the rig's rate,
 /// `configure` adding sinks and operators, `on_tick` seeing every tick. Returns the loop (its
 /// rig holds the score) and the takeover segments.
 pub fn run_episode(
@@ -26,9 +28,8 @@ pub fn run_episode(
     mut on_tick: impl FnMut(&TickSummary),
 ) -> anyhow::Result<(ControlLoop<SimDriver>, Vec<TakeoverSegment>)> {
     lock(policy).reset(writer);
-    let config = LoopConfig::fixed_periods(sim::CONTROL_RATE_HZ, Pacing::Stepped);
     let mut control =
-        configure(ControlLoop::new(rig, config).with_policy(Box::new(policy.clone())));
+        configure(crate::episode::stepped_loop(rig).with_policy(Box::new(policy.clone())));
     let segments = control.run(|tick, rig| {
         on_tick(tick);
         !rig.sim().is_done()
@@ -93,11 +94,10 @@ impl SteppedPolicy {
 
 impl PolicySource<SimDriver> for SteppedPolicy {
     fn observe(&mut self, context: &TickContext<'_, SimDriver>) {
-        let observation = self.executor.builder().build(
-            context.state,
-            &context.rig.sim().landmarks(),
-            context.frames,
-        );
+        let observation =
+            self.executor
+                .builder()
+                .build(context.state, context.landmarks, context.frames);
         match observation {
             Ok(step) => self.executor.observe(context.state.time_ns, step),
             Err(e) => self.error = Some(e.to_string()),
