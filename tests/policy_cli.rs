@@ -289,6 +289,15 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let evaluated = catalog_checkpoint(data, "best");
     assert_eq!(evaluated["evaluation"]["score_mean"].as_f64(), Some(score));
     assert_eq!(evaluated["evaluation"]["runs"], 1);
+    // ... and in the index written from that catalog, next to the checkpoints.
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoints.json")).unwrap())
+            .unwrap();
+    let indexed = (index.as_array().unwrap().iter())
+        .find(|e| e["path"].as_str().unwrap().ends_with("best"))
+        .unwrap();
+    assert_eq!(indexed["evaluation"]["score_mean"].as_f64(), Some(score));
+    assert_eq!(indexed["episodes"], evaluated["training_items"]);
     // bfloat16 and int8 inference run the same episode and say so.
     for precision in ["bf16", "int8"] {
         let text = ok(&eval_args(

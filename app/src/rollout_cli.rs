@@ -50,7 +50,7 @@ pub struct RolloutArgs {
     #[arg(long)]
     assets: Option<PathBuf>,
     /// Number format of inference: f32 as trained, bf16 or int8 (see `crease eval --help`).
-    #[arg(long, default_value = "f32", value_parser = crate::eval_cli::parse_precision)]
+    #[arg(long, default_value = "f32", value_parser = policy::Precision::parse)]
     precision: policy::Precision,
     #[arg(long)]
     json: bool,
@@ -80,7 +80,7 @@ pub fn run(args: RolloutArgs) -> Result<()> {
             args.stall_s
         );
     }
-    let (loaded, task, image_size) = crate::eval_cli::load_for_sim(
+    let (loaded, task, image_size) = workflows::evaluate::load_for_sim(
         &args.checkpoint,
         args.assets.as_deref(),
         garment,

@@ -46,10 +46,10 @@ pub struct TrainingRecord {
     pub preference: Option<String>,
     /// The dataset folder.
     pub dataset: Option<String>,
-    /// Episode ids of the training data (winners and losers for preference methods).
-    pub training_episodes: Vec<String>,
-    /// Episode ids held out for validation.
-    pub validation_episodes: Vec<String>,
+    /// The training data (winners and losers for preference methods).
+    pub training_episodes: Vec<crate::data::DataId>,
+    /// The data held out for validation.
+    pub validation_episodes: Vec<crate::data::DataId>,
     /// The frozen reference checkpoint of a preference method.
     pub reference: Option<String>,
     /// The checkpoint training started from (`--init`).
@@ -246,7 +246,7 @@ mod tests {
             loss: 0.5,
             preference: Some("pref_1".into()),
             dataset: None,
-            training_episodes: vec!["ep-1".into()],
+            training_episodes: vec![crate::data::DataId::episode("ep-1")],
             validation_episodes: vec![],
             reference: None,
             init: None,

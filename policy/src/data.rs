@@ -21,6 +21,66 @@ pub enum Outcome {
     Lose,
 }
 
+/// What one training episode is: a recorded episode, or one takeover segment of a rollout (the
+/// operator's part, which is all a rollout teaches). Written `EPISODE` or `EPISODE#takeoverK` in
+/// checkpoints' training records.
+#[derive(
+    Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(into = "String", from = "String")]
+pub struct DataId {
+    pub episode: String,
+    pub takeover_segment: Option<usize>,
+}
+
+/// How a takeover segment's id is marked in a training record.
+const TAKEOVER_MARK: &str = "#takeover";
+
+impl DataId {
+    /// A whole episode.
+    pub fn episode(id: impl Into<String>) -> Self {
+        DataId {
+            episode: id.into(),
+            takeover_segment: None,
+        }
+    }
+
+    /// Takeover segment `k` of a rollout.
+    pub fn takeover(id: impl Into<String>, k: usize) -> Self {
+        DataId {
+            episode: id.into(),
+            takeover_segment: Some(k),
+        }
+    }
+}
+
+impl std::fmt::Display for DataId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.takeover_segment {
+            Some(k) => write!(f, "{}{TAKEOVER_MARK}{k}", self.episode),
+            None => f.write_str(&self.episode),
+        }
+    }
+}
+
+impl From<DataId> for String {
+    fn from(id: DataId) -> String {
+        id.to_string()
+    }
+}
+
+/// Reads a training record's id; one that merely contains the mark is an episode id.
+impl From<String> for DataId {
+    fn from(text: String) -> DataId {
+        let segment = (text.rsplit_once(TAKEOVER_MARK))
+            .and_then(|(episode, k)| Some((episode.to_string(), k.parse().ok()?)));
+        match segment {
+            Some((episode, k)) => DataId::takeover(episode, k),
+            None => DataId::episode(text),
+        }
+    }
+}
+
 /// One policy step of a recorded episode.
 #[derive(Debug, Clone)]
 pub struct Step {
@@ -38,7 +98,7 @@ pub struct Step {
 /// An episode (or a takeover segment with its context) ready to become training data.
 #[derive(Debug, Clone)]
 pub struct Episode {
-    pub id: String,
+    pub id: DataId,
     pub outcome: Option<Outcome>,
     pub steps: Vec<Step>,
 }
@@ -56,7 +116,7 @@ pub struct EpisodeSet {
     bounds: Vec<(i64, i64)>,
     /// Every sample: (episode index, global step index).
     samples: Vec<(usize, i64)>,
-    ids: Vec<String>,
+    ids: Vec<DataId>,
 }
 
 /// Fits the normalisers on every step of the episodes.
@@ -170,7 +230,7 @@ impl EpisodeSet {
     }
 
     /// Ids of the episodes in the set.
-    pub fn ids(&self) -> &[String] {
+    pub fn ids(&self) -> &[DataId] {
         &self.ids
     }
 
@@ -291,6 +351,21 @@ pub(crate) mod tests {
     use super::*;
     use crate::diffusion_policy::tests::tiny_config;
 
+    #[test]
+    fn takeover_segment_ids_round_trip_through_their_written_form() {
+        for id in [DataId::takeover("ep-1", 3), DataId::episode("ep-2")] {
+            assert_eq!(DataId::from(id.to_string()), id);
+            let json = serde_json::to_string(&id).unwrap();
+            assert_eq!(serde_json::from_str::<DataId>(&json).unwrap(), id);
+        }
+        assert_eq!(DataId::takeover("ep-1", 3).to_string(), "ep-1#takeover3");
+        // An id that merely contains the mark is an episode id, not a segment.
+        assert_eq!(
+            DataId::from("ep#takeoverX".to_string()),
+            DataId::episode("ep#takeoverX")
+        );
+    }
+
     /// An episode whose step k has state and action k/10 in every dimension and image bytes k.
     pub(crate) fn counting_episode(
         id: &str,
@@ -299,7 +374,7 @@ pub(crate) mod tests {
         config: &PolicyConfig,
     ) -> Episode {
         Episode {
-            id: id.into(),
+            id: DataId::episode(id),
             outcome: None,
             steps: (0..steps)
                 .map(|k| Step {

@@ -6,7 +6,13 @@
 //!   `crease rollout`).
 //! - [`episode_sink`]: a recorder episode as the control loop's tick sink (every loop that
 //!   records).
+//! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
+//! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
+//! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
 
+pub mod checkpoints;
 pub mod episode;
 pub mod episode_sink;
+pub mod evaluate;
 pub mod stepped_policy;
+pub mod train;

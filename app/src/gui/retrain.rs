@@ -3,8 +3,9 @@
 //! one into the running policy. "Retrain from this loop" warm-starts from the deployed policy
 //! with everything the catalog holds now (new demonstrations, takeover segments, labels).
 //!
-//! Training is `crease train`'s own code ([`train_cli::train_dataset`]); the GUI thread only
-//! reads the job's shared progress.
+//! Training and evaluation are `crease train`'s and `crease eval`'s own code
+//! ([`workflows::train`], [`workflows::evaluate`]); the GUI thread only reads the job's shared
+//! progress.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,8 +23,8 @@ use super::app::{CreaseApp, control_badge};
 use super::live_rig::RigChoice;
 use super::operate::{self, Purpose};
 use super::record;
-use crate::eval_cli;
-use crate::train_cli::{self, DataCounts, TrainArgs};
+use workflows::evaluate::{self, EvalPlan};
+use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 
 /// Every method the tab offers, in the order shown.
 /// Presets a policy trained from scratch can use.
@@ -120,12 +121,45 @@ struct JobState {
     /// One point per step: step, loss, win-lose margin, implicit accuracy, held-out metric.
     curve: Vec<[f64; 5]>,
     latest: Option<Progress>,
+    /// Training: episodes decoded of the episodes to decode.
+    decoded: (usize, usize),
     /// Evaluation: runs done of runs.
     runs: (u64, u64),
     /// `Ok(line)` on success, `Err(what went wrong and what to do)`.
     outcome: Option<Result<String, String>>,
     /// The best checkpoint of a finished training run.
     best: Option<PathBuf>,
+}
+
+/// A training run's progress, kept for the window to draw.
+struct JobObserver<'a>(&'a Mutex<JobState>);
+
+impl JobObserver<'_> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, JobState> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl TrainObserver for JobObserver<'_> {
+    fn phase(&mut self, line: &str) {
+        self.lock().log.push(line.to_string());
+    }
+
+    fn decoding(&mut self, done: usize, total: usize) {
+        self.lock().decoded = (done, total);
+    }
+
+    fn step(&mut self, p: &Progress) {
+        let mut state = self.lock();
+        state.curve.push([
+            p.step as f64,
+            p.loss,
+            p.reward_margin,
+            p.implicit_accuracy,
+            p.validation.unwrap_or(f64::NAN),
+        ]);
+        state.latest = Some(*p);
+    }
 }
 
 impl Job {
@@ -313,7 +347,7 @@ fn data_counts(app: &mut CreaseApp, ui: &mut egui::Ui, garment: &str, preference
         let counts = match (&tab.catalog, open_error) {
             (_, Some(error)) => Err(format!("{}: {error}", file.display())),
             (Some((dir, catalog)), None) if *dir == key.0 => {
-                train_cli::data_counts(catalog, Some(garment), preference)
+                train::data_counts(catalog, Some(garment), preference)
                     .map_err(|e| format!("{}: {e:#}", file.display()))
             }
             _ => Err(format!("{} has no dataset yet", key.0.display())),
@@ -385,7 +419,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         None
     };
     let out = next_run_folder(Path::new(&app.operate.folder), tab.method, &preference);
-    let args = TrainArgs {
+    let request = TrainRequest {
         dataset: app.settings.dataset.clone(),
         method: tab.method,
         pref: preference,
@@ -405,22 +439,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
     };
     app.retrain.job = Some(Job::spawn(move |stop, shared| {
         let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
-        let result = train_cli::train_dataset(
-            &args,
-            Some(stop),
-            &mut |line| lock().log.push(line.to_string()),
-            &mut |p| {
-                let mut state = lock();
-                state.curve.push([
-                    p.step as f64,
-                    p.loss,
-                    p.reward_margin,
-                    p.implicit_accuracy,
-                    p.validation.unwrap_or(f64::NAN),
-                ]);
-                state.latest = Some(*p);
-            },
-        );
+        let result = train::train_dataset(&request, Some(stop), &mut JobObserver(shared));
         let mut state = lock();
         state.outcome = Some(match result {
             Ok(summary) => {
@@ -460,13 +479,13 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
         };
         ui.add(egui::ProgressBar::new(fraction).text(text));
     } else if state.outcome.is_none() {
-        ui.horizontal(|ui| {
-            ui.spinner();
-            ui.label(format!(
-                "reading and decoding the data ({:.0} s)",
+        let (done, total) = state.decoded;
+        ui.add(
+            egui::ProgressBar::new(done as f32 / total.max(1) as f32).text(format!(
+                "reading and decoding the data: episode {done} of {total} ({:.0} s)",
                 job.started.elapsed().as_secs_f64()
-            ));
-        });
+            )),
+        );
     }
     for line in &state.log {
         ui.label(RichText::new(line).weak());
@@ -529,18 +548,18 @@ fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         app.retrain.evaluation = Some(Job::spawn(move |_, shared| {
             let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
             lock().runs = (0, EVAL_RUNS);
-            let plan = eval_cli::EvalPlan {
+            let plan = EvalPlan {
                 checkpoint: &dir,
                 assets: None,
                 garment: &garment,
                 pref: &preference,
                 runs: EVAL_RUNS,
-                first_seed: eval_cli::FIRST_SEED,
+                first_seed: evaluate::FIRST_SEED,
                 precision: policy::Precision::F32,
             };
             let result =
-                eval_cli::evaluate(&plan, &mut |_| lock().runs.0 += 1).and_then(|report| {
-                    train_cli::record_evaluation(&dir, &report)?;
+                evaluate::evaluate(&plan, &mut |_| lock().runs.0 += 1).and_then(|report| {
+                    workflows::checkpoints::record_evaluation(&dir, &report.record())?;
                     Ok(report)
                 });
             lock().outcome = Some(

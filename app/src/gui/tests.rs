@@ -492,7 +492,10 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     let first = wait_for_training(&mut harness);
     let info = policy::checkpoint::read_info(&first).unwrap();
     assert_eq!(info.training.step, 3);
-    assert_eq!(info.training.training_episodes, vec![demo.id.clone()]);
+    assert_eq!(
+        info.training.training_episodes,
+        vec![policy::data::DataId::episode(demo.id.clone())]
+    );
 
     // Roll it out and take over with the keyboard.
     harness
@@ -549,7 +552,7 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     let rollout = rows.iter().find(|r| r.source == "rollout").unwrap();
     assert_eq!(rollout.takeovers, 1);
     assert_eq!(rollout.status, EpisodeStatus::Complete);
-    let listed = crate::train_cli::read_indexes_under(&checkpoints).unwrap();
+    let listed = workflows::checkpoints::read_indexes_under(&checkpoints).unwrap();
     for best in [&first, &second] {
         assert!(listed.iter().any(|e| &e.path == best), "{best:?} listed");
     }

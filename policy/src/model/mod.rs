@@ -43,6 +43,14 @@ impl Precision {
         }
     }
 
+    /// The format named `text`, as [`Precision::name`] writes it.
+    pub fn parse(text: &str) -> Result<Precision, String> {
+        Precision::ALL
+            .into_iter()
+            .find(|p| p.name() == text)
+            .ok_or_else(|| format!("`{text}` is not a precision: use f32, bf16 or int8"))
+    }
+
     /// The name used on the command line and in reports (`f32`, `bf16`, `int8`).
     pub fn name(self) -> &'static str {
         match self {

@@ -310,13 +310,14 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
 
     // crease eval's first run: the stepped executor on trousers/pref_1, seed 0.
     let (policy, task, image_size) =
-        crate::eval_cli::load_for_sim(&best, None, "trousers", "pref_1", Precision::F32).unwrap();
+        workflows::evaluate::load_for_sim(&best, None, "trousers", "pref_1", Precision::F32)
+            .unwrap();
     let executor = SteppedExecutor::new(policy).with_noise(SamplerNoise::seeded(NOISE_SEED));
     let eval_policy = Arc::new(Mutex::new(workflows::stepped_policy::SteppedPolicy::new(
         executor,
     )));
     let mut by_eval = BTreeMap::new();
-    crate::eval_cli::rollout(
+    workflows::evaluate::rollout(
         &eval_policy,
         &task,
         0,

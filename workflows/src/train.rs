@@ -1,0 +1,581 @@
+//! Training on a dataset's catalog with DDPM or a preference loss, as `crease train` and the
+//! window's Retrain tab run it.
+//!
+//! Data per preference P: winners are episodes labelled `win` for P, plus unlabelled episodes
+//! recorded as demonstrations of P; losers are episodes labelled `lose` for P. DDPM trains on the
+//! winners (a reference policy is a DDPM policy on another preference's demonstrations). Rollouts
+//! count only through their operator-controlled takeover segments, with To - 1 steps of
+//! observation context before each. Episodes are decoded once into memory, resampled to the
+//! policy's rate whatever rate they were recorded at.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use policy::checkpoint::{self, TrainingRecord};
+use policy::data::{DataId, Episode, EpisodeSet, Outcome, Step, fit_normalizers};
+use policy::executor::POLICY_RATE_HZ;
+use policy::loss::{self, Method};
+use policy::model::Network;
+use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
+use policy::trainer::Trainer;
+use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig, Precision};
+use recorder::{Catalog, DataRole, Dataset, EpisodeRow, EpisodeSource, LabelOutcome, TrainingData};
+use serde::Serialize;
+
+use crate::checkpoints;
+
+/// One training run.
+#[derive(Debug, Clone)]
+pub struct TrainRequest {
+    /// Dataset directory (with its catalog).
+    pub dataset: PathBuf,
+    pub method: Method,
+    /// The preference to train for, e.g. pref_1.
+    pub pref: String,
+    /// Only this garment's episodes (preference names repeat across garments).
+    pub garment: Option<String>,
+    /// Frozen reference checkpoint (preference methods); the policy starts from it unless
+    /// `init` says otherwise.
+    pub reference: Option<PathBuf>,
+    /// Warm-start from this checkpoint (incremental retraining).
+    pub init: Option<PathBuf>,
+    /// Preset for a policy trained from scratch: paper, lite or lite-lowdim.
+    pub preset: String,
+    /// Optimiser steps.
+    pub steps: usize,
+    pub batch: usize,
+    /// Learning rate. `None`: 1e-4 from scratch (Chi et al.), 3e-5 when fine-tuning (paper).
+    pub lr: Option<f64>,
+    /// Loss temperature beta. `None`: the paper's for the method.
+    pub beta: Option<f64>,
+    /// Validate and checkpoint every this many steps.
+    pub eval_every: usize,
+    /// Output folder for the `best` and `last` checkpoints (and the index exported there).
+    pub out: PathBuf,
+    /// Continue from OUT/last (weights, EMA, optimiser, data split).
+    pub resume: bool,
+    pub seed: u64,
+    /// Number format of training (f32, or bf16 mixed precision).
+    pub precision: Precision,
+}
+
+/// What a training run tells its caller while it runs.
+pub trait TrainObserver {
+    /// A line per phase (device, data, model).
+    fn phase(&mut self, line: &str);
+    /// Episodes decoded so far, of `total`.
+    fn decoding(&mut self, done: usize, total: usize);
+    /// Every optimiser step.
+    fn step(&mut self, progress: &Progress);
+}
+
+/// Trains as `request` says: reads the catalog's winners and losers for the preference, holds
+/// out a validation split, trains, and registers `last` and `best` in the catalog (and the
+/// index exported from it). `observer` hears of every phase and step; `stop` ends the run
+/// early with `last` written.
+pub fn train_dataset(
+    request: &TrainRequest,
+    stop: Option<Arc<AtomicBool>>,
+    observer: &mut dyn TrainObserver,
+) -> Result<TrainSummary> {
+    let device = policy::device::select_device();
+    observer.phase(&format!("device: {}", policy::device::describe(device)));
+    let started = Instant::now();
+
+    let last = request.out.join(train::LAST);
+    let resume_info = if request.resume {
+        Some(
+            checkpoint::read_info(&last)
+                .with_context(|| format!("--resume needs {}", last.display()))?,
+        )
+    } else {
+        None
+    };
+    // The starting point of the weights, and the configuration it fixes.
+    let start_from = match (&resume_info, &request.init, &request.reference) {
+        (Some(_), _, _) => Some(last.clone()),
+        (None, Some(init), _) => Some(init.clone()),
+        (None, None, Some(reference)) => Some(reference.clone()),
+        (None, None, None) => None,
+    };
+    if request.method.is_preference() && request.reference.is_none() {
+        bail!("--method {} needs --reference CHECKPOINT", request.method);
+    }
+    let base_config = match &start_from {
+        Some(dir) => Some(checkpoint::read_info(dir)?.policy),
+        None => None,
+    };
+
+    let dataset = Dataset::open(&request.dataset)
+        .with_context(|| format!("opening dataset {}", request.dataset.display()))?;
+    let preset = PolicyConfig::preset(&request.preset).map_err(anyhow::Error::msg)?;
+    let mut episodes = load_episodes(
+        &dataset,
+        request.garment.as_deref(),
+        &request.pref,
+        base_config.as_ref().unwrap_or(&preset),
+        base_config.is_none(),
+        observer,
+    )?;
+    let config = match &base_config {
+        Some(config) => config.clone(),
+        None => fit_config(preset, &episodes)?,
+    };
+    // A config fitted now may have chosen the cameras: re-select the images in its order.
+    for episode in &mut episodes {
+        episode.order_cameras(&config)?;
+    }
+    let (train_eps, validation_eps) = split(
+        &episodes,
+        resume_info
+            .as_ref()
+            .map(|i| &i.training.validation_episodes),
+    );
+    let (winners, losers) = (
+        role(&train_eps, Outcome::Win),
+        role(&train_eps, Outcome::Lose),
+    );
+    let (val_winners, val_losers) = (
+        role(&validation_eps, Outcome::Win),
+        role(&validation_eps, Outcome::Lose),
+    );
+    observer.phase(&format!(
+        "data: {} winners, {} losers for {} ({} + {} held out), {} samples",
+        winners.len(),
+        losers.len(),
+        request.pref,
+        val_winners.len(),
+        val_losers.len(),
+        train_eps
+            .iter()
+            .map(|e| e.episode.steps.iter().filter(|s| !s.context).count())
+            .sum::<usize>()
+    ));
+    if winners.is_empty() {
+        bail!(
+            "{}: no winning demonstrations for {}",
+            request.dataset.display(),
+            request.pref
+        );
+    }
+    if request.method.is_preference() && losers.is_empty() {
+        bail!(
+            "{}: no losing demonstrations for {} (label some with `crease dataset label --lose`)",
+            request.dataset.display(),
+            request.pref
+        );
+    }
+
+    let (mut policy, init_optimizer) = match &start_from {
+        Some(dir) => (
+            checkpoint::load(dir, device)?.0,
+            resume_info.is_some().then(|| dir.clone()),
+        ),
+        None => {
+            let all: Vec<&Episode> = winners.iter().chain(losers.iter()).copied().collect();
+            (
+                DiffusionPolicy::new(config.clone(), fit_normalizers(&all)?, device)?,
+                None,
+            )
+        }
+    };
+    if start_from.is_some() && resume_info.is_none() && request.init.is_none() {
+        // Initialised from the reference: its EMA is the policy the reference stands for.
+        policy.network.vs.copy(&policy.ema.vs)?;
+    }
+    let normalizers = policy.normalizers.clone();
+    let set = |list: &[&Episode]| EpisodeSet::new(list, &config, &normalizers);
+    let data = if request.method.is_preference() {
+        TrainData::Preference {
+            winners: set(&winners)?,
+            losers: set(&losers)?,
+            validation: if val_winners.is_empty() || val_losers.is_empty() {
+                None
+            } else {
+                Some(Box::new((set(&val_winners)?, set(&val_losers)?)))
+            },
+        }
+    } else {
+        TrainData::Demonstrations {
+            train: set(&winners)?,
+            validation: (!val_winners.is_empty())
+                .then(|| set(&val_winners))
+                .transpose()?,
+        }
+    };
+    observer.phase(&format!(
+        "decoded into memory in {:.1} s",
+        started.elapsed().as_secs_f64()
+    ));
+
+    let reference = match &request.reference {
+        Some(dir) if request.method.is_preference() => {
+            let (reference, _) = checkpoint::load(dir, device)?;
+            if reference.config != config {
+                bail!(
+                    "{}: the reference's configuration differs from the policy's",
+                    dir.display()
+                );
+            }
+            Some(Network::copy_of(&reference.config, &reference.ema)?)
+        }
+        _ => None,
+    };
+    let mut trainer = Trainer::new(policy, reference, request.method)?;
+    trainer.set_precision(request.precision)?;
+    if let Some(beta) = request.beta {
+        trainer.beta = beta;
+    }
+    if let Some(dir) = &init_optimizer {
+        checkpoint::load_optimizer(dir, &mut trainer.optimizer)?;
+    }
+    let counts = trainer.policy.param_counts();
+    observer.phase(&format!(
+        "policy: preset {}, {} parameters ({} U-Net, {} encoders), cameras [{}], training in {}",
+        config.preset,
+        counts.total,
+        counts.unet,
+        counts.encoders,
+        config.cameras().join(", "),
+        request.precision
+    ));
+
+    let fine_tuning = start_from.is_some();
+    let options = TrainOptions {
+        steps: request.steps,
+        batch_size: request.batch,
+        learning_rate: request.lr.unwrap_or(if fine_tuning {
+            loss::LEARNING_RATE
+        } else {
+            1e-4
+        }),
+        warmup_steps: if fine_tuning {
+            0
+        } else {
+            500.min(request.steps / 10)
+        },
+        eval_every: request.eval_every.max(1),
+        validation_samples: 64,
+        seed: request.seed,
+        out: request.out.clone(),
+        stop,
+    };
+    let ids = |list: &[&LoadedEpisode]| {
+        list.iter()
+            .map(|e| e.episode.id.clone())
+            .collect::<Vec<_>>()
+    };
+    let record = TrainingRecord {
+        method: request.method,
+        step: 0,
+        loss: f64::NAN,
+        preference: Some(request.pref.clone()),
+        dataset: Some(
+            std::fs::canonicalize(&request.dataset)
+                .unwrap_or_else(|_| request.dataset.clone())
+                .display()
+                .to_string(),
+        ),
+        training_episodes: ids(&train_eps),
+        validation_episodes: ids(&validation_eps),
+        reference: request.reference.as_ref().map(|p| p.display().to_string()),
+        init: request.init.as_ref().map(|p| p.display().to_string()),
+        validation_loss: None,
+        validation_reward_margin: None,
+        validation_action_mse: None,
+        precision: request.precision,
+    };
+
+    let summary = train::train(&mut trainer, &data, &options, record, &mut |p| {
+        observer.step(p)
+    })?;
+    for dir in [&summary.last, &summary.best] {
+        register(dir, dataset.catalog(), request.garment.as_deref())?;
+    }
+    Ok(summary)
+}
+
+/// The episodes of `list` with this outcome.
+fn role<'a>(list: &[&'a LoadedEpisode], outcome: Outcome) -> Vec<&'a Episode> {
+    list.iter()
+        .filter(|e| e.episode.outcome == Some(outcome))
+        .map(|e| &e.episode)
+        .collect()
+}
+
+/// An episode with the camera images it was recorded with, by name.
+struct LoadedEpisode {
+    episode: Episode,
+    cameras: Vec<String>,
+}
+
+impl LoadedEpisode {
+    /// Keeps the images of the policy's cameras, in its order.
+    fn order_cameras(&mut self, config: &PolicyConfig) -> Result<()> {
+        let wanted = config.cameras();
+        let order: Vec<usize> = wanted
+            .iter()
+            .map(|name| {
+                self.cameras
+                    .iter()
+                    .position(|c| c == name)
+                    .with_context(|| {
+                        format!(
+                            "episode {} has no camera {name} (it has {})",
+                            self.episode.id,
+                            self.cameras.join(", ")
+                        )
+                    })
+            })
+            .collect::<Result<_>>()?;
+        for step in &mut self.episode.steps {
+            let images = std::mem::take(&mut step.images);
+            step.images = order.iter().map(|&i| images[i].clone()).collect();
+        }
+        self.cameras = wanted.to_vec();
+        Ok(())
+    }
+}
+
+/// What a run for one preference would train on, counted from the catalog without decoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct DataCounts {
+    /// Demonstrations that win for the preference (labelled so, or recorded for it).
+    pub winning_demonstrations: usize,
+    /// Rollouts that win, whose operator takeover segments are demonstrations.
+    pub winning_rollouts: usize,
+    /// Takeover segments of the winning rollouts.
+    pub takeover_segments: usize,
+    /// Episodes labelled as losing for the preference.
+    pub losing: usize,
+    /// Finished episodes of the garment that neither win nor lose (e.g. a reference set).
+    pub other: usize,
+}
+
+/// The finished episodes of the catalog, of `garment` if given, with their role for `pref`.
+fn episodes_for(
+    catalog: &Catalog,
+    garment: Option<&str>,
+    pref: &str,
+) -> Result<Vec<(EpisodeRow, Option<Outcome>)>> {
+    let labels: BTreeMap<String, LabelOutcome> = catalog
+        .current_labels()?
+        .into_iter()
+        .filter(|l| l.preference == pref)
+        .map(|l| (l.episode_id, l.outcome))
+        .collect();
+    let mut rows = catalog.episodes_with_status(recorder::EpisodeStatus::Complete)?;
+    rows.extend(catalog.episodes_with_status(recorder::EpisodeStatus::Recovered)?);
+    Ok(rows
+        .into_iter()
+        .filter(|row| garment.is_none_or(|g| row.garment == g))
+        .map(|row| {
+            let outcome = match labels.get(&row.id) {
+                Some(LabelOutcome::Win) => Some(Outcome::Win),
+                Some(LabelOutcome::Lose) => Some(Outcome::Lose),
+                None if row.preference.as_deref() == Some(pref) => Some(Outcome::Win),
+                None => None,
+            };
+            (row, outcome)
+        })
+        .collect())
+}
+
+/// Counts what training for `pref` (of `garment`, if given) would use, from a dataset's catalog.
+pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Result<DataCounts> {
+    let mut counts = DataCounts::default();
+    for (row, outcome) in episodes_for(catalog, garment, pref)? {
+        let rollout = row.source == EpisodeSource::Rollout.name();
+        match outcome {
+            Some(Outcome::Win) if rollout => {
+                counts.winning_rollouts += 1;
+                counts.takeover_segments += row.takeovers.max(0) as usize;
+            }
+            Some(Outcome::Win) => counts.winning_demonstrations += 1,
+            Some(Outcome::Lose) => counts.losing += 1,
+            None => counts.other += 1,
+        }
+    }
+    Ok(counts)
+}
+
+/// Reads winners and losers of `pref` from the catalog, resampled to the policy rate.
+fn load_episodes(
+    dataset: &Dataset,
+    garment: Option<&str>,
+    pref: &str,
+    config: &PolicyConfig,
+    fitting: bool,
+    observer: &mut dyn TrainObserver,
+) -> Result<Vec<LoadedEpisode>> {
+    let rows = episodes_for(dataset.catalog(), garment, pref)?;
+    let total = rows.len();
+    let mut episodes = Vec::new();
+    for (done, (row, outcome)) in rows.into_iter().enumerate() {
+        observer.decoding(done, total);
+        let Some(outcome) = outcome else {
+            continue;
+        };
+        let reader = dataset.open_episode(&row.id)?;
+        let segments: Vec<Option<(u64, u64)>> = if reader.meta().source == EpisodeSource::Rollout {
+            let end = reader.time_range().1;
+            reader
+                .takeovers()
+                .iter()
+                .map(|s| Some((s.start_ns, s.end_ns.unwrap_or(end))))
+                .collect()
+        } else {
+            vec![None]
+        };
+        for (index, segment) in segments.into_iter().enumerate() {
+            let context = if segment.is_some() {
+                config.n_obs_steps - 1
+            } else {
+                0
+            };
+            let steps = reader
+                .training_steps(POLICY_RATE_HZ, segment, context)
+                .with_context(|| format!("reading episode {}", row.id))?;
+            let id = match segment {
+                Some(_) => DataId::takeover(&row.id, index),
+                None => DataId::episode(&row.id),
+            };
+            let lowdim = matches!(config.observation, ObservationConfig::LowDim { .. });
+            let converted: Vec<Step> = steps
+                .steps
+                .into_iter()
+                .map(|s| {
+                    let mut state: Vec<f64> = s.state.iter().map(|&v| v as f64).collect();
+                    if lowdim {
+                        let landmarks = s.landmarks.with_context(|| {
+                            format!(
+                                "episode {} recorded no landmarks for a low-dimensional policy",
+                                row.id
+                            )
+                        })?;
+                        state.extend(landmarks.iter().flatten().map(|&v| v as f64));
+                    }
+                    Ok(Step {
+                        context: s.context,
+                        state,
+                        action: s.action.iter().map(|&v| v as f64).collect(),
+                        images: if lowdim {
+                            Vec::new()
+                        } else {
+                            s.images
+                                .into_iter()
+                                .map(|i| Image {
+                                    width: i.width as usize,
+                                    height: i.height as usize,
+                                    rgb: i.data,
+                                })
+                                .collect()
+                        },
+                    })
+                })
+                .collect::<Result<_>>()?;
+            if converted.iter().any(|s| !s.context) {
+                episodes.push(LoadedEpisode {
+                    episode: Episode {
+                        id,
+                        outcome: Some(outcome),
+                        steps: converted,
+                    },
+                    cameras: if lowdim {
+                        Vec::new()
+                    } else {
+                        steps.cameras.clone()
+                    },
+                });
+            }
+        }
+    }
+    observer.decoding(total, total);
+    if !fitting {
+        for episode in &mut episodes {
+            episode.order_cameras(config)?;
+        }
+    }
+    Ok(episodes)
+}
+
+/// A preset adapted to the data: the recorded cameras (in recording order) and image size, or
+/// the low-dimensional observation length.
+fn fit_config(preset: PolicyConfig, episodes: &[LoadedEpisode]) -> Result<PolicyConfig> {
+    let Some(first) = episodes.first() else {
+        bail!("no episodes to train on");
+    };
+    let step = &first.episode.steps[0];
+    let mut config = match &preset.observation {
+        ObservationConfig::LowDim { .. } => preset.clone().with_obs_dim(step.state.len()),
+        ObservationConfig::Images { .. } => preset.clone().with_cameras(first.cameras.clone()),
+    };
+    if let (
+        ObservationConfig::Images {
+            image_size,
+            crop_size,
+            ..
+        },
+        Some(image),
+    ) = (&mut config.observation, step.images.first())
+    {
+        let recorded = [image.height, image.width];
+        if recorded != *image_size {
+            // Keep the preset's crop ratio (84 of 96) at the recorded size.
+            *crop_size = [0, 1].map(|i| recorded[i] * crop_size[i] / image_size[i]);
+            *image_size = recorded;
+        }
+    }
+    config.validate().map_err(anyhow::Error::msg)?;
+    Ok(config)
+}
+
+/// Holds out about one episode in ten per outcome, chosen by a hash of the id so the split is
+/// stable as new episodes arrive; `fixed` (from a resumed checkpoint) wins.
+fn split<'a>(
+    episodes: &'a [LoadedEpisode],
+    fixed: Option<&Vec<DataId>>,
+) -> (Vec<&'a LoadedEpisode>, Vec<&'a LoadedEpisode>) {
+    let held_out = |e: &LoadedEpisode| match fixed {
+        Some(ids) => ids.contains(&e.episode.id),
+        None => {
+            let same = episodes
+                .iter()
+                .filter(|o| o.episode.outcome == e.episode.outcome)
+                .count();
+            same >= 5 && fnv(&e.episode.id.to_string()).is_multiple_of(10)
+        }
+    };
+    episodes.iter().partition(|e| !held_out(e))
+}
+
+fn fnv(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Registers a checkpoint of this run with the data it learnt from and held out.
+fn register(dir: &std::path::Path, catalog: &Catalog, garment: Option<&str>) -> Result<()> {
+    let training = checkpoint::read_info(dir)?.training;
+    let data: Vec<TrainingData> = (training.training_episodes.iter())
+        .map(|id| training_data(id, DataRole::Training))
+        .chain(
+            (training.validation_episodes.iter()).map(|id| training_data(id, DataRole::Validation)),
+        )
+        .collect();
+    checkpoints::register(catalog, dir, garment, &data)
+}
+
+/// The catalog's row of one training item.
+fn training_data(id: &DataId, role: DataRole) -> TrainingData {
+    TrainingData {
+        episode_id: id.episode.clone(),
+        takeover_segment: id.takeover_segment.map(|k| k as i64),
+        role,
+    }
+}
