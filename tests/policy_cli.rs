@@ -311,7 +311,8 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let output = crease(&eval_args(best_s, &["--precision", "f16"]));
     let error = String::from_utf8_lossy(&output.stderr);
     assert!(
-        !output.status.success() && error.contains("use f32, bf16 or int8"),
+        !output.status.success()
+            && error.contains("unknown precision `f16`; precisions: f32, bf16, int8"),
         "{error}"
     );
 

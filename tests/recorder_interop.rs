@@ -205,6 +205,6 @@ fn the_official_python_reader_decodes_every_message() {
     );
     assert_eq!(topics["/sim/landmarks"]["count"].as_u64().unwrap(), frames);
     assert_eq!(sim["metadata"]["crease.episode"]["seed"], "0");
-    assert_eq!(sim["metadata"]["crease.outcome"]["end_reason"], "Completed");
+    assert_eq!(sim["metadata"]["crease.outcome"]["end_reason"], "completed");
     eprintln!("{}", serde_json::to_string_pretty(&files).unwrap());
 }

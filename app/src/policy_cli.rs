@@ -56,10 +56,10 @@ pub fn run(command: PolicyCommand) -> Result<()> {
 fn presets(json: bool) -> Result<()> {
     let mut all = Vec::new();
     for name in PRESET_NAMES {
-        let config = PolicyConfig::preset(name).map_err(anyhow::Error::msg)?;
+        let config = PolicyConfig::preset(name)?;
         let unit = |d: usize| {
             let (lo, hi) = (vec![-1.0; d], vec![1.0; d]);
-            MinMaxNormalizer::fit([lo.as_slice(), hi.as_slice()]).map_err(anyhow::Error::msg)
+            MinMaxNormalizer::fit([lo.as_slice(), hi.as_slice()]).map_err(anyhow::Error::from)
         };
         let normalizers = Normalizers {
             state: unit(config.state_dim())?,
@@ -83,9 +83,9 @@ fn run_bench(args: BenchArgs) -> Result<()> {
     if let Some(threads) = args.threads {
         policy::tch::set_num_threads(threads.max(1));
     }
-    let mut config = PolicyConfig::preset(&args.preset).map_err(anyhow::Error::msg)?;
+    let mut config = PolicyConfig::preset(&args.preset)?;
     config.diffusion.inference_steps = args.ddim_steps;
-    config.validate().map_err(anyhow::Error::msg)?;
+    config.validate()?;
     let options = BenchOptions {
         infer_iterations: args.iterations.max(1),
         train_steps: args.train_steps.max(1),

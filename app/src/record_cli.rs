@@ -1,18 +1,15 @@
 //! `crease record ...`: record expert episodes of the simulated rig into a dataset, and benchmark
 //! the recorder with synthetic cameras.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use recorder::Dataset;
 use recorder::bench::{BenchOptions, run_bench};
-use recorder::{Dataset, EpisodeMeta, EpisodeSource, LogLevel, Preference, WriterOptions};
-use sim::{SimOptions, SimRig, Task, TaskLibrary};
-use workflows::episode::run_expert;
-use workflows::episode_sink::EpisodeSink;
+use sim::{SimOptions, TaskLibrary};
+use workflows::record::{RecordRequest, record_expert_episodes};
 
 #[derive(Subcommand)]
 pub enum RecordCommand {
@@ -89,13 +86,6 @@ fn record_sim(args: SimArgs) -> Result<()> {
     let task = library.task(&args.garment, &args.pref)?;
     let mut dataset = Dataset::create_or_open(&args.dataset)?;
     report_recovered(&dataset);
-    for preference in &task.garment.preferences {
-        dataset.catalog().upsert_preference(&Preference {
-            garment: task.garment_name().to_string(),
-            name: preference.name.clone(),
-            description: preference.description.clone(),
-        })?;
-    }
     let progress = ProgressBar::new(args.episodes).with_style(
         ProgressStyle::with_template(
             "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} ({eta} left) {msg}",
@@ -104,80 +94,27 @@ fn record_sim(args: SimArgs) -> Result<()> {
         .progress_chars("=> "),
     );
     progress.set_prefix(format!("recording {}", task.key()));
-    for seed in args.seed..args.seed + args.episodes {
-        let options = SimOptions::with_image_size(args.image_size);
-        let (id, score) = record_sim_episode(&mut dataset, &task, seed, options)?;
-        progress.set_message(format!("{id}: score {score:.2}"));
+    let request = RecordRequest {
+        task,
+        first_seed: args.seed,
+        episodes: args.episodes,
+        options: SimOptions::with_image_size(args.image_size),
+    };
+    record_expert_episodes(&mut dataset, &request, &mut |episode| {
+        progress.set_message(format!(
+            "{}: score {:.2}",
+            episode.id, episode.outcome.score.score
+        ));
         progress.inc(1);
-    }
+    })?;
     progress.finish();
     println!(
         "recorded {} episodes of {} into {}",
         args.episodes,
-        task.key(),
+        request.task.key(),
         args.dataset.display()
     );
     Ok(())
-}
-
-/// Runs the expert for one episode on the control loop, recording every tick (state, command,
-/// source; frames and landmarks at the cameras' rate), then its outcome. Returns the episode id
-/// and the score.
-fn record_sim_episode(
-    dataset: &mut Dataset,
-    task: &Task,
-    seed: u64,
-    options: SimOptions,
-) -> Result<(String, f64)> {
-    let mut meta = EpisodeMeta::new(
-        task.garment_name(),
-        task.key(),
-        "expert",
-        EpisodeSource::Demonstration,
-        SimRig::describe(task, options),
-    );
-    meta.preference = Some(task.preference_name().to_string());
-    meta.seed = Some(seed);
-    // The simulator runs faster than real time: wait for the encoders rather than drop frames.
-    let options_out = WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    };
-    let writer = Arc::new(Mutex::new(Some(dataset.begin_episode(meta, options_out)?)));
-    let sink = EpisodeSink::new(writer.clone());
-    let result = run_expert(task, seed, options, vec![Box::new(sink)]);
-    let mut writer = writer
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .take()
-        .expect("the sink leaves the writer in place");
-    let outcome = match result {
-        Ok(outcome) => outcome,
-        Err(error) => {
-            // Salvage what was written before reporting the error.
-            let _ = dataset.finish_episode(writer);
-            return Err(error.context(format!("recording {} seed {seed}", task.key())));
-        }
-    };
-    let report = &outcome.score;
-    let mut fields = BTreeMap::new();
-    fields.insert("score".to_string(), report.score.to_string());
-    let end_reason = report
-        .end
-        .as_ref()
-        .map_or("none".to_string(), |e| format!("{e:?}"));
-    fields.insert("end_reason".to_string(), end_reason.clone());
-    fields.insert("ticks".to_string(), outcome.ticks.to_string());
-    fields.insert("duration_s".to_string(), outcome.duration_s.to_string());
-    writer.record_outcome(fields)?;
-    let end_ns = (outcome.duration_s * 1e9) as u64;
-    writer.log(
-        end_ns,
-        LogLevel::Info,
-        &format!("episode ended: {end_reason}, score {:.3}", report.score),
-    )?;
-    let summary = dataset.finish_episode(writer)?;
-    Ok((summary.id.0, report.score))
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
@@ -256,10 +193,12 @@ mod tests {
             .task("trousers", "pref_1")
             .unwrap();
         let options = SimOptions::default();
-        let (id, _) = record_sim_episode(&mut dataset, &task, 3, options).unwrap();
+        let id = workflows::record::record_expert_episode(&mut dataset, &task, 3, options)
+            .unwrap()
+            .id;
         let reader = dataset.open_episode(&id).unwrap();
         let first = &reader.training_steps(10.0, None, 0).unwrap().steps[0];
-        let rig = SimRig::new(&task, 3, options);
+        let rig = sim::SimRig::new(&task, 3, options);
         for (camera, decoded) in reader.cameras().iter().zip(&first.images) {
             let seen = rig
                 .render(camera, options.image_width, options.image_height)

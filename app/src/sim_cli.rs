@@ -91,7 +91,7 @@ struct Summary<'a> {
     end_reason: Option<sim::EndReason>,
     end_detail: Option<&'a str>,
     steps: &'a [sim::StepResult],
-    events: &'a [String],
+    events: &'a [sim::ScoreEvent],
     sim_seconds: f64,
     /// Control-loop ticks, at `control_rate_hz`.
     ticks: u64,

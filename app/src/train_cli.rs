@@ -67,7 +67,7 @@ pub struct TrainArgs {
 
 /// Parses `f32` or `bf16`; int8 is an inference format.
 fn parse_training_precision(text: &str) -> Result<Precision, String> {
-    match Precision::parse(text)? {
+    match Precision::parse(text).map_err(|e| e.to_string())? {
         Precision::Int8 => Err("`int8` is an inference format: train in f32 or bf16".into()),
         precision => Ok(precision),
     }

@@ -98,12 +98,32 @@ pub fn paper_cameras() -> Vec<String> {
         .to_vec()
 }
 
+/// Why a policy configuration, or the name of one of its parts, was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A name that is none of the known ones (a preset, a method, a number format).
+    #[error("unknown {what} `{name}`; {what}s: {}", known.join(", "))]
+    UnknownName {
+        what: &'static str,
+        name: String,
+        known: Vec<&'static str>,
+    },
+    /// A field whose value breaks an invariant the model relies on.
+    #[error("{field}: {detail}")]
+    Invalid { field: &'static str, detail: String },
+}
+
+/// An [`ConfigError::Invalid`] of `field`.
+fn invalid(field: &'static str, detail: String) -> ConfigError {
+    ConfigError::Invalid { field, detail }
+}
+
 impl PolicyConfig {
     /// A named preset. `paper` is Chi et al.'s real-robot configuration with three cameras;
     /// `lite` is small enough to train on two CPU cores; `lite-lowdim` replaces images with the
     /// state and garment landmarks (its `obs_dim` is set from the data with
     /// [`PolicyConfig::with_obs_dim`]).
-    pub fn preset(name: &str) -> Result<PolicyConfig, String> {
+    pub fn preset(name: &str) -> Result<PolicyConfig, ConfigError> {
         let diffusion = DiffusionConfig {
             train_steps: 100,
             inference_steps: 10,
@@ -155,10 +175,11 @@ impl PolicyConfig {
                 },
             ),
             other => {
-                return Err(format!(
-                    "unknown preset `{other}`; presets: {}",
-                    PRESET_NAMES.join(", ")
-                ));
+                return Err(ConfigError::UnknownName {
+                    what: "preset",
+                    name: other.into(),
+                    known: PRESET_NAMES.to_vec(),
+                });
             }
         };
         Ok(PolicyConfig {
@@ -224,17 +245,20 @@ impl PolicyConfig {
     }
 
     /// Checks the invariants the model relies on, naming the field that breaks one.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if !self.horizon.is_multiple_of(4) || self.horizon == 0 {
-            return Err(format!(
-                "horizon {} must be a positive multiple of 4",
-                self.horizon
+            return Err(invalid(
+                "horizon",
+                format!("{} must be a positive multiple of 4", self.horizon),
             ));
         }
         if self.n_obs_steps == 0 || self.n_obs_steps - 1 + self.n_action_steps > self.horizon {
-            return Err(format!(
-                "n_obs_steps {} and n_action_steps {} do not fit the horizon {}",
-                self.n_obs_steps, self.n_action_steps, self.horizon
+            return Err(invalid(
+                "n_action_steps",
+                format!(
+                    "n_obs_steps {} and n_action_steps {} do not fit the horizon {}",
+                    self.n_obs_steps, self.n_action_steps, self.horizon
+                ),
             ));
         }
         if self.unet.down_dims.is_empty()
@@ -244,15 +268,18 @@ impl PolicyConfig {
                 .iter()
                 .any(|d| d % self.unet.n_groups != 0)
         {
-            return Err(format!(
-                "unet.down_dims {:?} must be non-empty multiples of n_groups {}",
-                self.unet.down_dims, self.unet.n_groups
+            return Err(invalid(
+                "unet.down_dims",
+                format!(
+                    "{:?} must be non-empty multiples of n_groups {}",
+                    self.unet.down_dims, self.unet.n_groups
+                ),
             ));
         }
         if self.unet.kernel_size.is_multiple_of(2) {
-            return Err(format!(
-                "unet.kernel_size {} must be odd",
-                self.unet.kernel_size
+            return Err(invalid(
+                "unet.kernel_size",
+                format!("{} must be odd", self.unet.kernel_size),
             ));
         }
         if self.diffusion.inference_steps == 0
@@ -261,9 +288,12 @@ impl PolicyConfig {
                 .train_steps
                 .is_multiple_of(self.diffusion.inference_steps)
         {
-            return Err(format!(
-                "diffusion.inference_steps {} must divide train_steps {}",
-                self.diffusion.inference_steps, self.diffusion.train_steps
+            return Err(invalid(
+                "diffusion.inference_steps",
+                format!(
+                    "{} must divide train_steps {}",
+                    self.diffusion.inference_steps, self.diffusion.train_steps
+                ),
             ));
         }
         if let ObservationConfig::Images {
@@ -274,11 +304,15 @@ impl PolicyConfig {
         } = &self.observation
         {
             if cameras.is_empty() {
-                return Err("an image policy needs at least one camera".into());
+                return Err(invalid(
+                    "observation.cameras",
+                    "an image policy needs at least one camera".into(),
+                ));
             }
             if crop_size[0] > image_size[0] || crop_size[1] > image_size[1] {
-                return Err(format!(
-                    "crop_size {crop_size:?} is larger than image_size {image_size:?}"
+                return Err(invalid(
+                    "observation.crop_size",
+                    format!("{crop_size:?} is larger than image_size {image_size:?}"),
                 ));
             }
         }
@@ -297,8 +331,17 @@ mod tests {
             config.validate().unwrap();
             assert_eq!(config.preset, name);
         }
-        let error = PolicyConfig::preset("huge").unwrap_err();
+        let error = PolicyConfig::preset("huge").unwrap_err().to_string();
         assert!(error.contains("huge") && error.contains("paper"), "{error}");
+        let mut odd = PolicyConfig::preset("lite").unwrap();
+        odd.unet.kernel_size = 4;
+        assert!(matches!(
+            odd.validate(),
+            Err(ConfigError::Invalid {
+                field: "unet.kernel_size",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -17,10 +17,10 @@ pub mod runner;
 pub mod train;
 pub mod trainer;
 
-pub use config::{EncoderConfig, ObservationConfig, PolicyConfig, UnetConfig};
+pub use config::{ConfigError, EncoderConfig, ObservationConfig, PolicyConfig, UnetConfig};
 pub use diffusion_policy::{DiffusionPolicy, Image, ObservationStep, ParamCounts};
 pub use model::{DiffusionModel, Network, NoiseSchedule, ObservationBatch, Precision};
-pub use normalizer::{MinMaxNormalizer, Normalizers};
+pub use normalizer::{FitError, MinMaxNormalizer, Normalizers};
 
 /// The tch crate this policy is built on, for callers that need its types (devices, tensors).
 pub use tch;

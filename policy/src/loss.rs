@@ -59,13 +59,14 @@ impl Method {
     }
 
     /// Parses a command-line name.
-    pub fn parse(name: &str) -> Result<Method, String> {
+    pub fn parse(name: &str) -> Result<Method, crate::config::ConfigError> {
         Method::ALL
             .into_iter()
             .find(|m| m.name() == name)
-            .ok_or_else(|| {
-                let names: Vec<_> = Method::ALL.iter().map(|m| m.name()).collect();
-                format!("unknown method `{name}`; methods: {}", names.join(", "))
+            .ok_or_else(|| crate::config::ConfigError::UnknownName {
+                what: "method",
+                name: name.into(),
+                known: Method::ALL.iter().map(|m| m.name()).collect(),
             })
     }
 
@@ -459,6 +460,11 @@ mod tests {
         for method in Method::ALL {
             assert_eq!(Method::parse(method.name()).unwrap(), method);
         }
-        assert!(Method::parse("ppo").unwrap_err().contains("rko-norw"));
+        assert!(
+            Method::parse("ppo")
+                .unwrap_err()
+                .to_string()
+                .contains("rko-norw")
+        );
     }
 }

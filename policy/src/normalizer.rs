@@ -18,10 +18,29 @@ pub struct MinMaxNormalizer {
     pub constant: Vec<bool>,
 }
 
+/// Why a normaliser could not be fitted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    #[error("no data to fit the normaliser on")]
+    NoData,
+    #[error("row {row} has {len} values, earlier rows {expected}")]
+    Ragged {
+        row: usize,
+        len: usize,
+        expected: usize,
+    },
+    #[error("row {row} value {index} is not finite ({value})")]
+    NotFinite {
+        row: usize,
+        index: usize,
+        value: f64,
+    },
+}
+
 impl MinMaxNormalizer {
     /// Fits the normaliser on rows of equal length; errors on no rows, ragged rows or
     /// non-finite values.
-    pub fn fit<'a>(rows: impl IntoIterator<Item = &'a [f64]>) -> Result<Self, String> {
+    pub fn fit<'a>(rows: impl IntoIterator<Item = &'a [f64]>) -> Result<Self, FitError> {
         let mut min: Vec<f64> = Vec::new();
         let mut max: Vec<f64> = Vec::new();
         for (index, row) in rows.into_iter().enumerate() {
@@ -29,22 +48,26 @@ impl MinMaxNormalizer {
                 min = row.to_vec();
                 max = row.to_vec();
             } else if row.len() != min.len() {
-                return Err(format!(
-                    "row {index} has {} values, earlier rows {}",
-                    row.len(),
-                    min.len()
-                ));
+                return Err(FitError::Ragged {
+                    row: index,
+                    len: row.len(),
+                    expected: min.len(),
+                });
             }
             for (d, &v) in row.iter().enumerate() {
                 if !v.is_finite() {
-                    return Err(format!("row {index} value {d} is not finite ({v})"));
+                    return Err(FitError::NotFinite {
+                        row: index,
+                        index: d,
+                        value: v,
+                    });
                 }
                 min[d] = min[d].min(v);
                 max[d] = max[d].max(v);
             }
         }
         if min.is_empty() {
-            return Err("no data to fit the normaliser on".into());
+            return Err(FitError::NoData);
         }
         let (scale, offset) = min
             .iter()
@@ -128,8 +151,23 @@ mod tests {
     fn bad_rows_are_named() {
         let rows = [vec![0.0, 1.0], vec![2.0]];
         let error = MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())).unwrap_err();
-        assert!(error.contains("row 1"), "{error}");
+        assert_eq!(
+            error,
+            FitError::Ragged {
+                row: 1,
+                len: 1,
+                expected: 2
+            }
+        );
+        assert!(error.to_string().contains("row 1"), "{error}");
         let rows = [vec![f64::NAN]];
-        assert!(MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())).is_err());
+        assert!(matches!(
+            MinMaxNormalizer::fit(rows.iter().map(|r| r.as_slice())),
+            Err(FitError::NotFinite {
+                row: 0,
+                index: 0,
+                ..
+            })
+        ));
     }
 }

@@ -2,6 +2,9 @@
 //! task has come, and a demonstrator that can do the rest. Real rigs have neither; the traits
 //! keep the control loop's crate free of the simulator.
 
+use serde::{Deserialize, Serialize};
+
+use crate::ArmSide;
 use crate::state::RigCommand;
 
 /// How far the task on the table has come.
@@ -13,8 +16,33 @@ pub struct TaskProgress {
     pub score: f64,
     /// Landmarks lifted out of the preference's order so far.
     pub wrong_lifts: usize,
-    /// The newest of them, in words (which arm lifted what, and what the step wanted).
-    pub last_wrong_lift: Option<String>,
+    /// The newest of them.
+    pub last_wrong_lift: Option<WrongLift>,
+}
+
+/// A landmark lifted out of the preference's order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WrongLift {
+    pub arm: ArmSide,
+    /// The landmarks lifted, in words.
+    pub lifted: String,
+    /// The step (0-based) being worked on.
+    pub step: usize,
+    /// What that step wanted the arm to pick.
+    pub expected: String,
+}
+
+impl std::fmt::Display for WrongLift {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} lifted {}, but step {} wants {}",
+            self.arm,
+            self.lifted,
+            self.step + 1,
+            self.expected
+        )
+    }
 }
 
 /// A rig that scores the task on it.

@@ -102,7 +102,7 @@ impl ScoredTask for SimDriver {
             step: report.current_step,
             score: report.score,
             wrong_lifts: report.wrong_lifts,
-            last_wrong_lift: report.last_wrong_lift.as_ref().map(ToString::to_string),
+            last_wrong_lift: report.last_wrong_lift,
         }
     }
 }

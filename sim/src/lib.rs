@@ -28,8 +28,7 @@
 //!   [`SimError`]s that name file, garment, preference and field.
 //! - [`SimRig`]: one episode of one task from a seed. As a [`rig::Robot`], commands arrive only as
 //!   [`rig::SafeCommand`]s ([`rig::Robot::send`] sets the targets) and [`SimRig::advance`] runs the
-//!   physics; [`SimRig::drive`] does filter, send and one control period's advance for tests.
-//!   [`driver::SimDriver`] is the rig as the control loop drives it (the `workflows` crate runs
+//!   physics. [`driver::SimDriver`] is the rig as the control loop drives it (the `workflows` crate runs
 //!   whole episodes so); cameras deliver at [`CAMERA_RATE_HZ`], whatever the control rate.
 //! - [`Expert`]: the scripted, closed-loop expert: [`Expert::act`] reads the rig (cloth, arms,
 //!   scorer progress) every tick, so it can take over from any state. It, the scorer and the
@@ -54,7 +53,11 @@ pub mod simrig;
 
 pub use assets::{Garment, Preference, SimError, Target, Task, TaskLibrary};
 pub use expert::Expert;
-pub use score::{ArmStepResult, EndReason, ScoreReport, Scorer, StepResult};
+pub use rig::task::WrongLift;
+pub use score::{
+    AfterRelease, ArmStepResult, EndReason, ScoreEvent, ScoreEventKind, ScoreReport, Scorer,
+    StepResult,
+};
 pub use simrig::{
     CAMERA_NAMES, CAMERA_RATE_HZ, DEFAULT_CONTROL_RATE_HZ, DEFAULT_IMAGE_SIZE, GraspChances,
     GraspStats, SimOptions, SimRig,

@@ -13,6 +13,7 @@
 #![allow(clippy::needless_range_loop)] // 3-vector arithmetic reads best with axis indices.
 
 use rig::ArmSide;
+use rig::task::WrongLift;
 use serde::{Deserialize, Serialize};
 
 use crate::assets::{Target, Task};
@@ -111,32 +112,164 @@ pub struct ScoreReport {
     pub end: Option<EndReason>,
     /// The end, in words with its details (which arm, how far, what went wrong).
     pub end_detail: Option<String>,
-    /// What the scorer saw, in order: `t=3.2s right lifted hem_left: ...`.
-    pub events: Vec<String>,
+    /// What the scorer saw, in order (each displays as `t=3.2s right lifted hem_left: ...`).
+    pub events: Vec<ScoreEvent>,
 }
 
-/// A landmark lifted out of the preference's order.
+/// Something the scorer saw, at a sim time.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct WrongLift {
-    pub arm: ArmSide,
-    /// The landmarks lifted, in words.
-    pub lifted: String,
-    /// The step (0-based) being worked on.
-    pub step: usize,
-    /// What that step wanted the arm to pick.
-    pub expected: String,
+pub struct ScoreEvent {
+    pub time_ns: u64,
+    #[serde(flatten)]
+    pub kind: ScoreEventKind,
 }
 
-impl std::fmt::Display for WrongLift {
+/// What the scorer saw. Landmarks are named in words, `+` between several.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum ScoreEventKind {
+    /// A closing gripper pinched cloth.
+    Grasped {
+        arm: ArmSide,
+        particles: usize,
+        landmarks: String,
+    },
+    /// A closing gripper pinched nothing, or the cloth slid out.
+    Missed { arm: ArmSide },
+    /// The cloth left a gripper, opened or slipped, and what the scorer will check.
+    Released {
+        arm: ArmSide,
+        slipped: bool,
+        check: AfterRelease,
+    },
+    /// A step's places were left incomplete for the next step's pick.
+    MovedOn { from_step: usize },
+    /// A lift of the pick the step wants; `first` when it counts (not a lift again).
+    Lifted {
+        arm: ArmSide,
+        landmarks: String,
+        step: usize,
+        pick: String,
+        first: bool,
+    },
+    /// A landmark lifted out of the preference's order.
+    WrongLift(WrongLift),
+    /// A place check: how far the pick landed from its target, and whether that counts.
+    Placed {
+        arm: ArmSide,
+        pick: String,
+        step: usize,
+        error_m: f64,
+        counts: bool,
+    },
+    /// Every place of a step counted (the last step's ends the episode instead).
+    StepComplete { step: usize },
+    /// Wrongly lifted landmarks were put back close enough to where they were.
+    PutBack { landmarks: String, moved_m: f64 },
+    /// A lift of cloth with no landmark in the grasp.
+    LiftedNothing { arm: ArmSide },
+    /// The episode ended.
+    Ended { detail: String },
+}
+
+/// What a release leads to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AfterRelease {
+    /// Nothing: the cloth was never lifted.
+    BeforeAnyLift,
+    /// The place check of this step, once the cloth settles.
+    PlaceCheck { step: usize },
+    /// A check that a wrongly lifted landmark was put back.
+    PutBackCheck,
+    /// Nothing: the lift held no landmark.
+    Nothing,
+}
+
+impl std::fmt::Display for ScoreEvent {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{} lifted {}, but step {} wants {}",
-            self.arm,
-            self.lifted,
-            self.step + 1,
-            self.expected
-        )
+        write!(f, "t={:.1}s {}", self.time_ns as f64 * 1e-9, self.kind)
+    }
+}
+
+impl std::fmt::Display for ScoreEventKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ScoreEventKind::Grasped {
+                arm,
+                particles,
+                landmarks,
+            } if landmarks.is_empty() => write!(f, "{arm} grasped {particles} particle(s)"),
+            ScoreEventKind::Grasped {
+                arm,
+                particles,
+                landmarks,
+            } => write!(f, "{arm} grasped {particles} particle(s) at {landmarks}"),
+            ScoreEventKind::Missed { arm } => write!(f, "{arm} grasp missed"),
+            ScoreEventKind::Released {
+                arm,
+                slipped,
+                check,
+            } => {
+                let how = if *slipped {
+                    "slipped out of"
+                } else {
+                    "released by"
+                };
+                write!(f, "cloth {how} {arm} gripper")?;
+                match check {
+                    AfterRelease::BeforeAnyLift => write!(f, " before any lift"),
+                    AfterRelease::PlaceCheck { step } => {
+                        write!(f, "; place check of step {} after settling", step + 1)
+                    }
+                    AfterRelease::PutBackCheck => {
+                        write!(f, " after a wrong lift; checking it was put back")
+                    }
+                    AfterRelease::Nothing => Ok(()),
+                }
+            }
+            ScoreEventKind::MovedOn { from_step } => write!(
+                f,
+                "moving on from step {} with its places incomplete",
+                from_step + 1
+            ),
+            ScoreEventKind::Lifted {
+                arm,
+                landmarks,
+                step,
+                pick,
+                first,
+            } => write!(
+                f,
+                "{arm} lifted {landmarks}: step {} pick of {pick} {}",
+                step + 1,
+                if *first { "counts" } else { "again" }
+            ),
+            ScoreEventKind::WrongLift(wrong) => write!(f, "{wrong}"),
+            ScoreEventKind::Placed {
+                arm,
+                pick,
+                step,
+                error_m,
+                counts,
+            } => write!(
+                f,
+                "{arm} place of {pick} in step {}: {:.1} cm from target, {}",
+                step + 1,
+                error_m * 100.0,
+                if *counts { "counts" } else { "does not count" }
+            ),
+            ScoreEventKind::StepComplete { step } => write!(f, "step {} complete", step + 1),
+            ScoreEventKind::PutBack { landmarks, moved_m } => write!(
+                f,
+                "{landmarks} put back within {:.1} cm: no harm",
+                moved_m * 100.0
+            ),
+            ScoreEventKind::LiftedNothing { arm } => {
+                write!(f, "{arm} lifted cloth without a landmark")
+            }
+            ScoreEventKind::Ended { detail } => write!(f, "episode ended: {detail}"),
+        }
     }
 }
 
@@ -321,15 +454,19 @@ impl Scorer {
             .is_some_and(|s| s.arms.iter().any(|a| a.arm == arm && a.placed))
     }
 
-    fn note(&mut self, text: String) {
-        let t = self.now_ns as f64 * 1e-9;
-        self.report.events.push(format!("t={t:.1}s {text}"));
+    fn note(&mut self, kind: ScoreEventKind) {
+        self.report.events.push(ScoreEvent {
+            time_ns: self.now_ns,
+            kind,
+        });
     }
 
     /// Ends scoring (`detail` says why, in words); later events are ignored.
     pub fn end(&mut self, reason: EndReason, detail: String) {
         if self.report.end.is_none() {
-            self.note(format!("episode ended: {detail}"));
+            self.note(ScoreEventKind::Ended {
+                detail: detail.clone(),
+            });
             self.report.end = Some(reason);
             self.report.end_detail = Some(detail);
         }
@@ -355,16 +492,11 @@ impl Scorer {
                     let held: Vec<usize> = cloth.held_particles(arm.index()).collect();
                     let start_z = held.iter().map(|&i| cloth.pos[i][2] as f64).sum::<f64>()
                         / held.len().max(1) as f64;
-                    let names = self.names(&landmarks);
-                    self.note(format!(
-                        "{arm} grasped {} particle(s){}",
-                        held.len(),
-                        if names.is_empty() {
-                            String::new()
-                        } else {
-                            format!(" at {names}")
-                        }
-                    ));
+                    self.note(ScoreEventKind::Grasped {
+                        arm,
+                        particles: held.len(),
+                        landmarks: self.names(&landmarks),
+                    });
                     self.grasps[arm.index()] = Some(Grasp {
                         landmarks,
                         start,
@@ -373,31 +505,28 @@ impl Scorer {
                         role: Role::Neutral,
                     });
                 }
-                GraspEvent::Missed(arm) => self.note(format!("{arm} grasp missed")),
+                GraspEvent::Missed(arm) => self.note(ScoreEventKind::Missed { arm }),
                 GraspEvent::Released { arm, slipped } => {
                     let Some(g) = self.grasps[arm.index()].take() else {
                         continue;
                     };
-                    let how = if slipped {
-                        "slipped out of"
-                    } else {
-                        "released by"
+                    let released = |check| ScoreEventKind::Released {
+                        arm,
+                        slipped,
+                        check,
                     };
                     if !g.lifted {
-                        self.note(format!("cloth {how} {arm} gripper before any lift"));
+                        self.note(released(AfterRelease::BeforeAnyLift));
                         continue;
                     }
                     let due_ns = now_ns + SETTLE_NS;
                     match g.role {
                         Role::Action(step) => {
-                            self.note(format!(
-                                "cloth {how} {arm} gripper; place check of step {} after settling",
-                                step + 1
-                            ));
+                            self.note(released(AfterRelease::PlaceCheck { step }));
                             self.pending.push(Pending::Place { step, arm, due_ns });
                         }
                         Role::Wrong => {
-                            self.note(format!("cloth {how} {arm} gripper after a wrong lift; checking it was put back"));
+                            self.note(released(AfterRelease::PutBackCheck));
                             self.pending.push(Pending::Disturb {
                                 landmarks: g.landmarks,
                                 start: g.start,
@@ -405,7 +534,7 @@ impl Scorer {
                                 due_ns,
                             });
                         }
-                        Role::Neutral => self.note(format!("cloth {how} {arm} gripper")),
+                        Role::Neutral => self.note(released(AfterRelease::Nothing)),
                     }
                 }
             }
@@ -490,10 +619,7 @@ impl Scorer {
             if holds(k, self).is_some() {
                 role = Role::Action(k);
             } else if k + 1 < steps && holds(k + 1, self).is_some() && self.may_move_on(k, arm) {
-                self.note(format!(
-                    "moving on from step {} with its places incomplete",
-                    k + 1
-                ));
+                self.note(ScoreEventKind::MovedOn { from_step: k });
                 self.report.current_step = k + 1;
                 role = Role::Action(k + 1);
             }
@@ -508,11 +634,13 @@ impl Scorer {
                 r.picked = true;
                 r.pick_reason = format!("lifted {} ({} lift(s))", r.pick, r.lifts);
                 let pick = r.pick.clone();
-                self.note(format!(
-                    "{arm} lifted {names}: step {} pick of {pick} {}",
-                    step + 1,
-                    if first { "counts" } else { "again" }
-                ));
+                self.note(ScoreEventKind::Lifted {
+                    arm,
+                    landmarks: names,
+                    step: *step,
+                    pick,
+                    first,
+                });
                 self.rescore();
             }
             Role::Wrong => {
@@ -540,10 +668,10 @@ impl Scorer {
                     step: k,
                     expected,
                 };
-                self.note(wrong.to_string());
+                self.note(ScoreEventKind::WrongLift(wrong.clone()));
                 self.report.last_wrong_lift = Some(wrong);
             }
-            Role::Neutral => self.note(format!("{arm} lifted cloth without a landmark")),
+            Role::Neutral => self.note(ScoreEventKind::LiftedNothing { arm }),
         }
         if let Some(g) = &mut self.grasps[arm.index()] {
             g.lifted = true;
@@ -595,12 +723,13 @@ impl Scorer {
                 }
                 let ok = r.placed;
                 let pick = r.pick.clone();
-                self.note(format!(
-                    "{arm} place of {pick} in step {}: {:.1} cm from target, {}",
-                    step + 1,
-                    err * 100.0,
-                    if ok { "counts" } else { "does not count" }
-                ));
+                self.note(ScoreEventKind::Placed {
+                    arm,
+                    pick,
+                    step,
+                    error_m: err,
+                    counts: ok,
+                });
                 self.rescore();
                 let k = self.report.current_step;
                 if step == k && self.report.steps[k].arms.iter().all(|a| a.placed) {
@@ -611,7 +740,7 @@ impl Scorer {
                             "completed: every step picked and placed".into(),
                         );
                     } else {
-                        self.note(format!("step {} complete", k + 1));
+                        self.note(ScoreEventKind::StepComplete { step: k });
                     }
                 }
             }
@@ -639,10 +768,10 @@ impl Scorer {
                         ),
                     );
                 } else {
-                    self.note(format!(
-                        "{names} put back within {:.1} cm: no harm",
-                        moved * 100.0
-                    ));
+                    self.note(ScoreEventKind::PutBack {
+                        landmarks: names,
+                        moved_m: moved,
+                    });
                 }
             }
         }

@@ -3,7 +3,7 @@
 
 use rig::{
     ArmSide, ArmState, CameraDescription, CameraFrame, CameraMount, EePose, PerArm, RigCommand,
-    RigDescription, RigError, RigState, SafeCommand, SafetyFilter,
+    RigDescription, RigError, RigState, SafeCommand,
 };
 
 use crate::arm::{Arm, ArmGeometry, TABLE_COLLISION_Z};
@@ -310,9 +310,15 @@ impl SimRig {
         1.0 / self.options.control_rate_hz
     }
 
-    /// One control tick for scripted drivers in tests: filters `proposal` through `filter`,
-    /// sends the safe command and advances one control period. Returns what was sent.
-    pub fn drive(&mut self, filter: &mut SafetyFilter, proposal: &RigCommand) -> SafeCommand {
+    /// One control tick for the simulator's own tests, which need no arbitration: filters
+    /// `proposal` through `filter`, sends the safe command and advances one control period.
+    /// Returns what was sent. Everything else drives the rig through the control loop.
+    #[cfg(test)]
+    pub(crate) fn drive(
+        &mut self,
+        filter: &mut rig::SafetyFilter,
+        proposal: &RigCommand,
+    ) -> SafeCommand {
         let state = self.state();
         let out = filter.filter(self.time_ns(), Some(proposal), &state);
         self.set_targets(out.command.command());
@@ -587,7 +593,7 @@ mod tests {
     use crate::assets::{TaskLibrary, parse_garment};
     use crate::expert::Expert;
     use crate::expert::tests::run_expert_episode;
-    use rig::Robot;
+    use rig::{Robot, SafetyFilter};
 
     /// A square cloth whose every preference folds one corner onto the opposite one (a little
     /// inside it, so the corner lands on cloth rather than just past its edge).
@@ -842,6 +848,23 @@ damping = 0.5
             rig.state(),
             rig.end_reason(),
             rig.score().events
+        );
+        let missed = rig.score().events.last().cloned().unwrap();
+        assert_eq!(
+            missed.kind,
+            crate::ScoreEventKind::Missed {
+                arm: ArmSide::Right
+            }
+        );
+        assert!(
+            missed.to_string().ends_with("s right grasp missed"),
+            "{missed}"
+        );
+        let json = serde_json::to_value(&missed).unwrap();
+        assert_eq!(json["event"], "missed");
+        assert_eq!(
+            serde_json::from_value::<crate::ScoreEvent>(json).unwrap(),
+            missed
         );
         go(&mut rig, [0.38, 0.28, 0.05], 1.0, 0.5);
         // On the right hem.

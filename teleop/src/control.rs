@@ -366,9 +366,16 @@ impl<R: Rig + 'static> ControlLoop<R> {
         }
     }
 
+    /// The rate the loop ticks at, Hz.
+    pub fn rate_hz(&self) -> f64 {
+        self.config.rate_hz
+    }
+
     /// Drives another rig from the next tick (the rig was reopened), returning the old one. The
-    /// safety filter takes the new rig's limits and keeps a latched e-stop.
+    /// loop takes the new rig's control rate, the safety filter its limits; a latched e-stop
+    /// stays latched.
     pub fn replace_rig(&mut self, rig: R) -> R {
+        self.config.rate_hz = rig.description().control_rate_hz;
         self.filter.reconfigure(rig.description());
         let old = std::mem::replace(&mut self.rig, rig);
         self.restart_motion();

@@ -96,10 +96,10 @@ impl<R: ScoredTask, D: Demonstrator<R>> Operator<R> for AutoTakeover<D> {
             let seen = self.wrong_lifts;
             self.wrong_lifts = progress.wrong_lifts;
             if progress.wrong_lifts > seen {
-                let detail = progress
-                    .last_wrong_lift
-                    .clone()
-                    .unwrap_or_else(|| "a landmark lifted out of order".into());
+                let detail = progress.last_wrong_lift.as_ref().map_or_else(
+                    || "a landmark lifted out of order".into(),
+                    ToString::to_string,
+                );
                 self.driving = Some((progress.step, TakeoverReason::WentWrong, detail));
             } else if progress.score > self.best_score + 1e-9 {
                 self.best_score = progress.score;

@@ -6,6 +6,9 @@
 //!   `crease rollout`).
 //! - [`episode_sink`]: a recorder episode as the control loop's tick sink (every loop that
 //!   records).
+//! - [`record`]: expert demonstrations recorded into a dataset, and the one way a stepped
+//!   episode is recorded.
+//! - [`rollout`]: recorded, scored policy rollouts, optionally supervised by the expert.
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
 //! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
@@ -14,5 +17,7 @@ pub mod checkpoints;
 pub mod episode;
 pub mod episode_sink;
 pub mod evaluate;
+pub mod record;
+pub mod rollout;
 pub mod stepped_policy;
 pub mod train;

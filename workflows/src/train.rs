@@ -112,7 +112,7 @@ pub fn train_dataset(
 
     let dataset = Dataset::open(&request.dataset)
         .with_context(|| format!("opening dataset {}", request.dataset.display()))?;
-    let preset = PolicyConfig::preset(&request.preset).map_err(anyhow::Error::msg)?;
+    let preset = PolicyConfig::preset(&request.preset)?;
     let mut episodes = load_episodes(
         &dataset,
         request.garment.as_deref(),
@@ -530,7 +530,7 @@ fn fit_config(preset: PolicyConfig, episodes: &[LoadedEpisode]) -> Result<Policy
             *image_size = recorded;
         }
     }
-    config.validate().map_err(anyhow::Error::msg)?;
+    config.validate()?;
     Ok(config)
 }
 

@@ -44,11 +44,15 @@ impl Precision {
     }
 
     /// The format named `text`, as [`Precision::name`] writes it.
-    pub fn parse(text: &str) -> Result<Precision, String> {
+    pub fn parse(text: &str) -> Result<Precision, crate::config::ConfigError> {
         Precision::ALL
             .into_iter()
             .find(|p| p.name() == text)
-            .ok_or_else(|| format!("`{text}` is not a precision: use f32, bf16 or int8"))
+            .ok_or_else(|| crate::config::ConfigError::UnknownName {
+                what: "precision",
+                name: text.into(),
+                known: Precision::ALL.iter().map(|p| p.name()).collect(),
+            })
     }
 
     /// The name used on the command line and in reports (`f32`, `bf16`, `int8`).

@@ -35,8 +35,9 @@ use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
 use crate::rerun_stream::RigStream;
 use workflows::episode_sink::{EpisodeSink, close_open_takeover};
 
-/// Control ticks per second of the rig service.
-pub const CONTROL_HZ: f64 = 50.0;
+/// Ticks per second of the rig service while no rig is open (then it only serves requests);
+/// an open rig's loop ticks at the rig's own control rate.
+const IDLE_RATE_HZ: f64 = 50.0;
 
 /// The catalog's note on an episode the demonstrator discarded.
 pub const DISCARDED: &str = "discarded by the demonstrator; file deleted";
@@ -392,8 +393,9 @@ impl Loop {
                     Some(control) => drop(control.replace_rig(rig)),
                     None => {
                         let sink = EpisodeSink::new(self.writer.clone());
+                        let config = loop_config(rig.description().control_rate_hz);
                         self.control =
-                            Some(ControlLoop::new(rig, loop_config()).with_sink(Box::new(sink)));
+                            Some(ControlLoop::new(rig, config).with_sink(Box::new(sink)));
                     }
                 }
                 self.rig_open = true;
@@ -412,8 +414,9 @@ impl Loop {
 
     fn run(mut self) {
         let mut next_tick = Instant::now();
-        let period = Duration::from_secs_f64(1.0 / CONTROL_HZ);
         loop {
+            let rate_hz = self.control.as_ref().map_or(IDLE_RATE_HZ, |c| c.rate_hz());
+            let period = Duration::from_secs_f64(1.0 / rate_hz);
             // Serve requests until the tick is due; a closed channel means the window is gone.
             loop {
                 let now = Instant::now();
@@ -1046,11 +1049,11 @@ impl Loop {
     }
 }
 
-/// The control loop of the window: real time at [`CONTROL_HZ`], ticking on its own schedule
+/// The control loop of the window: real time at the rig's rate, ticking on its own schedule
 /// (the service thread serves the window's requests between ticks).
-fn loop_config() -> LoopConfig {
+fn loop_config(rate_hz: f64) -> LoopConfig {
     LoopConfig {
-        rate_hz: CONTROL_HZ,
+        rate_hz,
         pacing: Pacing::RealTime,
         wake_on_input: false,
         ..LoopConfig::default()

@@ -347,7 +347,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     // stands still) makes the comparison independent of how fast this machine infers.
     let config = LoopConfig {
         pacing: Pacing::Stepped,
-        ..loop_config()
+        ..loop_config(rig.description().control_rate_hz)
     };
     let mut control = ControlLoop::new(rig, config);
     control.set_sources(Vec::new(), Some(Box::new(source.clone())));
