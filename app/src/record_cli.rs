@@ -39,6 +39,10 @@ pub struct SimArgs {
     /// Width and height of the camera images, pixels.
     #[arg(long, default_value_t = sim::DEFAULT_IMAGE_SIZE)]
     image_size: u32,
+    /// The rate the simulated rig is commanded and recorded at, Hz (the cameras stay at 10 Hz;
+    /// training resamples to the policy's 10 Hz whatever the rate).
+    #[arg(long, default_value_t = sim::DEFAULT_CONTROL_RATE_HZ)]
+    control_rate: f64,
     /// Folder with garment files (`garments/*.toml`). Default: $CREASE_ASSETS, else ./assets,
     /// else the garments built into the binary.
     #[arg(long)]
@@ -78,6 +82,12 @@ fn record_sim(args: SimArgs) -> Result<()> {
             args.image_size
         );
     }
+    if !(args.control_rate.is_finite() && (1.0..=1000.0).contains(&args.control_rate)) {
+        bail!(
+            "--control-rate must be between 1 and 1000 Hz, not {}",
+            args.control_rate
+        );
+    }
     let library = match &args.assets {
         Some(dir) => TaskLibrary::load_dir(dir)
             .with_context(|| format!("loading garments from {}", dir.display()))?,
@@ -98,7 +108,10 @@ fn record_sim(args: SimArgs) -> Result<()> {
         task,
         first_seed: args.seed,
         episodes: args.episodes,
-        options: SimOptions::with_image_size(args.image_size),
+        options: SimOptions {
+            control_rate_hz: args.control_rate,
+            ..SimOptions::with_image_size(args.image_size)
+        },
     };
     record_expert_episodes(&mut dataset, &request, &mut |episode| {
         progress.set_message(format!(

@@ -6,11 +6,13 @@ use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
 
+use rig::task::TaskKey;
+
 /// A rig, as `--rig` names it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum RigSpec {
     /// The built-in simulated rig with one garment and folding preference on the table.
-    Simulated { garment: String, preference: String },
+    Simulated(TaskKey),
     /// Real arms and cameras described by a rig file.
     File(PathBuf),
 }
@@ -35,19 +37,10 @@ impl FromStr for RigSpec {
 
     fn from_str(text: &str) -> Result<Self, Self::Err> {
         if let Some(task) = text.strip_prefix("sim:") {
-            return match task.split_once('/') {
-                Some((garment, preference))
-                    if !garment.is_empty()
-                        && !preference.is_empty()
-                        && !preference.contains('/') =>
-                {
-                    Ok(RigSpec::Simulated {
-                        garment: garment.into(),
-                        preference: preference.into(),
-                    })
-                }
-                _ => Err(RigSpecError::NoTask(text.into())),
-            };
+            return task
+                .parse()
+                .map(RigSpec::Simulated)
+                .map_err(|_| RigSpecError::NoTask(text.into()));
         }
         if text == "sim" {
             return Err(RigSpecError::NoTask(text.into()));
@@ -62,10 +55,7 @@ impl FromStr for RigSpec {
 impl fmt::Display for RigSpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            RigSpec::Simulated {
-                garment,
-                preference,
-            } => write!(f, "sim:{garment}/{preference}"),
+            RigSpec::Simulated(task) => write!(f, "sim:{task}"),
             RigSpec::File(path) => write!(f, "{}", path.display()),
         }
     }
@@ -74,12 +64,9 @@ impl fmt::Display for RigSpec {
 impl RigSpec {
     /// The simulated task, or why a command that only drives the simulator cannot drive this
     /// rig.
-    pub fn simulated_task(&self) -> anyhow::Result<(&str, &str)> {
+    pub fn simulated_task(&self) -> anyhow::Result<&TaskKey> {
         match self {
-            RigSpec::Simulated {
-                garment,
-                preference,
-            } => Ok((garment, preference)),
+            RigSpec::Simulated(task) => Ok(task),
             RigSpec::File(path) => anyhow::bail!(
                 "--rig {}: this build has no Lite6 or UVC camera driver yet, so only the \
                  simulated rig (sim:GARMENT/PREFERENCE) can be driven",
@@ -96,13 +83,7 @@ mod tests {
     #[test]
     fn a_rig_is_a_simulated_task_or_a_rig_file() {
         let sim: RigSpec = "sim:trousers/pref_1".parse().unwrap();
-        assert_eq!(
-            sim,
-            RigSpec::Simulated {
-                garment: "trousers".into(),
-                preference: "pref_1".into()
-            }
-        );
+        assert_eq!(sim, RigSpec::Simulated(TaskKey::new("trousers", "pref_1")));
         assert_eq!(sim.to_string(), "sim:trousers/pref_1");
         let file: RigSpec = "assets/rigs/paper.toml".parse().unwrap();
         assert_eq!(file, RigSpec::File("assets/rigs/paper.toml".into()));

@@ -46,12 +46,12 @@ pub struct RolloutArgs {
 }
 
 pub fn run(args: RolloutArgs) -> Result<()> {
-    let (garment, preference) = args.rig.simulated_task()?;
+    let task = args.rig.simulated_task()?;
     let request = RolloutRequest {
         checkpoint: args.checkpoint.clone(),
         assets: args.assets.clone(),
-        garment: garment.to_string(),
-        preference: preference.to_string(),
+        garment: task.garment.clone(),
+        preference: task.preference.clone(),
         episodes: args.episodes,
         first_seed: args.seed,
         auto_takeover: args.auto_takeover.then_some(AutoTakeoverConfig {

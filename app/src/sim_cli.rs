@@ -82,7 +82,7 @@ fn load_assets(args: &AssetArgs) -> Result<TaskLibrary> {
 
 #[derive(Serialize)]
 struct Summary<'a> {
-    task: String,
+    task: rig::task::TaskKey,
     garment: &'a str,
     pref: &'a str,
     preference: &'a str,
@@ -256,7 +256,7 @@ fn bench(args: BenchArgs) -> Result<()> {
         completed: Default::default(),
     };
     for task in &tasks {
-        bar.set_message(task.key());
+        bar.set_message(task.key().to_string());
         let (mut sum, mut min, mut done) = (0.0, f64::INFINITY, 0u64);
         for seed in 0..args.seeds {
             let start = Instant::now();
@@ -271,11 +271,14 @@ fn bench(args: BenchArgs) -> Result<()> {
         }
         report
             .mean_expert_score
-            .insert(task.key(), round(sum / args.seeds as f64));
-        report.min_expert_score.insert(task.key(), round(min));
+            .insert(task.key().to_string(), round(sum / args.seeds as f64));
         report
-            .completed
-            .insert(task.key(), round(done as f64 / args.seeds as f64));
+            .min_expert_score
+            .insert(task.key().to_string(), round(min));
+        report.completed.insert(
+            task.key().to_string(),
+            round(done as f64 / args.seeds as f64),
+        );
     }
     bar.finish_and_clear();
     report.sim_seconds = round(sim_seconds);

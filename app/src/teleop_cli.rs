@@ -223,7 +223,8 @@ struct TeleopSummary {
 }
 
 fn run_teleop(args: TeleopRunArgs) -> Result<()> {
-    let (garment, preference) = args.rig.simulated_task()?;
+    let key = args.rig.simulated_task()?;
+    let (garment, preference) = (key.garment.as_str(), key.preference.as_str());
     if !args.headless {
         bail!(
             "interactive teleop runs in the window (`crease gui`); on the command line pass --headless --duration S"
@@ -240,7 +241,7 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     .context("loading the garments")?;
     let task = library
         .task(garment, preference)
-        .with_context(|| format!("task {garment}/{preference}"))?;
+        .with_context(|| format!("task {key}"))?;
     let calibration = match &args.calibration {
         Some(path) => Calibration::load(path)?,
         None => Calibration::default(),

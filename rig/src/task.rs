@@ -7,6 +7,65 @@ use serde::{Deserialize, Serialize};
 use crate::ArmSide;
 use crate::state::RigCommand;
 
+/// A task of the simulated rig: a garment and one of its folding preferences, written
+/// `GARMENT/PREFERENCE` (e.g. `trousers/pref_1`) in rig specs, episode files and reports.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(into = "String", try_from = "String")]
+pub struct TaskKey {
+    pub garment: String,
+    pub preference: String,
+}
+
+/// Why a text names no task.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{0}`: a task is written GARMENT/PREFERENCE (e.g. trousers/pref_1)")]
+pub struct TaskKeyError(pub String);
+
+impl TaskKey {
+    /// Garment `garment` folded the `preference` way.
+    pub fn new(garment: impl Into<String>, preference: impl Into<String>) -> Self {
+        TaskKey {
+            garment: garment.into(),
+            preference: preference.into(),
+        }
+    }
+}
+
+impl std::fmt::Display for TaskKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.garment, self.preference)
+    }
+}
+
+impl From<TaskKey> for String {
+    fn from(key: TaskKey) -> String {
+        key.to_string()
+    }
+}
+
+impl TryFrom<String> for TaskKey {
+    type Error = TaskKeyError;
+
+    fn try_from(text: String) -> Result<Self, Self::Error> {
+        text.parse()
+    }
+}
+
+impl std::str::FromStr for TaskKey {
+    type Err = TaskKeyError;
+
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        match text.split_once('/') {
+            Some((garment, preference))
+                if !garment.is_empty() && !preference.is_empty() && !preference.contains('/') =>
+            {
+                Ok(TaskKey::new(garment, preference))
+            }
+            _ => Err(TaskKeyError(text.into())),
+        }
+    }
+}
+
 /// How far the task on the table has come.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskProgress {
@@ -58,4 +117,23 @@ pub trait Demonstrator<R>: Send {
     fn act(&mut self, rig: &R) -> Option<RigCommand>;
     /// Whether it has nothing left to do (the task is complete or has ended).
     fn is_done(&self, rig: &R) -> bool;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn task_keys_round_trip_and_refuse_anything_else() {
+        let key: TaskKey = "trousers/pref_1".parse().unwrap();
+        assert_eq!(key, TaskKey::new("trousers", "pref_1"));
+        assert_eq!(key.to_string(), "trousers/pref_1");
+        for bad in ["trousers", "/pref_1", "trousers/", "a/b/c", ""] {
+            assert_eq!(
+                bad.parse::<TaskKey>(),
+                Err(TaskKeyError(bad.into())),
+                "{bad}"
+            );
+        }
+    }
 }

@@ -319,8 +319,8 @@ impl Task {
     }
 
     /// `"<garment>/<pref>"`, e.g. `trousers/pref_1`.
-    pub fn key(&self) -> String {
-        format!("{}/{}", self.garment.name, self.pref().name)
+    pub fn key(&self) -> rig::task::TaskKey {
+        rig::task::TaskKey::new(&self.garment.name, &self.pref().name)
     }
 }
 
@@ -886,7 +886,7 @@ mod tests {
     #[test]
     fn builtin_garments_give_nine_tasks() {
         let lib = TaskLibrary::builtin();
-        let keys: Vec<String> = lib.tasks().iter().map(Task::key).collect();
+        let keys: Vec<String> = lib.tasks().iter().map(|t| t.key().to_string()).collect();
         assert_eq!(keys.len(), 9, "{keys:?}");
         for g in ["trousers", "sleeves", "tshirt"] {
             for p in PREFERENCE_NAMES {

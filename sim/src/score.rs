@@ -96,8 +96,7 @@ pub struct StepResult {
 /// The score of an episode so far.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScoreReport {
-    /// `"<garment>/<pref>"`.
-    pub task: String,
+    pub task: rig::task::TaskKey,
     /// 0..1; 1 for a complete, correct sequence.
     pub score: f64,
     pub steps: Vec<StepResult>,

@@ -48,7 +48,7 @@ pub struct Run {
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub checkpoint: String,
-    pub task: String,
+    pub task: rig::task::TaskKey,
     pub runs: Vec<Run>,
     pub score_mean: f64,
     pub score_std: f64,
@@ -202,7 +202,7 @@ impl Report {
     /// The report as the catalog keeps an evaluation.
     pub fn record(&self) -> recorder::EvaluationRecord {
         recorder::EvaluationRecord {
-            task: self.task.clone(),
+            task: self.task.to_string(),
             runs: self.runs.len() as i64,
             score_mean: self.score_mean,
             score_std: self.score_std,

@@ -30,12 +30,9 @@ impl From<RigSpec> for RigChoice {
     /// The rig `--rig` names; a simulated one with its first garment layout.
     fn from(spec: RigSpec) -> Self {
         match spec {
-            RigSpec::Simulated {
-                garment,
-                preference,
-            } => RigChoice::Simulated {
-                garment,
-                preference,
+            RigSpec::Simulated(task) => RigChoice::Simulated {
+                garment: task.garment,
+                preference: task.preference,
                 seed: 0,
             },
             RigSpec::File(config) => RigChoice::Hardware { config },
