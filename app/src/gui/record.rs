@@ -128,6 +128,7 @@ fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                     }
                 }
             });
+        let task = rig::task::TaskKey::new(&chosen.0, &chosen.1);
         if chosen != (garment, preference) {
             let choice = RigChoice::Simulated {
                 garment: chosen.0,
@@ -138,7 +139,7 @@ fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             app.request(Request::Reopen(choice));
             app.record.phase = Phase::Ready;
         }
-        ui.label(format!("Task: fold · episode seed {seed}"));
+        ui.label(format!("Task: {task} · episode seed {seed}"));
     } else {
         views::text_field(ui, "Rig configuration", &mut app.record.hardware_config);
         if ui.button("Connect").clicked() {
