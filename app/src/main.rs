@@ -3,6 +3,7 @@
 
 mod dataset_cli;
 mod eval_cli;
+mod fake_lite6_cli;
 mod gui;
 mod policy_cli;
 mod quest_sim_cli;
@@ -56,6 +57,8 @@ enum Command {
     QuestSim(quest_sim_cli::QuestSimArgs),
     /// Headless policy rollouts on the simulated rig, recorded and scored, with auto-takeover.
     Rollout(rollout_cli::RolloutArgs),
+    /// A fake Lite6 controller on the network, for demos and driver work without an arm.
+    FakeLite6(fake_lite6_cli::FakeLite6Args),
 }
 
 fn main() -> ExitCode {
@@ -83,6 +86,7 @@ fn main() -> ExitCode {
         Some(Command::Teleop(args)) => teleop_cli::run(args),
         Some(Command::QuestSim(args)) => quest_sim_cli::run(args),
         Some(Command::Rollout(args)) => rollout_cli::run(args),
+        Some(Command::FakeLite6(args)) => fake_lite6_cli::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
