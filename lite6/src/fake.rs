@@ -163,6 +163,11 @@ impl FakeController {
         }
     }
 
+    /// Raises controller error `code` now, as a collision or a joint limit would.
+    pub fn raise_error(&self, code: u8) {
+        raise(&mut self.shared.arm(), code);
+    }
+
     /// Stops serving and closes every connection.
     pub fn shut_down(mut self) {
         self.shared.stop.store(true, Ordering::SeqCst);

@@ -2,6 +2,7 @@
 //! SDK, and a fake controller that fails the way the hardware does.
 //!
 //! - [`protocol`]: command frames (port 502) and the 30003 report, byte for byte.
+//! - [`arm`]: one arm driven from the control loop: servo streaming, gripper, faults.
 //! - [`client`]: one request, one reply within a deadline; faults with the controller's code.
 //! - [`codes`]: what error and warning codes mean.
 //! - [`report`]: the report stream on its own thread, reconnected when it drops.
@@ -9,6 +10,7 @@
 //! - [`frames`]: table-frame poses to and from an arm's base frame.
 //! - [`fake`]: the fake controller the tests run on loopback (`crease fake-lite6` runs one).
 
+pub mod arm;
 pub mod client;
 pub mod codes;
 pub mod fake;

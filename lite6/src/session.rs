@@ -30,6 +30,15 @@ impl Session {
     /// start. An error the clean cannot clear (the e-stop button still pressed) is reported with
     /// its code.
     pub fn start(endpoint: Endpoint) -> Result<Session, Lite6Error> {
+        let mut session = Session::connect(endpoint)?;
+        session.bring_up()?;
+        Ok(session)
+    }
+
+    /// Connects, reads the version (refusing an arm this driver does not drive) and starts
+    /// reading reports, changing nothing on the controller: what a reconnect does, so an error
+    /// present stays for the operator to clear.
+    pub fn connect(endpoint: Endpoint) -> Result<Session, Lite6Error> {
         let mut client = CommandClient::connect(endpoint.command, endpoint.timeout)?;
         let version = client.version()?;
         let Some(model) = version.model() else {
@@ -41,16 +50,21 @@ impl Session {
                 ),
             });
         };
-        client.clean_error_and_warning()?;
-        client.motion_enable(true)?;
-        client.set_mode(Mode::Servo)?;
-        client.set_state(MotionState::Start)?;
         Ok(Session {
             client,
             reports: ReportReader::start(endpoint.report, endpoint.timeout),
             version,
             model,
         })
+    }
+
+    /// Clean warnings and errors, enable the motors, servo mode, start.
+    pub fn bring_up(&mut self) -> Result<(), Lite6Error> {
+        let client = &mut self.client;
+        client.clean_error_and_warning()?;
+        client.motion_enable(true)?;
+        client.set_mode(Mode::Servo)?;
+        client.set_state(MotionState::Start)
     }
 }
 
@@ -100,6 +114,22 @@ mod tests {
         assert!(matches!(error, Lite6Error::NotALite6 { .. }), "{error}");
         assert!(error.to_string().contains("arm type 12"), "{error}");
         assert!(!fake.arm().enabled, "nothing was enabled");
+        fake.shut_down();
+    }
+
+    #[test]
+    fn connecting_again_leaves_an_error_for_the_operator_and_start_up_clears_it() {
+        let (fake, endpoint) = fake(FakeOptions::default());
+        fake.raise_error(31);
+        let session = Session::connect(endpoint).unwrap();
+        assert_eq!(session.model, ArmModel::Lite6);
+        assert_eq!(
+            fake.arm().error,
+            31,
+            "a reconnect changes nothing on the controller"
+        );
+        Session::start(endpoint).unwrap();
+        assert_eq!(fake.arm().error, 0);
         fake.shut_down();
     }
 
