@@ -7,6 +7,7 @@
 //! - [`codes`]: what error and warning codes mean.
 //! - [`report`]: the report stream on its own thread, reconnected when it drops.
 //! - [`session`]: the start-up sequence (version check, clean, enable, servo mode, start).
+//! - [`pair`]: two arms as one `rig::Rig` (faults latch the loop, the e-stop stops both).
 //! - [`frames`]: table-frame poses to and from an arm's base frame.
 //! - [`fake`]: the fake controller the tests run on loopback (`crease fake-lite6` runs one).
 
@@ -15,6 +16,7 @@ pub mod client;
 pub mod codes;
 pub mod fake;
 pub mod frames;
+pub mod pair;
 pub mod protocol;
 pub mod report;
 pub mod session;
@@ -22,4 +24,5 @@ pub mod session;
 pub use client::{ArmModel, CommandClient, GripperCommand, Lite6Error, Mode, Version};
 pub use codes::{ErrorCode, WarningCode};
 pub use frames::BasePose;
+pub use pair::ArmPair;
 pub use session::{Endpoint, Session};

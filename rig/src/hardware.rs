@@ -23,6 +23,20 @@ pub enum RigError {
     },
 }
 
+/// A fault of a rig's hardware, as the operator is shown it: which device, and what it reports
+/// (an arm controller's error code with its meaning, a lost connection).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RigFault {
+    pub device: String,
+    pub detail: String,
+}
+
+impl std::fmt::Display for RigFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.device, self.detail)
+    }
+}
+
 /// The arms of a rig, commanded together so bimanual actions stay synchronised.
 pub trait Robot: Send {
     /// What this rig is.
@@ -59,6 +73,22 @@ pub trait Rig: Robot {
     fn landmarks(&self) -> Vec<(String, [f64; 3])> {
         Vec::new()
     }
+
+    /// The hardware's faults now; none on a healthy rig. The control loop latches its e-stop on
+    /// a fault, so nothing moves until the operator clears it.
+    fn faults(&self) -> Vec<RigFault> {
+        Vec::new()
+    }
+
+    /// The e-stop was engaged: stop the hardware itself now (an arm controller's stop state),
+    /// beyond the hold the safety filter commands.
+    fn emergency_stop(&mut self) {}
+
+    /// The operator cleared the e-stop: bring faulted hardware up again (an arm's start-up
+    /// sequence). A rig that cannot stays faulted, and the loop latches again.
+    fn clear_faults(&mut self) -> Result<(), RigError> {
+        Ok(())
+    }
 }
 
 /// A boxed robot is a robot, so a loop can drive whichever rig was opened at run time.
@@ -84,6 +114,18 @@ impl<R: Rig + ?Sized> Rig for Box<R> {
 
     fn landmarks(&self) -> Vec<(String, [f64; 3])> {
         (**self).landmarks()
+    }
+
+    fn faults(&self) -> Vec<RigFault> {
+        (**self).faults()
+    }
+
+    fn emergency_stop(&mut self) {
+        (**self).emergency_stop()
+    }
+
+    fn clear_faults(&mut self) -> Result<(), RigError> {
+        (**self).clear_faults()
     }
 
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {

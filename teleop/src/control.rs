@@ -13,8 +13,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use rig::{
-    CameraFrame, ControlSource, Intervention, Rig, RigCommand, RigError, RigState, SafetyFilter,
-    pose::norm, pose::sub,
+    CameraFrame, ControlSource, Intervention, Rig, RigCommand, RigError, RigFault, RigState,
+    SafetyFilter, pose::norm, pose::sub,
 };
 
 use crate::arbiter::{
@@ -77,6 +77,8 @@ pub struct TickRecord<'a> {
     pub state: &'a RigState,
     /// Frames that arrived this tick (not every tick has one for every camera).
     pub new_frames: &'a [CameraFrame],
+    /// Hardware faults that appeared this tick (each also latches the e-stop).
+    pub new_faults: &'a [RigFault],
     /// The rig's landmarks, read with the frames: empty on a tick without new frames.
     pub new_landmarks: &'a [(String, [f64; 3])],
     pub controller: ControlSource,
@@ -239,6 +241,8 @@ pub struct ControlLoop<R: Rig> {
     commanded: Option<RigCommand>,
     latest_frames: Vec<CameraFrame>,
     latest_landmarks: Vec<(String, [f64; 3])>,
+    /// The rig's faults as last seen, so each is reported once.
+    known_faults: Vec<RigFault>,
     tick: u64,
     started: Option<Instant>,
     last_ns: u64,
@@ -262,6 +266,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
             commanded: None,
             latest_frames: Vec::new(),
             latest_landmarks: Vec::new(),
+            known_faults: Vec::new(),
             tick: 0,
             started: None,
             last_ns: 0,
@@ -318,13 +323,46 @@ impl<R: Rig + 'static> ControlLoop<R> {
     /// their anchors, so none moves an arm after the clear without engaging afresh.
     pub fn engage_estop(&mut self, reason: impl Into<String>) {
         self.filter.engage_estop(reason);
+        self.rig.emergency_stop();
         self.operators.iter_mut().for_each(|o| o.release());
     }
 
-    /// Clears a latched e-stop now; the rig holds until a source proposes afresh.
+    /// Clears a latched e-stop now, bringing faulted hardware up first; the rig holds until a
+    /// source proposes afresh. If the hardware cannot be brought up, the e-stop stays latched
+    /// with the reason.
     pub fn clear_estop(&mut self) {
         self.filter.clear_estop();
+        self.clear_hardware();
         self.operators.iter_mut().for_each(|o| o.release());
+    }
+
+    /// The rig's faults cleared after an e-stop clear; a failure latches again.
+    fn clear_hardware(&mut self) {
+        self.known_faults.clear();
+        if let Err(error) = self.rig.clear_faults() {
+            self.filter
+                .engage_estop(format!("clearing the hardware's faults failed: {error}"));
+        }
+    }
+
+    /// Latches the e-stop on faults the rig did not have before; returns them.
+    fn latch_new_faults(&mut self) -> Vec<RigFault> {
+        let faults = self.rig.faults();
+        let new: Vec<RigFault> = faults
+            .iter()
+            .filter(|f| !self.known_faults.contains(f))
+            .cloned()
+            .collect();
+        for fault in &new {
+            tracing::error!("hardware fault: {fault}; holding until the operator clears it");
+        }
+        if let Some(fault) = new.first()
+            && self.filter.estop_reason().is_none()
+        {
+            self.filter.engage_estop(format!("hardware fault: {fault}"));
+        }
+        self.known_faults = faults;
+        new
     }
 
     /// Why the e-stop is latched, if it is.
@@ -399,6 +437,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
                 None => self.latest_frames.push(frame.clone()),
             }
         }
+        let new_faults = self.latch_new_faults();
         // Landmarks are an observation like the frames, so they are read with them.
         if !new_frames.is_empty() {
             self.latest_landmarks = self.rig.landmarks();
@@ -425,7 +464,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
         let mut requests = self.controls.take();
         requests.extend(inputs.iter().flat_map(|i| i.safety.iter().copied()));
         // The context borrows the rig, so the filter and operators are reached field by field
-        // here (what `engage_estop` and `clear_estop` do).
+        // here (what `engage_estop` and `clear_estop` do); the rig itself is told below.
         for request in &requests {
             match request {
                 SafetyRequest::EngageEStop => self.filter.engage_estop("e-stop requested"),
@@ -491,6 +530,13 @@ impl<R: Rig + 'static> ControlLoop<R> {
             ControlSource::Hold => (None, None),
         };
 
+        // The sources are done with the rig: it hears of the e-stop requests now.
+        for request in &requests {
+            match request {
+                SafetyRequest::EngageEStop => self.rig.emergency_stop(),
+                SafetyRequest::ClearEStop => self.clear_hardware(),
+            }
+        }
         let output = self.filter.filter(now_ns, proposal.as_ref(), &state);
         self.rig.send(&output.command)?;
         let handed_at = Instant::now();
@@ -502,6 +548,7 @@ impl<R: Rig + 'static> ControlLoop<R> {
             now_ns,
             state: &state,
             new_frames: &new_frames,
+            new_faults: &new_faults,
             new_landmarks: if new_frames.is_empty() {
                 &[]
             } else {
@@ -946,6 +993,135 @@ mod tests {
     }
 
     /// A policy whose network output turned to NaN.
+    /// A kinematic rig whose hardware faults on request, counting the loop's calls.
+    #[derive(Default, Clone)]
+    struct Hardware {
+        faults: Arc<Mutex<Vec<RigFault>>>,
+        stops: Arc<Mutex<usize>>,
+        clear_fails: Arc<Mutex<bool>>,
+    }
+
+    struct FaultyRig {
+        inner: KinematicRig,
+        hardware: Hardware,
+    }
+
+    impl Robot for FaultyRig {
+        fn description(&self) -> &rig::RigDescription {
+            self.inner.description()
+        }
+
+        fn read_state(&mut self) -> Result<RigState, RigError> {
+            self.inner.read_state()
+        }
+
+        fn send(&mut self, command: &rig::SafeCommand) -> Result<(), RigError> {
+            self.inner.send(command)
+        }
+    }
+
+    impl Rig for FaultyRig {
+        fn advance(&mut self, dt_s: f64) {
+            self.inner.advance(dt_s)
+        }
+
+        fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
+            self.inner.capture()
+        }
+
+        fn faults(&self) -> Vec<RigFault> {
+            self.hardware.faults.lock().unwrap().clone()
+        }
+
+        fn emergency_stop(&mut self) {
+            *self.hardware.stops.lock().unwrap() += 1;
+        }
+
+        fn clear_faults(&mut self) -> Result<(), RigError> {
+            if *self.hardware.clear_fails.lock().unwrap() {
+                return Err(RigError::Disconnected {
+                    device: "left arm".into(),
+                    detail: "connection refused".into(),
+                });
+            }
+            self.hardware.faults.lock().unwrap().clear();
+            Ok(())
+        }
+    }
+
+    /// Keeps the faults each tick hands the sinks.
+    struct FaultLog(Arc<Mutex<Vec<RigFault>>>);
+
+    impl TickSink for FaultLog {
+        fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), SourceError> {
+            self.0.lock().unwrap().extend_from_slice(tick.new_faults);
+            Ok(())
+        }
+
+        fn finish(&mut self, _: &[TakeoverSegment]) -> Result<(), SourceError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_hardware_fault_latches_the_estop_until_the_operator_clears_it() {
+        let hardware = Hardware::default();
+        let logged = Arc::new(Mutex::new(Vec::new()));
+        let rig = FaultyRig {
+            inner: KinematicRig::tabletop(),
+            hardware: hardware.clone(),
+        };
+        let mut control = ControlLoop::new(rig, stepped())
+            .with_operator(Box::new(crate::testing::Nudge {
+                side: rig::ArmSide::Right,
+                step: 0.001,
+            }))
+            .with_sink(Box::new(FaultLog(logged.clone())));
+        let x = |summary: &TickSummary| summary.command.arms.right.target.position[0];
+        let moving = (0..5).map(|_| control.tick().unwrap()).last().unwrap();
+        let fault = RigFault {
+            device: "left arm (192.168.1.10)".into(),
+            detail: "C31: collision detected".into(),
+        };
+        hardware.faults.lock().unwrap().push(fault.clone());
+        let held: Vec<TickSummary> = (0..5).map(|_| control.tick().unwrap()).collect();
+        assert!(
+            held.iter().all(|s| (x(s) - x(&moving)).abs() < 1e-12),
+            "held"
+        );
+        let reason = control.estop_reason().unwrap().to_string();
+        assert!(
+            reason.contains("C31") && reason.contains("left arm"),
+            "{reason}"
+        );
+        assert_eq!(
+            *logged.lock().unwrap(),
+            vec![fault.clone()],
+            "reported once"
+        );
+        // A clear that cannot bring the hardware up leaves the loop latched.
+        *hardware.clear_fails.lock().unwrap() = true;
+        control.clear_estop();
+        control.tick().unwrap();
+        assert!(
+            control
+                .estop_reason()
+                .unwrap()
+                .contains("connection refused")
+        );
+        // A clear that can lets the arm move again.
+        *hardware.clear_fails.lock().unwrap() = false;
+        control.controls().clear_estop();
+        let after: Vec<TickSummary> = (0..3).map(|_| control.tick().unwrap()).collect();
+        assert!(control.estop_reason().is_none());
+        assert!(hardware.faults.lock().unwrap().is_empty());
+        assert!(x(after.last().unwrap()) > x(&moving) + 1e-4, "moving again");
+        // The e-stop key reaches the hardware too.
+        control.controls().engage_estop();
+        control.tick().unwrap();
+        assert_eq!(*hardware.stops.lock().unwrap(), 1);
+    }
+
     struct NanPolicy;
 
     impl<R> PolicySource<R> for NanPolicy {

@@ -24,4 +24,5 @@ pub mod quest;
 pub mod slot;
 pub mod supervisor;
 pub mod takeover;
+pub mod testing;
 pub mod waypoints;

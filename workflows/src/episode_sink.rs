@@ -12,7 +12,8 @@ use teleop::slot::LatestSlot;
 use teleop::takeover::{TakeoverEvent, TakeoverSegment};
 
 /// A recorder episode as the control loop's tick sink: state, command and commanding source
-/// every tick, camera frames and landmarks as they arrive, and takeover boundaries. Times are the rig clock's.
+/// every tick, camera frames and landmarks as they arrive, takeover boundaries, and hardware
+/// faults as error lines of the episode's log. Times are the rig clock's.
 /// The writer stays shared so the caller can finish it into its dataset after the loop.
 pub struct EpisodeSink {
     writer: Arc<Mutex<Option<EpisodeWriter>>>,
@@ -120,6 +121,10 @@ impl TickSink for EpisodeSink {
                     writer.end_takeover(time, &format!("handed back by {}", segment.by))?
                 }
                 None => {}
+            }
+            for fault in tick.new_faults {
+                let line = format!("hardware fault: {fault}");
+                writer.log(time, recorder::LogLevel::Error, &line)?;
             }
             if let Some(controllers) = &teleop_input {
                 writer.record_teleop_input(time, controllers)?;

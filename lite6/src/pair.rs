@@ -1,0 +1,301 @@
+//! Two Lite6 arms as one [`rig::Rig`]: the control loop's commands go to both arms together; a
+//! fault of either holds both (the healthy one stays where it is) and is reported through
+//! [`rig::Rig::faults`], which latches the loop's e-stop; the e-stop stops both controllers at
+//! once. Cameras join in when the rig's camera drivers do; this rig has none of its own.
+
+use std::time::{Duration, Instant};
+
+use rig::{
+    ArmSide, ArmState, CameraFrame, PerArm, Rig, RigDescription, RigError, RigFault, RigState,
+    Robot, SafeCommand,
+};
+
+use crate::arm::Lite6Arm;
+
+/// How long a clear may take to bring both arms up again.
+const CLEAR_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// Two Lite6 arms, driven together.
+pub struct ArmPair {
+    description: RigDescription,
+    arms: PerArm<Lite6Arm>,
+    /// The last state each arm reported, held while a fault hides the current one.
+    last: PerArm<Option<ArmState>>,
+    opened: Instant,
+}
+
+impl ArmPair {
+    /// Drives `arms` as the rig `description` describes.
+    pub fn new(description: RigDescription, arms: PerArm<Lite6Arm>) -> ArmPair {
+        ArmPair {
+            description,
+            arms,
+            last: PerArm {
+                left: None,
+                right: None,
+            },
+            opened: Instant::now(),
+        }
+    }
+
+    /// One arm.
+    pub fn arm(&self, side: ArmSide) -> &Lite6Arm {
+        self.arms.get(side)
+    }
+
+    fn faulted(&self) -> bool {
+        ArmSide::BOTH
+            .iter()
+            .any(|&side| self.arms.get(side).fault().is_some())
+    }
+}
+
+impl Robot for ArmPair {
+    fn description(&self) -> &RigDescription {
+        &self.description
+    }
+
+    /// Each arm's measured state; a faulted arm's last one (it is stopped where it was).
+    fn read_state(&mut self) -> Result<RigState, RigError> {
+        for side in ArmSide::BOTH {
+            let arm = self.arms.get(side);
+            match arm.state() {
+                Ok(state) => *self.last.get_mut(side) = Some(state),
+                Err(fault) if self.last.get(side).is_none() => {
+                    return Err(RigError::Disconnected {
+                        device: format!("{} arm", arm.name()),
+                        detail: fault.detail,
+                    });
+                }
+                Err(_) => {}
+            }
+        }
+        let state = |side| self.last.get(side).expect("filled above");
+        Ok(RigState {
+            time_ns: self.opened.elapsed().as_nanos() as u64,
+            arms: PerArm {
+                left: state(ArmSide::Left),
+                right: state(ArmSide::Right),
+            },
+        })
+    }
+
+    /// Both arms take their targets; while either is faulted both hold.
+    fn send(&mut self, command: &SafeCommand) -> Result<(), RigError> {
+        let faulted = self.faulted();
+        for side in ArmSide::BOTH {
+            let arm = self.arms.get(side);
+            if faulted {
+                arm.hold();
+            } else {
+                arm.command(*command.command().arms.get(side));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Rig for ArmPair {
+    /// Hardware keeps its own time.
+    fn advance(&mut self, _dt_s: f64) {}
+
+    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
+        Ok(Vec::new())
+    }
+
+    fn faults(&self) -> Vec<RigFault> {
+        ArmSide::BOTH
+            .into_iter()
+            .filter_map(|side| {
+                let arm = self.arms.get(side);
+                arm.fault().map(|fault| RigFault {
+                    device: format!("{} arm", arm.name()),
+                    detail: fault.detail,
+                })
+            })
+            .collect()
+    }
+
+    fn emergency_stop(&mut self) {
+        for side in ArmSide::BOTH {
+            self.arms.get(side).emergency_stop();
+        }
+    }
+
+    /// Runs both arms' start-up sequences and waits for them.
+    fn clear_faults(&mut self) -> Result<(), RigError> {
+        for side in ArmSide::BOTH {
+            self.arms.get(side).clear_fault();
+        }
+        let deadline = Instant::now() + CLEAR_TIMEOUT;
+        while Instant::now() < deadline {
+            if !self.faulted() {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let faults = self.faults();
+        Err(RigError::Fault {
+            device: faults
+                .first()
+                .map_or_else(|| "an arm".into(), |f| f.device.clone()),
+            detail: faults
+                .iter()
+                .map(|f| f.detail.as_str())
+                .collect::<Vec<_>>()
+                .join("; "),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arm::ArmConfig;
+    use crate::fake::{FakeController, FakeOptions};
+    use crate::frames::BasePose;
+    use crate::protocol::MotionState;
+    use crate::session::Endpoint;
+    use rig::{ArmDescription, MotionLimits, WorkspaceBox};
+    use teleop::control::{ControlLoop, LoopConfig, Pacing};
+    use teleop::testing::Nudge;
+
+    /// The paper's layout: bases at the table's sides, facing each other.
+    fn base(side: ArmSide) -> BasePose {
+        match side {
+            ArmSide::Left => BasePose {
+                position: [-0.55, 0.0, 0.0],
+                yaw: 0.0,
+            },
+            ArmSide::Right => BasePose {
+                position: [0.55, 0.0, 0.0],
+                yaw: std::f64::consts::PI,
+            },
+        }
+    }
+
+    fn description() -> RigDescription {
+        let arm = |side| ArmDescription {
+            model: "lite6".into(),
+            base: base(side).position,
+            workspace: WorkspaceBox {
+                min: [-0.6, -0.4, -0.1],
+                max: [0.6, 0.4, 0.5],
+            },
+            limits: MotionLimits {
+                max_speed: 0.25,
+                max_acceleration: 2.0,
+                max_yaw_rate: 1.5,
+                max_gripper_rate: 4.0,
+            },
+        };
+        RigDescription {
+            name: "two fake Lite6".into(),
+            arms: PerArm {
+                left: arm(ArmSide::Left),
+                right: arm(ArmSide::Right),
+            },
+            cameras: Vec::new(),
+            control_rate_hz: 50.0,
+        }
+    }
+
+    fn pair() -> (PerArm<FakeController>, ArmPair) {
+        let any = "127.0.0.1:0".parse().unwrap();
+        let fake = || FakeController::start(any, any, FakeOptions::default()).unwrap();
+        let fakes = PerArm {
+            left: fake(),
+            right: fake(),
+        };
+        let arm = |side: ArmSide| {
+            let fake = fakes.get(side);
+            Lite6Arm::start(ArmConfig {
+                name: side.name().into(),
+                endpoint: Endpoint {
+                    command: fake.command_addr(),
+                    report: fake.report_addr(),
+                    timeout: Duration::from_millis(300),
+                },
+                base: base(side),
+                max_speed: 0.3,
+                max_yaw_rate: 2.0,
+                servo_rate_hz: 100.0,
+                report_max_age: Duration::from_millis(200),
+            })
+            .unwrap()
+        };
+        let arms = PerArm {
+            left: arm(ArmSide::Left),
+            right: arm(ArmSide::Right),
+        };
+        (fakes, ArmPair::new(description(), arms))
+    }
+
+    fn wait_for_state(pair: &mut ArmPair) {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while pair.read_state().is_err() {
+            assert!(Instant::now() < deadline, "no state from the fakes");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    #[test]
+    fn a_fault_on_one_arm_latches_the_loop_holds_both_and_clears_on_the_operators_word() {
+        let (fakes, mut pair) = pair();
+        wait_for_state(&mut pair);
+        let config = LoopConfig {
+            pacing: Pacing::RealTime,
+            wake_on_input: false,
+            ..LoopConfig::default()
+        };
+        // The left arm moves 1 mm a tick towards the table's centre.
+        let nudge = Nudge {
+            side: ArmSide::Left,
+            step: 0.001,
+        };
+        let mut control = ControlLoop::new(pair, config).with_operator(Box::new(nudge));
+        let run = |control: &mut ControlLoop<ArmPair>, ticks: usize| {
+            for _ in 0..ticks {
+                control.tick().unwrap();
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        };
+        run(&mut control, 15);
+        let moved = fakes.left.arm().pose[0];
+        assert!(
+            moved > FakeOptions::default().start_pose[0] + 5.0,
+            "{moved}"
+        );
+        fakes.right.raise_error(31);
+        run(&mut control, 10);
+        let reason = control.estop_reason().expect("latched").to_string();
+        assert!(
+            reason.contains("right arm") && reason.contains("C31"),
+            "{reason}"
+        );
+        let held = fakes.left.arm().pose[0];
+        run(&mut control, 10);
+        assert!(
+            (fakes.left.arm().pose[0] - held).abs() < 0.5,
+            "the healthy arm holds"
+        );
+        control.clear_estop();
+        assert_eq!(control.estop_reason(), None);
+        assert_eq!(
+            fakes.right.arm().error,
+            0,
+            "the clear ran the start-up sequence"
+        );
+        run(&mut control, 15);
+        assert!(fakes.left.arm().pose[0] > held + 5.0, "moving again");
+        // The e-stop reaches both controllers.
+        control.controls().engage_estop();
+        run(&mut control, 2);
+        for side in ArmSide::BOTH {
+            assert_eq!(fakes.get(side).arm().state, MotionState::Stopped, "{side}");
+        }
+        drop(control);
+        fakes.left.shut_down();
+        fakes.right.shut_down();
+    }
+}
