@@ -68,8 +68,9 @@ impl RigSpec {
         match self {
             RigSpec::Simulated(task) => Ok(task),
             RigSpec::File(path) => anyhow::bail!(
-                "--rig {}: this build has no Lite6 or UVC camera driver yet, so only the \
-                 simulated rig (sim:GARMENT/PREFERENCE) can be driven",
+                "--rig {}: this command drives only the simulated rig \
+                 (sim:GARMENT/PREFERENCE) for now; the Lite6 driver is in this build \
+                 (`crease fake-lite6`), rig files are not wired into the commands yet",
                 path.display()
             ),
         }

@@ -6,6 +6,7 @@
 //! - [`client`]: one request, one reply within a deadline; faults with the controller's code.
 //! - [`codes`]: what error and warning codes mean.
 //! - [`report`]: the report stream on its own thread, reconnected when it drops.
+//! - [`rig_file`]: rig files of two Lite6 arms, validated with errors naming file, arm, field.
 //! - [`session`]: the start-up sequence (version check, clean, enable, servo mode, start).
 //! - [`pair`]: two arms as one `rig::Rig` (faults latch the loop, the e-stop stops both).
 //! - [`frames`]: table-frame poses to and from an arm's base frame.
@@ -19,10 +20,12 @@ pub mod frames;
 pub mod pair;
 pub mod protocol;
 pub mod report;
+pub mod rig_file;
 pub mod session;
 
 pub use client::{ArmModel, CommandClient, GripperCommand, Lite6Error, Mode, Version};
 pub use codes::{ErrorCode, WarningCode};
 pub use frames::BasePose;
 pub use pair::ArmPair;
+pub use rig_file::{Lite6RigFile, RigFileError};
 pub use session::{Endpoint, Session};

@@ -11,6 +11,8 @@ use rig::{
 };
 
 use crate::arm::Lite6Arm;
+use crate::client::Lite6Error;
+use crate::rig_file::Lite6RigFile;
 
 /// How long a clear may take to bring both arms up again.
 const CLEAR_TIMEOUT: Duration = Duration::from_secs(3);
@@ -36,6 +38,16 @@ impl ArmPair {
             },
             opened: Instant::now(),
         }
+    }
+
+    /// Starts both arms of a rig file (each one's start-up sequence; the first error is
+    /// returned, naming its controller).
+    pub fn open(file: &Lite6RigFile) -> Result<ArmPair, Lite6Error> {
+        let arms = PerArm {
+            left: Lite6Arm::start(file.arms.left.clone())?,
+            right: Lite6Arm::start(file.arms.right.clone())?,
+        };
+        Ok(ArmPair::new(file.description.clone(), arms))
     }
 
     /// One arm.
@@ -229,6 +241,40 @@ mod tests {
             right: arm(ArmSide::Right),
         };
         (fakes, ArmPair::new(description(), arms))
+    }
+
+    #[test]
+    fn a_rig_file_opens_both_arms_on_their_controllers() {
+        let any = "127.0.0.1:0".parse().unwrap();
+        let fakes =
+            [0, 1].map(|_| FakeController::start(any, any, FakeOptions::default()).unwrap());
+        let entry = |fake: &FakeController, x: f64, yaw: f64| {
+            format!(
+                "address = \"127.0.0.1\"\ncommand_port = {}\nreport_port = {}\n\
+                 base = {{ position = [{x}, 0.0, 0.0], yaw_deg = {yaw} }}\n\
+                 workspace = {{ min = [-0.5, -0.3, 0.0], max = [0.5, 0.3, 0.3] }}\n\
+                 limits = {{ max_speed = 0.2, max_acceleration = 2.0, max_yaw_rate = 1.0, max_gripper_rate = 4.0 }}\n",
+                fake.command_addr().port(),
+                fake.report_addr().port()
+            )
+        };
+        let text = format!(
+            "name = \"loopback\"\n[arms.left]\n{}[arms.right]\n{}",
+            entry(&fakes[0], -0.55, 0.0),
+            entry(&fakes[1], 0.55, 180.0)
+        );
+        let file = Lite6RigFile::parse(std::path::Path::new("loopback.toml"), &text).unwrap();
+        let mut pair = ArmPair::open(&file).unwrap();
+        wait_for_state(&mut pair);
+        let state = pair.read_state().unwrap();
+        // The fakes start at x = 87 mm in their base frames: inwards from each base.
+        assert!((state.arms.left.pose.position[0] - (-0.55 + 0.087)).abs() < 1e-3);
+        assert!((state.arms.right.pose.position[0] - (0.55 - 0.087)).abs() < 1e-3);
+        assert_eq!(pair.description().name, "loopback");
+        drop(pair);
+        for fake in fakes {
+            fake.shut_down();
+        }
     }
 
     fn wait_for_state(pair: &mut ArmPair) {

@@ -87,11 +87,18 @@ pub fn open(choice: &RigChoice) -> anyhow::Result<Box<dyn LiveRig>> {
             preference,
             seed,
         } => Ok(Box::new(open_simulated(garment, preference, *seed)?)),
-        RigChoice::Hardware { config } => bail!(
-            "cannot open the rig described by {}: this build has no Lite6 or UVC camera \
-             driver yet. Choose \"Simulated rig\" in the connection panel.",
-            config.display()
-        ),
+        RigChoice::Hardware { config } => {
+            // A bad file is named with its field first; a good one is still refused, for now.
+            let file = lite6::Lite6RigFile::load(config)?;
+            bail!(
+                "{}: a rig of two Lite6 arms ({} and {}), which the window does not drive yet \
+                 (the Lite6 driver is in this build, its place in the window is not). Choose \
+                 \"Simulated rig\" in the connection panel.",
+                config.display(),
+                file.arms.left.endpoint.command,
+                file.arms.right.endpoint.command
+            )
+        }
     }
 }
 
