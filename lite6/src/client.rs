@@ -7,7 +7,7 @@
 
 use std::io::{self, BufReader};
 use std::net::{SocketAddr, TcpStream};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::codes::{ErrorCode, WarningCode};
 use crate::protocol::{
@@ -172,10 +172,16 @@ impl CommandClient {
             parameters: parameters.to_vec(),
         };
         protocol::write_request(&mut self.writer, &request).map_err(|e| self.io(register, e))?;
+        // The socket's timeout bounds each read; this bounds the wait for the right reply,
+        // however many other frames arrive meanwhile.
+        let deadline = Instant::now() + self.timeout;
         loop {
             let reply = protocol::read_reply(&mut self.reader).map_err(|e| self.io(register, e))?;
             if reply.register != FEEDBACK_REGISTER && reply.transaction == transaction {
                 return Ok(reply);
+            }
+            if Instant::now() > deadline {
+                return Err(self.io(register, io::ErrorKind::TimedOut.into()));
             }
         }
     }
@@ -361,7 +367,6 @@ mod fault_tests {
     use super::*;
     use crate::fake::{FakeController, FakeOptions, FaultPlan};
     use crate::session::{Endpoint, Session};
-    use std::time::Instant;
 
     fn started(faults: FaultPlan) -> (FakeController, Session) {
         let any = "127.0.0.1:0".parse().unwrap();
