@@ -90,9 +90,10 @@ impl CreaseApp {
             done: Arc::new(AtomicBool::new(false)),
         });
         let mut operate = OperateTab::default();
-        if let Some(dir) = &args.checkpoints {
-            operate.folder = dir.display().to_string();
-        }
+        operate.folder = match &args.checkpoints {
+            Some(dir) => dir.display().to_string(),
+            None => super::operate::default_folder(&settings.dataset),
+        };
         CreaseApp {
             settings,
             service,

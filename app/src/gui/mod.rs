@@ -37,6 +37,7 @@ pub struct GuiArgs {
     #[arg(long)]
     pub dataset: Option<PathBuf>,
     /// Folder of trained checkpoints (with `checkpoints.json`) for the Operate and Retrain tabs.
+    /// Default: `checkpoints/` inside the dataset.
     #[arg(long)]
     pub checkpoints: Option<PathBuf>,
     /// Tab to open: record, operate, annotate or retrain.

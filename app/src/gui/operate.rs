@@ -60,10 +60,16 @@ impl OperateTab {
     }
 }
 
+/// The checkpoint folder of a dataset: `DATASET/checkpoints`.
+pub fn default_folder(dataset: &Path) -> String {
+    dataset.join("checkpoints").display().to_string()
+}
+
 /// Draws the tab.
 pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
     if app.operate.folder.is_empty() {
-        app.operate.folder = "checkpoints".into();
+        // Inside the dataset, not wherever crease happened to be started.
+        app.operate.folder = default_folder(&app.settings.dataset);
     }
     record::keyboard_teleop(app, ui.ctx());
     egui::Panel::left("operate_side")

@@ -673,3 +673,14 @@ fn the_quest_frame_is_calibrated_by_two_guided_moves() {
         }
     }
 }
+
+#[test]
+fn the_checkpoint_folder_defaults_to_one_inside_the_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("dataset");
+    let harness = window(&dataset, Tab::Operate);
+    assert_eq!(
+        harness.state().operate.folder,
+        dataset.join("checkpoints").display().to_string()
+    );
+}
