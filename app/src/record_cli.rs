@@ -88,11 +88,7 @@ fn record_sim(args: SimArgs) -> Result<()> {
             args.control_rate
         );
     }
-    let library = match &args.assets {
-        Some(dir) => TaskLibrary::load_dir(dir)
-            .with_context(|| format!("loading garments from {}", dir.display()))?,
-        None => TaskLibrary::load_default()?,
-    };
+    let library = TaskLibrary::load(args.assets.as_deref()).context("loading the garments")?;
     let task = library.task(&args.garment, &args.pref)?;
     let mut dataset = Dataset::create_or_open(&args.dataset)?;
     report_recovered(&dataset);

@@ -73,11 +73,7 @@ pub fn run(command: SimCommand) -> Result<()> {
 }
 
 fn load_assets(args: &AssetArgs) -> Result<TaskLibrary> {
-    match &args.assets {
-        Some(dir) => TaskLibrary::load_dir(dir)
-            .with_context(|| format!("loading garments from {}", dir.display())),
-        None => TaskLibrary::load_default().context("loading the garments"),
-    }
+    TaskLibrary::load(args.assets.as_deref()).context("loading the garments")
 }
 
 #[derive(Serialize)]

@@ -234,11 +234,7 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     if !(duration.is_finite() && duration > 0.0) {
         bail!("--duration {duration} must be a positive number of seconds");
     }
-    let library = match &args.assets {
-        Some(dir) => TaskLibrary::load_dir(dir),
-        None => TaskLibrary::load_default(),
-    }
-    .context("loading the garments")?;
+    let library = TaskLibrary::load(args.assets.as_deref()).context("loading the garments")?;
     let task = library
         .task(garment, preference)
         .with_context(|| format!("task {key}"))?;

@@ -286,11 +286,13 @@ impl Streamer {
         let Some(session) = &self.session else {
             return;
         };
-        let fresh = session.reports.fresh(self.config.report_max_age);
-        if let Some(report) = fresh {
-            let pose = self.config.base.to_table(report.pose);
-            let mut status = lock(&shared.status);
-            status.measured = Some((pose, Instant::now()));
+        let Some(received) = session.reports.latest() else {
+            return;
+        };
+        let pose = self.config.base.to_table(received.report.pose);
+        // Stamped with the report's arrival, so `state` sees how old the measurement really is.
+        lock(&shared.status).measured = Some((pose, received.at));
+        if received.at.elapsed() <= self.config.report_max_age {
             self.servo.get_or_insert(pose);
         }
     }
@@ -353,7 +355,7 @@ impl Streamer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fake::{FakeController, FakeOptions, FaultPlan};
+    use crate::fake::{FakeController, FaultPlan};
 
     /// The right arm of the paper's rig, facing the table.
     const BASE: BasePose = BasePose {
@@ -362,19 +364,10 @@ mod tests {
     };
 
     fn arm(faults: FaultPlan) -> (FakeController, Lite6Arm) {
-        let any = "127.0.0.1:0".parse().unwrap();
-        let options = FakeOptions {
-            faults,
-            ..FakeOptions::default()
-        };
-        let fake = FakeController::start(any, any, options).unwrap();
+        let fake = FakeController::loopback(faults).unwrap();
         let config = ArmConfig {
             name: "right".into(),
-            endpoint: Endpoint {
-                command: fake.command_addr(),
-                report: fake.report_addr(),
-                timeout: Duration::from_millis(300),
-            },
+            endpoint: fake.endpoint(Duration::from_millis(300)),
             base: BASE,
             max_speed: 0.3,
             max_yaw_rate: 2.0,

@@ -365,22 +365,12 @@ mod tests {
 #[cfg(test)]
 mod fault_tests {
     use super::*;
-    use crate::fake::{FakeController, FakeOptions, FaultPlan};
-    use crate::session::{Endpoint, Session};
+    use crate::fake::{FakeController, FaultPlan};
+    use crate::session::Session;
 
     fn started(faults: FaultPlan) -> (FakeController, Session) {
-        let any = "127.0.0.1:0".parse().unwrap();
-        let options = FakeOptions {
-            faults,
-            ..FakeOptions::default()
-        };
-        let fake = FakeController::start(any, any, options).unwrap();
-        let session = Session::start(Endpoint {
-            command: fake.command_addr(),
-            report: fake.report_addr(),
-            timeout: Duration::from_millis(300),
-        })
-        .unwrap();
+        let fake = FakeController::loopback(faults).unwrap();
+        let session = Session::start(fake.endpoint(Duration::from_millis(300))).unwrap();
         (fake, session)
     }
 

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 use crate::protocol::{
     self, MotionState, RealReport, Register, Reply, Request, StateByte, f32_parameters, read_f32s,
 };
+use crate::session::Endpoint;
 
 /// Faults the fake injects, as the hardware would have them.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -132,6 +133,25 @@ impl FakeController {
             shared,
             threads,
         })
+    }
+
+    /// A fake with `faults` on free loopback ports, as the tests run it.
+    pub fn loopback(faults: FaultPlan) -> io::Result<FakeController> {
+        let any = SocketAddr::from(([127, 0, 0, 1], 0));
+        let options = FakeOptions {
+            faults,
+            ..FakeOptions::default()
+        };
+        FakeController::start(any, any, options)
+    }
+
+    /// How a driver reaches this fake, each reply due within `timeout`.
+    pub fn endpoint(&self, timeout: Duration) -> Endpoint {
+        Endpoint {
+            command: self.command_addr,
+            report: self.report_addr,
+            timeout,
+        }
     }
 
     /// Where commands go.

@@ -164,10 +164,9 @@ impl Rig for ArmPair {
 mod tests {
     use super::*;
     use crate::arm::ArmConfig;
-    use crate::fake::{FakeController, FakeOptions};
+    use crate::fake::{FakeController, FakeOptions, FaultPlan};
     use crate::frames::BasePose;
     use crate::protocol::MotionState;
-    use crate::session::Endpoint;
     use rig::{ArmDescription, MotionLimits, WorkspaceBox};
     use teleop::control::{ControlLoop, LoopConfig, Pacing};
     use teleop::testing::Nudge;
@@ -213,8 +212,7 @@ mod tests {
     }
 
     fn pair() -> (PerArm<FakeController>, ArmPair) {
-        let any = "127.0.0.1:0".parse().unwrap();
-        let fake = || FakeController::start(any, any, FakeOptions::default()).unwrap();
+        let fake = || FakeController::loopback(FaultPlan::default()).unwrap();
         let fakes = PerArm {
             left: fake(),
             right: fake(),
@@ -223,11 +221,7 @@ mod tests {
             let fake = fakes.get(side);
             Lite6Arm::start(ArmConfig {
                 name: side.name().into(),
-                endpoint: Endpoint {
-                    command: fake.command_addr(),
-                    report: fake.report_addr(),
-                    timeout: Duration::from_millis(300),
-                },
+                endpoint: fake.endpoint(Duration::from_millis(300)),
                 base: base(side),
                 max_speed: 0.3,
                 max_yaw_rate: 2.0,
@@ -245,9 +239,7 @@ mod tests {
 
     #[test]
     fn a_rig_file_opens_both_arms_on_their_controllers() {
-        let any = "127.0.0.1:0".parse().unwrap();
-        let fakes =
-            [0, 1].map(|_| FakeController::start(any, any, FakeOptions::default()).unwrap());
+        let fakes = [0, 1].map(|_| FakeController::loopback(FaultPlan::default()).unwrap());
         let entry = |fake: &FakeController, x: f64, yaw: f64| {
             format!(
                 "address = \"127.0.0.1\"\ncommand_port = {}\nreport_port = {}\n\

@@ -49,13 +49,6 @@ impl ReportReader {
     pub fn latest(&self) -> Option<Received> {
         *self.latest.lock().unwrap_or_else(|e| e.into_inner())
     }
-
-    /// The newest report if it is younger than `max_age`.
-    pub fn fresh(&self, max_age: Duration) -> Option<RealReport> {
-        self.latest()
-            .filter(|r| r.at.elapsed() <= max_age)
-            .map(|r| r.report)
-    }
 }
 
 impl Drop for ReportReader {

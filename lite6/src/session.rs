@@ -76,11 +76,7 @@ mod tests {
     fn fake(options: FakeOptions) -> (FakeController, Endpoint) {
         let any = "127.0.0.1:0".parse().unwrap();
         let fake = FakeController::start(any, any, options).unwrap();
-        let endpoint = Endpoint {
-            command: fake.command_addr(),
-            report: fake.report_addr(),
-            timeout: Duration::from_millis(500),
-        };
+        let endpoint = fake.endpoint(Duration::from_millis(500));
         (fake, endpoint)
     }
 
@@ -96,11 +92,9 @@ mod tests {
         while session.reports.latest().is_none() && std::time::Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(10));
         }
-        let report = session
-            .reports
-            .fresh(Duration::from_secs(1))
-            .expect("a report");
-        assert_eq!(report.pose, FakeOptions::default().start_pose);
+        let received = session.reports.latest().expect("a report");
+        assert!(received.at.elapsed() < Duration::from_secs(1));
+        assert_eq!(received.report.pose, FakeOptions::default().start_pose);
         fake.shut_down();
     }
 

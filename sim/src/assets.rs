@@ -343,6 +343,15 @@ impl TaskLibrary {
         TaskLibrary { garments }
     }
 
+    /// The garments of `dir` when one is given (a `--assets` flag), else the default ones
+    /// ([`TaskLibrary::load_default`]).
+    pub fn load(dir: Option<&Path>) -> Result<Self, SimError> {
+        match dir {
+            Some(dir) => Self::load_dir(dir),
+            None => Self::load_default(),
+        }
+    }
+
     /// The garments of `$CREASE_ASSETS` when set, else of the first `assets/` found in the
     /// working folder or the source tree, else the built-in copies.
     pub fn load_default() -> Result<Self, SimError> {

@@ -126,11 +126,7 @@ pub fn load_for_sim(
     let (mut policy, _) = checkpoint::load(checkpoint_dir, device)
         .with_context(|| format!("loading checkpoint {}", checkpoint_dir.display()))?;
     policy.prepare_for_inference(precision);
-    let library = match assets {
-        Some(dir) => TaskLibrary::load_dir(dir),
-        None => TaskLibrary::load_default(),
-    }
-    .context("loading the garments")?;
+    let library = TaskLibrary::load(assets).context("loading the garments")?;
     let task = library
         .task(garment, pref)
         .with_context(|| format!("task {garment}/{pref}"))?;

@@ -141,6 +141,12 @@ fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         }
         ui.label(format!("Task: {task} · episode seed {seed}"));
     } else {
+        if let RigChoice::Hardware { config } = &app.settings.rig
+            && app.record.hardware_config.is_empty()
+        {
+            // The file the rig was opened from (`--rig`, or remembered), not an empty field.
+            app.record.hardware_config = config.display().to_string();
+        }
         views::text_field(ui, "Rig configuration", &mut app.record.hardware_config);
         if ui.button("Connect").clicked() {
             let choice = RigChoice::Hardware {
