@@ -1,26 +1,30 @@
 //! End-to-end: `crease fake-lite6` serves a controller that the Lite6 driver starts up, streams
-//! servo targets to, and that faults on request with the controller's code.
+//! servo targets to, and that faults on request with the controller's code; `crease teleop`
+//! drives two of them from a rig file with `crease quest-sim` as the headset.
 
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use lite6::{Endpoint, ErrorCode, Lite6Error, Session};
+use lite6::{Endpoint, ErrorCode, Lite6Error, Lite6RigFile, Session};
+use rig::ArmSide;
 
-#[test]
-fn the_driver_starts_up_streams_and_sees_the_injected_collision() {
-    let mut fake = Command::new(env!("CARGO_BIN_EXE_crease"))
+mod common;
+
+use common::CREASE;
+
+/// Starts `crease fake-lite6` on free loopback ports with `extra` arguments; where it listens.
+fn spawn_fake(extra: &[&str]) -> (Child, Endpoint) {
+    let mut fake = Command::new(CREASE)
         .args([
             "fake-lite6",
             "--listen",
             "127.0.0.1:0",
             "--report-listen",
             "127.0.0.1:0",
-            "--error-after",
-            "20:31",
-            "--duration",
-            "20",
         ])
+        .args(extra)
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
@@ -38,6 +42,12 @@ fn the_driver_starts_up_streams_and_sees_the_injected_collision() {
         report: addr("reports on "),
         timeout: Duration::from_millis(500),
     };
+    (fake, endpoint)
+}
+
+#[test]
+fn the_driver_starts_up_streams_and_sees_the_injected_collision() {
+    let (mut fake, endpoint) = spawn_fake(&["--error-after", "20:31", "--duration", "20"]);
     let mut session = Session::start(endpoint).unwrap();
     let start = session.client.tcp_pose().unwrap();
     let mut sent = 0;
@@ -64,4 +74,89 @@ fn the_driver_starts_up_streams_and_sees_the_injected_collision() {
     assert_eq!(sent, 19, "the 20th servo command carries the fault");
     let _ = fake.kill();
     let _ = fake.wait();
+}
+
+#[test]
+fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = [
+        dir.path().join("left.jsonl"),
+        dir.path().join("right.jsonl"),
+    ];
+    let fake = |log: &Path| spawn_fake(&["--duration", "8", "--log", log.to_str().unwrap()]);
+    let ((mut left, left_at), (mut right, right_at)) = (fake(&logs[0]), fake(&logs[1]));
+    let rig = dir.path().join("loopback.toml");
+    std::fs::write(&rig, lite6::fake::loopback_rig_file(&left_at, &right_at)).unwrap();
+    let file = Lite6RigFile::load(&rig).unwrap();
+    let script = common::reach_right_script(dir.path());
+    let dataset = dir.path().join("dataset");
+    let listen = format!("127.0.0.1:{}", common::free_port());
+    let rig_args = [
+        rig.as_os_str(),
+        "--task".as_ref(),
+        "trousers/pref_1".as_ref(),
+    ];
+    let teleop = common::spawn_teleop(rig_args, &listen, &dataset);
+    std::thread::sleep(Duration::from_millis(700));
+    common::run_headset(&listen, &script);
+    let teleop = teleop.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&teleop.stderr);
+    assert!(teleop.status.success(), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_slice(&teleop.stdout).unwrap();
+    let travel = summary["right_arm_travel_m"].as_f64().unwrap();
+    assert!(
+        (0.06..0.13).contains(&travel),
+        "right arm moved {travel} m: {summary}"
+    );
+    assert!(
+        summary["left_arm_travel_m"].as_f64().unwrap() < 0.002,
+        "{summary}"
+    );
+    assert_eq!(
+        summary["score"],
+        serde_json::Value::Null,
+        "no simulator, no score"
+    );
+    let episode = recorder::EpisodeReader::open(summary["episode"].as_str().unwrap()).unwrap();
+    assert_eq!(episode.meta().task, "trousers/pref_1");
+    assert!(episode.meta().seed.is_none());
+
+    for (fake, log, side) in [
+        (&mut left, &logs[0], ArmSide::Left),
+        (&mut right, &logs[1], ArmSide::Right),
+    ] {
+        assert!(fake.wait().unwrap().success());
+        let (arm, limits) = (file.arms.get(side), file.description.arms.get(side));
+        let (min, max) = (limits.workspace.min, limits.workspace.max);
+        let targets: Vec<[f64; 3]> = std::fs::read_to_string(log)
+            .unwrap()
+            .lines()
+            .map(|line| {
+                let record: serde_json::Value = serde_json::from_str(line).unwrap();
+                let pose: [f32; 6] = serde_json::from_value(record["pose"].clone()).unwrap();
+                arm.base.to_table(pose).position
+            })
+            .collect();
+        assert!(targets.len() > 100, "{} servo targets", targets.len());
+        for target in &targets {
+            for k in 0..3 {
+                assert!(
+                    (min[k] - 1e-4..=max[k] + 1e-4).contains(&target[k]),
+                    "{target:?} outside the workspace {min:?}..{max:?}"
+                );
+            }
+        }
+        // The servo stream runs at 100 Hz: no step longer than the speed limit allows in 10 ms.
+        let max_step = limits.limits.max_speed / arm.servo_rate_hz;
+        let largest = targets
+            .windows(2)
+            .map(|w| {
+                (0..3)
+                    .map(|k| (w[1][k] - w[0][k]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .fold(0.0, f64::max);
+        assert!(largest <= max_step + 1e-4, "a {largest} m servo step");
+    }
 }

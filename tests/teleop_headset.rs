@@ -5,76 +5,19 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-const CREASE: &str = env!("CARGO_BIN_EXE_crease");
+mod common;
 
-/// Engage, move 10 cm towards the table centre (robot -x) and release.
-const SCRIPT: &str = r#"
-rate_hz = 72.0
-[[key]]
-t = 0.0
-hand = "right"
-position = [0.2, 1.0, 0.3]
-[[key]]
-t = 0.3
-hand = "right"
-position = [0.2, 1.0, 0.3]
-grip = 1.0
-[[key]]
-t = 1.5
-hand = "right"
-position = [0.1, 1.0, 0.3]
-grip = 1.0
-[[key]]
-t = 1.8
-hand = "right"
-position = [0.1, 1.0, 0.3]
-"#;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use common::{CREASE, free_port};
 
 #[test]
 fn a_stand_in_headset_drives_the_simulated_arm_and_the_episode_is_recorded() {
     let dir = tempfile::tempdir().unwrap();
-    let script = dir.path().join("reach.toml");
-    std::fs::write(&script, SCRIPT).unwrap();
+    let script = common::reach_right_script(dir.path());
     let dataset = dir.path().join("dataset");
     let listen = format!("127.0.0.1:{}", free_port());
-    let teleop = Command::new(CREASE)
-        .args([
-            "teleop",
-            "--rig",
-            "sim:trousers/pref_1",
-            "--listen",
-            &listen,
-            "--headless",
-            "--duration",
-            "3.5",
-            "--json",
-            "--dataset",
-        ])
-        .arg(&dataset)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let teleop = common::spawn_teleop(["sim:trousers/pref_1"], &listen, &dataset);
     std::thread::sleep(Duration::from_millis(700));
-    let headset = Command::new(CREASE)
-        .args(["quest-sim", "--connect", &listen, "--json", "--script"])
-        .arg(&script)
-        .output()
-        .unwrap();
-    assert!(
-        headset.status.success(),
-        "{}",
-        String::from_utf8_lossy(&headset.stderr)
-    );
-    let headset: serde_json::Value = serde_json::from_slice(&headset.stdout).unwrap();
+    let headset = common::run_headset(&listen, &script);
     assert_eq!(headset["connections"], 1);
     assert!(headset["pose_frames"].as_u64().unwrap() > 100, "{headset}");
 
@@ -198,16 +141,7 @@ fn the_guided_calibration_is_measured_from_the_headset_and_saved_in_the_rig_conf
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let headset = Command::new(CREASE)
-        .args(["quest-sim", "--connect", &listen, "--script"])
-        .arg(&script)
-        .output()
-        .unwrap();
-    assert!(
-        headset.status.success(),
-        "{}",
-        String::from_utf8_lossy(&headset.stderr)
-    );
+    common::run_headset(&listen, &script);
     let out = calibrate.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");

@@ -2,12 +2,14 @@
 //! driver work without an arm: it answers the command port, pushes the 30003 report, moves at the
 //! arm's speed limit and fails on request like the hardware.
 
+use std::io::Write as _;
 use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use lite6::fake::{FakeController, FakeOptions, FaultPlan};
+use lite6::fake::{FakeController, FakeOptions, FaultPlan, ServoRecord};
 
 #[derive(Args)]
 pub struct FakeLite6Args {
@@ -33,6 +35,10 @@ pub struct FakeLite6Args {
     /// Stop after this many seconds (default: run until interrupted).
     #[arg(long)]
     duration: Option<f64>,
+    /// When stopping after --duration, write every servo target received here, one JSON
+    /// object per line (`t` seconds, `pose` in the arm's base frame, mm and rad).
+    #[arg(long, requires = "duration")]
+    log: Option<PathBuf>,
 }
 
 /// Parses `N:CODE`.
@@ -66,7 +72,21 @@ pub fn run(args: FakeLite6Args) -> Result<()> {
     while deadline.is_none_or(|d| started.elapsed() < d) {
         std::thread::sleep(Duration::from_millis(100));
     }
+    if let Some(path) = &args.log {
+        write_log(path, &fake.servo_log())
+            .with_context(|| format!("writing the servo log {}", path.display()))?;
+    }
     fake.shut_down();
+    Ok(())
+}
+
+fn write_log(path: &Path, log: &[ServoRecord]) -> Result<()> {
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+    for record in log {
+        serde_json::to_writer(&mut out, record)?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
     Ok(())
 }
 

@@ -5,6 +5,7 @@ mod dataset_cli;
 mod eval_cli;
 mod fake_lite6_cli;
 mod gui;
+mod live_rig;
 mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;

@@ -62,15 +62,15 @@ impl fmt::Display for RigSpec {
 }
 
 impl RigSpec {
-    /// The simulated task, or why a command that only drives the simulator cannot drive this
+    /// The simulated task, or why a command that scores in the simulator cannot drive this
     /// rig.
     pub fn simulated_task(&self) -> anyhow::Result<&TaskKey> {
         match self {
             RigSpec::Simulated(task) => Ok(task),
             RigSpec::File(path) => anyhow::bail!(
-                "--rig {}: this command drives only the simulated rig \
-                 (sim:GARMENT/PREFERENCE) for now; the Lite6 driver is in this build \
-                 (`crease fake-lite6`), rig files are not wired into the commands yet",
+                "--rig {}: this command scores its episodes in the simulator, so it takes \
+                 sim:GARMENT/PREFERENCE; real arms are driven by the window and `crease teleop \
+                 --rig FILE.toml`",
                 path.display()
             ),
         }

@@ -1,5 +1,6 @@
-//! `crease teleop`: headless teleop of the simulated rig by a Quest (or `crease quest-sim`),
-//! recording one episode; `crease teleop bench`: the teleop latency and takeover benchmark.
+//! `crease teleop`: headless teleop of a rig (the simulated one, or a rig file's Lite6 arms) by a
+//! Quest (or `crease quest-sim`), recording one episode; `crease teleop bench`: the teleop
+//! latency and takeover benchmark.
 
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
@@ -11,13 +12,13 @@ use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
 use rig::Robot;
+use rig::task::TaskKey;
 use serde::Serialize;
-use sim::driver::SimDriver;
-use sim::{SimOptions, SimRig, TaskLibrary};
 use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
 use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 
+use crate::live_rig::{self, RigChoice};
 use crate::rig_spec::RigSpec;
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
@@ -78,6 +79,10 @@ struct TeleopRunArgs {
     /// The rig to drive: `sim:GARMENT/PREFERENCE`, or a rig file (`.toml`).
     #[arg(long, default_value = "sim:trousers/pref_1")]
     rig: RigSpec,
+    /// On a rig file's real arms: the garment and preference being demonstrated,
+    /// GARMENT/PREFERENCE (the simulated rig's task is in --rig).
+    #[arg(long)]
+    task: Option<TaskKey>,
     /// Where the Quest2ROS app connects (the app's default port is 10000).
     #[arg(long, default_value = "0.0.0.0:10000")]
     listen: SocketAddr,
@@ -93,7 +98,7 @@ struct TeleopRunArgs {
     /// Seconds to run.
     #[arg(long)]
     duration: Option<f64>,
-    /// Seed of the simulated garment's layout.
+    /// Seed of the simulated garment's layout (the simulated rig only).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// A rig configuration file whose [calibration] table maps controller to robot frame.
@@ -216,15 +221,14 @@ struct TeleopSummary {
     frames_dropped: u64,
     right_arm_travel_m: f64,
     left_arm_travel_m: f64,
-    score: f64,
+    /// The simulator's step-wise score; none on a real rig.
+    score: Option<f64>,
     /// Why the simulated episode ended, if it did.
     end_reason: Option<String>,
     episode: Option<String>,
 }
 
 fn run_teleop(args: TeleopRunArgs) -> Result<()> {
-    let key = args.rig.simulated_task()?;
-    let (garment, preference) = (key.garment.as_str(), key.preference.as_str());
     if !args.headless {
         bail!(
             "interactive teleop runs in the window (`crease gui`); on the command line pass --headless --duration S"
@@ -234,16 +238,15 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     if !(duration.is_finite() && duration > 0.0) {
         bail!("--duration {duration} must be a positive number of seconds");
     }
-    let library = TaskLibrary::load(args.assets.as_deref()).context("loading the garments")?;
-    let task = library
-        .task(garment, preference)
-        .with_context(|| format!("task {key}"))?;
+    let choice = rig_choice(&args)?;
     let calibration = match &args.calibration {
         Some(path) => Calibration::load(path)?,
-        None => Calibration::default(),
+        None => live_rig::calibration(&choice, None),
     };
-    let rig = SimDriver::new(SimRig::new(&task, args.seed, SimOptions::default()));
+    let rig = live_rig::open(&choice, args.assets.as_deref())
+        .with_context(|| format!("opening the rig {}", args.rig))?;
     let description = rig.description().clone();
+    let task = rig.task();
 
     let endpoint = QuestEndpoint::start(EndpointConfig {
         listen: args.listen,
@@ -261,15 +264,16 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     };
     let writer = match &dataset {
         Some(dataset) => {
+            let key = TaskKey::new(&task.garment, &task.preference);
             let mut meta = EpisodeMeta::new(
-                garment,
-                task.key(),
+                &task.garment,
+                key.to_string(),
                 "headset",
                 EpisodeSource::Demonstration,
                 description,
             );
-            meta.preference = Some(preference.to_string());
-            meta.seed = Some(args.seed);
+            meta.preference = Some(task.preference.clone());
+            meta.seed = task.seed;
             meta.calibration = serde_json::json!({ "teleop": calibration });
             Some(dataset.begin_episode(meta, WriterOptions::default())?)
         }
@@ -330,14 +334,14 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     bar.finish_and_clear();
     result?;
     let end = control.rig_mut().read_state()?;
-    let report = control.rig().sim().score();
-    let (score, end_reason) = (
-        report.score,
+    let score = control.rig().score();
+    let end_reason = control.rig().sim().and_then(|sim| {
+        let report = sim.sim().score();
         report
             .end_detail
             .clone()
-            .or_else(|| report.end.map(|e| e.to_string())),
-    );
+            .or_else(|| report.end.map(|e| e.to_string()))
+    });
     let status = endpoint.status();
     let writer = episode.lock().unwrap_or_else(|e| e.into_inner()).take();
     let episode_path = match (dataset.as_mut(), writer) {
@@ -379,4 +383,26 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The rig `--rig` names, on the task `--task` names for a real rig.
+fn rig_choice(args: &TeleopRunArgs) -> Result<RigChoice> {
+    let choice = match (&args.rig, &args.task) {
+        (RigSpec::Simulated(_), Some(task)) => bail!(
+            "--task {task}: the simulated rig's task is part of --rig (e.g. --rig sim:{task})"
+        ),
+        (RigSpec::Simulated(task), None) => RigChoice::Simulated {
+            garment: task.garment.clone(),
+            preference: task.preference.clone(),
+            seed: args.seed,
+        },
+        (RigSpec::File(_), task) => {
+            let choice = RigChoice::from(args.rig.clone());
+            match task {
+                Some(task) => choice.with_task(task.clone()),
+                None => choice,
+            }
+        }
+    };
+    Ok(choice)
 }

@@ -37,7 +37,8 @@ pub struct ArmConfig {
     pub report_max_age: Duration,
 }
 
-/// Why an arm is not being commanded.
+/// Why an arm is not being commanded (the arm's name is not in it: whoever shows it names the
+/// device).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ArmFault {
     /// The controller's error code, when the controller raised one.
@@ -57,6 +58,18 @@ impl ArmFault {
             detail: error.to_string(),
         }
     }
+}
+
+/// How an arm's connection is doing, for the window's device list.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmHealth {
+    pub fault: Option<ArmFault>,
+    /// Age of the newest report.
+    pub report_age: Option<Duration>,
+    /// Reports per second, as they arrive.
+    pub report_rate_hz: Option<f64>,
+    /// How long the last servo command took to be answered.
+    pub reply_latency: Option<Duration>,
 }
 
 /// A Lite6 arm streaming servo targets on a thread of its own.
@@ -82,6 +95,8 @@ struct Status {
     /// The gripper as last commanded: `true` closed.
     gripper_closed: bool,
     measured: Option<(EePose, Instant)>,
+    report_rate_hz: Option<f64>,
+    reply_latency: Option<Duration>,
 }
 
 impl Lite6Arm {
@@ -130,8 +145,7 @@ impl Lite6Arm {
             _ => Err(ArmFault {
                 code: None,
                 detail: format!(
-                    "{} arm: no report for {} ms",
-                    self.config.name,
+                    "no report for {} ms",
                     self.config.report_max_age.as_millis()
                 ),
             }),
@@ -141,6 +155,17 @@ impl Lite6Arm {
     /// The fault that stopped the streaming, if one did.
     pub fn fault(&self) -> Option<ArmFault> {
         lock(&self.shared.status).fault.clone()
+    }
+
+    /// The connection's fault, report age and rate, and reply latency.
+    pub fn health(&self) -> ArmHealth {
+        let status = lock(&self.shared.status);
+        ArmHealth {
+            fault: status.fault.clone(),
+            report_age: status.measured.map(|(_, at)| at.elapsed()),
+            report_rate_hz: status.report_rate_hz,
+            reply_latency: status.reply_latency,
+        }
     }
 
     /// Sends the controller's stop state now and stops streaming until cleared.
@@ -240,7 +265,7 @@ impl Streamer {
         self.servo = None;
         lock(&shared.status).fault.get_or_insert(ArmFault {
             code: None,
-            detail: format!("{} arm: e-stop", self.config.name),
+            detail: "e-stop: the controller was sent its stop state".into(),
         });
     }
 
@@ -276,7 +301,7 @@ impl Streamer {
                 code: before.as_ref().and_then(|f| f.code),
                 detail: format!(
                     "{}; reconnected, clear the fault to move",
-                    before.map_or_else(|| format!("{} arm", self.config.name), |f| f.detail)
+                    before.map_or_else(|| "the connection dropped".into(), |f| f.detail)
                 ),
             });
         }
@@ -291,7 +316,10 @@ impl Streamer {
         };
         let pose = self.config.base.to_table(received.report.pose);
         // Stamped with the report's arrival, so `state` sees how old the measurement really is.
-        lock(&shared.status).measured = Some((pose, received.at));
+        let mut status = lock(&shared.status);
+        status.measured = Some((pose, received.at));
+        status.report_rate_hz = received.rate_hz;
+        drop(status);
         if received.at.elapsed() <= self.config.report_max_age {
             self.servo.get_or_insert(pose);
         }
@@ -304,9 +332,11 @@ impl Streamer {
         };
         let next = self.step(from, &target.target);
         let session = self.session.as_mut().expect("checked by the caller");
+        let sent = Instant::now();
         session
             .client
             .servo_cartesian(self.config.base.to_base(&next))?;
+        lock(&shared.status).reply_latency = Some(sent.elapsed());
         self.servo = Some(next);
         let closed = target.gripper < 0.5;
         if self.gripper_closed != Some(closed) {
@@ -346,9 +376,9 @@ impl Streamer {
             self.session = None;
         }
         self.servo = None;
-        let mut fault = ArmFault::from_error(error);
-        fault.detail = format!("{} arm: {}", self.config.name, fault.detail);
-        lock(&shared.status).fault.get_or_insert(fault);
+        lock(&shared.status)
+            .fault
+            .get_or_insert(ArmFault::from_error(error));
     }
 }
 
@@ -464,7 +494,7 @@ mod tests {
         let fault = arm.fault().unwrap();
         assert_eq!(fault.code, Some(ErrorCode(31)));
         assert!(
-            fault.detail.contains("right arm") && fault.detail.contains("collision"),
+            fault.detail.contains("C31") && fault.detail.contains("collision"),
             "{fault:?}"
         );
         let sent = fake.arm().servo_commands;

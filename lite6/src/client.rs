@@ -46,6 +46,8 @@ pub enum Lite6Error {
     NotALite6 { addr: SocketAddr, found: String },
     #[error("the arm at {addr} is not ready to move (stopped, reset or motors off)")]
     NotReady { addr: SocketAddr },
+    #[error("the controller's report at {addr} sent nothing within {timeout_ms} ms")]
+    NoReport { addr: SocketAddr, timeout_ms: u64 },
 }
 
 /// What `get_version` says the controller drives.

@@ -68,6 +68,36 @@ pub struct FakeArm {
     pub estop_pressed: bool,
 }
 
+/// One servo target the fake received, as the driver sent it (base frame, mm and rad).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ServoRecord {
+    /// Seconds since the fake started.
+    pub t: f64,
+    pub pose: [f32; 6],
+}
+
+/// A rig file for two fakes on loopback: the paper's layout (bases at the table's sides,
+/// facing each other), workspaces that hold the fakes' start poses, 0.2 m/s.
+pub fn loopback_rig_file(left: &Endpoint, right: &Endpoint) -> String {
+    let arm = |endpoint: &Endpoint, x: f64, yaw: f64, min_x: f64, max_x: f64| {
+        format!(
+            "address = \"{}\"\ncommand_port = {}\nreport_port = {}\n\
+             base = {{ position = [{x}, 0.0, 0.0], yaw_deg = {yaw} }}\n\
+             workspace = {{ min = [{min_x}, -0.3, 0.0], max = [{max_x}, 0.3, 0.3] }}\n\
+             limits = {{ max_speed = 0.2, max_acceleration = 2.0, max_yaw_rate = 1.0, \
+             max_gripper_rate = 4.0 }}\n",
+            endpoint.command.ip(),
+            endpoint.command.port(),
+            endpoint.report.port()
+        )
+    };
+    format!(
+        "name = \"loopback\"\n[arms.left]\n{}[arms.right]\n{}",
+        arm(left, -0.55, 0.0, -0.5, 0.1),
+        arm(right, 0.55, 180.0, -0.1, 0.5)
+    )
+}
+
 /// A running fake controller.
 pub struct FakeController {
     command_addr: SocketAddr,
@@ -82,6 +112,8 @@ struct Shared {
     /// Connections open now, so a drop can close them all.
     connections: Mutex<Vec<TcpStream>>,
     last_servo: Mutex<Option<Instant>>,
+    servo_log: Mutex<Vec<ServoRecord>>,
+    started: Instant,
     stop: AtomicBool,
 }
 
@@ -117,6 +149,8 @@ impl FakeController {
             options: Mutex::new(options),
             connections: Mutex::new(Vec::new()),
             last_servo: Mutex::new(None),
+            servo_log: Mutex::new(Vec::new()),
+            started: Instant::now(),
             stop: AtomicBool::new(false),
         });
         let threads = vec![
@@ -167,6 +201,11 @@ impl FakeController {
     /// The fake arm now.
     pub fn arm(&self) -> FakeArm {
         self.shared.arm().clone()
+    }
+
+    /// Every servo target received so far, in order.
+    pub fn servo_log(&self) -> Vec<ServoRecord> {
+        lock(&self.shared.servo_log).clone()
     }
 
     /// Replaces the faults to inject from now on.
@@ -438,11 +477,15 @@ fn servo(shared: &Shared, parameters: &[u8]) {
         arm.warning = 12;
         return;
     }
+    let target: [f32; 6] = std::array::from_fn(|k| values[k]);
+    lock(&shared.servo_log).push(ServoRecord {
+        t: (now - shared.started).as_secs_f64(),
+        pose: target,
+    });
     if !can_move(&arm) {
         return;
     }
     arm.servo_commands += 1;
-    let target: [f32; 6] = std::array::from_fn(|k| values[k]);
     let step = (0..3)
         .map(|k| (target[k] - arm.target[k]).powi(2))
         .sum::<f32>()

@@ -6,14 +6,16 @@
 use std::time::{Duration, Instant};
 
 use rig::{
-    ArmSide, ArmState, CameraFrame, PerArm, Rig, RigDescription, RigError, RigFault, RigState,
-    Robot, SafeCommand,
+    ArmSide, ArmState, CameraFrame, DeviceStatus, PerArm, Rig, RigDescription, RigError, RigFault,
+    RigState, Robot, SafeCommand,
 };
 
 use crate::arm::Lite6Arm;
 use crate::client::Lite6Error;
 use crate::rig_file::Lite6RigFile;
 
+/// How long an opened arm may take to send its first report.
+const FIRST_REPORT_TIMEOUT: Duration = Duration::from_secs(2);
 /// How long a clear may take to bring both arms up again.
 const CLEAR_TIMEOUT: Duration = Duration::from_secs(3);
 
@@ -41,12 +43,25 @@ impl ArmPair {
     }
 
     /// Starts both arms of a rig file (each one's start-up sequence; the first error is
-    /// returned, naming its controller).
+    /// returned, naming its controller) and waits for each one's first report, so the rig's
+    /// state can be read once it is open.
     pub fn open(file: &Lite6RigFile) -> Result<ArmPair, Lite6Error> {
         let arms = PerArm {
             left: Lite6Arm::start(file.arms.left.clone())?,
             right: Lite6Arm::start(file.arms.right.clone())?,
         };
+        let deadline = Instant::now() + FIRST_REPORT_TIMEOUT;
+        for side in ArmSide::BOTH {
+            while arms.get(side).state().is_err() {
+                if Instant::now() >= deadline {
+                    return Err(Lite6Error::NoReport {
+                        addr: file.arms.get(side).endpoint.report,
+                        timeout_ms: FIRST_REPORT_TIMEOUT.as_millis() as u64,
+                    });
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
         Ok(ArmPair::new(file.description.clone(), arms))
     }
 
@@ -128,6 +143,23 @@ impl Rig for ArmPair {
             .collect()
     }
 
+    fn devices(&self) -> Vec<DeviceStatus> {
+        ArmSide::BOTH
+            .into_iter()
+            .map(|side| {
+                let arm = self.arms.get(side);
+                let health = arm.health();
+                DeviceStatus {
+                    device: format!("{} arm", arm.name()),
+                    fault: health.fault.map(|fault| fault.detail),
+                    rate_hz: health.report_rate_hz,
+                    last_heard: health.report_age,
+                    reply_latency: health.reply_latency,
+                }
+            })
+            .collect()
+    }
+
     fn emergency_stop(&mut self) {
         for side in ArmSide::BOTH {
             self.arms.get(side).emergency_stop();
@@ -164,7 +196,7 @@ impl Rig for ArmPair {
 mod tests {
     use super::*;
     use crate::arm::ArmConfig;
-    use crate::fake::{FakeController, FakeOptions, FaultPlan};
+    use crate::fake::{FakeController, FakeOptions, FaultPlan, loopback_rig_file};
     use crate::frames::BasePose;
     use crate::protocol::MotionState;
     use rig::{ArmDescription, MotionLimits, WorkspaceBox};
@@ -240,25 +272,15 @@ mod tests {
     #[test]
     fn a_rig_file_opens_both_arms_on_their_controllers() {
         let fakes = [0, 1].map(|_| FakeController::loopback(FaultPlan::default()).unwrap());
-        let entry = |fake: &FakeController, x: f64, yaw: f64| {
-            format!(
-                "address = \"127.0.0.1\"\ncommand_port = {}\nreport_port = {}\n\
-                 base = {{ position = [{x}, 0.0, 0.0], yaw_deg = {yaw} }}\n\
-                 workspace = {{ min = [-0.5, -0.3, 0.0], max = [0.5, 0.3, 0.3] }}\n\
-                 limits = {{ max_speed = 0.2, max_acceleration = 2.0, max_yaw_rate = 1.0, max_gripper_rate = 4.0 }}\n",
-                fake.command_addr().port(),
-                fake.report_addr().port()
-            )
-        };
-        let text = format!(
-            "name = \"loopback\"\n[arms.left]\n{}[arms.right]\n{}",
-            entry(&fakes[0], -0.55, 0.0),
-            entry(&fakes[1], 0.55, 180.0)
-        );
+        let timeout = Duration::from_millis(300);
+        let text = loopback_rig_file(&fakes[0].endpoint(timeout), &fakes[1].endpoint(timeout));
         let file = Lite6RigFile::parse(std::path::Path::new("loopback.toml"), &text).unwrap();
         let mut pair = ArmPair::open(&file).unwrap();
-        wait_for_state(&mut pair);
-        let state = pair.read_state().unwrap();
+        let state = pair.read_state().expect("readable once open");
+        let devices = pair.devices();
+        assert_eq!(devices.len(), 2);
+        assert!(devices.iter().all(|d| d.fault.is_none()), "{devices:?}");
+        assert_eq!(devices[1].device, "right arm");
         // The fakes start at x = 87 mm in their base frames: inwards from each base.
         assert!((state.arms.left.pose.position[0] - (-0.55 + 0.087)).abs() < 1e-3);
         assert!((state.arms.right.pose.position[0] - (0.55 - 0.087)).abs() < 1e-3);

@@ -14,12 +14,17 @@ use crate::protocol::RealReport;
 /// How long the reader waits before reconnecting a dropped report connection.
 const RECONNECT_AFTER: Duration = Duration::from_millis(200);
 
-/// The newest report and when it arrived.
+/// The newest report, when it arrived, and how often reports arrive.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Received {
     pub report: RealReport,
     pub at: Instant,
+    /// Reports per second, smoothed over the last several; `None` after the first.
+    pub rate_hz: Option<f64>,
 }
+
+/// Weight of the newest interval in the smoothed report rate.
+const RATE_SMOOTHING: f64 = 0.1;
 
 /// Reads the report stream of one controller until dropped.
 pub struct ReportReader {
@@ -78,15 +83,29 @@ fn read_until_stopped(
         while !stop.load(Ordering::SeqCst) {
             match RealReport::read(&mut reader) {
                 Ok(report) => {
-                    let received = Received {
-                        report,
-                        at: Instant::now(),
-                    };
-                    *latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(received);
+                    let mut latest = latest.lock().unwrap_or_else(|e| e.into_inner());
+                    *latest = Some(received(report, latest.as_ref()));
                 }
                 Err(_) => break,
             }
         }
         std::thread::sleep(RECONNECT_AFTER);
+    }
+}
+
+/// A report that arrived now, after `previous`.
+fn received(report: RealReport, previous: Option<&Received>) -> Received {
+    let at = Instant::now();
+    let rate_hz = previous.map(|previous| {
+        let interval_hz = 1.0 / (at - previous.at).as_secs_f64().max(1e-6);
+        match previous.rate_hz {
+            Some(rate) => rate + RATE_SMOOTHING * (interval_hz - rate),
+            None => interval_hz,
+        }
+    });
+    Received {
+        report,
+        at,
+        rate_hz,
     }
 }

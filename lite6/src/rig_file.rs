@@ -71,6 +71,9 @@ struct RawFile {
     arms: RawArms,
     #[serde(default)]
     cameras: Vec<toml::Value>,
+    /// The headset-to-table mapping `crease teleop calibrate` writes; teleop reads it.
+    #[serde(default, rename = "calibration")]
+    _calibration: Option<toml::Table>,
 }
 
 #[derive(Deserialize)]
@@ -301,5 +304,11 @@ limits = { max_speed = 0.25, max_acceleration = 2.0, max_yaw_rate = 1.5, max_gri
         let cameras = format!("{FILE}\n[[cameras]]\nname = \"birdseye\"\n");
         let error = parse(&cameras).unwrap_err().to_string();
         assert!(error.contains("no V4L2 camera driver"), "{error}");
+    }
+
+    #[test]
+    fn a_file_with_the_headsets_calibration_still_loads() {
+        let calibrated = format!("{FILE}\n[calibration]\nscale = 1.0\n");
+        assert!(parse(&calibrated).is_ok());
     }
 }

@@ -37,6 +37,21 @@ impl std::fmt::Display for RigFault {
     }
 }
 
+/// One device of a rig (an arm controller, a camera) as the connection panel lists it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceStatus {
+    /// Which device, as faults name it (`left arm`).
+    pub device: String,
+    /// Why it is not working, with the hardware's code and meaning; `None` while it works.
+    pub fault: Option<String>,
+    /// How often it reports (an arm's state, a camera's frames), per second.
+    pub rate_hz: Option<f64>,
+    /// Age of the newest report or frame.
+    pub last_heard: Option<std::time::Duration>,
+    /// How long its last command took to be answered.
+    pub reply_latency: Option<std::time::Duration>,
+}
+
 /// The arms of a rig, commanded together so bimanual actions stay synchronised.
 pub trait Robot: Send {
     /// What this rig is.
@@ -80,6 +95,11 @@ pub trait Rig: Robot {
         Vec::new()
     }
 
+    /// Each device's connection, for the operator; none on a rig without devices of its own.
+    fn devices(&self) -> Vec<DeviceStatus> {
+        Vec::new()
+    }
+
     /// The e-stop was engaged: stop the hardware itself now (an arm controller's stop state),
     /// beyond the hold the safety filter commands.
     fn emergency_stop(&mut self) {}
@@ -118,6 +138,10 @@ impl<R: Rig + ?Sized> Rig for Box<R> {
 
     fn faults(&self) -> Vec<RigFault> {
         (**self).faults()
+    }
+
+    fn devices(&self) -> Vec<DeviceStatus> {
+        (**self).devices()
     }
 
     fn emergency_stop(&mut self) {

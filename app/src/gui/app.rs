@@ -12,13 +12,13 @@ use rig::ControlSource;
 
 use super::GuiArgs;
 use super::annotate::AnnotateTab;
-use super::live_rig::{self, RigChoice};
 use super::operate::OperateTab;
 use super::record::RecordTab;
 use super::retrain::RetrainTab;
 use super::service::{Request, RigService, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
+use crate::live_rig::{self, RigChoice};
 use crate::rerun_stream::RigStream;
 
 /// The e-stop key, shown on the button.
@@ -146,9 +146,18 @@ impl CreaseApp {
         });
     }
 
+    /// The clear button's label: clearing a hardware fault also re-runs the arms' start-up.
+    fn clear_label(&self) -> &'static str {
+        if self.snapshot.devices.iter().any(|d| d.fault.is_some()) {
+            "Clear fault  (Enter)"
+        } else {
+            "Clear e-stop  (Enter)"
+        }
+    }
+
     fn estop_button(&mut self, ui: &mut egui::Ui) {
         let latched = self.snapshot.estop.is_some();
-        if latched && ui.button("Clear e-stop  (Enter)").clicked() {
+        if latched && ui.button(self.clear_label()).clicked() {
             self.request(Request::ClearEStop);
         }
         let text = RichText::new(if latched {
@@ -283,7 +292,8 @@ impl CreaseApp {
                 .show(ui, |ui| {
                     ui.label(
                         RichText::new(format!(
-                            "E-STOP latched ({reason}): the arms hold. Make the workspace safe, then press \"Clear e-stop\" (Enter)."
+                            "E-STOP latched ({reason}): the arms hold. Make the workspace safe, then press \"{}\".",
+                            self.clear_label()
                         ))
                         .color(Color32::WHITE)
                         .strong(),
@@ -310,7 +320,11 @@ impl CreaseApp {
         {
             ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
-        let cameras_live = !self.snapshot.frames.is_empty() || self.snapshot.rig.is_none();
+        let cameras_live = self
+            .snapshot
+            .rig
+            .as_ref()
+            .is_none_or(|rig| rig.cameras.is_empty() || !self.snapshot.frames.is_empty());
         let Some(shot) = &mut self.screenshot else {
             return;
         };

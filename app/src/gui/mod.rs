@@ -8,7 +8,6 @@
 
 mod annotate;
 mod app;
-mod live_rig;
 mod operate;
 mod record;
 mod retrain;

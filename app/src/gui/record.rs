@@ -1,18 +1,20 @@
 //! The demonstrator's tab: live cameras and the scene view, the connection panel, the recording
 //! controls with their keys, and keyboard teleop of the rig.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use eframe::egui::{self, Color32, Key, RichText, Vec2};
 use recorder::EpisodeSource;
+use rig::task::TaskKey;
 use teleop::calibration::CalibrationProcedure;
 use teleop::clutch::ClutchConfig;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 
 use super::app::{CreaseApp, format_duration};
-use super::live_rig::{self, RigChoice};
 use super::service::{ControlMode, RecordingPlan, Request};
 use super::views;
+use crate::live_rig::{self, RigChoice};
 
 /// Recording keys, shown on the buttons.
 /// Chosen apart from the keyboard teleop keys (WASD, R/F, Q/E, G, Space, Tab, Enter, Esc).
@@ -44,7 +46,10 @@ pub struct RecordTab {
     quest_error: Option<String>,
     /// The guided calibration of the Quest frame, while it runs.
     calibrating: Option<CalibrationProcedure>,
+    /// The rig file field of the connection panel.
     hardware_config: String,
+    /// "Real rig" is chosen but not connected yet: the simulated rig runs until Connect.
+    choosing_hardware: bool,
 }
 
 /// Draws the tab.
@@ -73,91 +78,34 @@ pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
 fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
     ui.heading("Rig");
     let simulated = matches!(app.settings.rig, RigChoice::Simulated { .. });
+    let hardware = !simulated || app.record.choosing_hardware;
     ui.horizontal(|ui| {
-        if ui.radio(simulated, "Simulated rig").clicked() && !simulated {
-            let choice = RigChoice::default();
-            app.settings.rig = choice.clone();
-            app.request(Request::Reopen(choice));
+        if ui.radio(!hardware, "Simulated rig").clicked() && hardware {
+            app.record.choosing_hardware = false;
+            if !simulated {
+                reopen(app, RigChoice::default().with_task(app.settings.rig.task()));
+            }
         }
-        if ui.radio(!simulated, "Real rig").clicked() && simulated {
-            app.record.hardware_config = "rig.toml".into();
+        if ui.radio(hardware, "Real rig").clicked() && !hardware {
+            app.record.choosing_hardware = true;
         }
     });
-    if let RigChoice::Simulated {
-        garment,
-        preference,
-        seed,
-    } = app.settings.rig.clone()
-    {
-        let mut chosen = (garment.clone(), preference.clone());
-        egui::ComboBox::from_label("Garment")
-            .selected_text(&chosen.0)
-            .show_ui(ui, |ui| {
-                for (name, prefs) in &app.tasks {
-                    if ui.selectable_label(*name == chosen.0, name).clicked() {
-                        chosen = (
-                            name.clone(),
-                            prefs.first().map(|p| p.0.clone()).unwrap_or_default(),
-                        );
-                    }
-                }
-            });
-        let prefs = app
-            .tasks
-            .iter()
-            .find(|(g, _)| *g == chosen.0)
-            .map(|(_, p)| p.clone())
-            .unwrap_or_default();
-        let described = |name: &str| {
-            prefs
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(n, d)| format!("{n}: {d}"))
-                .unwrap_or_else(|| name.to_string())
-        };
-        egui::ComboBox::from_label("Preference demonstrated")
-            .selected_text(described(&chosen.1))
-            .width(220.0)
-            .show_ui(ui, |ui| {
-                for (name, description) in &prefs {
-                    if ui
-                        .selectable_label(*name == chosen.1, format!("{name}: {description}"))
-                        .clicked()
-                    {
-                        chosen.1 = name.clone();
-                    }
-                }
-            });
-        let task = rig::task::TaskKey::new(&chosen.0, &chosen.1);
-        if chosen != (garment, preference) {
-            let choice = RigChoice::Simulated {
-                garment: chosen.0,
-                preference: chosen.1,
-                seed,
-            };
-            app.settings.rig = choice.clone();
-            app.request(Request::Reopen(choice));
-            app.record.phase = Phase::Ready;
-        }
-        ui.label(format!("Task: {task} · episode seed {seed}"));
-    } else {
-        if let RigChoice::Hardware { config } = &app.settings.rig
-            && app.record.hardware_config.is_empty()
-        {
-            // The file the rig was opened from (`--rig`, or remembered), not an empty field.
-            app.record.hardware_config = config.display().to_string();
-        }
-        views::text_field(ui, "Rig configuration", &mut app.record.hardware_config);
-        if ui.button("Connect").clicked() {
-            let choice = RigChoice::Hardware {
-                config: app.record.hardware_config.clone().into(),
-            };
-            app.settings.rig = choice.clone();
-            app.request(Request::Reopen(choice));
-        }
+    if let Some(task) = task_selector(app, ui) {
+        reopen(app, app.settings.rig.with_task(task));
     }
+    match &app.settings.rig {
+        RigChoice::Simulated { seed, .. } if !hardware => {
+            ui.label(format!(
+                "Task: {} · episode seed {seed}",
+                app.settings.rig.task()
+            ));
+        }
+        RigChoice::Simulated { .. } => rig_file_field(app, ui, "rig.toml".into()),
+        RigChoice::Hardware { config, .. } => rig_file_field(app, ui, config.clone()),
+    }
+    devices_grid(app, ui);
     let snapshot = app.snapshot.clone();
-    if let Some(rig) = &snapshot.rig {
+    if let Some(rig) = snapshot.rig.as_ref().filter(|r| !r.cameras.is_empty()) {
         egui::Grid::new("cameras").striped(true).show(ui, |ui| {
             ui.label(RichText::new("camera").strong());
             ui.label(RichText::new("size").strong());
@@ -176,6 +124,8 @@ fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 ui.end_row();
             }
         });
+    }
+    if snapshot.rig.is_some() {
         ui.label(format!("Control loop {:.1} Hz", snapshot.loop_hz));
     }
     let mut text = app.settings.dataset.display().to_string();
@@ -183,6 +133,103 @@ fn connection_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         app.settings.dataset = text.into();
     }
     views::text_field(ui, "Operator", &mut app.settings.operator);
+}
+
+/// The garment and preference selectors; the task newly chosen, if one was.
+fn task_selector(app: &CreaseApp, ui: &mut egui::Ui) -> Option<TaskKey> {
+    let current = app.settings.rig.task();
+    let mut chosen = (current.garment.clone(), current.preference.clone());
+    egui::ComboBox::from_label("Garment")
+        .selected_text(&chosen.0)
+        .show_ui(ui, |ui| {
+            for (name, prefs) in &app.tasks {
+                if ui.selectable_label(*name == chosen.0, name).clicked() {
+                    chosen = (
+                        name.clone(),
+                        prefs.first().map(|p| p.0.clone()).unwrap_or_default(),
+                    );
+                }
+            }
+        });
+    let prefs = app
+        .tasks
+        .iter()
+        .find(|(g, _)| *g == chosen.0)
+        .map(|(_, p)| p.clone())
+        .unwrap_or_default();
+    let described = |name: &str| {
+        prefs
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(n, d)| format!("{n}: {d}"))
+            .unwrap_or_else(|| name.to_string())
+    };
+    egui::ComboBox::from_label("Preference demonstrated")
+        .selected_text(described(&chosen.1))
+        .width(220.0)
+        .show_ui(ui, |ui| {
+            for (name, description) in &prefs {
+                if ui
+                    .selectable_label(*name == chosen.1, format!("{name}: {description}"))
+                    .clicked()
+                {
+                    chosen.1 = name.clone();
+                }
+            }
+        });
+    let task = TaskKey::new(&chosen.0, &chosen.1);
+    (task != current).then_some(task)
+}
+
+/// The rig file to connect to (the one open, else `default`), and Connect.
+fn rig_file_field(app: &mut CreaseApp, ui: &mut egui::Ui, default: PathBuf) {
+    if app.record.hardware_config.is_empty() {
+        app.record.hardware_config = default.display().to_string();
+    }
+    views::text_field(ui, "Rig file", &mut app.record.hardware_config);
+    if ui.button("Connect").clicked() {
+        app.record.choosing_hardware = false;
+        let choice = RigChoice::Hardware {
+            config: app.record.hardware_config.clone().into(),
+            task: app.settings.rig.task(),
+        };
+        reopen(app, choice);
+    }
+}
+
+/// Each of the rig's devices: working or its fault, how often it reports, how fresh.
+fn devices_grid(app: &CreaseApp, ui: &mut egui::Ui) {
+    let devices = &app.snapshot.devices;
+    if devices.is_empty() {
+        return;
+    }
+    let millis = |d: Option<std::time::Duration>| {
+        d.map_or("-".into(), |d| format!("{:.0} ms", d.as_secs_f64() * 1e3))
+    };
+    egui::Grid::new("devices").striped(true).show(ui, |ui| {
+        for heading in ["device", "state", "rate", "last heard", "reply"] {
+            ui.label(RichText::new(heading).strong());
+        }
+        ui.end_row();
+        for device in devices {
+            ui.label(&device.device);
+            match &device.fault {
+                None => ui.label(RichText::new("connected").color(Color32::GREEN)),
+                Some(fault) => ui.label(RichText::new(fault).color(Color32::RED)),
+            };
+            ui.label(device.rate_hz.map_or("-".into(), |r| format!("{r:.0} Hz")));
+            ui.label(millis(device.last_heard));
+            ui.label(millis(device.reply_latency));
+            ui.end_row();
+        }
+    });
+}
+
+/// Opens `choice` in place of the rig open now.
+fn reopen(app: &mut CreaseApp, choice: RigChoice) {
+    app.settings.rig = choice.clone();
+    app.request(Request::Reopen(choice));
+    app.record.phase = Phase::Ready;
 }
 
 fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
@@ -666,7 +713,15 @@ pub(super) fn camera_grid(app: &mut CreaseApp, ui: &mut egui::Ui) {
                     views::show_image(ui, &texture, scene_size, "scene (bird's eye)");
                 views::draw_arms(ui.painter(), rect, scale, &snapshot);
             }
-            None => views::no_image(ui, scene_size, "waiting for the rig…"),
+            None => {
+                let cameraless = snapshot.rig.as_ref().is_some_and(|r| r.cameras.is_empty());
+                let text = if cameraless {
+                    "this rig has no cameras: the arms' state is on the left"
+                } else {
+                    "waiting for the rig…"
+                };
+                views::no_image(ui, scene_size, text);
+            }
         }
         ui.vertical(|ui| {
             let tile = Vec2::splat(column_width - 8.0);

@@ -18,11 +18,12 @@ use policy::Precision;
 use policy::loss::Method;
 use policy::train::Progress;
 use recorder::Catalog;
+use rig::task::TaskKey;
 
 use super::app::{CreaseApp, control_badge};
-use super::live_rig::RigChoice;
 use super::operate::{self, Purpose};
 use super::record;
+use crate::live_rig::RigChoice;
 use workflows::evaluate::{self, EvalPlan};
 use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 
@@ -184,14 +185,11 @@ impl Job {
     }
 }
 
-/// The garment and preference the tab trains for: the simulated task's, else none.
-fn task_of(app: &CreaseApp) -> Option<(String, String)> {
+/// The garment and preference the tab evaluates in the simulator: the simulated rig's task;
+/// none on a real rig, whose policies the simulator cannot run.
+fn simulated_task(app: &CreaseApp) -> Option<TaskKey> {
     match &app.settings.rig {
-        RigChoice::Simulated {
-            garment,
-            preference,
-            ..
-        } => Some((garment.clone(), preference.clone())),
+        RigChoice::Simulated { .. } => Some(app.settings.rig.task()),
         RigChoice::Hardware { .. } => None,
     }
 }
@@ -229,10 +227,11 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         let (text, color) = control_badge(&app.snapshot);
         ui.label(RichText::new(text).strong().color(color));
     }
-    let Some((garment, preference)) = task_of(app) else {
-        ui.label("Retraining from the window needs the simulated rig's task; use `crease train`.");
-        return;
-    };
+    // The task on the table, the simulator's or the one chosen for the real rig.
+    let TaskKey {
+        garment,
+        preference,
+    } = app.settings.rig.task();
     let running = app.retrain.job.as_ref().is_some_and(|j| !j.finished());
     ui.add_enabled_ui(!running, |ui| {
         egui::Grid::new("retrain_options").show(ui, |ui| {
@@ -526,7 +525,11 @@ fn deploy_buttons(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
 
 /// Evaluate the picked checkpoint in the simulator; the score lands in the checkpoint list.
 fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
-    let Some((garment, preference)) = task_of(app) else {
+    let Some(TaskKey {
+        garment,
+        preference,
+    }) = simulated_task(app)
+    else {
         return;
     };
     let busy = app

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use super::live_rig::RigChoice;
+use crate::live_rig::RigChoice;
 
 /// The storage key.
 const KEY: &str = "crease.settings";

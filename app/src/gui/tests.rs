@@ -684,3 +684,133 @@ fn the_checkpoint_folder_defaults_to_one_inside_the_dataset() {
         dataset.join("checkpoints").display().to_string()
     );
 }
+
+/// Two fake Lite6 controllers on loopback and a rig file for them in `dir`.
+fn fake_arms(dir: &Path) -> (rig::PerArm<lite6::fake::FakeController>, std::path::PathBuf) {
+    use lite6::fake::{FakeController, FaultPlan, loopback_rig_file};
+    let fake = || FakeController::loopback(FaultPlan::default()).unwrap();
+    let fakes = rig::PerArm {
+        left: fake(),
+        right: fake(),
+    };
+    let timeout = Duration::from_millis(300);
+    let text = loopback_rig_file(
+        &fakes.left.endpoint(timeout),
+        &fakes.right.endpoint(timeout),
+    );
+    let file = dir.join("loopback.toml");
+    std::fs::write(&file, text).unwrap();
+    (fakes, file)
+}
+
+#[test]
+fn a_fault_on_a_real_arm_is_shown_with_its_code_and_cleared_from_the_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let (fakes, file) = fake_arms(dir.path());
+    let args = GuiArgs {
+        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        dataset: Some(dir.path().join("dataset")),
+        ..GuiArgs::default()
+    };
+    let mut harness = Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    let connected = |app: &CreaseApp| {
+        let devices = &app.snapshot().devices;
+        devices.len() == 2 && devices.iter().all(|d| d.fault.is_none())
+    };
+    step_until(&mut harness, "both arms are connected", connected);
+    assert_eq!(harness.query_all_by_label("connected").count(), 2);
+
+    fakes.right.raise_error(31);
+    step_until(&mut harness, "the fault latches the e-stop", |app| {
+        app.snapshot().estop.is_some()
+    });
+    let estop = harness.state().snapshot().estop.clone().unwrap();
+    assert!(
+        estop.contains("right arm") && estop.contains("C31"),
+        "{estop}"
+    );
+    assert_eq!(
+        harness.query_all_by_label_contains("C31").count(),
+        2,
+        "the e-stop banner and the device list show the code"
+    );
+    harness.get_by_label("Clear fault  (Enter)").click();
+    step_until(&mut harness, "the fault clears", |app| {
+        app.snapshot().estop.is_none() && connected(app)
+    });
+    assert_eq!(fakes.right.arm().error, 0, "the clear re-ran the start-up");
+
+    // The e-stop key stops both controllers.
+    harness.key_press(egui::Key::Escape);
+    step_until(&mut harness, "the e-stop latches", |app| {
+        app.snapshot().estop.is_some()
+    });
+    run_for(&mut harness, 0.1);
+    for side in rig::ArmSide::BOTH {
+        assert_eq!(
+            fakes.get(side).arm().state,
+            lite6::protocol::MotionState::Stopped,
+            "{side}"
+        );
+    }
+}
+
+#[test]
+fn a_keyboard_demonstration_on_real_arms_is_recorded_for_the_task_chosen_in_the_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let (fakes, file) = fake_arms(dir.path());
+    let dataset = dir.path().join("dataset");
+    let args = GuiArgs {
+        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        dataset: Some(dataset.clone()),
+        ..GuiArgs::default()
+    };
+    let mut harness = Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    step_until(&mut harness, "the arms are open", |app| {
+        app.snapshot().devices.len() == 2
+    });
+    harness.get_by_label("Garment").click();
+    run_for(&mut harness, 0.1);
+    harness.get_by_label("tshirt").click();
+    step_until(&mut harness, "the arms are open for the t-shirt", |app| {
+        app.snapshot()
+            .task
+            .as_ref()
+            .is_some_and(|t| t.garment == "tshirt")
+            && app.snapshot().devices.len() == 2
+    });
+    harness.get_by_label("Keyboard teleop").click();
+    harness.step();
+    let before = fakes.right.arm().pose;
+    harness.key_press(egui::Key::B);
+    step_until(&mut harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    harness.key_down(egui::Key::W);
+    run_for(&mut harness, 0.6);
+    harness.key_up(egui::Key::W);
+    harness.key_press(egui::Key::K);
+    step_until(&mut harness, "the take is kept", |app| {
+        app.snapshot().last_episode.is_some()
+    });
+    let after = fakes.right.arm().pose;
+    let moved = (0..3)
+        .map(|k| (after[k] - before[k]).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    assert!(moved > 10.0, "the right arm moved {moved} mm");
+    let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
+    let rows = catalog.episodes().unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(
+        (rows[0].garment.as_str(), rows[0].preference.as_deref()),
+        ("tshirt", Some("pref_1"))
+    );
+    let reader = EpisodeReader::open(dataset.join(&rows[0].file)).unwrap();
+    assert_eq!(reader.meta().rig.arms.right.model, "lite6");
+    assert_eq!(reader.meta().task, "tshirt/pref_1");
+}

@@ -18,7 +18,9 @@ use policy::executor::{ObservationBuilder, check_fits};
 use policy::runner::PolicyRunner;
 use policy::{DiffusionPolicy, PolicyConfig, Precision};
 use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
-use rig::{ArmSide, CameraFrame, ControlSource, RigCommand, RigDescription, RigState, Robot};
+use rig::{
+    ArmSide, CameraFrame, ControlSource, DeviceStatus, RigCommand, RigDescription, RigState, Robot,
+};
 use serde::{Deserialize, Serialize};
 use teleop::arbiter::{Operator, PolicySource};
 use teleop::calibration::Calibration;
@@ -31,7 +33,7 @@ use teleop::slot::LatestSlot;
 use teleop::supervisor::ScriptedOperator;
 
 use self::sources::{RunnerSource, SharedRunner, WindowExpert, WindowRig};
-use super::live_rig::{self, LiveRig, RigChoice, TaskInfo};
+use crate::live_rig::{self, LiveRig, RigChoice, TaskInfo};
 use crate::rerun_stream::RigStream;
 use workflows::episode_sink::{EpisodeSink, close_open_takeover};
 
@@ -224,6 +226,8 @@ pub struct Snapshot {
     pub chunk_in_scene: Vec<(ArmSide, Vec<[f32; 2]>)>,
     /// Measured control ticks per second.
     pub loop_hz: f64,
+    /// Each of the rig's devices (a real rig's arms), with its fault, rate and freshness.
+    pub devices: Vec<DeviceStatus>,
     pub score: Option<f64>,
     /// How the simulated episode on the table ended, once it has.
     pub episode_end: Option<EpisodeEnd>,
@@ -256,6 +260,7 @@ impl Snapshot {
             targets_in_scene: Vec::new(),
             chunk_in_scene: Vec::new(),
             loop_hz: 0.0,
+            devices: Vec::new(),
             score: None,
             episode_end: None,
             recording: None,
@@ -386,7 +391,7 @@ impl Loop {
 
     fn open(&mut self, choice: &RigChoice) {
         self.finish_recording(true);
-        match live_rig::open(choice) {
+        match live_rig::open(choice, None) {
             Ok(rig) => {
                 self.camera_times = vec![VecDeque::new(); rig.description().cameras.len()];
                 match &mut self.control {
@@ -993,6 +998,7 @@ impl Loop {
             },
             chunk_in_scene: self.chunk_in_scene(rig),
             loop_hz: rate_of(&self.tick_times),
+            devices: rig.map(|r| r.devices()).unwrap_or_default(),
             score: rig.and_then(|r| r.score()),
             episode_end: rig.and_then(EpisodeEnd::of),
             recording: self.recording.clone(),

@@ -10,7 +10,7 @@ use rig::RigCommand;
 use rig::task::Demonstrator;
 use teleop::arbiter::{PolicySource, SourceError, TickContext};
 
-use super::super::live_rig::LiveRig;
+use crate::live_rig::LiveRig;
 
 /// The rig the window's control loop drives: whichever was opened.
 pub type WindowRig = Box<dyn LiveRig>;

@@ -195,6 +195,7 @@ fn reopening_the_rig_keeps_the_estop_latched_even_through_a_rig_that_fails_to_op
     holds_still_and_latched(&service, 0.3);
     service.send(Request::Reopen(RigChoice::Hardware {
         config: "no-such-rig.toml".into(),
+        task: rig::task::TaskKey::new("tshirt", "pref_1"),
     }));
     wait_for(&service, "the failed open", |s| s.rig.is_none());
     assert!(service.latest().0.estop.is_some());
@@ -342,7 +343,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     };
     let runner = PolicyRunner::start(policy, options, false);
     let source = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
-    let rig = live_rig::open(&RigChoice::default()).unwrap();
+    let rig = live_rig::open(&RigChoice::default(), None).unwrap();
     // On a stepped clock, waiting for the first chunk after the first tick (as simulated time
     // stands still) makes the comparison independent of how fast this machine infers.
     let config = LoopConfig {

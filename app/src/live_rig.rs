@@ -1,10 +1,17 @@
-//! The rig the window drives: the simulated rig now, hardware once drivers exist. The rig
-//! service's control loop drives it on its own thread; nothing here runs on the GUI thread.
+//! The rig a session drives, opened one way for the window and `crease teleop`: the simulated
+//! rig on a task, or a rig file's Lite6 arms with the task the operator chose for them. The
+//! control loop drives it on its own thread; nothing here runs on the GUI thread.
 
-use anyhow::{Context as _, bail};
+use anyhow::Context as _;
+use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use rig::{CameraFrame, Rig};
+use lite6::{ArmPair, Lite6RigFile};
+use rig::task::TaskKey;
+use rig::{
+    CameraFrame, DeviceStatus, Rig, RigDescription, RigError, RigFault, RigState, Robot,
+    SafeCommand,
+};
 use serde::{Deserialize, Serialize};
 use sim::driver::SimDriver;
 
@@ -22,8 +29,46 @@ pub enum RigChoice {
         preference: String,
         seed: u64,
     },
-    /// Real arms and cameras described by a rig configuration file.
-    Hardware { config: std::path::PathBuf },
+    /// Real arms and cameras described by a rig file, and the garment and preference being
+    /// demonstrated on them (a real rig has no task of its own).
+    Hardware {
+        config: PathBuf,
+        #[serde(default = "default_task")]
+        task: TaskKey,
+    },
+}
+
+fn default_task() -> TaskKey {
+    TaskKey::new("trousers", "pref_1")
+}
+
+impl RigChoice {
+    /// The garment and preference on the table.
+    pub fn task(&self) -> TaskKey {
+        match self {
+            RigChoice::Simulated {
+                garment,
+                preference,
+                ..
+            } => TaskKey::new(garment, preference),
+            RigChoice::Hardware { task, .. } => task.clone(),
+        }
+    }
+
+    /// The same rig on another task.
+    pub fn with_task(&self, task: TaskKey) -> RigChoice {
+        match self {
+            RigChoice::Simulated { seed, .. } => RigChoice::Simulated {
+                garment: task.garment,
+                preference: task.preference,
+                seed: *seed,
+            },
+            RigChoice::Hardware { config, .. } => RigChoice::Hardware {
+                config: config.clone(),
+                task,
+            },
+        }
+    }
 }
 
 impl From<RigSpec> for RigChoice {
@@ -35,7 +80,10 @@ impl From<RigSpec> for RigChoice {
                 preference: task.preference,
                 seed: 0,
             },
-            RigSpec::File(config) => RigChoice::Hardware { config },
+            RigSpec::File(config) => RigChoice::Hardware {
+                config,
+                task: default_task(),
+            },
         }
     }
 }
@@ -43,8 +91,8 @@ impl From<RigSpec> for RigChoice {
 impl Default for RigChoice {
     fn default() -> Self {
         RigChoice::Simulated {
-            garment: "trousers".into(),
-            preference: "pref_1".into(),
+            garment: default_task().garment,
+            preference: default_task().preference,
             seed: 0,
         }
     }
@@ -79,25 +127,20 @@ pub struct TaskInfo {
     pub bimanual: bool,
 }
 
-/// Opens the chosen rig.
-pub fn open(choice: &RigChoice) -> anyhow::Result<Box<dyn LiveRig>> {
+/// Opens the chosen rig, its garments from `assets` (default: the built-in ones or
+/// `CREASE_ASSETS`).
+pub fn open(choice: &RigChoice, assets: Option<&Path>) -> anyhow::Result<Box<dyn LiveRig>> {
+    let library = sim::TaskLibrary::load(assets).context("loading the garments")?;
     match choice {
         RigChoice::Simulated {
             garment,
             preference,
             seed,
-        } => Ok(Box::new(open_simulated(garment, preference, *seed)?)),
-        RigChoice::Hardware { config } => {
-            // A bad file is named with its field first; a good one is still refused, for now.
-            let file = lite6::Lite6RigFile::load(config)?;
-            bail!(
-                "{}: a rig of two Lite6 arms ({} and {}), which the window does not drive yet \
-                 (the Lite6 driver is in this build, its place in the window is not). Choose \
-                 \"Simulated rig\" in the connection panel.",
-                config.display(),
-                file.arms.left.endpoint.command,
-                file.arms.right.endpoint.command
-            )
+        } => Ok(Box::new(open_simulated(
+            &library, garment, preference, *seed,
+        )?)),
+        RigChoice::Hardware { config, task } => {
+            Ok(Box::new(HardwareRig::open(config, &library, task)?))
         }
     }
 }
@@ -107,7 +150,7 @@ pub type GarmentChoice = (String, Vec<(String, String)>);
 
 /// The garments and preferences the simulator offers, for the selectors.
 pub fn simulated_tasks() -> anyhow::Result<Vec<GarmentChoice>> {
-    let assets = load_assets()?;
+    let assets = sim::TaskLibrary::load_default().context("loading the garments")?;
     Ok(assets
         .garments
         .iter()
@@ -122,13 +165,14 @@ pub fn simulated_tasks() -> anyhow::Result<Vec<GarmentChoice>> {
         .collect())
 }
 
-fn load_assets() -> anyhow::Result<sim::TaskLibrary> {
-    sim::TaskLibrary::load_default().context("loading the simulator's garments")
-}
-
 /// Opens the simulated rig on one task.
-fn open_simulated(garment: &str, preference: &str, seed: u64) -> anyhow::Result<SimDriver> {
-    let task = load_assets()?
+fn open_simulated(
+    library: &sim::TaskLibrary,
+    garment: &str,
+    preference: &str,
+    seed: u64,
+) -> anyhow::Result<SimDriver> {
+    let task = library
         .task(garment, preference)
         .with_context(|| format!("choosing the simulated task {garment}/{preference}"))?;
     Ok(SimDriver::new(sim::SimRig::new(
@@ -136,6 +180,101 @@ fn open_simulated(garment: &str, preference: &str, seed: u64) -> anyhow::Result<
         seed,
         sim::SimOptions::default(),
     )))
+}
+
+/// A rig file's Lite6 arms, with the task the operator chose for them.
+pub struct HardwareRig {
+    arms: ArmPair,
+    task: TaskInfo,
+}
+
+impl HardwareRig {
+    /// Validates the rig file and the task, then runs both arms' start-up sequences.
+    pub fn open(
+        config: &Path,
+        library: &sim::TaskLibrary,
+        task: &TaskKey,
+    ) -> anyhow::Result<HardwareRig> {
+        let file = Lite6RigFile::load(config)?;
+        let chosen = library
+            .task(&task.garment, &task.preference)
+            .with_context(|| format!("choosing the task {task} for {}", config.display()))?;
+        let task = TaskInfo {
+            garment: chosen.garment.name.clone(),
+            preference: chosen.pref().name.clone(),
+            preference_description: chosen.pref().description.clone(),
+            seed: None,
+            bimanual: chosen.garment.is_bimanual(),
+        };
+        let arms = ArmPair::open(&file)
+            .with_context(|| format!("{}: starting the arms", config.display()))?;
+        Ok(HardwareRig { arms, task })
+    }
+}
+
+impl Robot for HardwareRig {
+    fn description(&self) -> &RigDescription {
+        self.arms.description()
+    }
+
+    fn read_state(&mut self) -> Result<RigState, RigError> {
+        self.arms.read_state()
+    }
+
+    fn send(&mut self, command: &SafeCommand) -> Result<(), RigError> {
+        self.arms.send(command)
+    }
+}
+
+impl Rig for HardwareRig {
+    fn advance(&mut self, dt_s: f64) {
+        self.arms.advance(dt_s)
+    }
+
+    fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
+        self.arms.capture()
+    }
+
+    fn faults(&self) -> Vec<RigFault> {
+        self.arms.faults()
+    }
+
+    fn devices(&self) -> Vec<DeviceStatus> {
+        self.arms.devices()
+    }
+
+    fn emergency_stop(&mut self) {
+        self.arms.emergency_stop()
+    }
+
+    fn clear_faults(&mut self) -> Result<(), RigError> {
+        self.arms.clear_faults()
+    }
+}
+
+impl LiveRig for HardwareRig {
+    fn scene_view(&mut self) -> Option<CameraFrame> {
+        None
+    }
+
+    fn project_to_scene(&self, _point: [f64; 3]) -> Option<[f32; 2]> {
+        None
+    }
+
+    fn sim(&self) -> Option<&SimDriver> {
+        None
+    }
+
+    fn task(&self) -> TaskInfo {
+        self.task.clone()
+    }
+
+    fn score(&self) -> Option<f64> {
+        None
+    }
+
+    /// The operator lays out the next garment by hand.
+    fn reset(&mut self, _seed: u64) {}
 }
 
 /// The scene view's camera, for rendering it and drawing rig-frame points over it.
@@ -206,7 +345,7 @@ pub fn calibration(
 ) -> teleop::calibration::Calibration {
     match (measured, choice) {
         (Some(calibration), _) => calibration,
-        (None, RigChoice::Hardware { config }) => {
+        (None, RigChoice::Hardware { config, .. }) => {
             teleop::calibration::Calibration::load(config).unwrap_or_default()
         }
         (None, RigChoice::Simulated { .. }) => teleop::calibration::Calibration::default(),
