@@ -160,3 +160,81 @@ fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
         assert!(largest <= max_step + 1e-4, "a {largest} m servo step");
     }
 }
+
+/// Two `crease fake-lite6` processes for 30 s (the right one with `right_extra` arguments) and
+/// a rig file for them in `dir`.
+fn spawn_fake_pair(dir: &Path, right_extra: &[&str]) -> ([Child; 2], std::path::PathBuf) {
+    let (left, left_at) = spawn_fake(&["--duration", "30"]);
+    let right_args: Vec<&str> = ["--duration", "30"]
+        .iter()
+        .chain(right_extra)
+        .copied()
+        .collect();
+    let (right, right_at) = spawn_fake(&right_args);
+    let rig = dir.join("loopback.toml");
+    std::fs::write(&rig, lite6::fake::loopback_rig_file(&left_at, &right_at)).unwrap();
+    ([left, right], rig)
+}
+
+/// Runs `crease ARGS` and parses its JSON output; the exit status too.
+fn crease_json(args: &[&std::ffi::OsStr]) -> (bool, serde_json::Value) {
+    let out = Command::new(CREASE).args(args).output().unwrap();
+    let json = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    (out.status.success(), json)
+}
+
+#[test]
+fn rig_check_reads_and_jogs_both_fakes_and_rig_bench_measures_the_streaming() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut fakes, rig) = spawn_fake_pair(dir.path(), &[]);
+    let (ok, check) = crease_json(&[
+        "rig".as_ref(),
+        "check".as_ref(),
+        rig.as_os_str(),
+        "--jog".as_ref(),
+        "--json".as_ref(),
+    ]);
+    assert!(ok, "{check}");
+    for arm in check["arms"].as_array().unwrap() {
+        assert_eq!(arm["problem"], serde_json::Value::Null, "{arm}");
+        let out = arm["jog"]["out_m"].as_f64().unwrap();
+        assert!((0.008..0.012).contains(&out), "{arm}");
+    }
+    let (ok, bench) = crease_json(&[
+        "rig".as_ref(),
+        "bench".as_ref(),
+        "--rig".as_ref(),
+        rig.as_os_str(),
+        "--duration".as_ref(),
+        "1".as_ref(),
+        "--json".as_ref(),
+    ]);
+    assert!(ok, "{bench}");
+    for arm in bench["arms"].as_array().unwrap() {
+        assert!(arm["commands_per_s"].as_f64().unwrap() > 60.0, "{arm}");
+        assert!(arm["largest_step_m"].as_f64().unwrap() <= arm["step_limit_m"].as_f64().unwrap());
+    }
+    for fake in &mut fakes {
+        let _ = (fake.kill(), fake.wait());
+    }
+}
+
+#[test]
+fn rig_check_names_a_controller_that_is_not_a_lite6_and_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut fakes, rig) = spawn_fake_pair(dir.path(), &["--version", "6,2,UF1200,AC1300,v1.9.0"]);
+    let (ok, check) = crease_json(&[
+        "rig".as_ref(),
+        "check".as_ref(),
+        rig.as_os_str(),
+        "--json".as_ref(),
+    ]);
+    assert!(!ok, "a rig with a device not ready fails the check");
+    assert_eq!(check["arms"][0]["problem"], serde_json::Value::Null);
+    let problem = check["arms"][1]["problem"].as_str().unwrap();
+    assert!(problem.contains("not a Lite6 or an xArm"), "{problem}");
+    for fake in &mut fakes {
+        let _ = (fake.kill(), fake.wait());
+    }
+}

@@ -10,6 +10,7 @@ mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;
 mod rerun_stream;
+mod rig_cli;
 mod rig_spec;
 mod rollout_cli;
 mod sim_cli;
@@ -52,7 +53,7 @@ enum Command {
     /// List, inspect, label and recover the episodes of a dataset.
     #[command(subcommand)]
     Dataset(dataset_cli::DatasetCommand),
-    /// Headless teleop of the simulated rig from a Quest2ROS headset; `teleop bench` measures it.
+    /// Headless teleop of a rig from a Quest2ROS headset; `teleop bench` measures it.
     Teleop(teleop_cli::TeleopArgs),
     /// A stand-in Quest headset that plays a controller script into a teleop endpoint.
     QuestSim(quest_sim_cli::QuestSimArgs),
@@ -60,6 +61,9 @@ enum Command {
     Rollout(rollout_cli::RolloutArgs),
     /// A fake Lite6 controller on the network, for demos and driver work without an arm.
     FakeLite6(fake_lite6_cli::FakeLite6Args),
+    /// Check a real rig's devices (`rig check FILE`), or benchmark its streaming.
+    #[command(subcommand)]
+    Rig(rig_cli::RigCommand),
 }
 
 fn main() -> ExitCode {
@@ -88,6 +92,7 @@ fn main() -> ExitCode {
         Some(Command::QuestSim(args)) => quest_sim_cli::run(args),
         Some(Command::Rollout(args)) => rollout_cli::run(args),
         Some(Command::FakeLite6(args)) => fake_lite6_cli::run(args),
+        Some(Command::Rig(command)) => rig_cli::run(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@
 //! runs the start-up sequence again; a dropped connection is reconnected in the background, and
 //! nothing is queued meanwhile: the arm streams the newest target once it is cleared.
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -72,6 +73,20 @@ pub struct ArmHealth {
     pub reply_latency: Option<Duration>,
 }
 
+/// What the streaming has sent, for `crease rig bench`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StreamStats {
+    /// Servo targets sent and answered.
+    pub commands: u64,
+    /// The longest distance between two consecutive servo targets, metres.
+    pub largest_step_m: f64,
+    /// Reply times of the most recent servo commands (up to [`LATENCIES_KEPT`]).
+    pub reply_latencies: VecDeque<Duration>,
+}
+
+/// How many recent reply times [`StreamStats`] keeps.
+pub const LATENCIES_KEPT: usize = 4096;
+
 /// A Lite6 arm streaming servo targets on a thread of its own.
 pub struct Lite6Arm {
     config: ArmConfig,
@@ -97,6 +112,7 @@ struct Status {
     measured: Option<(EePose, Instant)>,
     report_rate_hz: Option<f64>,
     reply_latency: Option<Duration>,
+    stream: StreamStats,
 }
 
 impl Lite6Arm {
@@ -168,6 +184,11 @@ impl Lite6Arm {
         }
     }
 
+    /// What the streaming has sent since the arm started.
+    pub fn stream_stats(&self) -> StreamStats {
+        lock(&self.shared.status).stream.clone()
+    }
+
     /// Sends the controller's stop state now and stops streaming until cleared.
     pub fn emergency_stop(&self) {
         self.hold();
@@ -188,6 +209,18 @@ impl Drop for Lite6Arm {
             let _ = thread.join();
         }
     }
+}
+
+/// One answered servo command: its reply time and the step it asked for.
+fn record_command(status: &mut Status, latency: Duration, step_m: f64) {
+    status.reply_latency = Some(latency);
+    let stream = &mut status.stream;
+    stream.commands += 1;
+    stream.largest_step_m = stream.largest_step_m.max(step_m);
+    if stream.reply_latencies.len() == LATENCIES_KEPT {
+        stream.reply_latencies.pop_front();
+    }
+    stream.reply_latencies.push_back(latency);
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -336,7 +369,11 @@ impl Streamer {
         session
             .client
             .servo_cartesian(self.config.base.to_base(&next))?;
-        lock(&shared.status).reply_latency = Some(sent.elapsed());
+        record_command(
+            &mut lock(&shared.status),
+            sent.elapsed(),
+            from.distance(&next),
+        );
         self.servo = Some(next);
         let closed = target.gripper < 0.5;
         if self.gripper_closed != Some(closed) {

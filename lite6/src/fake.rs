@@ -12,6 +12,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use rig::PerArm;
+
 use crate::protocol::{
     self, MotionState, RealReport, Register, Reply, Request, StateByte, f32_parameters, read_f32s,
 };
@@ -68,6 +70,20 @@ pub struct FakeArm {
     pub estop_pressed: bool,
 }
 
+/// Two healthy fakes on loopback, and the demo rig file pointed at them (replies due
+/// within `timeout`), as the tests of everything that drives two arms run them.
+pub fn loopback_pair(timeout: Duration) -> io::Result<(PerArm<FakeController>, String)> {
+    let fakes = PerArm {
+        left: FakeController::loopback(FaultPlan::default())?,
+        right: FakeController::loopback(FaultPlan::default())?,
+    };
+    let text = loopback_rig_file(
+        &fakes.left.endpoint(timeout),
+        &fakes.right.endpoint(timeout),
+    );
+    Ok((fakes, text))
+}
+
 /// One servo target the fake received, as the driver sent it (base frame, mm and rad).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct ServoRecord {
@@ -76,26 +92,23 @@ pub struct ServoRecord {
     pub pose: [f32; 6],
 }
 
-/// A rig file for two fakes on loopback: the paper's layout (bases at the table's sides,
-/// facing each other), workspaces that hold the fakes' start poses, 0.2 m/s.
+/// The shipped demo rig file for two fakes (`assets/rigs/fake-arms.toml`).
+const FAKE_ARMS: &str = include_str!("../../assets/rigs/fake-arms.toml");
+
+/// The demo rig file (`assets/rigs/fake-arms.toml`: the paper's layout, boxes that hold the
+/// fakes' start poses, 0.2 m/s) pointed at two fakes on loopback.
 pub fn loopback_rig_file(left: &Endpoint, right: &Endpoint) -> String {
-    let arm = |endpoint: &Endpoint, x: f64, yaw: f64, min_x: f64, max_x: f64| {
-        format!(
-            "address = \"{}\"\ncommand_port = {}\nreport_port = {}\n\
-             base = {{ position = [{x}, 0.0, 0.0], yaw_deg = {yaw} }}\n\
-             workspace = {{ min = [{min_x}, -0.3, 0.0], max = [{max_x}, 0.3, 0.3] }}\n\
-             limits = {{ max_speed = 0.2, max_acceleration = 2.0, max_yaw_rate = 1.0, \
-             max_gripper_rate = 4.0 }}\n",
-            endpoint.command.ip(),
-            endpoint.command.port(),
-            endpoint.report.port()
-        )
-    };
-    format!(
-        "name = \"loopback\"\n[arms.left]\n{}[arms.right]\n{}",
-        arm(left, -0.55, 0.0, -0.5, 0.1),
-        arm(right, 0.55, 180.0, -0.1, 0.5)
-    )
+    [
+        ("command_port = 15020", left.command.port()),
+        ("report_port = 15021", left.report.port()),
+        ("command_port = 15022", right.command.port()),
+        ("report_port = 15023", right.report.port()),
+    ]
+    .iter()
+    .fold(FAKE_ARMS.to_string(), |text, (line, port)| {
+        let (key, _) = line.split_once(" = ").expect("key = value");
+        text.replace(line, &format!("{key} = {port}"))
+    })
 }
 
 /// A running fake controller.

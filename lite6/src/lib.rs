@@ -13,6 +13,7 @@
 //! - [`fake`]: the fake controller the tests run on loopback (`crease fake-lite6` runs one).
 
 pub mod arm;
+pub mod check;
 pub mod client;
 pub mod codes;
 pub mod fake;

@@ -196,7 +196,7 @@ impl Rig for ArmPair {
 mod tests {
     use super::*;
     use crate::arm::ArmConfig;
-    use crate::fake::{FakeController, FakeOptions, FaultPlan, loopback_rig_file};
+    use crate::fake::{FakeController, FakeOptions, FaultPlan, loopback_pair};
     use crate::frames::BasePose;
     use crate::protocol::MotionState;
     use rig::{ArmDescription, MotionLimits, WorkspaceBox};
@@ -271,9 +271,7 @@ mod tests {
 
     #[test]
     fn a_rig_file_opens_both_arms_on_their_controllers() {
-        let fakes = [0, 1].map(|_| FakeController::loopback(FaultPlan::default()).unwrap());
-        let timeout = Duration::from_millis(300);
-        let text = loopback_rig_file(&fakes[0].endpoint(timeout), &fakes[1].endpoint(timeout));
+        let (fakes, text) = loopback_pair(Duration::from_millis(300)).unwrap();
         let file = Lite6RigFile::parse(std::path::Path::new("loopback.toml"), &text).unwrap();
         let mut pair = ArmPair::open(&file).unwrap();
         let state = pair.read_state().expect("readable once open");
@@ -284,11 +282,10 @@ mod tests {
         // The fakes start at x = 87 mm in their base frames: inwards from each base.
         assert!((state.arms.left.pose.position[0] - (-0.55 + 0.087)).abs() < 1e-3);
         assert!((state.arms.right.pose.position[0] - (0.55 - 0.087)).abs() < 1e-3);
-        assert_eq!(pair.description().name, "loopback");
+        assert_eq!(pair.description().name, "fake-arms");
         drop(pair);
-        for fake in fakes {
-            fake.shut_down();
-        }
+        fakes.left.shut_down();
+        fakes.right.shut_down();
     }
 
     fn wait_for_state(pair: &mut ArmPair) {

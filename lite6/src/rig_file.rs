@@ -32,7 +32,7 @@ pub const LITE6_MAX_SPEED: f64 = 0.5;
 /// Why a rig file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum RigFileError {
-    #[error("{file}: {source}")]
+    #[error("{file}: cannot read it")]
     Read {
         file: PathBuf,
         #[source]
@@ -277,11 +277,24 @@ limits = { max_speed = 0.25, max_acceleration = 2.0, max_yaw_rate = 1.5, max_gri
     }
 
     #[test]
-    fn the_shipped_rig_file_is_valid() {
-        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/rigs/paper-arms.toml");
-        let rig = Lite6RigFile::load(&file).unwrap();
-        assert_eq!(rig.arms.left.endpoint.command.port(), COMMAND_PORT);
-        assert_eq!(rig.arms.left.endpoint.report.port(), REPORT_PORT);
+    fn the_shipped_rig_files_are_valid() {
+        let rigs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/rigs");
+        let paper = Lite6RigFile::load(&rigs.join("paper-arms.toml")).unwrap();
+        assert_eq!(paper.arms.left.endpoint.command.port(), COMMAND_PORT);
+        assert_eq!(paper.arms.left.endpoint.report.port(), REPORT_PORT);
+        // The demo file's boxes hold the fake controllers' start poses.
+        let fake = Lite6RigFile::load(&rigs.join("fake-arms.toml")).unwrap();
+        let start = crate::fake::FakeOptions::default().start_pose;
+        for side in ArmSide::BOTH {
+            let pose = fake.arms.get(side).base.to_table(start);
+            assert!(
+                fake.description
+                    .arms
+                    .get(side)
+                    .workspace
+                    .contains(pose.position)
+            );
+        }
     }
 
     #[test]

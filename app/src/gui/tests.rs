@@ -687,17 +687,7 @@ fn the_checkpoint_folder_defaults_to_one_inside_the_dataset() {
 
 /// Two fake Lite6 controllers on loopback and a rig file for them in `dir`.
 fn fake_arms(dir: &Path) -> (rig::PerArm<lite6::fake::FakeController>, std::path::PathBuf) {
-    use lite6::fake::{FakeController, FaultPlan, loopback_rig_file};
-    let fake = || FakeController::loopback(FaultPlan::default()).unwrap();
-    let fakes = rig::PerArm {
-        left: fake(),
-        right: fake(),
-    };
-    let timeout = Duration::from_millis(300);
-    let text = loopback_rig_file(
-        &fakes.left.endpoint(timeout),
-        &fakes.right.endpoint(timeout),
-    );
+    let (fakes, text) = lite6::fake::loopback_pair(Duration::from_millis(300)).unwrap();
     let file = dir.join("loopback.toml");
     std::fs::write(&file, text).unwrap();
     (fakes, file)
