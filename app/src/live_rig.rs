@@ -6,7 +6,9 @@ use anyhow::Context as _;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use cameras::V4l2Camera;
 use lite6::{ArmPair, Lite6RigFile};
+use rig::Camera as _;
 use rig::task::TaskKey;
 use rig::{
     CameraFrame, DeviceStatus, Rig, RigDescription, RigError, RigFault, RigState, Robot,
@@ -182,20 +184,26 @@ fn open_simulated(
     )))
 }
 
-/// A rig file's Lite6 arms, with the task the operator chose for them.
+/// A rig file's Lite6 arms and cameras, with the task the operator chose for them.
 pub struct HardwareRig {
     arms: ArmPair,
+    cameras: Vec<V4l2Camera>,
+    /// The newest frame handed on from each camera, so none is handed on twice.
+    last_frame_ns: Vec<Option<u64>>,
+    description: RigDescription,
     task: TaskInfo,
 }
 
 impl HardwareRig {
-    /// Validates the rig file and the task, then runs both arms' start-up sequences.
+    /// Validates the rig file and the task, runs both arms' start-up sequences and starts the
+    /// cameras, their frames on the arms' clock.
     pub fn open(
         config: &Path,
         library: &sim::TaskLibrary,
         task: &TaskKey,
     ) -> anyhow::Result<HardwareRig> {
         let file = Lite6RigFile::load(config)?;
+        let camera_configs = cameras::config::parse(config, &file.cameras)?;
         let chosen = library
             .task(&task.garment, &task.preference)
             .with_context(|| format!("choosing the task {task} for {}", config.display()))?;
@@ -208,13 +216,28 @@ impl HardwareRig {
         };
         let arms = ArmPair::open(&file)
             .with_context(|| format!("{}: starting the arms", config.display()))?;
-        Ok(HardwareRig { arms, task })
+        let cameras = camera_configs
+            .iter()
+            .map(|camera| camera.open(arms.epoch()))
+            .collect::<Result<Vec<_>, _>>()
+            .with_context(|| format!("{}: starting the cameras", config.display()))?;
+        let description = RigDescription {
+            cameras: cameras.iter().map(|c| c.description().clone()).collect(),
+            ..file.description.clone()
+        };
+        Ok(HardwareRig {
+            last_frame_ns: vec![None; cameras.len()],
+            arms,
+            cameras,
+            description,
+            task,
+        })
     }
 }
 
 impl Robot for HardwareRig {
     fn description(&self) -> &RigDescription {
-        self.arms.description()
+        &self.description
     }
 
     fn read_state(&mut self) -> Result<RigState, RigError> {
@@ -231,22 +254,38 @@ impl Rig for HardwareRig {
         self.arms.advance(dt_s)
     }
 
+    /// Each camera's newest frame if it is new; a camera's fault is in [`Rig::faults`].
     fn capture(&mut self) -> Result<Vec<CameraFrame>, RigError> {
-        self.arms.capture()
+        let mut frames = Vec::new();
+        for (camera, last) in self.cameras.iter_mut().zip(&mut self.last_frame_ns) {
+            if let Ok(frame) = camera.capture()
+                && last.is_none_or(|ns| frame.capture_ns > ns)
+            {
+                *last = Some(frame.capture_ns);
+                frames.push(frame);
+            }
+        }
+        Ok(frames)
     }
 
     fn faults(&self) -> Vec<RigFault> {
-        self.arms.faults()
+        let cameras = self
+            .cameras
+            .iter()
+            .filter_map(|c| c.fault().map(RigFault::from));
+        self.arms.faults().into_iter().chain(cameras).collect()
     }
 
     fn devices(&self) -> Vec<DeviceStatus> {
-        self.arms.devices()
+        let cameras = self.cameras.iter().map(V4l2Camera::status);
+        self.arms.devices().into_iter().chain(cameras).collect()
     }
 
     fn emergency_stop(&mut self) {
         self.arms.emergency_stop()
     }
 
+    /// The arms' start-up sequences; a camera clears itself when its frames come back.
     fn clear_faults(&mut self) -> Result<(), RigError> {
         self.arms.clear_faults()
     }

@@ -13,7 +13,8 @@ use workflows::rig_check::{self, RigBench, RigCheck};
 #[derive(Subcommand)]
 pub enum RigCommand {
     /// Connect to every device of a rig file, read each arm's state without changing anything,
-    /// and report latency and rates; `--jog` then moves each arm 1 cm up and back.
+    /// save a frame of every camera, and report latency and rates; `--jog` then moves each arm
+    /// 1 cm up and back.
     Check(CheckArgs),
     /// Stream both arms round small circles on the control loop and measure the streaming.
     Bench(BenchArgs),
@@ -26,6 +27,9 @@ pub struct CheckArgs {
     /// Lift each arm 1 cm at 2 cm/s and lower it again (only when every arm is healthy).
     #[arg(long)]
     jog: bool,
+    /// Where each camera's frame is saved, as CAMERA.png.
+    #[arg(long, default_value = "rig-check")]
+    frames: PathBuf,
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
@@ -58,7 +62,7 @@ fn run_check(args: CheckArgs) -> Result<()> {
     } else {
         "checking every controller (nothing moves)"
     });
-    let report = rig_check::check(&file, args.jog)?;
+    let report = rig_check::check(&file, &args.frames, args.jog)?;
     spinner.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -100,6 +104,17 @@ fn print_check(report: &RigCheck) {
                 jog.back_m * 1e3
             );
         }
+    }
+    for camera in &report.cameras {
+        let state = match (&camera.problem, &camera.frame) {
+            (Some(problem), _) => problem.clone(),
+            (None, Some(frame)) => format!("frame saved to {}", frame.display()),
+            (None, None) => "no frame".into(),
+        };
+        let rate = camera
+            .frame_rate_hz
+            .map_or(String::new(), |r| format!(", {r:.1} fps"));
+        println!("  camera {}{rate}: {state}", camera.camera);
     }
 }
 

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -113,7 +113,8 @@ impl TickSink for PngSink {
             let rig::FramePixels::Rgb8(rgb) = &frame.pixels else {
                 return Err(format!("camera {} does not deliver RGB", frame.camera).into());
             };
-            write_png(&path, frame.width, frame.height, rgb).map_err(|e| format!("{e:#}"))?;
+            workflows::png_file::write_rgb(&path, frame.width, frame.height, rgb)
+                .map_err(|e| format!("{e:#}"))?;
             *count += 1;
         }
         Ok(())
@@ -183,24 +184,6 @@ fn run_episode(args: RunArgs) -> Result<()> {
         outcome.duration_s,
         args.out.display()
     );
-    Ok(())
-}
-
-fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<()> {
-    let file =
-        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder
-        .write_header()
-        .with_context(|| format!("writing {}", path.display()))?;
-    writer
-        .write_image_data(rgb)
-        .with_context(|| format!("writing {}", path.display()))?;
-    writer
-        .finish()
-        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 

@@ -191,11 +191,9 @@ impl V4l2Camera {
             if silent <= self.stall_after {
                 return None;
             }
-            let mut detail = format!(
-                "no frame for {:.2} s (a fault after {:.2} s)",
-                silent.as_secs_f64(),
-                self.stall_after.as_secs_f64()
-            );
+            // Worded the same however long the silence, so the loop sees one fault, not a new
+            // one every tick.
+            let mut detail = format!("no frame for over {:.2} s", self.stall_after.as_secs_f64());
             if let Some(rejected) = &status.rejected {
                 detail += &format!("; the last frame was rejected: {rejected}");
             }

@@ -7,6 +7,7 @@
 //! - [`select`]: which node is which camera (`/dev/video4`, `name:...`, `serial:...`).
 //! - [`camera`]: [`V4l2Camera`], a `rig::Camera` capturing on its own thread, with health and
 //!   faults, over any [`FrameSource`].
+//! - [`config`]: the `[[cameras]]` tables of a rig file, validated, and opening each camera.
 //! - [`replay`]: a recorded episode's camera as a frame source, for running the pipeline
 //!   without hardware.
 //!
@@ -19,6 +20,7 @@
 //! ```
 
 pub mod camera;
+pub mod config;
 pub mod convert;
 pub mod replay;
 pub mod select;
@@ -27,6 +29,7 @@ pub mod v4l2;
 pub use camera::{
     CameraFault, CameraHealth, CameraOptions, CaptureError, FrameSource, RawFrame, V4l2Camera,
 };
+pub use config::{CameraConfig, CameraConfigError, CameraOpenError, CameraSource};
 pub use replay::{ReplayCamera, ReplayError};
 pub use select::{DeviceInfo, DeviceSpec, SelectError};
 pub use v4l2::{CaptureMode, Device, FourCc, PixelFormat, Stream, V4l2Error};

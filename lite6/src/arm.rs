@@ -34,6 +34,9 @@ pub struct ArmConfig {
     pub max_yaw_rate: f64,
     /// Servo targets per second.
     pub servo_rate_hz: f64,
+    /// How often the control loop sends a new target: each one's move is spread over the servo
+    /// periods until the next, so the arm moves evenly rather than in a step and a pause.
+    pub control_rate_hz: f64,
     /// A report older than this means the arm's state is unknown.
     pub report_max_age: Duration,
 }
@@ -233,9 +236,20 @@ struct Streamer {
     session: Option<Session>,
     /// The servo target last sent, table frame; `None` until the arm is measured.
     servo: Option<EePose>,
+    /// The control loop's target being moved to, and how far each servo step moves towards it.
+    leg: Option<Leg>,
     gripper_closed: Option<bool>,
     /// When a dropped connection was last tried again.
     last_attempt: Option<Instant>,
+}
+
+/// One control target's move, spread over the servo periods until the next target.
+#[derive(Debug, Clone, Copy)]
+struct Leg {
+    to: EePose,
+    /// Metres and radians per servo step.
+    step_m: f64,
+    turn_rad: f64,
 }
 
 /// How often a dropped connection is tried again.
@@ -247,6 +261,7 @@ impl Streamer {
             config,
             session: Some(session),
             servo: None,
+            leg: None,
             gripper_closed: None,
             last_attempt: None,
         }
@@ -296,6 +311,7 @@ impl Streamer {
             let _ = session.client.set_state(MotionState::Stopped);
         }
         self.servo = None;
+        self.leg = None;
         lock(&shared.status).fault.get_or_insert(ArmFault {
             code: None,
             detail: "e-stop: the controller was sent its stop state".into(),
@@ -306,6 +322,7 @@ impl Streamer {
     fn restart(&mut self, shared: &Shared) {
         self.session = None;
         self.servo = None;
+        self.leg = None;
         self.gripper_closed = None;
         match Session::start(self.config.endpoint) {
             Ok(session) => {
@@ -389,14 +406,27 @@ impl Streamer {
         Ok(())
     }
 
-    /// `from` moved towards `to` by at most one period's worth of the speed limits.
-    fn step(&self, from: EePose, to: &EePose) -> EePose {
+    /// `from` moved towards `to`: a new target's move spread evenly over the servo periods of
+    /// one control period, and never more than one period's worth of the speed limits.
+    fn step(&mut self, from: EePose, to: &EePose) -> EePose {
         let period = 1.0 / self.config.servo_rate_hz;
         let d = [0, 1, 2].map(|k| to.position[k] - from.position[k]);
         let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let scale = (self.config.max_speed * period / distance.max(1e-12)).min(1.0);
         let turn = angle_difference(to.yaw, from.yaw);
-        let max_turn = self.config.max_yaw_rate * period;
+        if self.leg.is_none_or(|leg| leg.to != *to) {
+            let steps = (self.config.servo_rate_hz / self.config.control_rate_hz)
+                .round()
+                .max(1.0);
+            self.leg = Some(Leg {
+                to: *to,
+                step_m: distance / steps,
+                turn_rad: turn.abs() / steps,
+            });
+        }
+        let leg = self.leg.expect("set above");
+        let max_step = leg.step_m.min(self.config.max_speed * period);
+        let scale = (max_step / distance.max(1e-12)).min(1.0);
+        let max_turn = leg.turn_rad.min(self.config.max_yaw_rate * period);
         EePose {
             position: [0, 1, 2].map(|k| from.position[k] + d[k] * scale),
             yaw: from.yaw + turn.clamp(-max_turn, max_turn),
@@ -413,6 +443,7 @@ impl Streamer {
             self.session = None;
         }
         self.servo = None;
+        self.leg = None;
         lock(&shared.status)
             .fault
             .get_or_insert(ArmFault::from_error(error));
@@ -439,6 +470,7 @@ mod tests {
             max_speed: 0.3,
             max_yaw_rate: 2.0,
             servo_rate_hz: 100.0,
+            control_rate_hz: 50.0,
             report_max_age: Duration::from_millis(200),
         };
         let arm = Lite6Arm::start(config).unwrap();
@@ -478,6 +510,34 @@ mod tests {
 
     fn near(a: &EePose, b: &EePose) -> bool {
         (0..3).all(|k| (a.position[k] - b.position[k]).abs() < 0.001)
+    }
+
+    #[test]
+    fn each_control_targets_move_is_spread_evenly_over_the_servo_periods() {
+        let (fake, arm) = arm(FaultPlan::default());
+        let start = measured(&arm);
+        // 1 mm more every 20 ms (0.05 m/s, well under the limit): 0.5 mm per 10 ms servo step.
+        for tick in 1..=25 {
+            arm.command(shifted(start, -0.001 * f64::from(tick)));
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+        let steps: Vec<f32> = fake
+            .servo_log()
+            .windows(2)
+            .map(|w| {
+                (0..3)
+                    .map(|k| (w[1].pose[k] - w[0].pose[k]).powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+            })
+            .collect();
+        let moving: Vec<f32> = steps.iter().copied().filter(|&s| s > 0.05).collect();
+        assert!(moving.len() >= 30, "{steps:?}");
+        let largest = moving.iter().copied().fold(0.0, f32::max);
+        // Sleeps jitter, so a period may carry a little more; never the whole 1 mm at once.
+        assert!(largest < 0.8, "a {largest} mm step: {steps:?}");
+        fake.shut_down();
     }
 
     #[test]

@@ -86,6 +86,7 @@ mod tests {
             max_speed: 0.2,
             max_yaw_rate: 1.0,
             servo_rate_hz: 100.0,
+            control_rate_hz: 50.0,
             report_max_age: Duration::from_millis(200),
         }
     }

@@ -18,12 +18,10 @@ use crate::protocol::{
 /// Why the controller did not do what was asked.
 #[derive(Debug, thiserror::Error)]
 pub enum Lite6Error {
-    #[error("cannot connect to the Lite6 controller at {addr}: {source}")]
-    Connect {
-        addr: SocketAddr,
-        #[source]
-        source: io::Error,
-    },
+    // The I/O error is in the message, not chained as a source: faults and check reports show
+    // the message alone, and a chain would print it twice.
+    #[error("cannot connect to the Lite6 controller at {addr}: {cause}")]
+    Connect { addr: SocketAddr, cause: io::Error },
     #[error("the Lite6 controller at {addr} did not answer {register:?} within {timeout_ms} ms")]
     Timeout {
         addr: SocketAddr,
@@ -141,7 +139,7 @@ pub struct CommandClient {
 impl CommandClient {
     /// Connects to `addr`, every reply due within `timeout`.
     pub fn connect(addr: SocketAddr, timeout: Duration) -> Result<Self, Lite6Error> {
-        let connect = |source| Lite6Error::Connect { addr, source };
+        let connect = |cause| Lite6Error::Connect { addr, cause };
         let stream = TcpStream::connect_timeout(&addr, timeout).map_err(connect)?;
         stream.set_nodelay(true).map_err(connect)?;
         stream.set_read_timeout(Some(timeout)).map_err(connect)?;

@@ -65,6 +65,11 @@ impl ArmPair {
         Ok(ArmPair::new(file.description.clone(), arms))
     }
 
+    /// The rig clock's zero: states' `time_ns` count from it (cameras' frames should too).
+    pub fn epoch(&self) -> Instant {
+        self.opened
+    }
+
     /// One arm.
     pub fn arm(&self, side: ArmSide) -> &Lite6Arm {
         self.arms.get(side)
@@ -258,6 +263,7 @@ mod tests {
                 max_speed: 0.3,
                 max_yaw_rate: 2.0,
                 servo_rate_hz: 100.0,
+                control_rate_hz: 50.0,
                 report_max_age: Duration::from_millis(200),
             })
             .unwrap()

@@ -47,19 +47,17 @@ pub enum RigFileError {
         field: &'static str,
         detail: String,
     },
-    #[error(
-        "{file}: lists cameras, and this build has no V4L2 camera driver yet; remove the \
-         [[cameras]] tables to drive the arms alone"
-    )]
-    Cameras { file: PathBuf },
 }
 
 /// A rig file of two Lite6 arms.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lite6RigFile {
     pub file: PathBuf,
+    /// The arms only: the cameras are added by whoever opens them.
     pub description: RigDescription,
     pub arms: PerArm<ArmConfig>,
+    /// The `[[cameras]]` tables, as written: the camera driver (`cameras::config`) reads them.
+    pub cameras: Vec<toml::Value>,
 }
 
 #[derive(Deserialize)]
@@ -138,10 +136,8 @@ impl Lite6RigFile {
             file: file.into(),
             detail: e.to_string(),
         })?;
-        if !raw.cameras.is_empty() {
-            return Err(RigFileError::Cameras { file: file.into() });
-        }
-        let arm = |side: ArmSide, raw: &RawArm| validate(file, side, raw);
+        let raw_rate = raw.control_rate_hz;
+        let arm = |side: ArmSide, raw: &RawArm| validate(file, side, raw, raw_rate);
         let arms = PerArm {
             left: arm(ArmSide::Left, &raw.arms.left)?,
             right: arm(ArmSide::Right, &raw.arms.right)?,
@@ -162,6 +158,7 @@ impl Lite6RigFile {
                 left: arms.left.0,
                 right: arms.right.0,
             },
+            cameras: raw.cameras,
         })
     }
 }
@@ -171,6 +168,7 @@ fn validate(
     file: &Path,
     side: ArmSide,
     raw: &RawArm,
+    control_rate_hz: f64,
 ) -> Result<(ArmConfig, ArmDescription), RigFileError> {
     let invalid = |field, detail: String| RigFileError::Invalid {
         file: file.into(),
@@ -227,6 +225,7 @@ fn validate(
         max_speed: limits.max_speed,
         max_yaw_rate: limits.max_yaw_rate,
         servo_rate_hz: 100.0,
+        control_rate_hz,
         report_max_age: Duration::from_millis(200),
     };
     let description = ArmDescription {
@@ -282,6 +281,7 @@ limits = { max_speed = 0.25, max_acceleration = 2.0, max_yaw_rate = 1.5, max_gri
         let paper = Lite6RigFile::load(&rigs.join("paper-arms.toml")).unwrap();
         assert_eq!(paper.arms.left.endpoint.command.port(), COMMAND_PORT);
         assert_eq!(paper.arms.left.endpoint.report.port(), REPORT_PORT);
+        assert_eq!(paper.cameras.len(), 3, "the paper's three D435s");
         // The demo file's boxes hold the fake controllers' start poses.
         let fake = Lite6RigFile::load(&rigs.join("fake-arms.toml")).unwrap();
         let start = crate::fake::FakeOptions::default().start_pose;
@@ -315,8 +315,11 @@ limits = { max_speed = 0.25, max_acceleration = 2.0, max_yaw_rate = 1.5, max_gri
             "{error}"
         );
         let cameras = format!("{FILE}\n[[cameras]]\nname = \"birdseye\"\n");
-        let error = parse(&cameras).unwrap_err().to_string();
-        assert!(error.contains("no V4L2 camera driver"), "{error}");
+        assert_eq!(
+            parse(&cameras).unwrap().cameras.len(),
+            1,
+            "kept for the camera driver"
+        );
     }
 
     #[test]

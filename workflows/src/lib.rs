@@ -12,12 +12,14 @@
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
 //! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
+//! - [`png_file`]: RGB frames as PNG files.
 //! - [`rig_check`]: a real rig's controllers read, jogged and benchmarked (`crease rig`).
 
 pub mod checkpoints;
 pub mod episode;
 pub mod episode_sink;
 pub mod evaluate;
+pub mod png_file;
 pub mod record;
 pub mod rig_check;
 pub mod rollout;

@@ -3,12 +3,16 @@
 //! arms streamed on the control loop: reply latency, report rate, commands per second, largest
 //! commanded step). Every motion goes through the control loop and its safety filter.
 
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use lite6::check::{self, ArmProbe};
 use lite6::{ArmPair, Lite6RigFile};
-use rig::{ArmSide, PerArm, RigCommand, Robot};
+
+use crate::png_file;
+use cameras::CameraConfig;
+use rig::{ArmSide, Camera as _, FramePixels, PerArm, RigCommand, Robot};
 use serde::Serialize;
 use teleop::arbiter::{Operator, OperatorInput, TickContext};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
@@ -19,13 +23,27 @@ use teleop::takeover::{EngageSignal, TakeoverReason};
 pub struct RigCheck {
     pub rig: String,
     pub arms: Vec<ArmCheck>,
+    pub cameras: Vec<CameraCheck>,
 }
 
 impl RigCheck {
     /// Whether every device answered without an error or a warning.
     pub fn healthy(&self) -> bool {
         self.arms.iter().all(|arm| arm.problem.is_none())
+            && self.cameras.iter().all(|camera| camera.problem.is_none())
     }
+}
+
+/// One camera, as the check found it.
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraCheck {
+    pub camera: String,
+    /// Why it delivers no frames: not found, a mode the device refused, a stall.
+    pub problem: Option<String>,
+    /// Frames per second over the check.
+    pub frame_rate_hz: Option<f64>,
+    /// The frame saved, at the size the rig records.
+    pub frame: Option<PathBuf>,
 }
 
 /// One arm's controller, as the check found it.
@@ -82,15 +100,24 @@ pub struct RigBench {
 /// How far the check's jog lifts each arm, and how fast.
 const JOG_LIFT_M: f64 = 0.01;
 const JOG_SPEED_M_S: f64 = 0.02;
+/// How long the check listens to each camera.
+const CAMERA_LISTEN: Duration = Duration::from_millis(1500);
 /// Read-only calls timed per controller.
 const PROBE_CALLS: usize = 50;
 /// Radius and speed of the bench's circles.
 const BENCH_RADIUS_M: f64 = 0.02;
 const BENCH_SPEED_M_S: f64 = 0.05;
 
-/// Reads every controller of `file` without changing anything; with `jog`, then lifts each
-/// healthy arm 1 cm and lowers it again, one arm at a time.
-pub fn check(file: &Lite6RigFile, jog: bool) -> Result<RigCheck> {
+/// Reads every controller of `file` without changing anything and saves a frame of every
+/// camera into `frames`; with `jog`, then lifts each healthy arm 1 cm and lowers it again, one
+/// arm at a time.
+pub fn check(file: &Lite6RigFile, frames: &Path, jog: bool) -> Result<RigCheck> {
+    let cameras = cameras::config::parse(&file.file, &file.cameras)?;
+    std::fs::create_dir_all(frames).with_context(|| format!("creating {}", frames.display()))?;
+    let cameras = cameras
+        .iter()
+        .map(|camera| camera_check(camera, frames))
+        .collect();
     let mut arms: Vec<ArmCheck> = ArmSide::BOTH
         .into_iter()
         .map(|side| arm_check(file, side))
@@ -105,7 +132,45 @@ pub fn check(file: &Lite6RigFile, jog: bool) -> Result<RigCheck> {
     Ok(RigCheck {
         rig: file.description.name.clone(),
         arms,
+        cameras,
     })
+}
+
+/// Starts one camera, listens to it for [`CAMERA_LISTEN`] and saves its newest frame.
+fn camera_check(config: &CameraConfig, frames: &Path) -> CameraCheck {
+    let name = config.description.name.clone();
+    let mut report = CameraCheck {
+        camera: name.clone(),
+        problem: None,
+        frame_rate_hz: None,
+        frame: None,
+    };
+    let mut camera = match config.open(Instant::now()) {
+        Ok(camera) => camera,
+        Err(error) => {
+            report.problem = Some(error.to_string());
+            return report;
+        }
+    };
+    std::thread::sleep(CAMERA_LISTEN);
+    report.frame_rate_hz = camera.health().frame_rate_hz;
+    match camera.capture() {
+        Ok(frame) => {
+            let path = frames.join(format!("{name}.png"));
+            let saved = match &frame.pixels {
+                FramePixels::Rgb8(rgb) => {
+                    png_file::write_rgb(&path, frame.width, frame.height, rgb)
+                }
+                FramePixels::Jpeg(_) => Err(anyhow::anyhow!("the camera delivered JPEG")),
+            };
+            match saved {
+                Ok(()) => report.frame = Some(path),
+                Err(error) => report.problem = Some(format!("{error:#}")),
+            }
+        }
+        Err(error) => report.problem = Some(error.to_string()),
+    }
+    report
 }
 
 fn arm_check(file: &Lite6RigFile, side: ArmSide) -> ArmCheck {
@@ -324,7 +389,7 @@ mod tests {
     #[test]
     fn the_check_reads_both_controllers_and_moves_nothing_without_jog() {
         let (fakes, file) = fakes_and_file();
-        let report = check(&file, false).unwrap();
+        let report = check(&file, tempfile::tempdir().unwrap().path(), false).unwrap();
         assert!(report.healthy(), "{report:?}");
         for arm in &report.arms {
             assert!(arm.version.as_deref().unwrap().contains("v2.0.0"));
@@ -345,7 +410,7 @@ mod tests {
     #[test]
     fn the_jog_lifts_each_arm_a_centimetre_and_brings_it_back_through_the_filter() {
         let (fakes, file) = fakes_and_file();
-        let report = check(&file, true).unwrap();
+        let report = check(&file, tempfile::tempdir().unwrap().path(), true).unwrap();
         for arm in &report.arms {
             let jog = arm.jog.expect("jogged");
             assert!((jog.out_m - JOG_LIFT_M).abs() < 0.002, "{arm:?}");
@@ -376,7 +441,7 @@ mod tests {
     fn an_arm_with_an_error_is_reported_with_its_code_and_not_jogged() {
         let (fakes, file) = fakes_and_file();
         fakes.right.raise_error(31);
-        let report = check(&file, true).unwrap();
+        let report = check(&file, tempfile::tempdir().unwrap().path(), true).unwrap();
         assert!(!report.healthy());
         let problem = report.arms[1].problem.as_deref().unwrap();
         assert!(problem.contains("C31"), "{problem}");
@@ -393,11 +458,60 @@ mod tests {
         let (fakes, mut file) = fakes_and_file();
         // The left fake starts at x = -0.463; a box that ends at -0.45 leaves it outside.
         file.description.arms.left.workspace.min[0] = -0.45;
-        let report = check(&file, true).unwrap();
+        let report = check(&file, tempfile::tempdir().unwrap().path(), true).unwrap();
         let problem = report.arms[0].problem.as_deref().unwrap();
         assert!(problem.contains("outside its workspace box"), "{problem}");
         assert!(report.arms[1].problem.is_none());
         assert!(fakes.left.servo_log().is_empty() && fakes.right.servo_log().is_empty());
+    }
+
+    #[test]
+    fn every_camera_gives_a_frame_saved_as_png_or_the_reason_it_cannot() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut dataset = recorder::Dataset::create_or_open(dir.path().join("source")).unwrap();
+        let task = sim::TaskLibrary::load_default()
+            .unwrap()
+            .task("trousers", "pref_1")
+            .unwrap();
+        let options = sim::SimOptions::default();
+        let recorded =
+            crate::record::record_expert_episode(&mut dataset, &task, 0, options).unwrap();
+        let (_fakes, mut file) = fakes_and_file();
+        file.file = dir.path().join("rig.toml");
+        let tables = format!(
+            "[[cameras]]\nname = \"birdseye\"\nmount = \"birds_eye\"\nsize = [48, 32]\n\
+             replay = {{ episode = \"source/episodes/{}.mcap\", camera = \"birdseye\" }}\n\
+             [[cameras]]\nname = \"wrist\"\nmount = \"left_wrist\"\nsize = [48, 32]\n\
+             device = \"/dev/crease-no-such-camera\"\n\
+             capture = {{ width = 640, height = 480, format = \"yuyv\", fps = 30 }}\n",
+            recorded.id
+        );
+        let table: toml::Table = toml::from_str(&tables).unwrap();
+        file.cameras = table["cameras"].as_array().unwrap().clone();
+        let frames = dir.path().join("frames");
+        let report = check(&file, &frames, false).unwrap();
+        let replayed = &report.cameras[0];
+        assert_eq!(replayed.problem, None, "{replayed:?}");
+        assert!(
+            replayed
+                .frame_rate_hz
+                .is_some_and(|hz| (hz - 10.0).abs() < 1.0)
+        );
+        let png = png::Decoder::new(std::io::BufReader::new(
+            std::fs::File::open(replayed.frame.as_ref().unwrap()).unwrap(),
+        ));
+        let info = png.read_info().unwrap().info().clone();
+        assert_eq!(
+            (info.width, info.height),
+            (48, 32),
+            "at the size the rig records"
+        );
+        let missing = report.cameras[1].problem.as_deref().unwrap();
+        assert!(
+            missing.contains("camera wrist") && missing.contains("crease-no-such-camera"),
+            "{missing}"
+        );
+        assert!(!report.healthy());
     }
 
     #[test]

@@ -212,10 +212,21 @@ fn devices_grid(app: &CreaseApp, ui: &mut egui::Ui) {
         }
         ui.end_row();
         for device in devices {
-            ui.label(&device.device);
+            // "birdseye camera (/dev/video4)": the name in the grid, where it is on hover.
+            match device.device.split_once(" (") {
+                Some((name, place)) => ui.label(name).on_hover_text(place.trim_end_matches(')')),
+                None => ui.label(&device.device),
+            };
             match &device.fault {
                 None => ui.label(RichText::new("connected").color(Color32::GREEN)),
-                Some(fault) => ui.label(RichText::new(fault).color(Color32::RED)),
+                // The code and its meaning; the explanation in brackets on hover.
+                Some(fault) => {
+                    let short = fault
+                        .split_once(" (")
+                        .map_or(fault.as_str(), |(short, _)| short);
+                    ui.label(RichText::new(short).color(Color32::RED))
+                        .on_hover_text(fault)
+                }
             };
             ui.label(device.rate_hz.map_or("-".into(), |r| format!("{r:.0} Hz")));
             ui.label(millis(device.last_heard));
@@ -712,6 +723,13 @@ pub(super) fn camera_grid(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 let (rect, scale) =
                     views::show_image(ui, &texture, scene_size, "scene (bird's eye)");
                 views::draw_arms(ui.painter(), rect, scale, &snapshot);
+            }
+            // A real rig has no rendered scene: its first camera is the large view.
+            None if !snapshot.frames.is_empty() => {
+                let frame = &snapshot.frames[0];
+                if let Some(texture) = app.textures.texture(&ctx, &frame.camera, frame) {
+                    views::show_image(ui, &texture, scene_size, &frame.camera);
+                }
             }
             None => {
                 let cameraless = snapshot.rig.as_ref().is_some_and(|r| r.cameras.is_empty());

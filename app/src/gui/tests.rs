@@ -804,3 +804,73 @@ fn a_keyboard_demonstration_on_real_arms_is_recorded_for_the_task_chosen_in_the_
     assert_eq!(reader.meta().rig.arms.right.model, "lite6");
     assert_eq!(reader.meta().task, "tshirt/pref_1");
 }
+
+#[test]
+fn a_replayed_camera_on_real_arms_is_shown_listed_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    // A recorded simulator episode stands in for the bird's-eye camera.
+    let source = dir.path().join("source");
+    let mut dataset = recorder::Dataset::create_or_open(&source).unwrap();
+    let task = sim::TaskLibrary::load_default()
+        .unwrap()
+        .task("trousers", "pref_1")
+        .unwrap();
+    let recorded = workflows::record::record_expert_episode(
+        &mut dataset,
+        &task,
+        0,
+        sim::SimOptions::default(),
+    )
+    .unwrap();
+    let (fakes, file) = fake_arms(dir.path());
+    let camera = format!(
+        "\n[[cameras]]\nname = \"birdseye\"\nmount = \"birds_eye\"\nsize = [64, 64]\n\
+         replay = {{ episode = \"source/episodes/{}.mcap\", camera = \"birdseye\" }}\n",
+        recorded.id
+    );
+    let text = std::fs::read_to_string(&file).unwrap() + &camera;
+    std::fs::write(&file, text).unwrap();
+
+    let output = dir.path().join("dataset");
+    let args = GuiArgs {
+        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        dataset: Some(output.clone()),
+        ..GuiArgs::default()
+    };
+    let mut harness = Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    step_until(&mut harness, "the camera delivers", |app| {
+        let snapshot = app.snapshot();
+        snapshot.frames.len() == 1 && snapshot.devices.len() == 3
+    });
+    let devices = harness.state().snapshot().devices.clone();
+    assert!(devices[2].device.starts_with("birdseye"), "{devices:?}");
+    assert_eq!(harness.query_all_by_label("connected").count(), 3);
+    let frame = harness.state().snapshot().frames[0].clone();
+    assert_eq!(
+        (frame.width, frame.height),
+        (64, 64),
+        "resized once, at capture"
+    );
+
+    harness.key_press(egui::Key::B);
+    step_until(&mut harness, "recording starts", |app| {
+        app.snapshot().recording.is_some()
+    });
+    run_for(&mut harness, 1.0);
+    harness.key_press(egui::Key::K);
+    step_until(&mut harness, "the take is kept", |app| {
+        app.snapshot().last_episode.is_some()
+    });
+    let catalog = Catalog::open(output.join("catalog.sqlite")).unwrap();
+    let row = &catalog.episodes().unwrap()[0];
+    let reader = EpisodeReader::open(output.join(&row.file)).unwrap();
+    assert_eq!(reader.cameras(), vec!["birdseye".to_string()]);
+    let frames = reader.frames("birdseye").len();
+    assert!(
+        (5..=15).contains(&frames),
+        "{frames} frames in 1 s at 10 Hz"
+    );
+    drop(fakes);
+}
