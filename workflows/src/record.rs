@@ -101,6 +101,15 @@ pub fn record_expert_episode(
     })
 }
 
+/// One expert episode of trousers/pref_1 (seed 0) recorded into a new dataset at `dir`; its
+/// file: a recorded source for cameras replayed on a rig without hardware.
+pub fn record_sample_episode(dir: &std::path::Path) -> Result<std::path::PathBuf> {
+    let mut dataset = Dataset::create_or_open(dir)?;
+    let task = sim::TaskLibrary::load_default()?.task("trousers", "pref_1")?;
+    let recorded = record_expert_episode(&mut dataset, &task, 0, SimOptions::default())?;
+    Ok(dir.join("episodes").join(format!("{}.mcap", recorded.id)))
+}
+
 /// Records one stepped simulated episode into `dataset`: begins it with `meta`, hands `run` the
 /// shared writer for its sinks, then records the outcome fields `run` returns, logs the end and
 /// finishes the episode. An error from `run` still finishes the episode, so what was written

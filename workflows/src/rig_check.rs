@@ -468,23 +468,16 @@ mod tests {
     #[test]
     fn every_camera_gives_a_frame_saved_as_png_or_the_reason_it_cannot() {
         let dir = tempfile::tempdir().unwrap();
-        let mut dataset = recorder::Dataset::create_or_open(dir.path().join("source")).unwrap();
-        let task = sim::TaskLibrary::load_default()
-            .unwrap()
-            .task("trousers", "pref_1")
-            .unwrap();
-        let options = sim::SimOptions::default();
-        let recorded =
-            crate::record::record_expert_episode(&mut dataset, &task, 0, options).unwrap();
+        let episode = crate::record::record_sample_episode(&dir.path().join("source")).unwrap();
         let (_fakes, mut file) = fakes_and_file();
         file.file = dir.path().join("rig.toml");
         let tables = format!(
             "[[cameras]]\nname = \"birdseye\"\nmount = \"birds_eye\"\nsize = [48, 32]\n\
-             replay = {{ episode = \"source/episodes/{}.mcap\", camera = \"birdseye\" }}\n\
+             replay = {{ episode = \"{}\", camera = \"birdseye\" }}\n\
              [[cameras]]\nname = \"wrist\"\nmount = \"left_wrist\"\nsize = [48, 32]\n\
              device = \"/dev/crease-no-such-camera\"\n\
              capture = {{ width = 640, height = 480, format = \"yuyv\", fps = 30 }}\n",
-            recorded.id
+            episode.display()
         );
         let table: toml::Table = toml::from_str(&tables).unwrap();
         file.cameras = table["cameras"].as_array().unwrap().clone();

@@ -808,29 +808,7 @@ fn a_keyboard_demonstration_on_real_arms_is_recorded_for_the_task_chosen_in_the_
 #[test]
 fn a_replayed_camera_on_real_arms_is_shown_listed_and_recorded() {
     let dir = tempfile::tempdir().unwrap();
-    // A recorded simulator episode stands in for the bird's-eye camera.
-    let source = dir.path().join("source");
-    let mut dataset = recorder::Dataset::create_or_open(&source).unwrap();
-    let task = sim::TaskLibrary::load_default()
-        .unwrap()
-        .task("trousers", "pref_1")
-        .unwrap();
-    let recorded = workflows::record::record_expert_episode(
-        &mut dataset,
-        &task,
-        0,
-        sim::SimOptions::default(),
-    )
-    .unwrap();
-    let (fakes, file) = fake_arms(dir.path());
-    let camera = format!(
-        "\n[[cameras]]\nname = \"birdseye\"\nmount = \"birds_eye\"\nsize = [64, 64]\n\
-         replay = {{ episode = \"source/episodes/{}.mcap\", camera = \"birdseye\" }}\n",
-        recorded.id
-    );
-    let text = std::fs::read_to_string(&file).unwrap() + &camera;
-    std::fs::write(&file, text).unwrap();
-
+    let (fakes, file) = fake_arms_with_replayed_cameras(dir.path(), 64);
     let output = dir.path().join("dataset");
     let args = GuiArgs {
         rig: Some(crate::rig_spec::RigSpec::File(file)),
@@ -840,13 +818,13 @@ fn a_replayed_camera_on_real_arms_is_shown_listed_and_recorded() {
     let mut harness = Harness::builder()
         .with_size([1280.0, 800.0])
         .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
-    step_until(&mut harness, "the camera delivers", |app| {
+    step_until(&mut harness, "the cameras deliver", |app| {
         let snapshot = app.snapshot();
-        snapshot.frames.len() == 1 && snapshot.devices.len() == 3
+        snapshot.frames.len() == 2 && snapshot.devices.len() == 4
     });
     let devices = harness.state().snapshot().devices.clone();
     assert!(devices[2].device.starts_with("birdseye"), "{devices:?}");
-    assert_eq!(harness.query_all_by_label("connected").count(), 3);
+    assert_eq!(harness.query_all_by_label("connected").count(), 4);
     let frame = harness.state().snapshot().frames[0].clone();
     assert_eq!(
         (frame.width, frame.height),
@@ -866,11 +844,77 @@ fn a_replayed_camera_on_real_arms_is_shown_listed_and_recorded() {
     let catalog = Catalog::open(output.join("catalog.sqlite")).unwrap();
     let row = &catalog.episodes().unwrap()[0];
     let reader = EpisodeReader::open(output.join(&row.file)).unwrap();
-    assert_eq!(reader.cameras(), vec!["birdseye".to_string()]);
+    assert_eq!(reader.cameras(), ["birdseye", "right_wrist"]);
     let frames = reader.frames("birdseye").len();
     assert!(
         (5..=15).contains(&frames),
         "{frames} frames in 1 s at 10 Hz"
     );
     drop(fakes);
+}
+
+/// Fake arms and the bird's-eye and right-wrist cameras of a recorded simulator episode,
+/// replayed at `size`, as a rig file in `dir`.
+fn fake_arms_with_replayed_cameras(
+    dir: &Path,
+    size: u32,
+) -> (rig::PerArm<lite6::fake::FakeController>, std::path::PathBuf) {
+    let episode = workflows::record::record_sample_episode(&dir.join("source")).unwrap();
+    let (fakes, file) = fake_arms(dir);
+    let mut text = std::fs::read_to_string(&file).unwrap();
+    for (camera, mount) in [("birdseye", "birds_eye"), ("right_wrist", "right_wrist")] {
+        text += &format!(
+            "\n[[cameras]]\nname = \"{camera}\"\nmount = \"{mount}\"\nsize = [{size}, {size}]\n\
+             replay = {{ episode = \"{}\", camera = \"{camera}\" }}\n",
+            episode.display()
+        );
+    }
+    std::fs::write(&file, text).unwrap();
+    (fakes, file)
+}
+
+#[test]
+fn a_policy_rolls_out_on_real_arms_with_replayed_cameras_and_the_operator_takes_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let (fakes, file) = fake_arms_with_replayed_cameras(dir.path(), 96);
+    let checkpoints = dir.path().join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    untrained_checkpoint(&checkpoints);
+    let dataset = dir.path().join("dataset");
+    let args = GuiArgs {
+        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        dataset: Some(dataset.clone()),
+        checkpoints: Some(checkpoints),
+        ..GuiArgs::default()
+    };
+    let mut harness = Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Operate)));
+    step_until(&mut harness, "both cameras deliver", |app| {
+        app.snapshot().frames.len() == 2
+    });
+    harness.get_by_label("checkpoints/best").click();
+    harness.step();
+    harness.get_by_label("Start rollout").click();
+    step_until(&mut harness, "the policy commands the arms", |app| {
+        app.snapshot().in_control == rig::ControlSource::Policy
+    });
+    run_for(&mut harness, 0.5);
+    harness.key_down(egui::Key::Space);
+    step_until(&mut harness, "the operator takes over", |app| {
+        app.snapshot().in_control == rig::ControlSource::Operator
+    });
+    run_for(&mut harness, 0.3);
+    harness.key_up(egui::Key::Space);
+    harness.get_by_label("Stop rollout").click();
+    step_until(&mut harness, "the rollout is recorded", |app| {
+        app.snapshot().last_episode.is_some() && app.snapshot().rollout.is_none()
+    });
+    let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
+    let rows = catalog.episodes().unwrap();
+    assert_eq!((rows[0].source.as_str(), rows[0].takeovers), ("rollout", 1));
+    assert!(
+        fakes.right.servo_log().len() > 50 && fakes.left.servo_log().len() > 50,
+        "the policy's commands reached both controllers"
+    );
 }
