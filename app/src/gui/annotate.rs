@@ -21,7 +21,7 @@ use super::service::DISCARDED;
 use super::views::{self, CameraTextures};
 
 /// Label keys, shown on the buttons.
-pub const WIN_KEY: Key = Key::W;
+pub const WIN_KEY: Key = Key::Y;
 pub const LOSE_KEY: Key = Key::L;
 pub const UNDO_KEY: Key = Key::U;
 pub const PLAY_KEY: Key = Key::P;
@@ -383,7 +383,7 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
     views::text_field(ui, "Search", &mut tab.search);
     ui.horizontal(|ui| {
         ui.checkbox(&mut tab.unlabelled_first, "Unlabelled first");
-        egui::ComboBox::from_id_salt("sort")
+        egui::ComboBox::from_label("order")
             .selected_text(match tab.sort {
                 SortOrder::Newest => "newest first",
                 SortOrder::Oldest => "oldest first",

@@ -12,6 +12,7 @@ use rig::ControlSource;
 
 use super::GuiArgs;
 use super::annotate::AnnotateTab;
+use super::keys;
 use super::operate::OperateTab;
 use super::record::RecordTab;
 use super::retrain::RetrainTab;
@@ -48,6 +49,8 @@ pub struct CreaseApp {
     args: GuiArgs,
     started: Instant,
     screenshot: Option<ScreenshotState>,
+    /// Whether the key help (`?`) is open.
+    key_help: bool,
 }
 
 struct ScreenshotState {
@@ -110,6 +113,7 @@ impl CreaseApp {
             rerun_error: None,
             args,
             started: Instant::now(),
+            key_help: false,
             screenshot,
         }
     }
@@ -142,6 +146,12 @@ impl CreaseApp {
             }
             ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
                 self.estop_button(ui);
+                if ui
+                    .button(format!("Keys  ({})", keys::HELP_KEY.symbol_or_name()))
+                    .clicked()
+                {
+                    self.key_help = !self.key_help;
+                }
             });
         });
     }
@@ -359,6 +369,10 @@ impl eframe::App for CreaseApp {
             self.snapshot = service.latest().0;
         }
         self.global_keys(&ctx);
+        if keys::help_pressed(&ctx) {
+            self.key_help = !self.key_help;
+        }
+        keys::help_window(&ctx, &mut self.key_help);
         egui::Panel::top("tabs").show(ui, |ui| self.top_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
         egui::CentralPanel::default_margins().show(ui, |ui| {

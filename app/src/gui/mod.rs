@@ -8,6 +8,7 @@
 
 mod annotate;
 mod app;
+mod keys;
 mod operate;
 mod record;
 mod retrain;

@@ -17,7 +17,7 @@ use super::views;
 use crate::live_rig::{self, RigChoice};
 
 /// Recording keys, shown on the buttons.
-/// Chosen apart from the keyboard teleop keys (WASD, R/F, Q/E, G, Space, Tab, Enter, Esc).
+/// Chosen apart from every other key of the window (`keys` tests that none is shared).
 pub const START_KEY: Key = Key::B;
 pub const STOP_KEY: Key = Key::K;
 pub const DISCARD_KEY: Key = Key::X;

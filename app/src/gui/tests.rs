@@ -144,7 +144,7 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
     step_until(&mut harness, "the episode plays back", |app| {
         app.annotate.is_playing_back()
     });
-    harness.key_press(egui::Key::W);
+    harness.key_press(egui::Key::Y);
     harness.step();
     let labels = catalog.current_labels().unwrap();
     assert_eq!(labels.len(), 1);
@@ -469,7 +469,7 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     });
     harness.get_by_label(&demo.id).click();
     harness.step();
-    harness.key_press(egui::Key::W);
+    harness.key_press(egui::Key::Y);
     harness.step();
     let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
     assert_eq!(
@@ -917,4 +917,26 @@ fn a_policy_rolls_out_on_real_arms_with_replayed_cameras_and_the_operator_takes_
         fakes.right.servo_log().len() > 50 && fakes.left.servo_log().len() > 50,
         "the policy's commands reached both controllers"
     );
+}
+
+#[test]
+fn question_mark_opens_the_key_help_where_win_is_not_a_teleop_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(dir.path(), Tab::Annotate);
+    assert!(harness.query_by_label("Keys").is_none());
+    harness.key_press(egui::Key::Questionmark);
+    run_for(&mut harness, 0.1);
+    assert!(
+        harness.query_by_label("Keys").is_some(),
+        "the help window opens"
+    );
+    assert!(
+        harness
+            .query_by_label("label win (yes: folded the preferred way)")
+            .is_some()
+    );
+    assert!(harness.query_by_label("move away (+y)").is_some());
+    harness.key_press(egui::Key::Questionmark);
+    run_for(&mut harness, 0.1);
+    assert!(harness.query_by_label("Keys").is_none(), "and closes");
 }
