@@ -238,3 +238,96 @@ fn rig_check_names_a_controller_that_is_not_a_lite6_and_fails() {
         let _ = (fake.kill(), fake.wait());
     }
 }
+
+/// Runs `crease ARGS`, failing with its stderr if it fails.
+fn crease(args: &[&std::ffi::OsStr]) {
+    let out = Command::new(CREASE).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_checkpoint_rolls_out_on_two_fake_arms_with_replayed_cameras() {
+    let dir = tempfile::tempdir().unwrap();
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let (source, checkpoints) = (dir.path().join("source"), dir.path().join("checkpoints"));
+    crease(&[
+        &os("record"),
+        &os("sim"),
+        &os("--garment"),
+        &os("trousers"),
+        &os("--pref"),
+        &os("pref_1"),
+        &os("--episodes"),
+        &os("1"),
+        &os("--dataset"),
+        source.as_os_str(),
+    ]);
+    crease(&[
+        &os("train"),
+        &os("--dataset"),
+        source.as_os_str(),
+        &os("--method"),
+        &os("ddpm"),
+        &os("--pref"),
+        &os("pref_1"),
+        &os("--preset"),
+        &os("lite"),
+        &os("--steps"),
+        &os("2"),
+        &os("--batch"),
+        &os("4"),
+        &os("--eval-every"),
+        &os("2"),
+        &os("--out"),
+        checkpoints.as_os_str(),
+    ]);
+    let (mut fakes, rig) = spawn_fake_pair(dir.path(), &[]);
+    let episode = std::fs::read_dir(source.join("episodes"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let mut text = std::fs::read_to_string(&rig).unwrap();
+    for (camera, mount) in [("birdseye", "birds_eye"), ("right_wrist", "right_wrist")] {
+        text += &format!(
+            "\n[[cameras]]\nname = \"{camera}\"\nmount = \"{mount}\"\nsize = [96, 96]\n\
+             replay = {{ episode = \"{}\", camera = \"{camera}\" }}\n",
+            episode.display()
+        );
+    }
+    std::fs::write(&rig, text).unwrap();
+    let output = dir.path().join("rollouts");
+    let (ok, rollout) = crease_json(&[
+        &os("rollout"),
+        &os("--rig"),
+        rig.as_os_str(),
+        &os("--task"),
+        &os("trousers/pref_1"),
+        &os("--checkpoint"),
+        checkpoints.join("best").as_os_str(),
+        &os("--duration"),
+        &os("4"),
+        &os("--dataset"),
+        output.as_os_str(),
+        &os("--json"),
+    ]);
+    assert!(ok, "{rollout}");
+    assert_eq!(
+        rollout["policy_error"],
+        serde_json::Value::Null,
+        "{rollout}"
+    );
+    assert!(rollout["chunks"].as_u64().unwrap() >= 1, "{rollout}");
+    assert!(rollout["ticks"].as_u64().unwrap() >= 150, "{rollout}");
+    let reader = recorder::EpisodeReader::open(rollout["episode"].as_str().unwrap()).unwrap();
+    assert_eq!(reader.meta().source, recorder::EpisodeSource::Rollout);
+    assert_eq!(reader.cameras(), ["birdseye", "right_wrist"]);
+    for fake in &mut fakes {
+        let _ = (fake.kill(), fake.wait());
+    }
+}

@@ -61,22 +61,6 @@ impl fmt::Display for RigSpec {
     }
 }
 
-impl RigSpec {
-    /// The simulated task, or why a command that scores in the simulator cannot drive this
-    /// rig.
-    pub fn simulated_task(&self) -> anyhow::Result<&TaskKey> {
-        match self {
-            RigSpec::Simulated(task) => Ok(task),
-            RigSpec::File(path) => anyhow::bail!(
-                "--rig {}: this command scores its episodes in the simulator, so it takes \
-                 sim:GARMENT/PREFERENCE; real arms are driven by the window and `crease teleop \
-                 --rig FILE.toml`",
-                path.display()
-            ),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -88,7 +72,6 @@ mod tests {
         assert_eq!(sim.to_string(), "sim:trousers/pref_1");
         let file: RigSpec = "assets/rigs/paper.toml".parse().unwrap();
         assert_eq!(file, RigSpec::File("assets/rigs/paper.toml".into()));
-        assert!(file.simulated_task().is_err());
     }
 
     #[test]

@@ -1,21 +1,35 @@
-//! `crease rollout`: the arguments of [`workflows::rollout`], a progress bar and a line (or a
-//! JSON object) per rollout.
+//! `crease rollout`: on the simulated rig, the arguments of [`workflows::rollout`] (scored
+//! rollouts, optionally supervised by the expert); on a rig file's real arms, one real-time
+//! rollout ([`workflows::live_policy::roll_out`]) that a Quest headset may take over. A
+//! progress bar, then a line (or a JSON object) per rollout.
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use recorder::Dataset;
+use recorder::{Dataset, EpisodeMeta, EpisodeSource};
+use rig::Robot as _;
+use rig::task::TaskKey;
+use teleop::arbiter::Operator;
+use teleop::clutch::{Clutch, ClutchConfig};
+use teleop::operator::QuestOperator;
+use teleop::quest::server::describe_addresses;
+use teleop::quest::{EndpointConfig, QuestEndpoint};
 use teleop::supervisor::AutoTakeoverConfig;
+use workflows::live_policy::{self, LiveRolloutRequest};
 use workflows::rollout::{RolloutRequest, roll_out};
 
+use crate::live_rig::{self, LiveRig, RigChoice};
 use crate::rig_spec::RigSpec;
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
 pub struct RolloutArgs {
-    /// The rig: `sim:GARMENT/PREFERENCE` (the task rolled out and scored), or a rig file.
+    /// The rig: `sim:GARMENT/PREFERENCE` (the task rolled out and scored), or a rig file's real
+    /// arms (one rollout of --duration, unscored).
     #[arg(long)]
     rig: RigSpec,
     /// Checkpoint directory (as written by `crease train`).
@@ -41,12 +55,24 @@ pub struct RolloutArgs {
     /// Number format of inference: f32 as trained, bf16 or int8 (see `crease eval --help`).
     #[arg(long, default_value = "f32", value_parser = policy::Precision::parse)]
     precision: policy::Precision,
+    /// On a rig file's arms: the garment and preference on the table, GARMENT/PREFERENCE.
+    #[arg(long)]
+    task: Option<TaskKey>,
+    /// On a rig file's arms: seconds the rollout runs.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// On a rig file's arms: where a Quest2ROS headset connects to take over (hold grip).
+    #[arg(long)]
+    listen: Option<SocketAddr>,
     #[arg(long)]
     json: bool,
 }
 
 pub fn run(args: RolloutArgs) -> Result<()> {
-    let task = args.rig.simulated_task()?;
+    let task = match &args.rig {
+        RigSpec::Simulated(task) => task.clone(),
+        RigSpec::File(_) => return run_on_hardware(args),
+    };
     let request = RolloutRequest {
         checkpoint: args.checkpoint.clone(),
         assets: args.assets.clone(),
@@ -91,6 +117,91 @@ pub fn run(args: RolloutArgs) -> Result<()> {
                 e.episode
             );
         }
+    }
+    Ok(())
+}
+
+/// One real-time rollout on a rig file's arms, recorded; a headset on `--listen` may take over.
+fn run_on_hardware(args: RolloutArgs) -> Result<()> {
+    let duration = args
+        .duration
+        .context("a rollout on real arms needs --duration S")?;
+    if !(duration.is_finite() && duration > 0.0) || args.episodes != 1 || args.auto_takeover {
+        bail!(
+            "on real arms: one rollout (--episodes 1) of --duration S > 0 seconds, taken over \
+             by a person (--listen for the headset), not by the simulator's expert"
+        );
+    }
+    let choice = RigChoice::from(args.rig.clone());
+    let choice = match &args.task {
+        Some(task) => choice.with_task(task.clone()),
+        None => choice,
+    };
+    let rig = live_rig::open(&choice, args.assets.as_deref())
+        .with_context(|| format!("opening the rig {}", args.rig))?;
+    let task = rig.task();
+    let mut operators: Vec<Box<dyn Operator<Box<dyn LiveRig>>>> = Vec::new();
+    let endpoint = match args.listen {
+        Some(listen) => {
+            let endpoint = QuestEndpoint::start(EndpointConfig {
+                listen,
+                ..EndpointConfig::default()
+            })?;
+            eprintln!("{}", describe_addresses(&endpoint.status()));
+            let clutch = Clutch::new(
+                ClutchConfig::default(),
+                live_rig::calibration(&choice, None),
+            );
+            operators.push(Box::new(QuestOperator::new(
+                endpoint.headset(),
+                clutch,
+                Some(endpoint.haptics()),
+            )));
+            Some(endpoint)
+        }
+        None => None,
+    };
+    let mut meta = EpisodeMeta::new(
+        &task.garment,
+        TaskKey::new(&task.garment, &task.preference).to_string(),
+        "operator",
+        EpisodeSource::Rollout,
+        rig.description().clone(),
+    );
+    meta.preference = Some(task.preference.clone());
+    let mut dataset = Dataset::create_or_open(&args.dataset)
+        .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
+    let bar = ProgressBar::new((duration * 10.0).ceil() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("rollout {bar:30} {elapsed_precise} of the rollout")
+            .expect("a valid template"),
+    );
+    let request = LiveRolloutRequest {
+        checkpoint: args.checkpoint.clone(),
+        precision: args.precision,
+        duration: Duration::from_secs_f64(duration),
+        meta,
+    };
+    let rollout = live_policy::roll_out(rig, operators, &mut dataset, request, &mut |s| {
+        bar.set_position((s * 10.0) as u64)
+    })?;
+    bar.finish_and_clear();
+    drop(endpoint);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rollout)?);
+    } else {
+        println!(
+            "{} ticks, {} chunks, {} takeover(s){}; recorded {}",
+            rollout.ticks,
+            rollout.chunks,
+            rollout.takeovers,
+            rollout
+                .stopped
+                .as_deref()
+                .map(|r| format!("; stopped: {r}"))
+                .unwrap_or_default(),
+            rollout.episode.display()
+        );
     }
     Ok(())
 }

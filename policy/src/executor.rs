@@ -37,9 +37,21 @@ pub enum Mismatch {
     MissingCamera { camera: String, available: String },
     #[error("the policy reads a {policy}-number state, the rig gives {rig}")]
     StateDim { policy: usize, rig: usize },
+    #[error(
+        "the policy reads camera `{camera}` at {policy_width}x{policy_height}, the rig delivers \
+         {rig_width}x{rig_height} (set the camera's size in the rig file)"
+    )]
+    CameraSize {
+        camera: String,
+        policy_width: usize,
+        policy_height: usize,
+        rig_width: u32,
+        rig_height: u32,
+    },
 }
 
-/// Whether `config` can drive `rig`: the same action vector, every camera it reads, and its
+/// Whether `config` can drive `rig`: the same action vector, every camera it reads at the size it
+/// reads, and its
 /// state length (the arm state, plus three numbers per garment landmark for a low-dimensional
 /// policy; `landmarks` is how many the rig reports, none on hardware).
 pub fn check_fits(
@@ -63,6 +75,22 @@ pub fn check_fits(
                 names.join(", ")
             },
         });
+    }
+    if let ObservationConfig::Images { image_size, .. } = &config.observation {
+        let [height, width] = *image_size;
+        let wrong = rig.cameras.iter().find(|c| {
+            config.cameras().contains(&c.name)
+                && (c.width as usize != width || c.height as usize != height)
+        });
+        if let Some(camera) = wrong {
+            return Err(Mismatch::CameraSize {
+                camera: camera.name.clone(),
+                policy_width: width,
+                policy_height: height,
+                rig_width: camera.width,
+                rig_height: camera.height,
+            });
+        }
     }
     let rig_state = match config.observation {
         ObservationConfig::Images { .. } => ACTION_DIM,
@@ -569,6 +597,20 @@ mod tests {
         let error = check_fits(&config, &rig_with(&[]), 0).unwrap_err();
         assert!(matches!(error, Mismatch::MissingCamera { .. }), "{error}");
         assert!(error.to_string().contains("no cameras"), "{error}");
+        let mut small = rig_with(&["birdseye"]);
+        small.cameras[0].width = 12;
+        let error = check_fits(&config, &small, 0).unwrap_err();
+        assert!(
+            matches!(
+                error,
+                Mismatch::CameraSize {
+                    rig_width: 12,
+                    rig_height: 16,
+                    ..
+                }
+            ),
+            "{error}"
+        );
         let mut wide = config.clone();
         wide.action_dim = 14;
         assert_eq!(

@@ -9,6 +9,8 @@
 //! - [`record`]: expert demonstrations recorded into a dataset, and the one way a stepped
 //!   episode is recorded.
 //! - [`rollout`]: recorded, scored policy rollouts, optionally supervised by the expert.
+//! - [`live_policy`]: the live policy runner on a real-time loop (the window's rollouts), and a
+//!   recorded real-time rollout on any rig (`crease rollout --rig FILE.toml`).
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
 //! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
@@ -19,6 +21,7 @@ pub mod checkpoints;
 pub mod episode;
 pub mod episode_sink;
 pub mod evaluate;
+pub mod live_policy;
 pub mod png_file;
 pub mod record;
 pub mod rig_check;

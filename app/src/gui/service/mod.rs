@@ -32,10 +32,11 @@ use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
 use teleop::supervisor::ScriptedOperator;
 
-use self::sources::{RunnerSource, SharedRunner, WindowExpert, WindowRig};
+use self::sources::{WindowExpert, WindowRig};
 use crate::live_rig::{self, LiveRig, RigChoice, TaskInfo};
 use crate::rerun_stream::RigStream;
 use workflows::episode_sink::{EpisodeSink, close_open_takeover};
+use workflows::live_policy::{RunnerSource, SharedRunner};
 
 /// Ticks per second of the rig service while no rig is open (then it only serves requests);
 /// an open rig's loop ticks at the rig's own control rate.
