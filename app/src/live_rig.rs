@@ -1,6 +1,7 @@
-//! The rig a session drives, opened one way for the window and `crease teleop`: the simulated
-//! rig on a task, or a rig file's Lite6 arms with the task the operator chose for them. The
-//! control loop drives it on its own thread; nothing here runs on the GUI thread.
+//! The rig a session drives, opened one way for the window, `crease teleop` and `crease rollout`:
+//! the simulated rig on a task, or a rig file's Lite6 arms and cameras with the task the
+//! operator chose for them. The control loop drives it on its own thread; nothing here runs on
+//! the GUI thread.
 
 use anyhow::Context as _;
 use std::path::{Path, PathBuf};
