@@ -16,6 +16,10 @@ pub enum DatasetCommand {
     Ls {
         /// Dataset directory.
         dir: PathBuf,
+        /// Only the episodes of this status: recording, complete, recovered, corrupt or
+        /// discarded.
+        #[arg(long)]
+        status: Option<recorder::EpisodeStatus>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -91,7 +95,7 @@ pub struct LabelArgs {
 
 pub fn run(command: DatasetCommand) -> Result<()> {
     match command {
-        DatasetCommand::Ls { dir, json } => ls(dir, json),
+        DatasetCommand::Ls { dir, status, json } => ls(dir, status, json),
         DatasetCommand::Rerun { dir, id, save } => rerun(dir, &id, save),
         DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
         DatasetCommand::Stats { dir, json } => stats(dir, json),
@@ -107,9 +111,12 @@ fn open(dir: &PathBuf) -> Result<Dataset> {
     Ok(dataset)
 }
 
-fn ls(dir: PathBuf, json: bool) -> Result<()> {
+fn ls(dir: PathBuf, status: Option<recorder::EpisodeStatus>, json: bool) -> Result<()> {
     let dataset = open(&dir)?;
-    let episodes = dataset.catalog().episodes()?;
+    let episodes = match status {
+        Some(status) => dataset.catalog().episodes_with_status(status)?,
+        None => dataset.catalog().episodes()?,
+    };
     if json {
         println!("{}", serde_json::to_string_pretty(&episodes)?);
         return Ok(());
@@ -129,7 +136,7 @@ fn ls(dir: PathBuf, json: bool) -> Result<()> {
             } else {
                 "rollout"
             },
-            format!("{:?}", e.status).to_lowercase(),
+            e.status.name(),
             e.duration_s.unwrap_or(0.0),
             e.takeovers
         );

@@ -98,6 +98,30 @@ const MIGRATIONS: &[&str] = &[
         precision TEXT NOT NULL,
         evaluated_at TEXT NOT NULL
     );",
+    // 3: a discarded take is `discarded`, not `corrupt`. SQLite cannot change a CHECK in place,
+    // so the table is rebuilt (with foreign keys off, see `migrate`); the takes earlier crease
+    // marked corrupt with its discard note are re-marked.
+    "CREATE TABLE episodes_v3 (
+        id TEXT PRIMARY KEY,
+        file TEXT NOT NULL UNIQUE,
+        garment TEXT NOT NULL,
+        task TEXT NOT NULL,
+        preference TEXT,
+        operator TEXT NOT NULL,
+        source TEXT NOT NULL CHECK (source IN ('demonstration', 'rollout')),
+        status TEXT NOT NULL
+            CHECK (status IN ('recording', 'complete', 'recovered', 'corrupt', 'discarded')),
+        started_at TEXT NOT NULL,
+        duration_s REAL,
+        takeovers INTEGER NOT NULL DEFAULT 0,
+        seed INTEGER,
+        problem TEXT
+    );
+    INSERT INTO episodes_v3 SELECT * FROM episodes;
+    DROP TABLE episodes;
+    ALTER TABLE episodes_v3 RENAME TO episodes;
+    UPDATE episodes SET status = 'discarded'
+        WHERE status = 'corrupt' AND problem = 'discarded by the demonstrator; file deleted';",
 ];
 
 /// The schema version this crease writes.
@@ -114,15 +138,28 @@ pub enum EpisodeStatus {
     Recovered,
     /// Its file could not be read or is missing; the row stays, with the problem.
     Corrupt,
+    /// The demonstrator discarded the take: its file is deleted, the row stays, with why.
+    Discarded,
 }
 
 impl EpisodeStatus {
-    fn name(self) -> &'static str {
+    /// Every status, in the order an episode can go through them.
+    pub const ALL: [EpisodeStatus; 5] = [
+        EpisodeStatus::Recording,
+        EpisodeStatus::Complete,
+        EpisodeStatus::Recovered,
+        EpisodeStatus::Corrupt,
+        EpisodeStatus::Discarded,
+    ];
+
+    /// The status as the catalog and `crease dataset ls` write it.
+    pub fn name(self) -> &'static str {
         match self {
             EpisodeStatus::Recording => "recording",
             EpisodeStatus::Complete => "complete",
             EpisodeStatus::Recovered => "recovered",
             EpisodeStatus::Corrupt => "corrupt",
+            EpisodeStatus::Discarded => "discarded",
         }
     }
 
@@ -131,9 +168,25 @@ impl EpisodeStatus {
             "recording" => EpisodeStatus::Recording,
             "complete" => EpisodeStatus::Complete,
             "recovered" => EpisodeStatus::Recovered,
+            "discarded" => EpisodeStatus::Discarded,
             // The CHECK constraint admits nothing else.
             _ => EpisodeStatus::Corrupt,
         }
+    }
+}
+
+impl std::str::FromStr for EpisodeStatus {
+    type Err = String;
+
+    /// A status by its name, or what the names are.
+    fn from_str(name: &str) -> std::result::Result<Self, Self::Err> {
+        EpisodeStatus::ALL
+            .into_iter()
+            .find(|status| status.name() == name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = EpisodeStatus::ALL.iter().map(|s| s.name()).collect();
+                format!("`{name}`: a status is one of {}", names.join(", "))
+            })
     }
 }
 
@@ -215,13 +268,23 @@ impl Catalog {
     fn configure(&self) -> Result<()> {
         self.db.busy_timeout(BUSY_TIMEOUT).map_err(self.sql())?;
         self.db
-            .execute_batch(
-                "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;",
-            )
+            .execute_batch("PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;")
             .map_err(self.sql())
     }
 
+    /// Migrates with foreign keys off, as SQLite asks for a table rebuilt under the rows that
+    /// refer to it, checks them before committing, and turns them on for everything after.
     fn migrate(&mut self) -> Result<()> {
+        self.db
+            .execute_batch("PRAGMA foreign_keys = OFF;")
+            .map_err(self.sql())?;
+        self.migrate_steps()?;
+        self.db
+            .execute_batch("PRAGMA foreign_keys = ON;")
+            .map_err(self.sql())
+    }
+
+    fn migrate_steps(&mut self) -> Result<()> {
         let path = self.path.clone();
         let tx = self
             .db
@@ -241,6 +304,15 @@ impl Catalog {
             tx.execute_batch(migration).map_err(sql_at(&path))?;
             tx.pragma_update(None, "user_version", step as i64 + 1)
                 .map_err(sql_at(&path))?;
+        }
+        let broken: Option<String> = tx
+            .query_row("PRAGMA foreign_key_check", [], |r| r.get(0))
+            .ok();
+        if let Some(table) = broken {
+            return Err(RecorderError::CatalogBroken {
+                path,
+                detail: format!("after migrating, rows of {table} refer to rows that are gone"),
+            });
         }
         tx.commit().map_err(sql_at(&path))
     }
@@ -321,12 +393,21 @@ impl Catalog {
         tx.commit().map_err(sql_at(&path))
     }
 
-    /// Marks an episode corrupt, keeping its row, with what is wrong.
+    /// Marks a take the demonstrator discarded (its file deleted), keeping its row, with why.
+    pub fn mark_discarded(&self, id: &str, why: &str) -> Result<()> {
+        self.mark(id, EpisodeStatus::Discarded, why)
+    }
+
+    /// Marks an episode whose file cannot be read, with the problem.
     pub fn mark_corrupt(&self, id: &str, problem: &str) -> Result<()> {
+        self.mark(id, EpisodeStatus::Corrupt, problem)
+    }
+
+    fn mark(&self, id: &str, status: EpisodeStatus, problem: &str) -> Result<()> {
         self.db
             .execute(
-                "UPDATE episodes SET status = 'corrupt', problem = ?2 WHERE id = ?1",
-                params![id, problem],
+                "UPDATE episodes SET status = ?2, problem = ?3 WHERE id = ?1",
+                params![id, status.name(), problem],
             )
             .map_err(self.sql())?;
         Ok(())
@@ -612,6 +693,77 @@ mod tests {
             .to_string();
         assert!(error.contains("\"no-such-id\""), "{error}");
         assert!(catalog.label_history(&id).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_version_2_catalog_keeps_every_row_and_label_and_its_discards_become_discarded() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        // The catalog as crease wrote it before migration 3: a discarded take marked corrupt.
+        let raw = Connection::open(&path).unwrap();
+        for migration in &MIGRATIONS[..2] {
+            raw.execute_batch(migration).unwrap();
+        }
+        raw.pragma_update(None, "user_version", 2).unwrap();
+        raw.execute_batch(
+            "INSERT INTO episodes VALUES ('a', 'episodes/a.mcap', 'trousers', 'trousers/pref_1',
+                 'pref_1', 'ann', 'demonstration', 'corrupt', '2026-12-01T10:00:00Z', 2.0, 0, 3,
+                 'discarded by the demonstrator; file deleted');
+             INSERT INTO episodes VALUES ('b', 'episodes/b.mcap', 'trousers', 'trousers/pref_1',
+                 'pref_1', 'ann', 'rollout', 'complete', '2026-12-01T10:01:00Z', 9.5, 1, 4, NULL);
+             INSERT INTO episodes VALUES ('c', 'episodes/c.mcap', 'trousers', 'trousers/pref_1',
+                 'pref_1', 'ann', 'demonstration', 'corrupt', '2026-12-01T10:02:00Z', NULL, 0,
+                 NULL, 'file missing');
+             INSERT INTO segments VALUES ('b', 0, 'takeover', 10, 20, 'key', 'released');
+             INSERT INTO preferences VALUES ('trousers', 'pref_1', 'legs first');
+             INSERT INTO labels (episode_id, garment, preference, outcome, annotator, labelled_at)
+                 VALUES ('b', 'trousers', 'pref_1', 'win', 'ann', '2026-12-01T11:00:00Z');",
+        )
+        .unwrap();
+        drop(raw);
+        let catalog = Catalog::open(&path).unwrap();
+        assert_eq!(catalog.schema_version().unwrap(), SCHEMA_VERSION);
+        let statuses: Vec<(String, EpisodeStatus)> = catalog
+            .episodes()
+            .unwrap()
+            .into_iter()
+            .map(|row| (row.id, row.status))
+            .collect();
+        assert_eq!(
+            statuses,
+            [
+                ("a".to_string(), EpisodeStatus::Discarded),
+                ("b".to_string(), EpisodeStatus::Complete),
+                ("c".to_string(), EpisodeStatus::Corrupt),
+            ]
+        );
+        let b = catalog.episode("b").unwrap();
+        assert_eq!((b.duration_s, b.takeovers, b.seed), (Some(9.5), 1, Some(4)));
+        assert_eq!(catalog.segments("b").unwrap().len(), 1);
+        assert_eq!(catalog.label_history("b").unwrap().len(), 1);
+        // Foreign keys are on again once migrated.
+        let enforced: i64 = catalog
+            .db
+            .query_row("PRAGMA foreign_keys", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(enforced, 1);
+        catalog.mark_discarded("c", "discarded by hand").unwrap();
+        assert_eq!(
+            catalog.episode("c").unwrap().status,
+            EpisodeStatus::Discarded
+        );
+    }
+
+    #[test]
+    fn a_status_is_parsed_by_its_name_or_the_names_are_listed() {
+        for status in EpisodeStatus::ALL {
+            assert_eq!(status.name().parse::<EpisodeStatus>(), Ok(status));
+        }
+        let error = "deleted".parse::<EpisodeStatus>().unwrap_err();
+        assert!(
+            error.contains("complete") && error.contains("discarded"),
+            "{error}"
+        );
     }
 
     #[test]

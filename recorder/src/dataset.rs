@@ -88,7 +88,7 @@ impl Dataset {
                 EpisodeStatus::Complete | EpisodeStatus::Recovered => {
                     !ends_with_magic(&dataset.episode_path(row))
                 }
-                EpisodeStatus::Corrupt => false,
+                EpisodeStatus::Corrupt | EpisodeStatus::Discarded => false,
             })
             .collect();
         dataset.recovered = dataset.recover_rows(unfinished)?;
@@ -165,6 +165,9 @@ impl Dataset {
                 continue;
             }
             let path = self.episode_path(&row);
+            if row.status == EpisodeStatus::Discarded {
+                continue; // deleted on purpose: nothing to salvage
+            }
             let readable = row.status != EpisodeStatus::Corrupt
                 && row.status != EpisodeStatus::Recording
                 && EpisodeReader::open(&path).is_ok();

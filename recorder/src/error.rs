@@ -39,6 +39,8 @@ pub enum RecorderError {
         found: i64,
         supported: i64,
     },
+    #[error("catalog {path}: {detail}; nothing was changed")]
+    CatalogBroken { path: PathBuf, detail: String },
     #[error("{path} is not a crease dataset: it has no catalog.sqlite")]
     NotADataset { path: PathBuf },
     #[error("no episode {id:?} in the catalog {path}")]

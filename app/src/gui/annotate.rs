@@ -17,7 +17,6 @@ use recorder::{
 use rig::{CameraFrame, FramePixels};
 
 use super::app::CreaseApp;
-use super::service::DISCARDED;
 use super::views::{self, CameraTextures};
 
 /// Label keys, shown on the buttons.
@@ -53,6 +52,8 @@ pub struct AnnotateTab {
     pub search: String,
     pub unlabelled_first: bool,
     pub sort: SortOrder,
+    /// Only episodes of this status; `None`: every one but the discarded takes.
+    pub status: Option<EpisodeStatus>,
     selected: Option<String>,
     playback: Option<Playback>,
     loading: Option<Loading>,
@@ -90,7 +91,10 @@ pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
         let first = tab
             .rows
             .iter()
-            .find(|r| tab.label_of(r).is_none() && r.status != EpisodeStatus::Corrupt)
+            .find(|r| {
+                tab.label_of(r).is_none()
+                    && matches!(r.status, EpisodeStatus::Complete | EpisodeStatus::Recovered)
+            })
             .map(|r| r.id.clone());
         if let Some(id) = first {
             tab.select(&id, &dataset);
@@ -161,10 +165,7 @@ impl AnnotateTab {
             .and_then(|rows| Ok((rows, catalog.current_labels()?)))
         {
             Ok((rows, labels)) => {
-                self.rows = rows
-                    .into_iter()
-                    .filter(|r| r.problem.as_deref() != Some(DISCARDED))
-                    .collect();
+                self.rows = rows;
                 self.labels = labels;
                 for row in &self.rows {
                     if matches!(
@@ -324,6 +325,10 @@ impl AnnotateTab {
         let mut rows: Vec<&EpisodeRow> = self
             .rows
             .iter()
+            .filter(|r| match self.status {
+                None => r.status != EpisodeStatus::Discarded,
+                Some(status) => r.status == status,
+            })
             .filter(|r| {
                 needle.is_empty()
                     || [&r.id, &r.garment, &r.operator, &r.source]
@@ -378,6 +383,11 @@ fn label_keys(tab: &mut AnnotateTab, ctx: &egui::Context, annotator: &str) {
     }
 }
 
+/// The status filter's words.
+fn status_name(status: Option<EpisodeStatus>) -> &'static str {
+    status.map_or("all but discarded", EpisodeStatus::name)
+}
+
 fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
     ui.heading("Episodes");
     views::text_field(ui, "Search", &mut tab.search);
@@ -393,6 +403,14 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
                 ui.selectable_value(&mut tab.sort, SortOrder::Newest, "newest first");
                 ui.selectable_value(&mut tab.sort, SortOrder::Oldest, "oldest first");
                 ui.selectable_value(&mut tab.sort, SortOrder::Longest, "longest first");
+            });
+        egui::ComboBox::from_label("status")
+            .selected_text(status_name(tab.status))
+            .show_ui(ui, |ui| {
+                ui.selectable_value(&mut tab.status, None, status_name(None));
+                for status in EpisodeStatus::ALL {
+                    ui.selectable_value(&mut tab.status, Some(status), status_name(Some(status)));
+                }
             });
     });
     if let Some(error) = &tab.error {

@@ -258,10 +258,20 @@ fn discard_deletes_the_take_and_records_it_again() {
     assert!(!first.path.exists(), "the discarded take's file is gone");
     let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
     let discarded = catalog.episode(&first.id).unwrap();
+    assert_eq!(discarded.status, EpisodeStatus::Discarded, "not corrupt");
     assert_eq!(
         discarded.problem.as_deref(),
         Some(super::service::DISCARDED)
     );
+    // The annotator's browser leaves it out, unless asked for discarded takes.
+    harness.get_by_label("Annotate  (annotator)").click();
+    step_until(&mut harness, "the browser lists the take", |app| {
+        !app.annotate.visible_rows().is_empty() || app.annotate.status.is_some()
+    });
+    let listed = |app: &CreaseApp| app.annotate.visible_rows().iter().any(|r| r.id == first.id);
+    assert!(!listed(harness.state()));
+    harness.state_mut().annotate.status = Some(EpisodeStatus::Discarded);
+    assert!(listed(harness.state()));
     // Closing the window mid-recording finishes the episode.
     let second = harness.state().snapshot().recording.clone().unwrap();
     drop(harness);

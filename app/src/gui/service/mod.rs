@@ -42,7 +42,8 @@ use workflows::live_policy::{RunnerSource, SharedRunner};
 /// an open rig's loop ticks at the rig's own control rate.
 const IDLE_RATE_HZ: f64 = 50.0;
 
-/// The catalog's note on an episode the demonstrator discarded.
+/// The catalog's note on an episode the demonstrator discarded (the catalog's migration 3
+/// re-marks the takes earlier crease marked corrupt by this very text).
 pub const DISCARDED: &str = "discarded by the demonstrator; file deleted";
 
 /// Without a heartbeat from the window for this long, the keyboard's held keys are dropped and
@@ -938,7 +939,7 @@ impl Loop {
                         .and_then(|()| {
                             dataset
                                 .catalog()
-                                .mark_corrupt(&status.id, DISCARDED)
+                                .mark_discarded(&status.id, DISCARDED)
                                 .map_err(anyhow::Error::from)
                         });
                     if let Err(error) = deleted {
