@@ -113,7 +113,10 @@ const BENCH_SPEED_M_S: f64 = 0.05;
 /// arm at a time.
 pub fn check(file: &Lite6RigFile, frames: &Path, jog: bool) -> Result<RigCheck> {
     let cameras = cameras::config::parse(&file.file, &file.cameras)?;
-    std::fs::create_dir_all(frames).with_context(|| format!("creating {}", frames.display()))?;
+    if !cameras.is_empty() {
+        std::fs::create_dir_all(frames)
+            .with_context(|| format!("creating {}", frames.display()))?;
+    }
     let cameras = cameras
         .iter()
         .map(|camera| camera_check(camera, frames))
