@@ -130,6 +130,19 @@ pub struct TaskInfo {
     pub bimanual: bool,
 }
 
+impl TaskInfo {
+    /// A garment and preference of the library, laid out with `seed` (none on a real rig).
+    fn of(task: &sim::Task, seed: Option<u64>) -> TaskInfo {
+        TaskInfo {
+            garment: task.garment.name.clone(),
+            preference: task.pref().name.clone(),
+            preference_description: task.pref().description.clone(),
+            seed,
+            bimanual: task.garment.is_bimanual(),
+        }
+    }
+}
+
 /// Opens the chosen rig, its garments from `assets` (default: the built-in ones or
 /// `CREASE_ASSETS`).
 pub fn open(choice: &RigChoice, assets: Option<&Path>) -> anyhow::Result<Box<dyn LiveRig>> {
@@ -208,13 +221,7 @@ impl HardwareRig {
         let chosen = library
             .task(&task.garment, &task.preference)
             .with_context(|| format!("choosing the task {task} for {}", config.display()))?;
-        let task = TaskInfo {
-            garment: chosen.garment.name.clone(),
-            preference: chosen.pref().name.clone(),
-            preference_description: chosen.pref().description.clone(),
-            seed: None,
-            bimanual: chosen.garment.is_bimanual(),
-        };
+        let task = TaskInfo::of(&chosen, None);
         let arms = ArmPair::open(&file)
             .with_context(|| format!("{}: starting the arms", config.display()))?;
         let cameras = camera_configs
@@ -355,14 +362,7 @@ impl LiveRig for SimDriver {
 
     fn task(&self) -> TaskInfo {
         let sim = SimDriver::sim(self);
-        let task = sim.task();
-        TaskInfo {
-            garment: task.garment.name.clone(),
-            preference: task.pref().name.clone(),
-            preference_description: task.pref().description.clone(),
-            seed: Some(sim.seed()),
-            bimanual: task.garment.is_bimanual(),
-        }
+        TaskInfo::of(sim.task(), Some(sim.seed()))
     }
 
     fn score(&self) -> Option<f64> {

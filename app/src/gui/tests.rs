@@ -24,9 +24,7 @@ fn window(dataset: &Path, tab: Tab) -> Harness<'static, CreaseApp> {
 }
 
 fn window_with(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
-    let mut harness = Harness::builder()
-        .with_size([1280.0, 800.0])
-        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(tab)));
+    let mut harness = open_window(args, tab);
     step_until(&mut harness, "every camera delivers frames", |app| {
         let snapshot = app.snapshot();
         snapshot.rig.as_ref().is_some_and(|rig| {
@@ -34,6 +32,22 @@ fn window_with(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
         })
     });
     harness
+}
+
+/// The window's arguments for a rig file, recording into `dataset`.
+fn on_rig_file(file: std::path::PathBuf, dataset: std::path::PathBuf) -> GuiArgs {
+    GuiArgs {
+        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        dataset: Some(dataset),
+        ..GuiArgs::default()
+    }
+}
+
+/// A window opened with `args` on `tab`, not waited for (a real rig may have no cameras).
+fn open_window(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
+    Harness::builder()
+        .with_size([1280.0, 800.0])
+        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(tab)))
 }
 
 /// Steps the window until `done` holds, failing after 20 s with `what`.
@@ -707,14 +721,8 @@ fn fake_arms(dir: &Path) -> (rig::PerArm<lite6::fake::FakeController>, std::path
 fn a_fault_on_a_real_arm_is_shown_with_its_code_and_cleared_from_the_window() {
     let dir = tempfile::tempdir().unwrap();
     let (fakes, file) = fake_arms(dir.path());
-    let args = GuiArgs {
-        rig: Some(crate::rig_spec::RigSpec::File(file)),
-        dataset: Some(dir.path().join("dataset")),
-        ..GuiArgs::default()
-    };
-    let mut harness = Harness::builder()
-        .with_size([1280.0, 800.0])
-        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    let args = on_rig_file(file, dir.path().join("dataset"));
+    let mut harness = open_window(args, Tab::Record);
     let connected = |app: &CreaseApp| {
         let devices = &app.snapshot().devices;
         devices.len() == 2 && devices.iter().all(|d| d.fault.is_none())
@@ -762,14 +770,8 @@ fn a_keyboard_demonstration_on_real_arms_is_recorded_for_the_task_chosen_in_the_
     let dir = tempfile::tempdir().unwrap();
     let (fakes, file) = fake_arms(dir.path());
     let dataset = dir.path().join("dataset");
-    let args = GuiArgs {
-        rig: Some(crate::rig_spec::RigSpec::File(file)),
-        dataset: Some(dataset.clone()),
-        ..GuiArgs::default()
-    };
-    let mut harness = Harness::builder()
-        .with_size([1280.0, 800.0])
-        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    let args = on_rig_file(file, dataset.clone());
+    let mut harness = open_window(args, Tab::Record);
     step_until(&mut harness, "the arms are open", |app| {
         app.snapshot().devices.len() == 2
     });
@@ -820,14 +822,8 @@ fn a_replayed_camera_on_real_arms_is_shown_listed_and_recorded() {
     let dir = tempfile::tempdir().unwrap();
     let (fakes, file) = fake_arms_with_replayed_cameras(dir.path(), 64);
     let output = dir.path().join("dataset");
-    let args = GuiArgs {
-        rig: Some(crate::rig_spec::RigSpec::File(file)),
-        dataset: Some(output.clone()),
-        ..GuiArgs::default()
-    };
-    let mut harness = Harness::builder()
-        .with_size([1280.0, 800.0])
-        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Record)));
+    let args = on_rig_file(file, output.clone());
+    let mut harness = open_window(args, Tab::Record);
     step_until(&mut harness, "the cameras deliver", |app| {
         let snapshot = app.snapshot();
         snapshot.frames.len() == 2 && snapshot.devices.len() == 4
@@ -892,14 +888,10 @@ fn a_policy_rolls_out_on_real_arms_with_replayed_cameras_and_the_operator_takes_
     untrained_checkpoint(&checkpoints);
     let dataset = dir.path().join("dataset");
     let args = GuiArgs {
-        rig: Some(crate::rig_spec::RigSpec::File(file)),
-        dataset: Some(dataset.clone()),
         checkpoints: Some(checkpoints),
-        ..GuiArgs::default()
+        ..on_rig_file(file, dataset.clone())
     };
-    let mut harness = Harness::builder()
-        .with_size([1280.0, 800.0])
-        .build_eframe(move |cc| CreaseApp::new(cc, args, Some(Tab::Operate)));
+    let mut harness = open_window(args, Tab::Operate);
     step_until(&mut harness, "both cameras deliver", |app| {
         app.snapshot().frames.len() == 2
     });
