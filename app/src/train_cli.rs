@@ -63,6 +63,10 @@ pub struct TrainArgs {
     /// f32 weights; faster for the paper preset on CPUs with bf16 units).
     #[arg(long, default_value = "f32", value_parser = parse_training_precision)]
     pub precision: Precision,
+    /// Train only on these episodes (ids, as `crease dataset ls` prints them); default: every
+    /// episode with a role for the preference.
+    #[arg(long, num_args = 1..)]
+    pub episodes: Vec<String>,
 }
 
 /// Parses `f32` or `bf16`; int8 is an inference format.
@@ -81,6 +85,7 @@ impl TrainArgs {
             method: self.method,
             pref: self.pref.clone(),
             garment: self.garment.clone(),
+            episodes: (!self.episodes.is_empty()).then(|| self.episodes.clone()),
             reference: self.reference.clone(),
             init: self.init.clone(),
             preset: self.preset.clone(),

@@ -61,12 +61,29 @@ pub struct TrainingRecord {
     /// Mean squared error (normalised units) between actions the EMA weights sample with DDIM
     /// and the held-out demonstrations' actions: whether the sampler, not only the denoiser,
     /// has learnt the data.
+    /// For preference methods, of the held-out winners.
     #[serde(default)]
     pub validation_action_mse: Option<f64>,
+    /// The two sides of the reward margin and the losers' action error (preference methods):
+    /// whether a margin grew by fitting the winners or by unlearning the losers.
+    #[serde(default)]
+    pub validation_preference: Option<PreferenceHeldOut>,
     /// The number format the training steps computed in; records written before it existed
     /// were f32.
     #[serde(default)]
     pub precision: Precision,
+}
+
+/// Held-out measures of a preference method beyond the reward margin, EMA weights.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PreferenceHeldOut {
+    /// Mean implicit reward (reference error minus policy error) of the held-out winners:
+    /// positive when the policy denoises them better than the reference.
+    pub winner_reward: f64,
+    /// The same for the held-out losers.
+    pub loser_reward: f64,
+    /// Action error of DDIM chunks against the held-out losers' actions.
+    pub loser_action_mse: f64,
 }
 
 /// Writes a checkpoint folder atomically, replacing one already at `dir`.
@@ -253,6 +270,7 @@ mod tests {
             validation_loss: Some(0.4),
             validation_reward_margin: None,
             validation_action_mse: None,
+            validation_preference: None,
             precision: Precision::F32,
         }
     }

@@ -7,10 +7,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use tch::{Kind, Tensor};
 
-use crate::checkpoint::{self, TrainingRecord};
+use crate::checkpoint::{self, PreferenceHeldOut, TrainingRecord};
 use crate::data::{BatchSampler, EpisodeSet, preference_batch};
 use crate::loss::Method;
 use crate::optim::learning_rate;
@@ -20,6 +20,8 @@ use crate::trainer::{TrainBatch, Trainer, draw_noise};
 pub const LAST: &str = "last";
 /// Name of the checkpoint with the best held-out metric.
 pub const BEST: &str = "best";
+/// The run folder's log of every held-out evaluation, one JSON object a line.
+pub const METRICS: &str = "metrics.jsonl";
 
 /// How to train.
 #[derive(Debug, Clone)]
@@ -68,7 +70,8 @@ pub struct Progress {
     pub implicit_accuracy: f64,
     /// The latest held-out metric (validation loss or reward margin).
     pub validation: Option<f64>,
-    /// The latest held-out action error of sampled chunks (DDPM).
+    /// The latest held-out action error of sampled chunks (of the winners, for preference
+    /// methods).
     pub action_mse: Option<f64>,
     pub steps_per_s: f64,
 }
@@ -168,22 +171,26 @@ pub fn train(
             .as_ref()
             .is_some_and(|stop| stop.load(Ordering::Relaxed));
         if done % options.eval_every == 0 || done == options.steps || stopped {
-            let metric = match &validation {
-                Some((batch, t, eps)) => Some(validation_metric(trainer, batch, t, eps)?),
+            let held_out = match &validation {
+                Some((batch, t, eps)) => Some(held_out(trainer, batch, t, eps)?),
                 None => None,
             };
+            let metric = held_out.as_ref().map(|h| h.metric);
             latest_validation = metric.or(latest_validation);
-            if let (Method::Ddpm, Some((batch, _, _))) = (method, &validation) {
-                latest_action_mse = Some(validation_action_mse(trainer, batch)?);
-                record.validation_action_mse = latest_action_mse;
-            }
+            latest_action_mse = held_out
+                .as_ref()
+                .map(|h| h.action_mse)
+                .or(latest_action_mse);
             record.step = done;
             record.loss = stats.loss;
+            record.validation_action_mse = latest_action_mse;
+            record.validation_preference = held_out.as_ref().and_then(|h| h.preference);
             match method {
                 Method::Ddpm => record.validation_loss = metric,
                 _ => record.validation_reward_margin = metric,
             }
             checkpoint::save(&last, &trainer.policy, &record, Some(&trainer.optimizer))?;
+            append_metrics(&options.out, &record, lr)?;
             let improved = match (metric, best_metric) {
                 (Some(m), Some(b)) => is_better(method, m, b),
                 (Some(_), None) => true,
@@ -281,38 +288,80 @@ fn validation_batch(
     }
 }
 
-/// DDPM: the EMA weights' loss; preference methods: mean implicit reward of held-out winners
-/// minus losers under the EMA weights.
-fn validation_metric(
-    trainer: &Trainer,
-    batch: &TrainBatch,
-    t: &Tensor,
-    eps: &Tensor,
-) -> Result<f64> {
-    let model = &trainer.policy.ema.model;
-    if !trainer.method.is_preference() {
-        let output = tch::no_grad(|| trainer.loss(model, batch, t, eps, false))?;
-        return Ok(f64::try_from(&output.loss)?);
-    }
-    let rewards = trainer.implicit_rewards(model, batch, t, eps)?;
-    let labels = batch
-        .labels
-        .as_ref()
-        .expect("preference validation batches are labelled");
-    let winners = rewards.masked_select(&labels.gt(0.0)).mean(Kind::Float);
-    let losers = rewards.masked_select(&labels.lt(0.0)).mean(Kind::Float);
-    Ok(f64::try_from(winners - losers)?)
+/// What one held-out evaluation measured, with the EMA weights.
+struct HeldOut {
+    /// The selection metric: validation loss (DDPM) or win-lose reward margin.
+    metric: f64,
+    /// Action error of DDIM chunks against the demonstrations (the winners).
+    action_mse: f64,
+    preference: Option<PreferenceHeldOut>,
 }
 
-/// Mean squared error between DDIM chunks of the EMA weights and the batch's actions, in
-/// normalised units (Chi et al.'s `train_action_mse_error`).
-fn validation_action_mse(trainer: &Trainer, batch: &TrainBatch) -> Result<f64> {
+/// DDPM: the loss; preference methods: mean implicit reward of held-out winners minus losers,
+/// and each side on its own. Both: the action error of sampled chunks.
+fn held_out(trainer: &Trainer, batch: &TrainBatch, t: &Tensor, eps: &Tensor) -> Result<HeldOut> {
+    let model = &trainer.policy.ema.model;
+    let action_errors = sampled_action_errors(trainer, batch);
+    let Some(labels) = batch
+        .labels
+        .as_ref()
+        .filter(|_| trainer.method.is_preference())
+    else {
+        let output = tch::no_grad(|| trainer.loss(model, batch, t, eps, false))?;
+        return Ok(HeldOut {
+            metric: f64::try_from(&output.loss)?,
+            action_mse: f64::try_from(action_errors.mean(Kind::Float))?,
+            preference: None,
+        });
+    };
+    let rewards = trainer.implicit_rewards(model, batch, t, eps)?;
+    let (winners, losers) = (labels.gt(0.0), labels.lt(0.0));
+    let mean_of = |values: &Tensor, mask: &Tensor| {
+        f64::try_from(values.masked_select(mask).mean(Kind::Float))
+    };
+    let (winner_reward, loser_reward) = (mean_of(&rewards, &winners)?, mean_of(&rewards, &losers)?);
+    Ok(HeldOut {
+        metric: winner_reward - loser_reward,
+        action_mse: mean_of(&action_errors, &winners)?,
+        preference: Some(PreferenceHeldOut {
+            winner_reward,
+            loser_reward,
+            loser_action_mse: mean_of(&action_errors, &losers)?,
+        }),
+    })
+}
+
+/// Per sample (B,), the mean squared error between DDIM chunks of the EMA weights and the
+/// batch's actions, in normalised units (Chi et al.'s `train_action_mse_error`).
+fn sampled_action_errors(trainer: &Trainer, batch: &TrainBatch) -> Tensor {
     let policy = &trainer.policy;
     let steps = policy.config.diffusion.inference_steps;
     let chunk = tch::no_grad(|| policy.sample_chunk(&batch.observations, steps));
-    Ok(f64::try_from(
-        (chunk - &batch.actions).square().mean(Kind::Float),
-    )?)
+    (chunk - &batch.actions)
+        .square()
+        .mean_dim(&[1i64, 2][..], false, Kind::Float)
+}
+
+/// One line per held-out evaluation in `OUT/metrics.jsonl`, so a run's curves outlive the
+/// checkpoints that replace each other.
+fn append_metrics(out: &Path, record: &TrainingRecord, learning_rate: f64) -> Result<()> {
+    use std::io::Write;
+    let line = serde_json::json!({
+        "step": record.step,
+        "loss": record.loss,
+        "learning_rate": learning_rate,
+        "validation_loss": record.validation_loss,
+        "validation_reward_margin": record.validation_reward_margin,
+        "validation_action_mse": record.validation_action_mse,
+        "validation_preference": record.validation_preference,
+    });
+    let path = out.join(METRICS);
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    writeln!(file, "{line}").with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]
@@ -339,6 +388,7 @@ mod tests {
             validation_loss: None,
             validation_reward_margin: None,
             validation_action_mse: None,
+            validation_preference: None,
             precision: crate::Precision::F32,
         }
     }
@@ -431,6 +481,18 @@ mod tests {
         let info = checkpoint::read_info(&stopped.last).unwrap();
         assert_eq!(info.training.step, 17);
         assert!(info.training.validation_action_mse.is_some());
+
+        // Every held-out evaluation of the three runs is a line of the metrics log.
+        let log = std::fs::read_to_string(dir.path().join(METRICS)).unwrap();
+        let steps: Vec<u64> = log
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(steps, [5, 10, 15, 17]);
     }
 
     #[test]
@@ -479,5 +541,11 @@ mod tests {
             best.training.validation_reward_margin.unwrap()
                 >= last.training.validation_reward_margin.unwrap()
         );
+        // The margin is the winners' reward minus the losers'.
+        let sides = last.training.validation_preference.unwrap();
+        let margin = last.training.validation_reward_margin.unwrap();
+        assert!((sides.winner_reward - sides.loser_reward - margin).abs() < 1e-6);
+        assert!(sides.loser_action_mse > 0.0);
+        assert!(last.training.validation_action_mse.unwrap() > 0.0);
     }
 }

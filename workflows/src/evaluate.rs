@@ -14,7 +14,7 @@ use anyhow::{Context, Result, bail};
 use policy::executor::{SteppedExecutor, check_fits};
 use policy::{ObservationConfig, Precision, checkpoint};
 use rig::{ControlSource, RigCommand};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sim::driver::SimDriver;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
 
@@ -34,7 +34,7 @@ pub struct EvalPlan<'a> {
 }
 
 /// One evaluation episode.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Run {
     pub seed: u64,
     pub score: f64,
@@ -45,7 +45,7 @@ pub struct Run {
 }
 
 /// A checkpoint's evaluation on one task.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Report {
     pub checkpoint: String,
     pub task: rig::task::TaskKey,

@@ -48,6 +48,8 @@ pub struct RolloutEpisode {
     pub takeovers: Vec<TakeoverSegment>,
     /// Chunks the policy inferred so far over the rollouts.
     pub inferences: u64,
+    /// The episode's id in the catalog.
+    pub id: String,
     /// The episode file.
     pub episode: String,
 }
@@ -146,6 +148,7 @@ fn roll_out_once(
         ticks: outcome.ticks,
         takeovers: segments,
         inferences: stepped_policy::lock(policy).executor.inferences(),
+        id: summary.id.to_string(),
         episode: summary.path.display().to_string(),
     })
 }

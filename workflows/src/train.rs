@@ -38,6 +38,8 @@ pub struct TrainRequest {
     pub pref: String,
     /// Only this garment's episodes (preference names repeat across garments).
     pub garment: Option<String>,
+    /// Only these episodes of the catalog (by id); `None`: every episode that has a role.
+    pub episodes: Option<Vec<String>>,
     /// Frozen reference checkpoint (preference methods); the policy starts from it unless
     /// `init` says otherwise.
     pub reference: Option<PathBuf>,
@@ -116,6 +118,7 @@ pub fn train_dataset(
     let mut episodes = load_episodes(
         &dataset,
         request.garment.as_deref(),
+        request.episodes.as_deref(),
         &request.pref,
         base_config.as_ref().unwrap_or(&preset),
         base_config.is_none(),
@@ -287,6 +290,7 @@ pub fn train_dataset(
         validation_loss: None,
         validation_reward_margin: None,
         validation_action_mse: None,
+        validation_preference: None,
         precision: request.precision,
     };
 
@@ -407,12 +411,26 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
 fn load_episodes(
     dataset: &Dataset,
     garment: Option<&str>,
+    only: Option<&[String]>,
     pref: &str,
     config: &PolicyConfig,
     fitting: bool,
     observer: &mut dyn TrainObserver,
 ) -> Result<Vec<LoadedEpisode>> {
-    let rows = episodes_for(dataset.catalog(), garment, pref)?;
+    let mut rows = episodes_for(dataset.catalog(), garment, pref)?;
+    if let Some(only) = only {
+        if let Some(missing) = only
+            .iter()
+            .find(|id| !rows.iter().any(|(r, _)| &r.id == *id))
+        {
+            bail!(
+                "episode {missing} is not a complete episode{} of {}",
+                garment.map(|g| format!(" of {g}")).unwrap_or_default(),
+                dataset.root().display()
+            );
+        }
+        rows.retain(|(row, _)| only.contains(&row.id));
+    }
     let total = rows.len();
     let mut episodes = Vec::new();
     for (done, (row, outcome)) in rows.into_iter().enumerate() {

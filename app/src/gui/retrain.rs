@@ -423,6 +423,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         method: tab.method,
         pref: preference,
         garment: Some(garment),
+        episodes: None,
         reference,
         init,
         preset: tab.preset.clone(),

@@ -347,6 +347,7 @@ pub(crate) fn untrained_checkpoint(dir: &Path) {
         validation_loss: None,
         validation_reward_margin: None,
         validation_action_mse: None,
+        validation_preference: None,
         precision: policy::Precision::F32,
     };
     let best = dir.join("best");
