@@ -3,6 +3,7 @@
 
 mod dataset_cli;
 mod eval_cli;
+mod experiment_cli;
 mod fake_lite6_cli;
 mod gui;
 mod live_rig;
@@ -44,6 +45,8 @@ enum Command {
     Train(train_cli::TrainArgs),
     /// Roll a checkpoint out in the simulated rig and report the paper's score.
     Eval(eval_cli::EvalArgs),
+    /// Run the paper's experiment in the simulator from a plan file, resumably.
+    Experiment(experiment_cli::ExperimentArgs),
     /// Policy presets and the policy benchmark.
     #[command(subcommand)]
     Policy(policy_cli::PolicyCommand),
@@ -85,6 +88,7 @@ fn main() -> ExitCode {
         Some(Command::Sim(command)) => sim_cli::run(command),
         Some(Command::Train(args)) => train_cli::run(args),
         Some(Command::Eval(args)) => eval_cli::run(args),
+        Some(Command::Experiment(args)) => experiment_cli::run(args),
         Some(Command::Policy(command)) => policy_cli::run(command),
         Some(Command::Record(command)) => record_cli::run(command),
         Some(Command::Dataset(command)) => dataset_cli::run(command),

@@ -13,14 +13,18 @@
 //!   recorded real-time rollout on any rig (`crease rollout --rig FILE.toml`).
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
+//! - [`ab_test`]: the paper's Bayesian A/B test of two policies' success rates.
+//! - [`experiment`]: the paper's protocol end to end, resumably (`crease experiment`).
 //! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
 //! - [`png_file`]: RGB frames as PNG files.
 //! - [`rig_check`]: a real rig's controllers read, jogged and benchmarked (`crease rig`).
 
+pub mod ab_test;
 pub mod checkpoints;
 pub mod episode;
 pub mod episode_sink;
 pub mod evaluate;
+pub mod experiment;
 pub mod live_policy;
 pub mod png_file;
 pub mod record;

@@ -1,0 +1,150 @@
+//! End-to-end: `crease experiment` at the smoke scale: every stage makes what the next one
+//! reads, the report holds the paper's tables, and a second run keeps every finished stage.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+const PLAN: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../assets/experiments/trousers-pref_1.toml"
+);
+
+fn experiment(out: &Path, extra: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_crease"))
+        .args(["experiment", PLAN, "--out"])
+        .arg(out)
+        .args(if extra.is_empty() {
+            &["--scale", "smoke"]
+        } else {
+            extra
+        })
+        .output()
+        .expect("running crease")
+}
+
+fn stdout_of(output: Output) -> String {
+    assert!(
+        output.status.success(),
+        "crease experiment failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout).unwrap()
+}
+
+#[test]
+fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("smoke");
+    let first = stdout_of(experiment(&out, &[]));
+    assert!(first.contains("calibrate: done in"), "{first}");
+    assert!(first.contains("report: "), "{first}");
+
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    // Data for all three roles: winners pref_1, losers pref_2, reference pref_3.
+    let data = results["data"].as_array().unwrap();
+    let prefs: Vec<&str> = data
+        .iter()
+        .map(|d| d["preference"].as_str().unwrap())
+        .collect();
+    assert_eq!(prefs, ["pref_1", "pref_2", "pref_3"]);
+    for d in data {
+        assert!(!d["demos"].as_array().unwrap().is_empty());
+        assert_eq!(d["takeovers"].as_array().unwrap().len(), 1);
+        assert!(
+            out.join(d["early"]["checkpoint"].as_str().unwrap())
+                .join("config.json")
+                .exists()
+        );
+    }
+    let target = &results["targets"][0];
+    assert_eq!(target["roles"]["losers"], "pref_2");
+    let policies = target["policies"].as_array().unwrap();
+    let names: Vec<&str> = policies
+        .iter()
+        .map(|p| p["policy"]["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "reference-pref_1",
+            "pref_1-ddpm",
+            "pref_1-dpo",
+            "pref_1-rpo",
+            "pref_1-kto",
+            "pref_1-rko",
+            "pref_1-rko-norw"
+        ]
+    );
+    for p in policies {
+        assert!(
+            out.join(p["policy"]["checkpoint"].as_str().unwrap())
+                .join("config.json")
+                .exists()
+        );
+        assert_eq!(p["evaluation"]["runs"].as_array().unwrap().len(), 1);
+    }
+    let sweep = target["sweep"].as_array().unwrap();
+    assert_eq!(sweep.len(), 4, "ddpm and rko with 1 and 2 winners");
+
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for heading in [
+        "Table I",
+        "Table II",
+        "Table III",
+        "Sample efficiency",
+        "## Time",
+    ] {
+        assert!(report.contains(heading), "no {heading} in\n{report}");
+    }
+    assert!(
+        !out.join("calibration").exists(),
+        "the scratch dataset is removed"
+    );
+
+    // A second run keeps every stage; one removed stage file is the only one run again.
+    let second = stdout_of(experiment(&out, &[]));
+    assert!(!second.contains("done in"), "{second}");
+    std::fs::remove_file(out.join("stages/eval-pref_1-pref_1-rko.json")).unwrap();
+    let third = stdout_of(experiment(&out, &[]));
+    let redone: Vec<&str> = third.lines().filter(|l| l.contains("done in")).collect();
+    assert_eq!(redone.len(), 1, "{third}");
+    assert!(redone[0].starts_with("eval-pref_1-pref_1-rko:"), "{third}");
+
+    // The folder's stages mean the smoke settings: another scale is refused, not mixed in.
+    let other = experiment(&out, &["--scale", "cpu"]);
+    assert!(!other.status.success());
+    let stderr = String::from_utf8_lossy(&other.stderr);
+    assert!(
+        stderr.contains("was run with other settings (settings."),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_plan_with_an_unknown_preference_is_refused_with_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = dir.path().join("plan.toml");
+    std::fs::write(
+        &plan,
+        "garment = \"trousers\"\npreferences = [\"pref_7\"]\nscale = \"smoke\"\n",
+    )
+    .unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_crease"))
+        .arg("experiment")
+        .arg(&plan)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("plan.toml") && stderr.contains("has no pref_7"),
+        "{stderr}"
+    );
+    assert!(
+        !dir.path().join("out").exists(),
+        "nothing is made for a bad plan"
+    );
+}

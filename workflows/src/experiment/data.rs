@@ -1,0 +1,227 @@
+//! The experiment's data stages: scripted demonstrations of each preference, early policies,
+//! and the rollouts of those policies that the scripted expert takes over.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use policy::Precision;
+use recorder::{Dataset, LabelOutcome};
+use serde::{Deserialize, Serialize};
+use sim::{SimOptions, TaskLibrary};
+use teleop::supervisor::AutoTakeoverConfig;
+
+use super::plan::{CheckedPlan, Roles};
+use super::stages::ExperimentObserver;
+use super::training::{TrainStage, TrainedPolicy};
+use crate::record::record_expert_episode;
+use crate::rollout::{RolloutRequest, roll_out};
+
+/// One recorded episode of the experiment's data.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DataEpisode {
+    pub id: String,
+    pub seed: u64,
+    /// The simulator's step-wise score of the whole episode.
+    pub score: f64,
+    /// Takeover segments (rollouts only).
+    pub takeovers: usize,
+}
+
+/// The data of one preference: demonstrations, then takeover rollouts.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PreferenceData {
+    pub preference: String,
+    pub demos: Vec<DataEpisode>,
+    /// The early policy whose rollouts were taken over.
+    pub early: TrainedPolicy,
+    pub takeovers: Vec<DataEpisode>,
+}
+
+/// The sizes of one preference's data, as its roles need them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Needs {
+    pub demos: usize,
+    pub takeovers: usize,
+}
+
+/// Records (or reads back) every preference's data that the plan's roles need.
+pub fn preference_data(
+    plan: &CheckedPlan,
+    context: &super::Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<PreferenceData>> {
+    let all = &context.library.garment(&plan.garment)?.preferences;
+    let mut data = Vec::new();
+    for (name, needs) in needed_preferences(plan) {
+        let index = all
+            .iter()
+            .position(|p| p.name == name)
+            .expect("checked plan") as u64;
+        data.push(one_preference(
+            plan, context, index, &name, needs, observer,
+        )?);
+    }
+    Ok(data)
+}
+
+/// The preferences the plan's roles use (in role order), with how much data of each.
+pub fn needed_preferences(plan: &CheckedPlan) -> Vec<(String, Needs)> {
+    let mut names: Vec<&String> = Vec::new();
+    for roles in &plan.targets {
+        for name in [&roles.winners, &roles.losers, &roles.reference] {
+            if !names.contains(&name) {
+                names.push(name);
+            }
+        }
+    }
+    names
+        .into_iter()
+        .map(|n| (n.clone(), needs(plan, n)))
+        .collect()
+}
+
+fn one_preference(
+    plan: &CheckedPlan,
+    context: &super::Context,
+    index: u64,
+    pref: &str,
+    needs: Needs,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<PreferenceData> {
+    let task = context.library.task(&plan.garment, pref)?;
+    let options = SimOptions::with_image_size(plan.settings.image_size);
+    let first_seed = 10_000 * (index + 1);
+    let demos = context
+        .stages
+        .items(&format!("demos-{pref}"), needs.demos, observer, |k| {
+            let mut dataset = context.dataset()?;
+            let episode =
+                record_expert_episode(&mut dataset, &task, first_seed + k as u64, options)?;
+            Ok(DataEpisode {
+                id: episode.id,
+                seed: episode.seed,
+                score: episode.outcome.score.score,
+                takeovers: 0,
+            })
+        })?;
+    let early_demos = &demos[..plan.settings.preference_demos.min(demos.len())];
+    let early = TrainStage {
+        name: format!("early-{pref}"),
+        method: policy::loss::Method::Ddpm,
+        pref: pref.to_string(),
+        episodes: early_demos.iter().map(|e| e.id.clone()).collect(),
+        steps: plan.settings.early_steps,
+        lr: plan.settings.scratch_lr,
+        init: None,
+        reference: None,
+    }
+    .run(plan, context, observer)?;
+    let takeover_seed = first_seed + 5_000;
+    let checkpoint = context.out.join(&early.checkpoint);
+    let takeovers = context.stages.items(
+        &format!("takeovers-{pref}"),
+        needs.takeovers,
+        observer,
+        |k| {
+            let request = RolloutRequest {
+                checkpoint: checkpoint.clone(),
+                assets: context.assets.clone(),
+                garment: plan.garment.clone(),
+                preference: pref.to_string(),
+                episodes: 1,
+                first_seed: takeover_seed + k as u64,
+                auto_takeover: Some(AutoTakeoverConfig {
+                    stall_s: plan.settings.stall_s,
+                }),
+                precision: Precision::F32,
+            };
+            let mut dataset = context.dataset()?;
+            let rollout = roll_out(&mut dataset, &request, &mut |_| {})?
+                .pop()
+                .context("a rollout of one episode made none")?;
+            Ok(DataEpisode {
+                id: rollout.id,
+                seed: rollout.seed,
+                score: rollout.score,
+                takeovers: rollout.takeovers.len(),
+            })
+        },
+    )?;
+    Ok(PreferenceData {
+        preference: pref.to_string(),
+        demos,
+        early,
+        takeovers,
+    })
+}
+
+/// How much data of `pref` the plan's roles use: the reference's, each side's of the
+/// preference data, and the sweep's winners.
+fn needs(plan: &CheckedPlan, pref: &str) -> Needs {
+    let s = &plan.settings;
+    let sweep_max = s.sweep_winners.iter().copied().max().unwrap_or(0);
+    let mut needs = Needs::default();
+    let mut need = |demos: usize, takeovers: usize| {
+        needs.demos = needs.demos.max(demos);
+        needs.takeovers = needs.takeovers.max(takeovers);
+    };
+    for roles in &plan.targets {
+        if roles.reference == pref {
+            need(s.reference_demos, s.reference_takeovers);
+        }
+        if roles.losers == pref {
+            need(s.preference_demos, s.preference_takeovers);
+        }
+        if roles.winners == pref {
+            need(s.preference_demos, s.preference_takeovers);
+            if plan.sweep.iter().any(|(p, _)| p == pref) {
+                need(sweep_max, 0);
+            }
+        }
+    }
+    needs
+}
+
+/// The episodes of one role: the first `demos` demonstrations and `takeovers` rollouts.
+pub fn role_episodes(data: &PreferenceData, demos: usize, takeovers: usize) -> Vec<String> {
+    (data.demos.iter().take(demos))
+        .chain(data.takeovers.iter().take(takeovers))
+        .map(|e| e.id.clone())
+        .collect()
+}
+
+/// Labels the losers' episodes `lose` for the winners' preference (once; a stage).
+pub fn label_losers(
+    roles: &Roles,
+    losers: &[String],
+    context: &super::Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<usize> {
+    context
+        .stages
+        .once(&format!("labels-{}", roles.winners), observer, |_| {
+            let dataset = context.dataset()?;
+            for id in losers {
+                dataset.catalog().label(
+                    id,
+                    &roles.winners,
+                    LabelOutcome::Lose,
+                    "crease experiment",
+                )?;
+            }
+            Ok(losers.len())
+        })
+}
+
+/// Opens the experiment's dataset, creating it (with the garment's preferences) the first time.
+pub fn open_dataset(path: &Path, library: &TaskLibrary, garment: &str) -> Result<Dataset> {
+    let dataset = Dataset::create_or_open(path)?;
+    for preference in &library.garment(garment)?.preferences {
+        dataset.catalog().upsert_preference(&recorder::Preference {
+            garment: garment.to_string(),
+            name: preference.name.clone(),
+            description: preference.description.clone(),
+        })?;
+    }
+    Ok(dataset)
+}

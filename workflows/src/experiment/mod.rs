@@ -1,0 +1,319 @@
+//! `crease experiment`: the paper's protocol run end to end in the simulator, resumably.
+//!
+//! For each winners' preference of the plan, the garment's next preference gives the losers and
+//! the one after it the reference, as in the paper's cycle. The stages, in order:
+//! 1. `calibrate`: one expert episode, a few training steps and one policy episode, timed, for
+//!    the plan's cost estimate.
+//! 2. per preference the roles need: `demos-P` (scripted), `early-P` (a DDPM policy on the
+//!    first demonstrations) and `takeovers-P` (its rollouts, taken over by the expert when they
+//!    stall; only the taken-over segments are data).
+//! 3. per winners' preference W: `labels-W` (the losers labelled `lose` for W), `reference-W`
+//!    (DDPM on the reference preference's demonstrations and takeovers), `W-METHOD` for every
+//!    method (DDPM on the winners, from the reference's weights; the preference methods
+//!    against the frozen reference), `eval-W-POLICY` (the same held-out seeds for every
+//!    policy), and the sample-efficiency sweep `W-METHOD-nN` with N winning demonstrations.
+//! 4. the report: `report.md` and `results.json`, rewritten from the stages every run.
+//!
+//! Everything lands in one ordinary crease dataset under `OUT/dataset`, checkpoints in its
+//! `checkpoints/` folder, so the window opens the experiment's episodes and policies.
+
+pub mod plan;
+pub mod report;
+pub mod stages;
+
+mod calibrate;
+mod data;
+mod training;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, Result, bail};
+use policy::Precision;
+use policy::loss::Method;
+use recorder::Dataset;
+use serde::{Deserialize, Serialize};
+use sim::TaskLibrary;
+
+pub use calibrate::{Calibration, Estimate};
+pub use data::{DataEpisode, PreferenceData};
+pub use plan::{CheckedPlan, Plan, Roles, Scale, Settings};
+pub use stages::{ExperimentObserver, Stages};
+pub use training::{HeldOut, TrainedPolicy};
+
+use crate::evaluate::{EvalPlan, FIRST_SEED, Report, evaluate};
+use training::TrainStage;
+
+/// The checkpoints' folder, relative to the experiment folder.
+pub const CHECKPOINTS: &str = "dataset/checkpoints";
+
+/// Where an experiment runs.
+#[derive(Debug, Clone)]
+pub struct ExperimentRequest {
+    pub plan: CheckedPlan,
+    /// The experiment folder; a folder with stages in it is continued.
+    pub out: PathBuf,
+    /// Garment folder; `None` for the default assets.
+    pub assets: Option<PathBuf>,
+}
+
+/// Everything an experiment measured, as `results.json` holds it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Results {
+    pub garment: String,
+    pub scale: Scale,
+    pub settings: Settings,
+    pub calibration: Calibration,
+    pub estimate: Estimate,
+    pub data: Vec<PreferenceData>,
+    pub targets: Vec<TargetResults>,
+}
+
+/// The policies of one winners' preference and their evaluations.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TargetResults {
+    pub roles: Roles,
+    /// The reference on its own preference: how well the starting point folds its own way.
+    pub reference_on_own: Evaluated,
+    /// The reference, then each method, on the winners' preference.
+    pub policies: Vec<Evaluated>,
+    /// The sample-efficiency sweep: method, winners, evaluation.
+    pub sweep: Vec<SweepPoint>,
+}
+
+/// A trained policy and its evaluation on a task.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Evaluated {
+    pub policy: TrainedPolicy,
+    pub evaluation: Report,
+}
+
+/// One point of the sample-efficiency sweep.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SweepPoint {
+    pub method: Method,
+    pub winners: usize,
+    pub evaluated: Evaluated,
+}
+
+/// What the stages share: the folder, the garments, the stage files.
+pub struct Context {
+    pub out: PathBuf,
+    pub assets: Option<PathBuf>,
+    pub library: TaskLibrary,
+    pub stages: Stages,
+}
+
+impl Context {
+    fn dataset_path(&self) -> PathBuf {
+        self.out.join("dataset")
+    }
+
+    fn dataset(&self) -> Result<Dataset> {
+        Ok(Dataset::open(self.dataset_path())?)
+    }
+}
+
+/// Runs (or continues) the experiment, then writes its report.
+pub fn run_experiment(
+    request: &ExperimentRequest,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Results> {
+    let plan = &request.plan;
+    std::fs::create_dir_all(&request.out)
+        .with_context(|| format!("creating {}", request.out.display()))?;
+    let context = Context {
+        out: request.out.clone(),
+        assets: request.assets.clone(),
+        library: TaskLibrary::load(request.assets.as_deref()).context("loading the garments")?,
+        stages: Stages::new(&request.out)?,
+    };
+    check_same_settings(&request.out, plan)?;
+    data::open_dataset(&context.dataset_path(), &context.library, &plan.garment)?;
+    let calibration = calibrate::calibrate(plan, &context, observer)?;
+    let estimate = Estimate::of(plan, &calibration);
+    observer.line(&estimate.describe());
+    let data = data::preference_data(plan, &context, observer)?;
+    let targets = (plan.targets.iter())
+        .map(|roles| one_target(plan, roles, &data, &context, observer))
+        .collect::<Result<Vec<_>>>()?;
+    let results = Results {
+        garment: plan.garment.clone(),
+        scale: plan.scale,
+        settings: plan.settings.clone(),
+        calibration,
+        estimate,
+        data,
+        targets,
+    };
+    report::write(&request.out, &results)?;
+    Ok(results)
+}
+
+/// What fixes the meaning of every stage file: the garment and the settings. A folder is only
+/// continued with the same ones (methods and preferences may be added: their stages are new).
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+struct FolderSettings {
+    garment: String,
+    settings: Settings,
+}
+
+fn check_same_settings(out: &Path, plan: &CheckedPlan) -> Result<()> {
+    let path = out.join("settings.json");
+    let wanted = FolderSettings {
+        garment: plan.garment.clone(),
+        settings: plan.settings.clone(),
+    };
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return stages::write_json(&path, &wanted);
+    };
+    let kept: FolderSettings = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an experiment's settings", path.display()))?;
+    if kept != wanted {
+        let (kept, wanted) = (serde_json::to_value(&kept)?, serde_json::to_value(&wanted)?);
+        let differs = (kept["settings"].as_object().into_iter().flatten())
+            .find(|(k, v)| wanted["settings"].get(k.as_str()) != Some(v))
+            .map_or("garment".to_string(), |(k, _)| format!("settings.{k}"));
+        bail!(
+            "{} was run with other settings ({differs}: {} then, {} now); continue it with \
+             the same plan and scale, or use a new --out",
+            out.display(),
+            setting(&kept, &differs),
+            setting(&wanted, &differs)
+        );
+    }
+    Ok(())
+}
+
+/// The value at a dotted `path` of a JSON object, as text.
+fn setting(value: &serde_json::Value, path: &str) -> String {
+    let found = path.split('.').try_fold(value, |v, key| v.get(key));
+    found.map_or("none".into(), |v| v.to_string())
+}
+
+/// The reference, every method and the sweep for one winners' preference.
+fn one_target(
+    plan: &CheckedPlan,
+    roles: &Roles,
+    data: &[PreferenceData],
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<TargetResults> {
+    let of = |pref: &str| {
+        data.iter()
+            .find(|d| d.preference == pref)
+            .expect("data was recorded for every role")
+    };
+    let s = &plan.settings;
+    let (demos, takeovers) = (s.preference_demos, s.preference_takeovers);
+    let winners = data::role_episodes(of(&roles.winners), demos, takeovers);
+    let losers = data::role_episodes(of(&roles.losers), demos, takeovers);
+    data::label_losers(roles, &losers, context, observer)?;
+    let reference = TrainStage {
+        name: format!("reference-{}", roles.winners),
+        method: Method::Ddpm,
+        pref: roles.reference.clone(),
+        episodes: data::role_episodes(
+            of(&roles.reference),
+            s.reference_demos,
+            s.reference_takeovers,
+        ),
+        steps: s.reference_steps,
+        lr: s.scratch_lr,
+        init: None,
+        reference: None,
+    }
+    .run(plan, context, observer)?;
+    let evaluate_on = |policy: TrainedPolicy, pref: &str, observer: &mut dyn ExperimentObserver| {
+        evaluate_stage(plan, policy, pref, context, observer)
+    };
+    let reference_on_own = evaluate_on(reference.clone(), &roles.reference, observer)?;
+    let mut policies = vec![evaluate_on(reference.clone(), &roles.winners, observer)?];
+    for &method in &plan.methods {
+        let trained = method_stage(plan, roles, method, &reference, &winners, &losers)
+            .run(plan, context, observer)?;
+        policies.push(evaluate_on(trained, &roles.winners, observer)?);
+    }
+    let mut sweep = Vec::new();
+    let swept = plan.sweep.iter().filter(|(p, _)| *p == roles.winners);
+    for (_, method) in swept {
+        for &n in &s.sweep_winners {
+            let demos = data::role_episodes(of(&roles.winners), n, 0);
+            let mut stage = method_stage(plan, roles, *method, &reference, &demos, &losers);
+            stage.name = format!("{}-n{n}", stage.name);
+            let trained = stage.run(plan, context, observer)?;
+            sweep.push(SweepPoint {
+                method: *method,
+                winners: n,
+                evaluated: evaluate_on(trained, &roles.winners, observer)?,
+            });
+        }
+    }
+    Ok(TargetResults {
+        roles: roles.clone(),
+        reference_on_own,
+        policies,
+        sweep,
+    })
+}
+
+/// A method's run from the reference: DDPM on the winners from the reference's weights, a
+/// preference method on winners and losers against the frozen reference.
+fn method_stage(
+    plan: &CheckedPlan,
+    roles: &Roles,
+    method: Method,
+    reference: &TrainedPolicy,
+    winners: &[String],
+    losers: &[String],
+) -> TrainStage {
+    let mut episodes = winners.to_vec();
+    if method.is_preference() {
+        episodes.extend(losers.iter().cloned());
+    }
+    TrainStage {
+        name: format!("{}-{}", roles.winners, method.name()),
+        method,
+        pref: roles.winners.clone(),
+        episodes,
+        steps: plan.settings.method_steps,
+        lr: plan.settings.method_lr,
+        init: None,
+        // DDPM ignores the reference as a loss term and starts from its weights.
+        reference: Some(reference.checkpoint.clone()),
+    }
+}
+
+/// Evaluates a policy on `pref` over the plan's held-out seeds (a stage).
+fn evaluate_stage(
+    plan: &CheckedPlan,
+    policy: TrainedPolicy,
+    pref: &str,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Evaluated> {
+    let name = format!("eval-{pref}-{}", policy.name);
+    let checkpoint = context.out.join(&policy.checkpoint);
+    let runs = plan.settings.eval_runs;
+    let evaluation = context.stages.once(&name, observer, |observer| {
+        let eval = EvalPlan {
+            checkpoint: &checkpoint,
+            assets: context.assets.as_deref(),
+            garment: &plan.garment,
+            pref,
+            runs,
+            first_seed: FIRST_SEED,
+            precision: Precision::F32,
+        };
+        let mut done = 0;
+        evaluate(&eval, &mut |_| {
+            done += 1;
+            observer.stage_progress(&name, done, runs as usize);
+        })
+    })?;
+    Ok(Evaluated { policy, evaluation })
+}
+
+/// The experiment folder's report files.
+pub fn report_path(out: &Path) -> PathBuf {
+    out.join("report.md")
+}

@@ -1,0 +1,390 @@
+//! The plan of `crease experiment`: which garment and preferences, which methods, at which
+//! scale, read from a TOML file and checked before anything runs.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use policy::loss::Method;
+use serde::{Deserialize, Serialize};
+
+/// An experiment plan, as written in its file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// The garment whose preferences take the paper's roles.
+    pub garment: String,
+    /// The winners' preferences to align for. For each, the garment's next preference (in file
+    /// order, wrapping round) gives the losers and the one after it the reference.
+    pub preferences: Vec<String>,
+    pub scale: Scale,
+    /// Methods by their command-line names; default: all six.
+    #[serde(default = "all_methods")]
+    pub methods: Vec<String>,
+    /// The sample-efficiency sweep, if any.
+    #[serde(default)]
+    pub sample_efficiency: Option<SweepPlan>,
+    /// Values that replace the scale's (any field of [`Settings`]).
+    #[serde(default)]
+    pub settings: toml::Table,
+}
+
+/// The sweep over the number of winning demonstrations.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepPlan {
+    /// Winners' preferences to sweep (a subset of the plan's).
+    pub preferences: Vec<String>,
+    /// Methods to sweep; default: the plan's.
+    #[serde(default)]
+    pub methods: Vec<String>,
+}
+
+/// How big an experiment is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Scale {
+    /// Seconds to minutes: every stage runs, on tiny data; what CI runs.
+    Smoke,
+    /// What a 2-core machine finishes in a few hours per task, low-dimensional observations.
+    Cpu,
+    /// The paper's settings, for a GPU.
+    Paper,
+}
+
+/// Every count and training setting of a run, fixed by the scale and the plan's overrides.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Settings {
+    /// Policy preset: paper, lite or lite-lowdim.
+    pub preset: String,
+    /// Camera image size the simulator renders and records, pixels (square).
+    pub image_size: u32,
+    /// Scripted demonstrations in the reference's data.
+    pub reference_demos: usize,
+    /// Takeover rollouts in the reference's data.
+    pub reference_takeovers: usize,
+    /// Scripted demonstrations per side (winners, losers) of the preference data.
+    pub preference_demos: usize,
+    /// Takeover rollouts per side of the preference data.
+    pub preference_takeovers: usize,
+    /// Training steps of the early policies whose rollouts the expert takes over.
+    pub early_steps: usize,
+    /// Training steps of the reference policy.
+    pub reference_steps: usize,
+    /// Training steps of each method.
+    pub method_steps: usize,
+    pub batch: usize,
+    /// Learning rate of policies trained from scratch (early, reference).
+    pub scratch_lr: f64,
+    /// Learning rate of every method, fine-tuned from the reference.
+    pub method_lr: f64,
+    /// Held-out evaluation and checkpoint every this many steps.
+    pub eval_every: usize,
+    /// Evaluation runs per policy.
+    pub eval_runs: u64,
+    /// Numbers of winning demonstrations of the sample-efficiency sweep.
+    pub sweep_winners: Vec<usize>,
+    /// Seconds without score progress before the expert takes over.
+    pub stall_s: f64,
+}
+
+impl Scale {
+    /// The scale's name in plan files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scale::Smoke => "smoke",
+            Scale::Cpu => "cpu",
+            Scale::Paper => "paper",
+        }
+    }
+
+    /// Parses a scale's name.
+    pub fn parse(name: &str) -> Result<Scale> {
+        [Scale::Smoke, Scale::Cpu, Scale::Paper]
+            .into_iter()
+            .find(|s| s.name() == name)
+            .with_context(|| format!("`{name}` is not a scale: smoke, cpu or paper"))
+    }
+
+    /// The scale's own settings.
+    pub fn settings(self) -> Settings {
+        match self {
+            Scale::Smoke => Settings {
+                preset: "lite-lowdim".into(),
+                image_size: 16,
+                reference_demos: 2,
+                reference_takeovers: 1,
+                preference_demos: 2,
+                preference_takeovers: 1,
+                early_steps: 4,
+                reference_steps: 6,
+                method_steps: 4,
+                batch: 8,
+                scratch_lr: 1e-4,
+                method_lr: 3e-5,
+                eval_every: 2,
+                eval_runs: 1,
+                sweep_winners: vec![1, 2],
+                stall_s: 2.0,
+            },
+            Scale::Cpu => Settings {
+                preset: "lite-lowdim".into(),
+                image_size: 32,
+                reference_demos: 70,
+                reference_takeovers: 30,
+                preference_demos: 40,
+                preference_takeovers: 20,
+                early_steps: 1500,
+                reference_steps: 6000,
+                method_steps: 2000,
+                batch: 64,
+                scratch_lr: 4e-4,
+                method_lr: 1e-4,
+                eval_every: 250,
+                eval_runs: 10,
+                sweep_winners: vec![20, 35, 50, 65, 80, 95],
+                stall_s: 8.0,
+            },
+            Scale::Paper => Settings {
+                preset: "paper".into(),
+                image_size: 96,
+                reference_demos: 70,
+                reference_takeovers: 30,
+                preference_demos: 40,
+                preference_takeovers: 20,
+                early_steps: 20_000,
+                reference_steps: 100_000,
+                method_steps: 100_000,
+                batch: 64,
+                scratch_lr: 1e-4,
+                method_lr: 3e-5,
+                eval_every: 5000,
+                eval_runs: 10,
+                sweep_winners: vec![20, 35, 50, 65, 80, 95],
+                stall_s: 8.0,
+            },
+        }
+    }
+}
+
+/// A plan checked against the garment library: methods parsed, settings merged, roles known.
+#[derive(Debug, Clone)]
+pub struct CheckedPlan {
+    pub garment: String,
+    pub scale: Scale,
+    pub settings: Settings,
+    pub methods: Vec<Method>,
+    pub targets: Vec<Roles>,
+    /// (winners' preference, method) pairs of the sample-efficiency sweep.
+    pub sweep: Vec<(String, Method)>,
+}
+
+/// The paper's roles for one winners' preference.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Roles {
+    pub winners: String,
+    pub losers: String,
+    pub reference: String,
+}
+
+impl Plan {
+    /// Reads a plan file.
+    pub fn read(path: &Path) -> Result<Plan> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: not a valid plan", path.display()))
+    }
+
+    /// Checks the plan against the garment's preferences (in their file order).
+    pub fn check(&self, garment_preferences: &[String]) -> Result<CheckedPlan> {
+        let methods = parse_methods(&self.methods, "methods")?;
+        if methods.is_empty() {
+            bail!("methods: name at least one of ddpm, dpo, rpo, kto, rko, rko-norw");
+        }
+        if garment_preferences.len() < 3 {
+            bail!(
+                "{} has {} preferences; the paper's roles need three",
+                self.garment,
+                garment_preferences.len()
+            );
+        }
+        if self.preferences.is_empty() {
+            bail!(
+                "preferences: name at least one of {}",
+                garment_preferences.join(", ")
+            );
+        }
+        let targets = (self.preferences.iter())
+            .map(|p| roles(p, &self.garment, garment_preferences))
+            .collect::<Result<Vec<_>>>()?;
+        let sweep = match &self.sample_efficiency {
+            None => Vec::new(),
+            Some(plan) => {
+                let swept = match plan.methods.is_empty() {
+                    true => methods.clone(),
+                    false => parse_methods(&plan.methods, "sample_efficiency.methods")?,
+                };
+                let mut pairs = Vec::new();
+                for pref in &plan.preferences {
+                    if !self.preferences.contains(pref) {
+                        bail!("sample_efficiency.preferences: {pref} is not one of preferences");
+                    }
+                    pairs.extend(swept.iter().map(|&m| (pref.clone(), m)));
+                }
+                pairs
+            }
+        };
+        let settings = merge_settings(self.scale, &self.settings)?;
+        Ok(CheckedPlan {
+            garment: self.garment.clone(),
+            scale: self.scale,
+            settings,
+            methods,
+            targets,
+            sweep,
+        })
+    }
+}
+
+fn all_methods() -> Vec<String> {
+    Method::ALL.iter().map(|m| m.name().to_string()).collect()
+}
+
+fn parse_methods(names: &[String], field: &str) -> Result<Vec<Method>> {
+    (names.iter())
+        .map(|name| Method::parse(name).with_context(|| format!("{field}: {name}")))
+        .collect()
+}
+
+/// Winners `pref`, losers the next preference, reference the one after.
+fn roles(pref: &str, garment: &str, all: &[String]) -> Result<Roles> {
+    let Some(k) = all.iter().position(|p| p == pref) else {
+        bail!(
+            "preferences: {garment} has no {pref} (it has {})",
+            all.join(", ")
+        );
+    };
+    Ok(Roles {
+        winners: pref.to_string(),
+        losers: all[(k + 1) % all.len()].clone(),
+        reference: all[(k + 2) % all.len()].clone(),
+    })
+}
+
+/// The scale's settings with the plan's `[settings]` values in their place.
+fn merge_settings(scale: Scale, overrides: &toml::Table) -> Result<Settings> {
+    let mut table = toml::Table::try_from(scale.settings()).context("settings as a table")?;
+    for (key, value) in overrides {
+        table.insert(key.clone(), value.clone());
+    }
+    let settings: Settings = table
+        .try_into()
+        .context("[settings]: a value of the wrong type or an unknown key")?;
+    let counts = [
+        ("reference_demos", settings.reference_demos),
+        ("preference_demos", settings.preference_demos),
+        ("reference_steps", settings.reference_steps),
+        ("method_steps", settings.method_steps),
+        ("early_steps", settings.early_steps),
+        ("batch", settings.batch),
+        ("eval_every", settings.eval_every),
+        ("eval_runs", settings.eval_runs as usize),
+        ("image_size", settings.image_size as usize),
+    ];
+    if let Some((name, _)) = counts.iter().find(|(_, v)| *v == 0) {
+        bail!("[settings]: {name} must be at least 1");
+    }
+    if !(settings.stall_s.is_finite() && settings.stall_s > 0.0) {
+        bail!("[settings]: stall_s must be a positive number of seconds");
+    }
+    Ok(settings)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prefs() -> Vec<String> {
+        ["pref_1", "pref_2", "pref_3"].map(String::from).to_vec()
+    }
+
+    fn plan(text: &str) -> Result<CheckedPlan> {
+        toml::from_str::<Plan>(text)?.check(&prefs())
+    }
+
+    #[test]
+    fn roles_cycle_through_the_garments_preferences() {
+        let checked = plan(
+            r#"garment = "trousers"
+               preferences = ["pref_1", "pref_3"]
+               scale = "smoke""#,
+        )
+        .unwrap();
+        let roles: Vec<_> = checked
+            .targets
+            .iter()
+            .map(|r| (r.winners.as_str(), r.losers.as_str(), r.reference.as_str()))
+            .collect();
+        assert_eq!(
+            roles,
+            [
+                ("pref_1", "pref_2", "pref_3"),
+                ("pref_3", "pref_1", "pref_2")
+            ]
+        );
+        assert_eq!(checked.methods, Method::ALL);
+        assert_eq!(checked.settings, Scale::Smoke.settings());
+    }
+
+    #[test]
+    fn settings_override_the_scale_and_sweeps_pair_preferences_with_methods() {
+        let checked = plan(
+            r#"garment = "trousers"
+               preferences = ["pref_1"]
+               scale = "cpu"
+               methods = ["ddpm", "rko-norw"]
+               sample_efficiency = { preferences = ["pref_1"], methods = ["rko"] }
+               [settings]
+               method_steps = 500
+               method_lr = 3e-4"#,
+        )
+        .unwrap();
+        assert_eq!(checked.settings.method_steps, 500);
+        assert_eq!(checked.settings.method_lr, 3e-4);
+        assert_eq!(
+            checked.settings.reference_steps,
+            Scale::Cpu.settings().reference_steps
+        );
+        assert_eq!(checked.methods, [Method::Ddpm, Method::RkoNoRw]);
+        assert_eq!(checked.sweep, [("pref_1".to_string(), Method::Rko)]);
+    }
+
+    #[test]
+    fn bad_plans_say_what_is_wrong() {
+        let error = |text: &str| format!("{:#}", plan(text).unwrap_err());
+        let base = "garment = \"trousers\"\nscale = \"smoke\"\n";
+        assert!(error(&format!("{base}preferences = [\"pref_9\"]")).contains("has no pref_9"));
+        assert!(
+            error(&format!(
+                "{base}preferences = [\"pref_1\"]\nmethods = [\"ppo\"]"
+            ))
+            .contains("methods: ppo")
+        );
+        assert!(
+            error(&format!(
+                "{base}preferences = [\"pref_1\"]\n[settings]\nbatch = 0"
+            ))
+            .contains("batch must be at least 1")
+        );
+        assert!(
+            error(&format!(
+                "{base}preferences = [\"pref_1\"]\n[settings]\nbatchh = 3"
+            ))
+            .contains("unknown key")
+        );
+        let sweep = format!(
+            "{base}preferences = [\"pref_1\"]\nsample_efficiency = {{ preferences = [\"pref_2\"] }}"
+        );
+        assert!(error(&sweep).contains("pref_2 is not one of preferences"));
+    }
+}

@@ -1,0 +1,305 @@
+//! The experiment's report: `results.json` (everything measured) and `report.md` (tables laid
+//! out like the paper's Tables I-III, the A/B probabilities, the held-out measures behind the
+//! checkpoint choice, the sweep and the time each stage took).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use policy::loss::Method;
+
+use super::calibrate::duration;
+use super::stages::write_json;
+use super::{Evaluated, Results, TargetResults};
+use crate::ab_test::{SuccessCount, probability_better};
+
+/// The paper's success threshold on the step-wise score.
+pub const SUCCESS_SCORE: f64 = 0.75;
+
+/// Writes `results.json` and `report.md` into `out`.
+pub fn write(out: &Path, results: &Results) -> Result<()> {
+    write_json(&out.join("results.json"), results)?;
+    let path = super::report_path(out);
+    std::fs::write(&path, markdown(results, &stage_times(out)?))
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The report as Markdown.
+pub fn markdown(results: &Results, stage_times: &[(String, f64)]) -> String {
+    let mut md = String::new();
+    let s = &results.settings;
+    let _ = writeln!(
+        md,
+        "# Preference alignment on {} ({} scale)\n\n\
+         Preset `{}`; reference {} demonstrations + {} takeover rollouts, {} steps; preference \
+         data {} + {} per side; every method {} steps at lr {:e}, batch {}; {} evaluation runs \
+         per policy on the same held-out seeds; success is a score of at least {SUCCESS_SCORE}.\n",
+        results.garment,
+        results.scale.name(),
+        s.preset,
+        s.reference_demos,
+        s.reference_takeovers,
+        s.reference_steps,
+        s.preference_demos,
+        s.preference_takeovers,
+        s.method_steps,
+        s.method_lr,
+        s.batch,
+        s.eval_runs,
+    );
+    data_table(&mut md, results);
+    score_tables(&mut md, &results.targets);
+    ab_tables(&mut md, &results.targets);
+    held_out_table(&mut md, &results.targets);
+    sweep_table(&mut md, &results.targets);
+    let total: f64 = stage_times.iter().map(|(_, t)| t).sum();
+    let _ = writeln!(
+        md,
+        "## Time\n\n{} (measured, all stages); estimated before the start: {}.\n\n\
+         | stage | time |\n|---|---|",
+        duration(total),
+        duration(results.estimate.total_s)
+    );
+    for (name, seconds) in stage_times {
+        let _ = writeln!(md, "| {name} | {} |", duration(*seconds));
+    }
+    md
+}
+
+fn data_table(md: &mut String, results: &Results) {
+    let _ = writeln!(
+        md,
+        "## Data\n\n| preference | demonstrations (mean expert score) | takeover rollouts \
+         (segments taken over) | score of the taken-over rollouts |\n|---|---|---|---|"
+    );
+    for data in &results.data {
+        let mean = |scores: Vec<f64>| scores.iter().sum::<f64>() / scores.len().max(1) as f64;
+        let segments: usize = data.takeovers.iter().map(|t| t.takeovers).sum();
+        let _ = writeln!(
+            md,
+            "| {} | {} ({:.2}) | {} ({segments}) | {:.2} |",
+            data.preference,
+            data.demos.len(),
+            mean(data.demos.iter().map(|d| d.score).collect()),
+            data.takeovers.len(),
+            mean(data.takeovers.iter().map(|d| d.score).collect()),
+        );
+    }
+    md.push('\n');
+}
+
+/// Table I (score) and Table II (success rate): a row per policy, a column per task.
+fn score_tables(md: &mut String, targets: &[TargetResults]) {
+    let header = |md: &mut String, title: &str| {
+        let _ = write!(md, "## {title}\n\n| policy |");
+        for t in targets {
+            let _ = write!(
+                md,
+                " {} (losers {}, reference {}) |",
+                t.roles.winners, t.roles.losers, t.roles.reference
+            );
+        }
+        let _ = writeln!(md, "\n|---|{}", "---|".repeat(targets.len()));
+    };
+    let rows = policy_names(targets);
+    header(md, "Table I: step-wise score, mean +- std");
+    for name in &rows {
+        let _ = write!(md, "| {name} |");
+        for t in targets {
+            match find(t, name) {
+                Some(e) => {
+                    let r = &e.evaluation;
+                    let _ = write!(md, " {:.2} +- {:.2} |", r.score_mean, r.score_std);
+                }
+                None => md.push_str(" - |"),
+            }
+        }
+        md.push('\n');
+    }
+    md.push('\n');
+    header(md, "Table II: success rate");
+    for name in &rows {
+        let _ = write!(md, "| {name} |");
+        for t in targets {
+            match find(t, name) {
+                Some(e) => {
+                    let _ = write!(md, " {:.2} |", e.evaluation.success_rate);
+                }
+                None => md.push_str(" - |"),
+            }
+        }
+        md.push('\n');
+    }
+    md.push('\n');
+    let _ = writeln!(
+        md,
+        "The reference on its own preference (how well the starting point folds):\n"
+    );
+    for t in targets {
+        let r = &t.reference_on_own.evaluation;
+        let _ = writeln!(
+            md,
+            "- {} reference on {}: {:.2} +- {:.2}, success {:.2}",
+            t.roles.winners, t.roles.reference, r.score_mean, r.score_std, r.success_rate
+        );
+    }
+    md.push('\n');
+}
+
+/// Table III: P(method beats DDPM) and P(RKO beats method), Beta(1, 1) priors on success.
+fn ab_tables(md: &mut String, targets: &[TargetResults]) {
+    let _ = writeln!(
+        md,
+        "## Table III: Bayesian A/B test on success\n\n| task | method | P(method > DDPM) | \
+         P(RKO > method) |\n|---|---|---|---|"
+    );
+    for t in targets {
+        let ddpm = by_method(t, Method::Ddpm).map(successes);
+        let rko = by_method(t, Method::Rko).map(successes);
+        for e in &t.policies {
+            let this = successes(e);
+            let row = row_name(t, e);
+            let cell = |other: Option<SuccessCount>, name: Method, this_first: bool| match other {
+                _ if row == name.name() => "-".into(),
+                Some(o) if this_first => format!("{:.2}", probability_better(this, o)),
+                Some(o) => format!("{:.2}", probability_better(o, this)),
+                None => "-".into(),
+            };
+            let _ = writeln!(
+                md,
+                "| {} | {row} | {} | {} |",
+                t.roles.winners,
+                cell(ddpm, Method::Ddpm, true),
+                cell(rko, Method::Rko, false)
+            );
+        }
+    }
+    md.push('\n');
+}
+
+/// The held-out measures of each selected checkpoint: how the margin was won.
+fn held_out_table(md: &mut String, targets: &[TargetResults]) {
+    let _ = writeln!(
+        md,
+        "## Held-out measures of the selected checkpoints\n\n\
+         Implicit reward = reference's denoising error minus the policy's (positive: the policy \
+         fits the sample better than the reference). Action error: DDIM chunks against held-out \
+         actions, normalised units.\n\n\
+         | policy | selected step | val loss | margin | winners' reward | losers' reward | \
+         winners' action error | losers' action error |\n|---|---|---|---|---|---|---|---|"
+    );
+    let cell = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+    for t in targets {
+        for e in &t.policies {
+            let h = &e.policy.best;
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                e.policy.name,
+                h.step,
+                cell(h.validation_loss),
+                cell(h.reward_margin),
+                cell(h.winner_reward),
+                cell(h.loser_reward),
+                cell(h.action_mse),
+                cell(h.loser_action_mse),
+            );
+        }
+    }
+    md.push('\n');
+}
+
+fn sweep_table(md: &mut String, targets: &[TargetResults]) {
+    if targets.iter().all(|t| t.sweep.is_empty()) {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "## Sample efficiency\n\n| task | method | winning demonstrations | score | success |\n\
+         |---|---|---|---|---|"
+    );
+    for t in targets {
+        for point in &t.sweep {
+            let r = &point.evaluated.evaluation;
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {:.2} +- {:.2} | {:.2} |",
+                t.roles.winners,
+                point.method.name(),
+                point.winners,
+                r.score_mean,
+                r.score_std,
+                r.success_rate
+            );
+        }
+    }
+    md.push('\n');
+}
+
+/// Row names: the reference, then each method, as the first task orders them.
+fn policy_names(targets: &[TargetResults]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::new();
+    for t in targets {
+        for e in &t.policies {
+            let name = row_name(t, e);
+            if !names.contains(&name) {
+                names.push(name);
+            }
+        }
+    }
+    names
+}
+
+/// A policy's row: its method, or `reference`.
+fn row_name(target: &TargetResults, e: &Evaluated) -> String {
+    if e.policy.name == format!("reference-{}", target.roles.winners) {
+        "reference".into()
+    } else {
+        e.policy.method.name().into()
+    }
+}
+
+fn find<'a>(target: &'a TargetResults, row: &str) -> Option<&'a Evaluated> {
+    target.policies.iter().find(|e| row_name(target, e) == row)
+}
+
+fn by_method(target: &TargetResults, method: Method) -> Option<&Evaluated> {
+    find(target, method.name())
+}
+
+fn successes(e: &Evaluated) -> SuccessCount {
+    let scores: Vec<f64> = e.evaluation.runs.iter().map(|r| r.score).collect();
+    SuccessCount::of_scores(&scores, SUCCESS_SCORE)
+}
+
+/// Every finished stage's time, in the order the stages finished.
+fn stage_times(out: &Path) -> Result<Vec<(String, f64)>> {
+    let dir = out.join("stages");
+    let mut times = Vec::new();
+    for entry in std::fs::read_dir(&dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let Some(stage) = name
+            .strip_suffix(".json")
+            .filter(|s| !s.ends_with(".partial"))
+        else {
+            continue;
+        };
+        let text = std::fs::read_to_string(&path)?;
+        let value: serde_json::Value = serde_json::from_str(&text)?;
+        let modified = entry_modified(&path)?;
+        times.push((
+            modified,
+            stage.to_string(),
+            value["seconds"].as_f64().unwrap_or(0.0),
+        ));
+    }
+    times.sort_by_key(|a| a.0);
+    Ok(times.into_iter().map(|(_, n, s)| (n, s)).collect())
+}
+
+fn entry_modified(path: &Path) -> Result<std::time::SystemTime> {
+    Ok(std::fs::metadata(path)?.modified()?)
+}
