@@ -23,6 +23,7 @@ pub mod stages;
 
 mod calibrate;
 mod data;
+mod figure;
 mod training;
 
 use std::path::{Path, PathBuf};
@@ -233,27 +234,50 @@ fn one_target(
             .run(plan, context, observer)?;
         policies.push(evaluate_on(trained, &roles.winners, observer)?);
     }
-    let mut sweep = Vec::new();
-    let swept = plan.sweep.iter().filter(|(p, _)| *p == roles.winners);
-    for (_, method) in swept {
-        for &n in &s.sweep_winners {
-            let demos = data::role_episodes(of(&roles.winners), n, 0);
-            let mut stage = method_stage(plan, roles, *method, &reference, &demos, &losers);
-            stage.name = format!("{}-n{n}", stage.name);
-            let trained = stage.run(plan, context, observer)?;
-            sweep.push(SweepPoint {
-                method: *method,
-                winners: n,
-                evaluated: evaluate_on(trained, &roles.winners, observer)?,
-            });
-        }
-    }
+    let sweep = sample_efficiency(
+        plan,
+        roles,
+        of(&roles.winners),
+        &losers,
+        &reference,
+        context,
+        observer,
+    )?;
     Ok(TargetResults {
         roles: roles.clone(),
         reference_on_own,
         policies,
         sweep,
     })
+}
+
+/// The sweep's methods trained and evaluated with the first N winning demonstrations (no
+/// takeovers), for each N of the settings; the losers as in the main runs.
+fn sample_efficiency(
+    plan: &CheckedPlan,
+    roles: &Roles,
+    winners: &PreferenceData,
+    losers: &[String],
+    reference: &TrainedPolicy,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<SweepPoint>> {
+    let mut points = Vec::new();
+    let swept = plan.sweep.iter().filter(|(p, _)| *p == roles.winners);
+    for &(_, method) in swept {
+        for &n in &plan.settings.sweep_winners {
+            let demos = data::role_episodes(winners, n, 0);
+            let mut stage = method_stage(plan, roles, method, reference, &demos, losers);
+            stage.name = format!("{}-n{n}", stage.name);
+            let trained = stage.run(plan, context, observer)?;
+            points.push(SweepPoint {
+                method,
+                winners: n,
+                evaluated: evaluate_stage(plan, trained, &roles.winners, context, observer)?,
+            });
+        }
+    }
+    Ok(points)
 }
 
 /// A method's run from the reference: DDPM on the winners from the reference's weights, a

@@ -19,9 +19,16 @@ pub const SUCCESS_SCORE: f64 = 0.75;
 /// Writes `results.json` and `report.md` into `out`.
 pub fn write(out: &Path, results: &Results) -> Result<()> {
     write_json(&out.join("results.json"), results)?;
+    let figures = super::figure::write_sample_efficiency(out, &results.targets)?;
+    let mut text = markdown(results, &stage_times(out)?);
+    if !figures.is_empty() {
+        text.push_str("## Figures\n\n");
+    }
+    for figure in figures {
+        text.push_str(&format!("![{figure}]({figure})\n\n"));
+    }
     let path = super::report_path(out);
-    std::fs::write(&path, markdown(results, &stage_times(out)?))
-        .with_context(|| format!("writing {}", path.display()))
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The report as Markdown.
