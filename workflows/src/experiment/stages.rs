@@ -103,9 +103,14 @@ impl Stages {
             observer.stage_progress(name, record.output.len(), total);
         }
         write_json(&self.path(name), &record)?;
-        // The finished file now holds everything; the partial one only repeats it.
-        std::fs::remove_file(&partial)
-            .with_context(|| format!("removing {}", partial.display()))?;
+        // The finished file now holds everything; the partial one (none for no items) only
+        // repeats it.
+        match std::fs::remove_file(&partial) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("removing {}", partial.display()));
+            }
+            _ => {}
+        }
         observer.stage_finished(name, record.seconds, false);
         Ok(record.output)
     }
@@ -206,5 +211,10 @@ pub(crate) mod tests {
         );
         assert!(log.0.contains(&"start demos 2/4".to_string()));
         assert!(!dir.path().join("stages/demos.partial.json").exists());
+
+        // A stage of no items (a plan that asks for no takeovers) finishes at once.
+        let none: Vec<usize> = stages.items("none", 0, &mut log, |_| Ok(1)).unwrap();
+        assert!(none.is_empty());
+        assert!(stages.kept::<Vec<usize>>("none").unwrap().is_some());
     }
 }
