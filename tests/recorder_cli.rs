@@ -148,6 +148,24 @@ fn sim_episodes_are_listed_shown_labelled_and_counted() {
         2,
         "relabelling keeps history"
     );
+
+    // A retraction leaves no label and is the history's third entry; a second one is refused.
+    let retract = ["dataset", "label", &ids[0], "--pref", "pref_2", "--retract"];
+    ok(crease_on(&dataset, &retract));
+    let error = failure(crease_on(&dataset, &retract));
+    assert!(
+        error.contains("has no label for \"pref_2\" to retract"),
+        "{error}"
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&ok(crease(&["dataset", "stats", "--json"], &dataset))).unwrap();
+    assert!(stats["labels"].get("sleeves/pref_2").is_none(), "{stats}");
+    let show: serde_json::Value = serde_json::from_str(&ok(crease_on(
+        &dataset,
+        &["dataset", "show", &ids[0], "--json"],
+    )))
+    .unwrap();
+    assert_eq!(show["labels"][2]["change"], "retracted");
 }
 
 #[test]

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
-use recorder::{Dataset, EpisodeReader, LabelOutcome};
+use recorder::{Dataset, EpisodeReader, LabelChange, LabelOutcome};
 use serde::Serialize;
 
 use crate::record_cli::report_recovered;
@@ -86,8 +86,11 @@ pub struct LabelArgs {
     #[arg(long, conflicts_with = "lose")]
     win: bool,
     /// The episode does not.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "retract")]
     lose: bool,
+    /// Take the label back: the episode has none for the preference (the history keeps it).
+    #[arg(long, conflicts_with = "win")]
+    retract: bool,
     /// Who gives the label. Default: $USER.
     #[arg(long)]
     annotator: Option<String>,
@@ -294,8 +297,8 @@ fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
     }
     for label in &labels {
         println!(
-            "  label {}: {:?} by {} at {}",
-            label.preference, label.outcome, label.annotator, label.labelled_at
+            "  label {}: {} by {} at {}",
+            label.preference, label.change, label.annotator, label.labelled_at
         );
     }
     if let Some(error) = file_error {
@@ -369,28 +372,34 @@ fn stats(dir: PathBuf, json: bool) -> Result<()> {
 }
 
 fn label(args: LabelArgs) -> Result<()> {
-    let outcome = match (args.win, args.lose) {
-        (true, false) => LabelOutcome::Win,
-        (false, true) => LabelOutcome::Lose,
-        _ => bail!("give exactly one of --win and --lose"),
+    let change = match (args.win, args.lose, args.retract) {
+        (true, false, false) => LabelChange::Labelled(LabelOutcome::Win),
+        (false, true, false) => LabelChange::Labelled(LabelOutcome::Lose),
+        (false, false, true) => LabelChange::Retracted,
+        _ => bail!("give exactly one of --win, --lose and --retract"),
     };
     let annotator = args
         .annotator
         .or_else(|| std::env::var("USER").ok())
         .unwrap_or_else(|| "unknown".into());
     let dataset = open(&args.dir)?;
-    let label = dataset
-        .catalog()
-        .label(&args.id, &args.pref, outcome, &annotator)?;
-    println!(
-        "labelled {} a {:?} for {}/{} (by {}, {})",
-        label.episode_id,
-        label.outcome,
-        label.garment,
-        label.preference,
-        label.annotator,
-        label.labelled_at
-    );
+    let catalog = dataset.catalog();
+    let (id, pref) = (&args.id, &args.pref);
+    let (garment, at) = match change {
+        LabelChange::Labelled(outcome) => {
+            let label = catalog.label(id, pref, outcome, &annotator)?;
+            (label.garment, label.labelled_at)
+        }
+        LabelChange::Retracted => {
+            let entry = catalog.retract_label(id, pref, &annotator)?;
+            (entry.garment, entry.labelled_at)
+        }
+    };
+    let done = match change {
+        LabelChange::Labelled(outcome) => format!("labelled {id} a {outcome:?}"),
+        LabelChange::Retracted => format!("retracted the label of {id}"),
+    };
+    println!("{done} for {garment}/{pref} (by {annotator}, {at})");
     Ok(())
 }
 

@@ -122,6 +122,21 @@ const MIGRATIONS: &[&str] = &[
     ALTER TABLE episodes_v3 RENAME TO episodes;
     UPDATE episodes SET status = 'discarded'
         WHERE status = 'corrupt' AND problem = 'discarded by the demonstrator; file deleted';",
+    // 4: a label can be retracted; the retraction is a row of the history like any label.
+    "CREATE TABLE labels_v4 (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        episode_id TEXT NOT NULL REFERENCES episodes(id),
+        garment TEXT NOT NULL,
+        preference TEXT NOT NULL,
+        outcome TEXT NOT NULL CHECK (outcome IN ('win', 'lose', 'retracted')),
+        annotator TEXT NOT NULL,
+        labelled_at TEXT NOT NULL,
+        FOREIGN KEY (garment, preference) REFERENCES preferences(garment, name)
+    );
+    INSERT INTO labels_v4 SELECT * FROM labels;
+    DROP TABLE labels;
+    ALTER TABLE labels_v4 RENAME TO labels;
+    CREATE INDEX labels_by_episode ON labels(episode_id, preference, id);",
 ];
 
 /// The schema version this crease writes.
@@ -207,6 +222,46 @@ impl LabelOutcome {
     }
 }
 
+/// One change of an episode's label for a preference, as the label history keeps it (and
+/// JSON writes it: `win`, `lose` or `retracted`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(into = "&'static str")]
+pub enum LabelChange {
+    Labelled(LabelOutcome),
+    /// The label was taken back: the episode has none for the preference until labelled again.
+    Retracted,
+}
+
+impl LabelChange {
+    fn name(self) -> &'static str {
+        match self {
+            LabelChange::Labelled(outcome) => outcome.name(),
+            LabelChange::Retracted => "retracted",
+        }
+    }
+
+    fn parse(name: &str) -> Option<LabelChange> {
+        match name {
+            "win" => Some(LabelChange::Labelled(LabelOutcome::Win)),
+            "lose" => Some(LabelChange::Labelled(LabelOutcome::Lose)),
+            "retracted" => Some(LabelChange::Retracted),
+            _ => None,
+        }
+    }
+}
+
+impl From<LabelChange> for &'static str {
+    fn from(change: LabelChange) -> Self {
+        change.name()
+    }
+}
+
+impl std::fmt::Display for LabelChange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// One episode as the catalog lists it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpisodeRow {
@@ -234,6 +289,17 @@ pub struct Label {
     pub garment: String,
     pub preference: String,
     pub outcome: LabelOutcome,
+    pub annotator: String,
+    pub labelled_at: String,
+}
+
+/// One row of an episode's label history.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LabelEntry {
+    pub episode_id: String,
+    pub garment: String,
+    pub preference: String,
+    pub change: LabelChange,
     pub annotator: String,
     pub labelled_at: String,
 }
@@ -494,6 +560,40 @@ impl Catalog {
         outcome: LabelOutcome,
         annotator: &str,
     ) -> Result<Label> {
+        let entry = self.change_label(id, preference, LabelChange::Labelled(outcome), annotator)?;
+        Ok(Label {
+            episode_id: entry.episode_id,
+            garment: entry.garment,
+            preference: entry.preference,
+            outcome,
+            annotator: entry.annotator,
+            labelled_at: entry.labelled_at,
+        })
+    }
+
+    /// Takes back episode `id`'s label for `preference`: it has none until labelled again, and
+    /// the history keeps both. An episode without a label for it is refused.
+    pub fn retract_label(&self, id: &str, preference: &str, annotator: &str) -> Result<LabelEntry> {
+        let labelled = (self.current_labels()?.iter())
+            .any(|l| l.episode_id == id && l.preference == preference);
+        if !labelled {
+            self.episode(id)?;
+            return Err(RecorderError::NoLabel {
+                id: id.into(),
+                preference: preference.into(),
+            });
+        }
+        self.change_label(id, preference, LabelChange::Retracted, annotator)
+    }
+
+    /// Appends a change to the label history, once the episode and preference are known.
+    fn change_label(
+        &self,
+        id: &str,
+        preference: &str,
+        change: LabelChange,
+        annotator: &str,
+    ) -> Result<LabelEntry> {
         let episode = self.episode(id)?;
         let known = self.preferences(&episode.garment)?;
         if !known.iter().any(|p| p.name == preference) {
@@ -508,11 +608,11 @@ impl Catalog {
                 },
             });
         }
-        let label = Label {
+        let entry = LabelEntry {
             episode_id: id.into(),
             garment: episode.garment,
             preference: preference.into(),
-            outcome,
+            change,
             annotator: annotator.into(),
             labelled_at: humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string(),
         };
@@ -521,33 +621,47 @@ impl Catalog {
                 "INSERT INTO labels (episode_id, garment, preference, outcome, annotator, labelled_at)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
                 params![
-                    label.episode_id,
-                    label.garment,
-                    label.preference,
-                    outcome.name(),
-                    label.annotator,
-                    label.labelled_at
+                    entry.episode_id,
+                    entry.garment,
+                    entry.preference,
+                    change.name(),
+                    entry.annotator,
+                    entry.labelled_at
                 ],
             )
             .map_err(self.sql())?;
-        Ok(label)
+        Ok(entry)
     }
 
-    /// Every label an episode was given, oldest first.
-    pub fn label_history(&self, id: &str) -> Result<Vec<Label>> {
+    /// Every label change of an episode, retractions included, oldest first.
+    pub fn label_history(&self, id: &str) -> Result<Vec<LabelEntry>> {
         self.query_labels(
             "SELECT * FROM labels WHERE episode_id = ?1 ORDER BY id",
             [id],
         )
     }
 
-    /// The current (newest) label per episode and preference, over the whole dataset.
+    /// The newest label of every (episode, preference) pair that has one (not retracted).
     pub fn current_labels(&self) -> Result<Vec<Label>> {
-        self.query_labels(
+        let newest = self.query_labels(
             "SELECT * FROM labels WHERE id IN (SELECT MAX(id) FROM labels GROUP BY episode_id, preference)
              ORDER BY episode_id, preference",
             [],
-        )
+        )?;
+        Ok(newest
+            .into_iter()
+            .filter_map(|entry| match entry.change {
+                LabelChange::Labelled(outcome) => Some(Label {
+                    episode_id: entry.episode_id,
+                    garment: entry.garment,
+                    preference: entry.preference,
+                    outcome,
+                    annotator: entry.annotator,
+                    labelled_at: entry.labelled_at,
+                }),
+                LabelChange::Retracted => None,
+            })
+            .collect())
     }
 
     /// SQLite's own consistency check; `Ok(())` when it finds nothing wrong.
@@ -590,19 +704,23 @@ impl Catalog {
         rows.collect::<rusqlite::Result<_>>().map_err(self.sql())
     }
 
-    fn query_labels(&self, sql: &str, params: impl rusqlite::Params) -> Result<Vec<Label>> {
+    fn query_labels(&self, sql: &str, params: impl rusqlite::Params) -> Result<Vec<LabelEntry>> {
         let mut statement = self.db.prepare(sql).map_err(self.sql())?;
         let rows = statement
             .query_map(params, |r| {
-                Ok(Label {
+                let outcome: String = r.get("outcome")?;
+                let change = LabelChange::parse(&outcome).ok_or_else(|| {
+                    rusqlite::Error::InvalidColumnType(
+                        0,
+                        format!("label outcome {outcome:?}"),
+                        rusqlite::types::Type::Text,
+                    )
+                })?;
+                Ok(LabelEntry {
                     episode_id: r.get("episode_id")?,
                     garment: r.get("garment")?,
                     preference: r.get("preference")?,
-                    outcome: if r.get::<_, String>("outcome")? == "win" {
-                        LabelOutcome::Win
-                    } else {
-                        LabelOutcome::Lose
-                    },
+                    change,
                     annotator: r.get("annotator")?,
                     labelled_at: r.get("labelled_at")?,
                 })
@@ -673,6 +791,54 @@ mod tests {
         // A reopened catalog (as after a crash) has every acknowledged label.
         let reopened = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
         assert_eq!(reopened.label_history(&id).unwrap(), history);
+    }
+
+    #[test]
+    fn a_retracted_label_leaves_no_label_and_stays_in_the_history() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, id) = catalog_with_episode(dir.path());
+        let error = catalog.retract_label(&id, "pref_1", "ann").unwrap_err();
+        assert!(
+            error.to_string().contains("has no label for \"pref_1\""),
+            "{error}"
+        );
+        catalog
+            .label(&id, "pref_1", LabelOutcome::Win, "ann")
+            .unwrap();
+        catalog
+            .label(&id, "pref_2", LabelOutcome::Lose, "ann")
+            .unwrap();
+        let retraction = catalog.retract_label(&id, "pref_1", "bob").unwrap();
+        assert_eq!(retraction.change, LabelChange::Retracted);
+        let current = catalog.current_labels().unwrap();
+        assert_eq!(current.len(), 1);
+        assert_eq!(current[0].preference, "pref_2");
+        let changes: Vec<_> = (catalog.label_history(&id).unwrap().into_iter())
+            .map(|e| (e.preference, e.change, e.annotator))
+            .collect();
+        assert_eq!(
+            changes,
+            [
+                (
+                    "pref_1".into(),
+                    LabelChange::Labelled(LabelOutcome::Win),
+                    "ann".into()
+                ),
+                (
+                    "pref_2".into(),
+                    LabelChange::Labelled(LabelOutcome::Lose),
+                    "ann".into()
+                ),
+                ("pref_1".into(), LabelChange::Retracted, "bob".into()),
+            ]
+        );
+        // Twice is refused: there is nothing left to take back.
+        assert!(catalog.retract_label(&id, "pref_1", "bob").is_err());
+        // Labelled again, it counts again.
+        catalog
+            .label(&id, "pref_1", LabelOutcome::Lose, "ann")
+            .unwrap();
+        assert_eq!(catalog.current_labels().unwrap().len(), 2);
     }
 
     #[test]

@@ -51,6 +51,8 @@ pub enum RecorderError {
         garment: String,
         known: String,
     },
+    #[error("episode {id:?} has no label for {preference:?} to retract")]
+    NoLabel { id: String, preference: String },
     #[error("episode {path}: {detail}")]
     Decode { path: PathBuf, detail: String },
     #[error("invalid {what}: {detail}")]

@@ -78,7 +78,9 @@ pub mod schema;
 #[cfg(test)]
 mod testing;
 
-pub use catalog::{Catalog, EpisodeRow, EpisodeStatus, Label, LabelOutcome, Preference};
+pub use catalog::{
+    Catalog, EpisodeRow, EpisodeStatus, Label, LabelChange, LabelEntry, LabelOutcome, Preference,
+};
 pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord, TrainingData};
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{

@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, Key, RichText, Sense, Stroke, TextureHandle, Vec2};
 use recorder::{
-    Catalog, ControlSource, EpisodeReader, EpisodeRow, EpisodeStatus, Label, LabelOutcome,
-    Preference,
+    Catalog, ControlSource, EpisodeReader, EpisodeRow, EpisodeStatus, Label, LabelChange,
+    LabelOutcome, Preference,
 };
 use rig::{CameraFrame, FramePixels};
 
@@ -23,6 +23,8 @@ use super::views::{self, CameraTextures};
 pub const WIN_KEY: Key = Key::Y;
 pub const LOSE_KEY: Key = Key::L;
 pub const UNDO_KEY: Key = Key::U;
+/// Takes the selected episode's label back.
+pub const RETRACT_KEY: Key = Key::Backspace;
 pub const PLAY_KEY: Key = Key::P;
 
 /// How often the episode list is re-read from the catalog (other recorders write to it too).
@@ -58,13 +60,20 @@ pub struct AnnotateTab {
     playback: Option<Playback>,
     loading: Option<Loading>,
     thumbnails: Thumbnails,
-    /// Labels given in this session, newest last, with the label they replaced.
-    undo: Vec<(Label, Option<Label>)>,
+    /// Label changes of this session, newest last.
+    undo: Vec<UndoEntry>,
     new_preference: (String, String),
     error: Option<String>,
     textures: CameraTextures,
     /// What sending an episode to the Rerun viewer did, as its worker last said.
     rerun: Arc<Mutex<Option<String>>>,
+}
+
+/// A label change of this session and the label it replaced (`None`: there was none).
+struct UndoEntry {
+    episode_id: String,
+    preference: String,
+    previous: Option<LabelOutcome>,
 }
 
 struct Playback {
@@ -246,8 +255,9 @@ impl AnnotateTab {
         }
     }
 
-    /// Labels the selected episode for the active preference and remembers it for undo.
-    fn give_label(&mut self, outcome: LabelOutcome, annotator: &str) {
+    /// Labels the selected episode for the active preference (or retracts its label) and
+    /// remembers the change for undo.
+    fn change_label(&mut self, change: LabelChange, annotator: &str) {
         let Some(row) = self.selected_row().cloned() else {
             self.error = Some("Select an episode in the list first.".into());
             return;
@@ -259,13 +269,25 @@ impl AnnotateTab {
             ));
             return;
         };
-        let previous = self.label_of(&row).cloned();
+        let previous = self.label_of(&row).map(|l| l.outcome);
         let Some((_, catalog)) = &self.catalog else {
             return;
         };
-        match catalog.label(&row.id, &preference, outcome, annotator) {
-            Ok(label) => {
-                self.undo.push((label, previous));
+        let result = match change {
+            LabelChange::Labelled(outcome) => catalog
+                .label(&row.id, &preference, outcome, annotator)
+                .map(drop),
+            LabelChange::Retracted => catalog
+                .retract_label(&row.id, &preference, annotator)
+                .map(drop),
+        };
+        match result {
+            Ok(()) => {
+                self.undo.push(UndoEntry {
+                    episode_id: row.id.clone(),
+                    preference,
+                    previous,
+                });
                 self.error = None;
             }
             Err(error) => self.error = Some(error.to_string()),
@@ -273,37 +295,23 @@ impl AnnotateTab {
         self.reload();
     }
 
-    /// Undoes the newest label of this session by restoring the one it replaced.
+    /// Undoes the newest label change of this session: restores the label it replaced, or
+    /// retracts it where there was none.
     fn undo_label(&mut self, annotator: &str) {
-        let Some((label, previous)) = self.undo.pop() else {
+        let Some(entry) = self.undo.pop() else {
             self.error = Some("Nothing to undo in this session.".into());
             return;
         };
         let Some((_, catalog)) = &self.catalog else {
             return;
         };
-        match previous {
-            Some(previous) => {
-                if let Err(error) = catalog.label(
-                    &previous.episode_id,
-                    &previous.preference,
-                    previous.outcome,
-                    annotator,
-                ) {
-                    self.error = Some(error.to_string());
-                }
-            }
-            None => {
-                // The catalog keeps every label and has no way to retract one; flipping it is
-                // the closest, and the history shows what happened.
-                self.error = Some(format!(
-                    "Episode {} had no label for {} before; the catalog cannot retract a label, \
-                     so it stays {}. Relabel it if that is wrong.",
-                    label.episode_id,
-                    label.preference,
-                    outcome_name(label.outcome)
-                ));
-            }
+        let (id, preference) = (&entry.episode_id, &entry.preference);
+        let result = match entry.previous {
+            Some(outcome) => catalog.label(id, preference, outcome, annotator).map(drop),
+            None => catalog.retract_label(id, preference, annotator).map(drop),
+        };
+        if let Err(error) = result {
+            self.error = Some(error.to_string());
         }
         self.reload();
     }
@@ -356,28 +364,24 @@ impl AnnotateTab {
     }
 }
 
-fn outcome_name(outcome: LabelOutcome) -> &'static str {
-    match outcome {
-        LabelOutcome::Win => "win",
-        LabelOutcome::Lose => "lose",
-    }
-}
-
 fn label_keys(tab: &mut AnnotateTab, ctx: &egui::Context, annotator: &str) {
     if ctx.egui_wants_keyboard_input() {
         return;
     }
-    let (win, lose, undo) = ctx.input(|i| {
+    let (win, lose, retract, undo) = ctx.input(|i| {
         (
             i.key_pressed(WIN_KEY),
             i.key_pressed(LOSE_KEY),
+            i.key_pressed(RETRACT_KEY),
             i.key_pressed(UNDO_KEY) || (i.modifiers.command && i.key_pressed(Key::Z)),
         )
     });
     if win {
-        tab.give_label(LabelOutcome::Win, annotator);
+        tab.change_label(LabelChange::Labelled(LabelOutcome::Win), annotator);
     } else if lose {
-        tab.give_label(LabelOutcome::Lose, annotator);
+        tab.change_label(LabelChange::Labelled(LabelOutcome::Lose), annotator);
+    } else if retract {
+        tab.change_label(LabelChange::Retracted, annotator);
     } else if undo {
         tab.undo_label(annotator);
     }
@@ -538,7 +542,7 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         )
         .fill(Color32::from_rgb(30, 110, 50));
         if ui.add(win).clicked() {
-            tab.give_label(LabelOutcome::Win, annotator);
+            tab.change_label(LabelChange::Labelled(LabelOutcome::Win), annotator);
         }
         let lose = egui::Button::new(
             RichText::new(format!("LOSE  ({})", LOSE_KEY.name()))
@@ -547,7 +551,12 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         )
         .fill(Color32::from_rgb(130, 30, 30));
         if ui.add(lose).clicked() {
-            tab.give_label(LabelOutcome::Lose, annotator);
+            tab.change_label(LabelChange::Labelled(LabelOutcome::Lose), annotator);
+        }
+        let labelled = tab.label_of(&row).is_some();
+        let retract = egui::Button::new(format!("Retract  ({})", RETRACT_KEY.name()));
+        if ui.add_enabled(labelled, retract).clicked() {
+            tab.change_label(LabelChange::Retracted, annotator);
         }
         if ui
             .add_enabled(
@@ -568,13 +577,10 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
     if history.is_empty() {
         ui.label(RichText::new("never labelled").weak());
     }
-    for label in history.iter().rev() {
+    for entry in history.iter().rev() {
         ui.label(format!(
             "{} · {}: {} · {}",
-            label.labelled_at,
-            label.preference,
-            outcome_name(label.outcome),
-            label.annotator
+            entry.labelled_at, entry.preference, entry.change, entry.annotator
         ));
     }
 }

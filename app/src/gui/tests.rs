@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use eframe::egui;
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
-use recorder::{Catalog, EpisodeReader, EpisodeStatus, LabelOutcome};
+use recorder::{Catalog, EpisodeReader, EpisodeStatus, LabelChange, LabelOutcome};
 
 use super::settings::Tab;
 use super::{CreaseApp, GuiArgs};
@@ -183,6 +183,25 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
         catalog.label_history(&row.id).unwrap().len(),
         3,
         "relabelling keeps history"
+    );
+    // Retracted with its key, the episode has no label; undo brings the win back.
+    harness.key_press(egui::Key::Backspace);
+    harness.step();
+    assert!(catalog.current_labels().unwrap().is_empty());
+    let history = catalog.label_history(&row.id).unwrap();
+    assert_eq!(history.last().unwrap().change, LabelChange::Retracted);
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert_eq!(
+        catalog.current_labels().unwrap()[0].outcome,
+        LabelOutcome::Win
+    );
+    // Undoing the session's first label, given to an unlabelled episode, retracts it.
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert!(
+        catalog.current_labels().unwrap().is_empty(),
+        "no label before the session"
     );
 }
 
