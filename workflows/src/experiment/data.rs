@@ -32,8 +32,8 @@ pub struct DataEpisode {
 pub struct PreferenceData {
     pub preference: String,
     pub demos: Vec<DataEpisode>,
-    /// The early policy whose rollouts were taken over.
-    pub early: TrainedPolicy,
+    /// The early policy whose rollouts were taken over (none when the plan asks for none).
+    pub early: Option<TrainedPolicy>,
     pub takeovers: Vec<DataEpisode>,
 }
 
@@ -88,22 +88,16 @@ fn one_preference(
     needs: Needs,
     observer: &mut dyn ExperimentObserver,
 ) -> Result<PreferenceData> {
-    let task = context.library.task(&plan.garment, pref)?;
-    let options = SimOptions::with_image_size(plan.settings.image_size);
     let first_seed = 10_000 * (index + 1);
-    let demos = context
-        .stages
-        .items(&format!("demos-{pref}"), needs.demos, observer, |k| {
-            let mut dataset = context.dataset()?;
-            let episode =
-                record_expert_episode(&mut dataset, &task, first_seed + k as u64, options)?;
-            Ok(DataEpisode {
-                id: episode.id,
-                seed: episode.seed,
-                score: episode.outcome.score.score,
-                takeovers: 0,
-            })
-        })?;
+    let demos = record_demos(plan, context, pref, needs.demos, first_seed, observer)?;
+    if needs.takeovers == 0 {
+        return Ok(PreferenceData {
+            preference: pref.to_string(),
+            demos,
+            early: None,
+            takeovers: Vec::new(),
+        });
+    }
     let early_demos = &demos[..plan.settings.preference_demos.min(demos.len())];
     let early = TrainStage {
         name: format!("early-{pref}"),
@@ -116,42 +110,83 @@ fn one_preference(
         reference: None,
     }
     .run(plan, context, observer)?;
-    let takeover_seed = first_seed + 5_000;
-    let checkpoint = context.out.join(&early.checkpoint);
-    let takeovers = context.stages.items(
-        &format!("takeovers-{pref}"),
+    let seeds = first_seed + 5_000;
+    let takeovers = takeover_rollouts(
+        plan,
+        context,
+        pref,
+        &early,
         needs.takeovers,
+        seeds,
         observer,
-        |k| {
-            let request = RolloutRequest {
-                checkpoint: checkpoint.clone(),
-                assets: context.assets.clone(),
-                garment: plan.garment.clone(),
-                preference: pref.to_string(),
-                episodes: 1,
-                first_seed: takeover_seed + k as u64,
-                auto_takeover: Some(AutoTakeoverConfig {
-                    stall_s: plan.settings.stall_s,
-                }),
-                precision: Precision::F32,
-            };
-            let mut dataset = context.dataset()?;
-            let rollout = roll_out(&mut dataset, &request, &mut |_| {})?
-                .pop()
-                .context("a rollout of one episode made none")?;
-            Ok(DataEpisode {
-                id: rollout.id,
-                seed: rollout.seed,
-                score: rollout.score,
-                takeovers: rollout.takeovers.len(),
-            })
-        },
     )?;
     Ok(PreferenceData {
         preference: pref.to_string(),
         demos,
-        early,
+        early: Some(early),
         takeovers,
+    })
+}
+
+/// `count` scripted demonstrations of `pref`, seeds `first_seed`, +1, ... (a stage).
+fn record_demos(
+    plan: &CheckedPlan,
+    context: &super::Context,
+    pref: &str,
+    count: usize,
+    first_seed: u64,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<DataEpisode>> {
+    let task = context.library.task(&plan.garment, pref)?;
+    let options = SimOptions::with_image_size(plan.settings.image_size);
+    let name = format!("demos-{pref}");
+    context.stages.items(&name, count, observer, |k| {
+        let mut dataset = context.dataset()?;
+        let episode = record_expert_episode(&mut dataset, &task, first_seed + k as u64, options)?;
+        Ok(DataEpisode {
+            id: episode.id,
+            seed: episode.seed,
+            score: episode.outcome.score.score,
+            takeovers: 0,
+        })
+    })
+}
+
+/// `count` recorded rollouts of the early policy on `pref` that the expert takes over when
+/// the score stalls, seeds `first_seed`, +1, ... (a stage).
+fn takeover_rollouts(
+    plan: &CheckedPlan,
+    context: &super::Context,
+    pref: &str,
+    early: &TrainedPolicy,
+    count: usize,
+    first_seed: u64,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<DataEpisode>> {
+    let name = format!("takeovers-{pref}");
+    context.stages.items(&name, count, observer, |k| {
+        let request = RolloutRequest {
+            checkpoint: context.out.join(&early.checkpoint),
+            assets: context.assets.clone(),
+            garment: plan.garment.clone(),
+            preference: pref.to_string(),
+            episodes: 1,
+            first_seed: first_seed + k as u64,
+            auto_takeover: Some(AutoTakeoverConfig {
+                stall_s: plan.settings.stall_s,
+            }),
+            precision: Precision::F32,
+        };
+        let mut dataset = context.dataset()?;
+        let rollout = roll_out(&mut dataset, &request, &mut |_| {})?
+            .pop()
+            .context("a rollout of one episode made none")?;
+        Ok(DataEpisode {
+            id: rollout.id,
+            seed: rollout.seed,
+            score: rollout.score,
+            takeovers: rollout.takeovers.len(),
+        })
     })
 }
 

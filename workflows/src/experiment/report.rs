@@ -80,16 +80,22 @@ fn data_table(md: &mut String, results: &Results) {
          (segments taken over) | score of the taken-over rollouts |\n|---|---|---|---|"
     );
     for data in &results.data {
-        let mean = |scores: Vec<f64>| scores.iter().sum::<f64>() / scores.len().max(1) as f64;
+        let mean = |episodes: &[super::DataEpisode]| match episodes.len() {
+            0 => "-".to_string(),
+            n => format!(
+                "{:.2}",
+                episodes.iter().map(|e| e.score).sum::<f64>() / n as f64
+            ),
+        };
         let segments: usize = data.takeovers.iter().map(|t| t.takeovers).sum();
         let _ = writeln!(
             md,
-            "| {} | {} ({:.2}) | {} ({segments}) | {:.2} |",
+            "| {} | {} ({}) | {} ({segments}) | {} |",
             data.preference,
             data.demos.len(),
-            mean(data.demos.iter().map(|d| d.score).collect()),
+            mean(&data.demos),
             data.takeovers.len(),
-            mean(data.takeovers.iter().map(|d| d.score).collect()),
+            mean(&data.takeovers),
         );
     }
     md.push('\n');
