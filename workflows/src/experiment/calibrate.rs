@@ -187,8 +187,8 @@ impl Estimate {
     /// One line for the log.
     pub fn describe(&self) -> String {
         format!(
-            "estimated cost on this machine: at most {} (recording {}, takeover rollouts {}, \
-             training {}, evaluation {})",
+            "estimated cost on this machine, if nothing else runs on it: {} (recording {}, \
+             takeover rollouts at most {}, training {}, evaluation at most {})",
             duration(self.total_s),
             duration(self.recording_s),
             duration(self.rollouts_s),
