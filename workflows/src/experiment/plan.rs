@@ -360,6 +360,17 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_plans_are_valid() {
+        for text in [
+            include_str!("../../../assets/experiments/trousers-pref_1.toml"),
+            include_str!("../../../assets/experiments/trousers-pref_1-diagnosis.toml"),
+        ] {
+            let checked = plan(text).unwrap();
+            assert_eq!(checked.targets[0].winners, "pref_1");
+        }
+    }
+
+    #[test]
     fn bad_plans_say_what_is_wrong() {
         let error = |text: &str| format!("{:#}", plan(text).unwrap_err());
         let base = "garment = \"trousers\"\nscale = \"smoke\"\n";
