@@ -3,7 +3,7 @@
 //! history, and the preference manager. Everything goes through the recorder's catalog and
 //! reader; files are read on worker threads, never on the GUI thread.
 
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
@@ -57,11 +57,13 @@ pub struct AnnotateTab {
     /// Only episodes of this status; `None`: every one but the discarded takes.
     pub status: Option<EpisodeStatus>,
     selected: Option<String>,
+    /// Episodes ctrl-clicked into a batch: a label goes to them and the selected one at once.
+    marked: BTreeSet<String>,
     playback: Option<Playback>,
     loading: Option<Loading>,
     thumbnails: Thumbnails,
-    /// Label changes of this session, newest last.
-    undo: Vec<UndoEntry>,
+    /// Label changes of this session, newest last; a batch is one entry.
+    undo: Vec<Vec<UndoEntry>>,
     new_preference: (String, String),
     error: Option<String>,
     textures: CameraTextures,
@@ -69,7 +71,7 @@ pub struct AnnotateTab {
     rerun: Arc<Mutex<Option<String>>>,
 }
 
-/// A label change of this session and the label it replaced (`None`: there was none).
+/// A label change of one episode and the label it replaced (`None`: there was none).
 struct UndoEntry {
     episode_id: String,
     preference: String,
@@ -255,23 +257,51 @@ impl AnnotateTab {
         }
     }
 
-    /// Labels the selected episode for the active preference (or retracts its label) and
-    /// remembers the change for undo.
+    /// Labels the selected episode and the marked ones for their garment's active preference
+    /// (or retracts their labels), remembering the batch as one undo step.
     fn change_label(&mut self, change: LabelChange, annotator: &str) {
-        let Some(row) = self.selected_row().cloned() else {
+        let targets = self.label_targets();
+        if targets.is_empty() {
             self.error = Some("Select an episode in the list first.".into());
             return;
-        };
+        }
+        let mut done = Vec::new();
+        self.error = None;
+        for row in targets {
+            // A batch retraction passes over the episodes that have no label to take back.
+            if change == LabelChange::Retracted && self.label_of(&row).is_none() {
+                continue;
+            }
+            match self.change_one(&row, change, annotator) {
+                Ok(entry) => done.push(entry),
+                Err(error) => {
+                    self.error = Some(error);
+                    break;
+                }
+            }
+        }
+        if !done.is_empty() {
+            self.undo.push(done);
+        }
+        self.reload();
+    }
+
+    /// One episode's label change, and what undoes it.
+    fn change_one(
+        &self,
+        row: &EpisodeRow,
+        change: LabelChange,
+        annotator: &str,
+    ) -> Result<UndoEntry, String> {
         let Some(preference) = self.active_preference(&row.garment) else {
-            self.error = Some(format!(
+            return Err(format!(
                 "{} has no preferences yet: create one in the preference manager on the right.",
                 row.garment
             ));
-            return;
         };
-        let previous = self.label_of(&row).map(|l| l.outcome);
+        let previous = self.label_of(row).map(|l| l.outcome);
         let Some((_, catalog)) = &self.catalog else {
-            return;
+            return Err("no dataset is open".into());
         };
         let result = match change {
             LabelChange::Labelled(outcome) => catalog
@@ -281,39 +311,50 @@ impl AnnotateTab {
                 .retract_label(&row.id, &preference, annotator)
                 .map(drop),
         };
-        match result {
-            Ok(()) => {
-                self.undo.push(UndoEntry {
-                    episode_id: row.id.clone(),
-                    preference,
-                    previous,
-                });
-                self.error = None;
-            }
-            Err(error) => self.error = Some(error.to_string()),
-        }
-        self.reload();
+        result.map_err(|e| format!("{}: {e}", row.id))?;
+        Ok(UndoEntry {
+            episode_id: row.id.clone(),
+            preference,
+            previous,
+        })
     }
 
-    /// Undoes the newest label change of this session: restores the label it replaced, or
-    /// retracts it where there was none.
+    /// Undoes the newest label change of this session (a whole batch at once): restores the
+    /// labels it replaced, or retracts them where there were none.
     fn undo_label(&mut self, annotator: &str) {
-        let Some(entry) = self.undo.pop() else {
+        let Some(batch) = self.undo.pop() else {
             self.error = Some("Nothing to undo in this session.".into());
             return;
         };
         let Some((_, catalog)) = &self.catalog else {
             return;
         };
-        let (id, preference) = (&entry.episode_id, &entry.preference);
-        let result = match entry.previous {
-            Some(outcome) => catalog.label(id, preference, outcome, annotator).map(drop),
-            None => catalog.retract_label(id, preference, annotator).map(drop),
-        };
-        if let Err(error) = result {
-            self.error = Some(error.to_string());
+        for entry in batch.iter().rev() {
+            let (id, preference) = (&entry.episode_id, &entry.preference);
+            let result = match entry.previous {
+                Some(outcome) => catalog.label(id, preference, outcome, annotator).map(drop),
+                None => catalog.retract_label(id, preference, annotator).map(drop),
+            };
+            if let Err(error) = result {
+                self.error = Some(error.to_string());
+            }
         }
         self.reload();
+    }
+
+    /// The episodes a label goes to: the selected one, then the marked ones, in list order.
+    fn label_targets(&self) -> Vec<EpisodeRow> {
+        (self.rows.iter())
+            .filter(|r| self.selected.as_ref() == Some(&r.id) || self.marked.contains(&r.id))
+            .cloned()
+            .collect()
+    }
+
+    /// Ctrl-click: adds an episode to the batch, or takes it out.
+    fn toggle_mark(&mut self, id: &str) {
+        if !self.marked.remove(id) {
+            self.marked.insert(id.to_string());
+        }
     }
 
     /// Whether an episode is loaded for playback.
@@ -430,6 +471,8 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
             let frame = egui::Frame::new()
                 .fill(if selected {
                     Color32::from_rgb(40, 60, 90)
+                } else if tab.marked.contains(&row.id) {
+                    Color32::from_rgb(40, 75, 70)
                 } else {
                     Color32::from_gray(32)
                 })
@@ -495,7 +538,12 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
         }
     });
     if let Some(id) = clicked {
-        tab.select(&id, dataset);
+        if ui.input(|i| i.modifiers.command) {
+            tab.toggle_mark(&id);
+        } else {
+            tab.marked.clear();
+            tab.select(&id, dataset);
+        }
     }
 }
 
@@ -505,13 +553,22 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         ui.label("Select an episode on the left.");
         return;
     };
+    match tab.label_targets().len() {
+        1 => ui.label(RichText::new("Ctrl-click episodes to label several at once.").weak()),
+        n => ui.label(
+            RichText::new(format!(
+                "{n} episodes: a label goes to all, one undo takes it back"
+            ))
+            .strong(),
+        ),
+    };
     let preferences = tab
         .catalog
         .as_ref()
         .and_then(|(_, c)| c.preferences(&row.garment).ok())
         .unwrap_or_default();
     let active = tab.active_preference(&row.garment);
-    ui.label(format!("Active preference for {}:", row.garment));
+    let caption = ui.label(format!("Active preference for {}:", row.garment));
     egui::ComboBox::from_id_salt("active_preference")
         .selected_text(active.clone().unwrap_or_else(|| "none yet".into()))
         .show_ui(ui, |ui| {
@@ -527,7 +584,9 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
                         .insert(row.garment.clone(), p.name.clone());
                 }
             }
-        });
+        })
+        .response
+        .labelled_by(caption.id);
     if let Some(p) = preferences
         .iter()
         .find(|p| Some(&p.name) == active.as_ref())
@@ -553,7 +612,7 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         if ui.add(lose).clicked() {
             tab.change_label(LabelChange::Labelled(LabelOutcome::Lose), annotator);
         }
-        let labelled = tab.label_of(&row).is_some();
+        let labelled = (tab.label_targets().iter()).any(|r| tab.label_of(r).is_some());
         let retract = egui::Button::new(format!("Retract  ({})", RETRACT_KEY.name()));
         if ui.add_enabled(labelled, retract).clicked() {
             tab.change_label(LabelChange::Retracted, annotator);
@@ -694,11 +753,12 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
         }
         let mut t = (play.time_ns - start) as f64 * 1e-9;
         let length = (end - start) as f64 * 1e-9;
-        let slider = egui::Slider::new(&mut t, 0.0..=length.max(1e-3))
-            .suffix(" s")
-            .show_value(true);
+        // The time as a label that names the slider (screen readers, and the window's tests).
+        let time = ui.label(format!("{t:6.2} s"));
+        let slider = egui::Slider::new(&mut t, 0.0..=length.max(1e-3)).show_value(false);
         if ui
             .add_sized([ui.available_width() - 20.0, 20.0], slider)
+            .labelled_by(time.id)
             .changed()
         {
             play.time_ns = start + (t * 1e9) as u64;

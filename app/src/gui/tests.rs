@@ -206,6 +206,66 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
 }
 
 #[test]
+fn several_episodes_are_labelled_at_once_and_undone_in_one_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
+    let request = workflows::record::RecordRequest {
+        task: sim::TaskLibrary::load_default()
+            .unwrap()
+            .task("trousers", "pref_1")
+            .unwrap(),
+        first_seed: 0,
+        episodes: 3,
+        options: sim::SimOptions::with_image_size(16),
+    };
+    let recorded =
+        workflows::record::record_expert_episodes(&mut dataset, &request, &mut |_| {}).unwrap();
+    drop(dataset);
+    let ids: Vec<String> = recorded.into_iter().map(|e| e.id).collect();
+    let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+
+    let mut harness = window(dir.path(), Tab::Annotate);
+    step_until(&mut harness, "the episodes are listed", |app| {
+        app.annotate.visible_rows().len() == 3
+    });
+    harness.get_by_label(&ids[0]).click();
+    harness.step();
+    for id in &ids[1..] {
+        harness
+            .get_by_label(id)
+            .click_modifiers(egui::Modifiers::COMMAND);
+        harness.step();
+    }
+    assert!(
+        harness
+            .query_by_label_contains("3 episodes: a label goes to all")
+            .is_some()
+    );
+    harness.key_press(egui::Key::Y);
+    harness.step();
+    let labels = catalog.current_labels().unwrap();
+    assert_eq!(labels.len(), 3, "{labels:?}");
+    assert!(labels.iter().all(|l| l.outcome == LabelOutcome::Win));
+
+    // One undo takes the whole batch back; none had a label before.
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert!(catalog.current_labels().unwrap().is_empty());
+
+    // A plain click ends the batch: the next label goes to that episode alone.
+    harness.get_by_label(&ids[1]).click();
+    harness.step();
+    harness.key_press(egui::Key::L);
+    harness.step();
+    let labels = catalog.current_labels().unwrap();
+    assert_eq!(labels.len(), 1);
+    assert_eq!(
+        (labels[0].episode_id.as_str(), labels[0].outcome),
+        (ids[1].as_str(), LabelOutcome::Lose)
+    );
+}
+
+#[test]
 fn the_scripted_expert_in_the_window_folds_the_episode_that_sim_run_folds() {
     let dir = tempfile::tempdir().unwrap();
     let mut harness = window(dir.path(), Tab::Record);
