@@ -81,6 +81,15 @@ fn sim_episodes_are_listed_shown_labelled_and_counted() {
     .unwrap();
     assert_eq!(show["episode"]["status"], "complete");
     assert_eq!(show["episode"]["seed"], 6);
+    // The catalog keeps the simulator's score of the outcome, which `ls` lists.
+    let score = show["episode"]["score"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&score), "{score}");
+    let listing = ok(crease(&["dataset", "ls"], &dataset));
+    assert!(
+        listing.lines().next().unwrap().ends_with("score"),
+        "{listing}"
+    );
+    assert!(listing.contains(&format!("{score:.2}")), "{listing}");
     assert_eq!(show["metadata"]["preference"], "pref_2");
     assert!(
         show["channels"]

@@ -125,12 +125,12 @@ fn ls(dir: PathBuf, status: Option<recorder::EpisodeStatus>, json: bool) -> Resu
         return Ok(());
     }
     println!(
-        "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9} {:>9}",
-        "id", "garment", "preference", "source", "status", "seconds", "takeovers"
+        "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9} {:>9} {:>6}",
+        "id", "garment", "preference", "source", "status", "seconds", "takeovers", "score"
     );
     for e in &episodes {
         println!(
-            "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9.1} {:>9}",
+            "{:<26} {:<10} {:<10} {:<8} {:<14} {:>9.1} {:>9} {:>6}",
             e.id,
             e.garment,
             e.preference.as_deref().unwrap_or("-"),
@@ -141,7 +141,8 @@ fn ls(dir: PathBuf, status: Option<recorder::EpisodeStatus>, json: bool) -> Resu
             },
             e.status.name(),
             e.duration_s.unwrap_or(0.0),
-            e.takeovers
+            e.takeovers,
+            e.score.map_or("-".into(), |s| format!("{s:.2}"))
         );
     }
     println!("{} episodes", episodes.len());

@@ -137,6 +137,8 @@ const MIGRATIONS: &[&str] = &[
     DROP TABLE labels;
     ALTER TABLE labels_v4 RENAME TO labels;
     CREATE INDEX labels_by_episode ON labels(episode_id, preference, id);",
+    // 5: the simulator's step-wise score of an episode, for the browser to show and sort by.
+    "ALTER TABLE episodes ADD COLUMN score REAL;",
 ];
 
 /// The schema version this crease writes.
@@ -278,6 +280,8 @@ pub struct EpisodeRow {
     pub duration_s: Option<f64>,
     pub takeovers: i64,
     pub seed: Option<i64>,
+    /// The simulator's step-wise score, for simulated episodes that recorded one.
+    pub score: Option<f64>,
     /// What is wrong with the episode, if anything.
     pub problem: Option<String>,
 }
@@ -419,6 +423,17 @@ impl Catalog {
 
     /// Marks an episode finished (`Complete` or `Recovered`) with its duration and takeover
     /// segments, in one transaction.
+    /// Keeps the step-wise score an episode's outcome recorded.
+    pub fn set_score(&self, id: &str, score: f64) -> Result<()> {
+        self.db
+            .execute(
+                "UPDATE episodes SET score = ?2 WHERE id = ?1",
+                params![id, score],
+            )
+            .map_err(self.sql())?;
+        Ok(())
+    }
+
     pub fn mark_finished(
         &mut self,
         id: &str,
@@ -697,6 +712,7 @@ impl Catalog {
                     duration_s: r.get("duration_s")?,
                     takeovers: r.get("takeovers")?,
                     seed: r.get("seed")?,
+                    score: r.get("score")?,
                     problem: r.get("problem")?,
                 })
             })

@@ -144,6 +144,9 @@ impl Dataset {
                     &summary.takeovers,
                     None,
                 )?;
+                if let Some(score) = summary.score {
+                    self.catalog.set_score(&id, score)?;
+                }
                 Ok(summary)
             }
             Err(error) => {
@@ -328,6 +331,26 @@ mod tests {
         );
         assert_eq!(reopened.catalog().segments(&finished_id).unwrap().len(), 1);
         dataset.finish_episode(live).unwrap();
+    }
+
+    #[test]
+    fn the_outcome_score_is_kept_in_the_catalog() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut dataset = Dataset::create_or_open(dir.path()).unwrap();
+        let mut scored = dataset.begin_episode(small_meta(), offline()).unwrap();
+        record_ticks(&mut scored, 0..5);
+        let outcome = [("score", "0.775000"), ("end_reason", "completed")];
+        scored
+            .record_outcome(outcome.map(|(k, v)| (k.to_string(), v.to_string())).into())
+            .unwrap();
+        let id = scored.meta().id.0.clone();
+        dataset.finish_episode(scored).unwrap();
+        let mut plain = dataset.begin_episode(small_meta(), offline()).unwrap();
+        record_ticks(&mut plain, 0..5);
+        let plain_id = plain.meta().id.0.clone();
+        dataset.finish_episode(plain).unwrap();
+        assert_eq!(dataset.catalog().episode(&id).unwrap().score, Some(0.775));
+        assert_eq!(dataset.catalog().episode(&plain_id).unwrap().score, None);
     }
 
     #[test]

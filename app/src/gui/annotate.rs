@@ -37,6 +37,58 @@ pub enum SortOrder {
     Newest,
     Oldest,
     Longest,
+    /// The simulator's step-wise score, highest first; episodes without one last.
+    HighestScore,
+    MostTakeovers,
+}
+
+impl SortOrder {
+    const ALL: [SortOrder; 5] = [
+        SortOrder::Newest,
+        SortOrder::Oldest,
+        SortOrder::Longest,
+        SortOrder::HighestScore,
+        SortOrder::MostTakeovers,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            SortOrder::Newest => "newest first",
+            SortOrder::Oldest => "oldest first",
+            SortOrder::Longest => "longest first",
+            SortOrder::HighestScore => "highest score first",
+            SortOrder::MostTakeovers => "most takeovers first",
+        }
+    }
+}
+
+/// Which episodes the list shows by their label for the active preference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LabelFilter {
+    Win,
+    Lose,
+    Unlabelled,
+}
+
+impl LabelFilter {
+    const ALL: [LabelFilter; 3] = [LabelFilter::Win, LabelFilter::Lose, LabelFilter::Unlabelled];
+
+    fn name(filter: Option<LabelFilter>) -> &'static str {
+        match filter {
+            None => "any label",
+            Some(LabelFilter::Win) => "win",
+            Some(LabelFilter::Lose) => "lose",
+            Some(LabelFilter::Unlabelled) => "unlabelled",
+        }
+    }
+
+    fn admits(self, label: Option<LabelOutcome>) -> bool {
+        match self {
+            LabelFilter::Win => label == Some(LabelOutcome::Win),
+            LabelFilter::Lose => label == Some(LabelOutcome::Lose),
+            LabelFilter::Unlabelled => label.is_none(),
+        }
+    }
 }
 
 /// An episode file being opened for playback on a worker thread.
@@ -56,6 +108,8 @@ pub struct AnnotateTab {
     pub sort: SortOrder,
     /// Only episodes of this status; `None`: every one but the discarded takes.
     pub status: Option<EpisodeStatus>,
+    /// Only episodes with this label for their garment's active preference.
+    pub label_filter: Option<LabelFilter>,
     selected: Option<String>,
     /// Episodes ctrl-clicked into a batch: a label goes to them and the selected one at once.
     marked: BTreeSet<String>,
@@ -387,6 +441,9 @@ impl AnnotateTab {
                         .as_ref()
                         .is_some_and(|p| p.to_lowercase().contains(&needle))
             })
+            .filter(|r| {
+                (self.label_filter).is_none_or(|f| f.admits(self.label_of(r).map(|l| l.outcome)))
+            })
             .collect();
         match self.sort {
             SortOrder::Newest => rows.sort_by(|a, b| b.id.cmp(&a.id)),
@@ -396,6 +453,11 @@ impl AnnotateTab {
                     .unwrap_or(0.0)
                     .total_cmp(&a.duration_s.unwrap_or(0.0))
             }),
+            SortOrder::HighestScore => rows.sort_by(|a, b| {
+                let score = |r: &EpisodeRow| r.score.unwrap_or(f64::NEG_INFINITY);
+                score(b).total_cmp(&score(a))
+            }),
+            SortOrder::MostTakeovers => rows.sort_by_key(|r| std::cmp::Reverse(r.takeovers)),
         }
         if self.unlabelled_first {
             // A stable sort keeps the chosen order within each group.
@@ -439,15 +501,11 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
     ui.horizontal(|ui| {
         ui.checkbox(&mut tab.unlabelled_first, "Unlabelled first");
         egui::ComboBox::from_label("order")
-            .selected_text(match tab.sort {
-                SortOrder::Newest => "newest first",
-                SortOrder::Oldest => "oldest first",
-                SortOrder::Longest => "longest first",
-            })
+            .selected_text(tab.sort.name())
             .show_ui(ui, |ui| {
-                ui.selectable_value(&mut tab.sort, SortOrder::Newest, "newest first");
-                ui.selectable_value(&mut tab.sort, SortOrder::Oldest, "oldest first");
-                ui.selectable_value(&mut tab.sort, SortOrder::Longest, "longest first");
+                for order in SortOrder::ALL {
+                    ui.selectable_value(&mut tab.sort, order, order.name());
+                }
             });
         egui::ComboBox::from_label("status")
             .selected_text(status_name(tab.status))
@@ -458,6 +516,15 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
                 }
             });
     });
+    egui::ComboBox::from_label("label")
+        .selected_text(LabelFilter::name(tab.label_filter))
+        .show_ui(ui, |ui| {
+            ui.selectable_value(&mut tab.label_filter, None, LabelFilter::name(None));
+            for filter in LabelFilter::ALL {
+                let name = LabelFilter::name(Some(filter));
+                ui.selectable_value(&mut tab.label_filter, Some(filter), name);
+            }
+        });
     if let Some(error) = &tab.error {
         ui.label(RichText::new(error).color(Color32::LIGHT_RED));
     }
@@ -495,13 +562,16 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
                                 clicked = Some(row.id.clone());
                             }
                             ui.label(format!(
-                                "{} · {} · {} · {}",
+                                "{} · {} · {} · {}{}",
                                 row.garment,
                                 row.preference.as_deref().unwrap_or("no preference"),
                                 row.source,
                                 row.duration_s
                                     .map(|d| format!("{d:.1} s"))
                                     .unwrap_or_else(|| "recording".into()),
+                                row.score
+                                    .map(|s| format!(" · score {s:.2}"))
+                                    .unwrap_or_default(),
                             ));
                             ui.horizontal(|ui| {
                                 if row.takeovers > 0 {
@@ -931,4 +1001,65 @@ fn thumbnail(path: &Path) -> Option<egui::ColorImage> {
         height: 0,
         pixels: FramePixels::Jpeg(stored.jpeg.clone()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(id: &str, score: Option<f64>, takeovers: i64) -> EpisodeRow {
+        EpisodeRow {
+            id: id.into(),
+            file: format!("episodes/{id}.mcap"),
+            garment: "trousers".into(),
+            task: "trousers/pref_1".into(),
+            preference: Some("pref_1".into()),
+            operator: "ann".into(),
+            source: "rollout".into(),
+            status: EpisodeStatus::Complete,
+            started_at: "2026-12-15T10:00:00Z".into(),
+            duration_s: Some(10.0),
+            takeovers,
+            seed: None,
+            score,
+            problem: None,
+        }
+    }
+
+    fn ids(tab: &AnnotateTab) -> Vec<&str> {
+        tab.visible_rows().iter().map(|r| r.id.as_str()).collect()
+    }
+
+    #[test]
+    fn the_browser_sorts_by_score_and_takeovers_and_filters_by_label() {
+        let mut tab = AnnotateTab {
+            rows: vec![
+                row("a", Some(0.2), 1),
+                row("b", None, 3),
+                row("c", Some(0.9), 0),
+            ],
+            ..AnnotateTab::default()
+        };
+        tab.sort = SortOrder::HighestScore;
+        assert_eq!(ids(&tab), ["c", "a", "b"], "no score sorts last");
+        tab.sort = SortOrder::MostTakeovers;
+        assert_eq!(ids(&tab), ["b", "a", "c"]);
+
+        tab.active_preference
+            .insert("trousers".into(), "pref_1".into());
+        tab.labels = vec![Label {
+            episode_id: "a".into(),
+            garment: "trousers".into(),
+            preference: "pref_1".into(),
+            outcome: LabelOutcome::Lose,
+            annotator: "ann".into(),
+            labelled_at: "2026-12-15T11:00:00Z".into(),
+        }];
+        tab.label_filter = Some(LabelFilter::Lose);
+        assert_eq!(ids(&tab), ["a"]);
+        tab.label_filter = Some(LabelFilter::Unlabelled);
+        assert_eq!(ids(&tab), ["b", "c"]);
+        tab.label_filter = Some(LabelFilter::Win);
+        assert!(ids(&tab).is_empty());
+    }
 }

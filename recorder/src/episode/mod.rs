@@ -111,6 +111,8 @@ pub struct EpisodeSummary {
     /// The longest chunk close + sync, milliseconds.
     pub max_flush_ms: f64,
     pub takeovers: Vec<TakeoverSegment>,
+    /// The `score` of the recorded outcome, if it had one that reads as a number.
+    pub score: Option<f64>,
 }
 
 impl EpisodeSummary {
@@ -135,6 +137,7 @@ pub struct EpisodeWriter {
     block_when_full: bool,
     camera_frames: Vec<FrameTransform>,
     takeovers: Vec<TakeoverSegment>,
+    score: Option<f64>,
 }
 
 impl EpisodeWriter {
@@ -187,6 +190,7 @@ impl EpisodeWriter {
             block_when_full: options.block_when_full,
             camera_frames,
             takeovers: Vec::new(),
+            score: None,
         })
     }
 
@@ -444,6 +448,7 @@ impl EpisodeWriter {
     /// `crease.outcome` metadata record.
     pub fn record_outcome(&mut self, outcome: BTreeMap<String, String>) -> Result<()> {
         self.check()?;
+        self.score = outcome.get("score").and_then(|s| s.parse().ok());
         let record = mcap::records::Metadata {
             name: metadata_name::OUTCOME.into(),
             metadata: outcome,
@@ -474,6 +479,7 @@ impl EpisodeWriter {
             bytes_written: stats.bytes_written.load(Ordering::Relaxed),
             max_flush_ms: stats.max_flush_ns.load(Ordering::Relaxed) as f64 * 1e-6,
             takeovers: std::mem::take(&mut self.takeovers),
+            score: self.score,
         })
     }
 
