@@ -9,15 +9,11 @@ const PLAN: &str = concat!(
     "/../assets/experiments/trousers-pref_1.toml"
 );
 
-fn experiment(out: &Path, extra: &[&str]) -> Output {
+/// `crease experiment` of the shipped plan at `scale` into `out`.
+fn experiment(out: &Path, scale: &str) -> Output {
     Command::new(env!("CARGO_BIN_EXE_crease"))
-        .args(["experiment", PLAN, "--out"])
+        .args(["experiment", PLAN, "--scale", scale, "--out"])
         .arg(out)
-        .args(if extra.is_empty() {
-            &["--scale", "smoke"]
-        } else {
-            extra
-        })
         .output()
         .expect("running crease")
 }
@@ -35,7 +31,7 @@ fn stdout_of(output: Output) -> String {
 fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("smoke");
-    let first = stdout_of(experiment(&out, &[]));
+    let first = stdout_of(experiment(&out, "smoke"));
     assert!(first.contains("calibrate: done in"), "{first}");
     assert!(first.contains("report: "), "{first}");
 
@@ -103,16 +99,16 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     );
 
     // A second run keeps every stage; one removed stage file is the only one run again.
-    let second = stdout_of(experiment(&out, &[]));
+    let second = stdout_of(experiment(&out, "smoke"));
     assert!(!second.contains("done in"), "{second}");
     std::fs::remove_file(out.join("stages/eval-pref_1-pref_1-rko.json")).unwrap();
-    let third = stdout_of(experiment(&out, &[]));
+    let third = stdout_of(experiment(&out, "smoke"));
     let redone: Vec<&str> = third.lines().filter(|l| l.contains("done in")).collect();
     assert_eq!(redone.len(), 1, "{third}");
     assert!(redone[0].starts_with("eval-pref_1-pref_1-rko:"), "{third}");
 
     // The folder's stages mean the smoke settings: another scale is refused, not mixed in.
-    let other = experiment(&out, &["--scale", "cpu"]);
+    let other = experiment(&out, "cpu");
     assert!(!other.status.success());
     let stderr = String::from_utf8_lossy(&other.stderr);
     assert!(

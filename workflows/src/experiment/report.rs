@@ -302,7 +302,7 @@ fn stage_times(out: &Path) -> Result<Vec<(String, f64)>> {
         };
         let text = std::fs::read_to_string(&path)?;
         let value: serde_json::Value = serde_json::from_str(&text)?;
-        let modified = entry_modified(&path)?;
+        let modified = std::fs::metadata(&path)?.modified()?;
         times.push((
             modified,
             stage.to_string(),
@@ -311,8 +311,4 @@ fn stage_times(out: &Path) -> Result<Vec<(String, f64)>> {
     }
     times.sort_by_key(|a| a.0);
     Ok(times.into_iter().map(|(_, n, s)| (n, s)).collect())
-}
-
-fn entry_modified(path: &Path) -> Result<std::time::SystemTime> {
-    Ok(std::fs::metadata(path)?.modified()?)
 }
