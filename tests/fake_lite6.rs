@@ -10,9 +10,7 @@ use std::time::Duration;
 use lite6::{Endpoint, ErrorCode, Lite6Error, Lite6RigFile, Session};
 use rig::ArmSide;
 
-mod common;
-
-use common::CREASE;
+use crate::common::{self, CREASE};
 
 /// Starts `crease fake-lite6` on free loopback ports with `extra` arguments; where it listens.
 fn spawn_fake(extra: &[&str]) -> (Child, Endpoint) {

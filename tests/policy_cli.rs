@@ -112,6 +112,10 @@ fn bench_prints_every_figure_as_json() {
             report[key]
         );
     }
+    assert!(
+        matches!(report["build_profile"].as_str(), Some("dev" | "release")),
+        "{report}"
+    );
     assert_eq!(report["ddim_steps"], 10);
     assert_eq!(report["train_batch"], 4);
     assert!(

@@ -177,10 +177,8 @@ fn sim_episodes_are_listed_shown_labelled_and_counted() {
     assert_eq!(show["labels"][2]["change"], "retracted");
 }
 
-#[test]
-fn an_episode_opens_in_rerun_as_an_rrd_file() {
-    let dir = tempfile::tempdir().unwrap();
-    let dataset = dir.path().join("ds");
+/// Records one scripted trousers/pref_1 episode into `dataset`; its id.
+fn record_one_episode(dataset: &Path) -> String {
     ok(crease(
         &[
             "record",
@@ -193,9 +191,79 @@ fn an_episode_opens_in_rerun_as_an_rrd_file() {
             "1",
             "--dataset",
         ],
-        &dataset,
+        dataset,
     ));
-    let id = &episode_ids(&dataset)[0];
+    episode_ids(dataset).remove(0)
+}
+
+#[test]
+fn dataset_rerun_starts_a_viewer_when_none_listens_and_streams_the_episode_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    let id = record_one_episode(&dataset);
+    // The real viewer, saving what it receives instead of opening a window (tests have no
+    // display); it writes its pid so the test can close it.
+    let (pid, received) = (
+        dir.path().join("viewer.pid"),
+        dir.path().join("received.rrd"),
+    );
+    let viewer = dir.path().join("viewer.sh");
+    std::fs::write(
+        &viewer,
+        format!(
+            "#!/bin/sh\necho $$ > {}\nexec {} --save {} \"$@\"\n",
+            pid.display(),
+            crate::common::rerun().display(),
+            received.display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&viewer, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let address = format!("127.0.0.1:{}", crate::common::free_port());
+    let output = Command::new(env!("CARGO_BIN_EXE_crease"))
+        .args(["dataset", "rerun"])
+        .arg(&dataset)
+        .args([id.as_str(), "--viewer", address.as_str()])
+        .env("CREASE_RERUN", &viewer)
+        .output()
+        .unwrap();
+    // crease gave the viewer its own process group: the pip launcher and the viewer it runs.
+    let close_viewer = || {
+        let pid = std::fs::read_to_string(&pid).unwrap_or_default();
+        let group = format!("-{}", pid.trim());
+        let _ = Command::new("kill").args(["--", &group]).status();
+    };
+    let stderr = String::from_utf8_lossy(&output.stderr).to_string();
+    if !output.status.success() {
+        close_viewer();
+        panic!("{stderr}");
+    }
+    assert!(stderr.contains(&format!(
+        "sent episode {id} to the Rerun viewer on {address}"
+    )));
+    // The viewer saves as it receives: wait until the cameras are in its file.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let printed = loop {
+        let printed = Command::new(crate::common::rerun())
+            .args(["rrd", "print"])
+            .arg(&received)
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).to_string())
+            .unwrap_or_default();
+        if printed.contains("camera/birdseye") || std::time::Instant::now() > deadline {
+            break printed;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(300));
+    };
+    close_viewer();
+    assert!(printed.contains("camera/birdseye"), "{printed}");
+}
+
+#[test]
+fn an_episode_opens_in_rerun_as_an_rrd_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("ds");
+    let id = &record_one_episode(&dataset);
     let rrd = dir.path().join("episode.rrd");
     let rrd_arg = rrd.display().to_string();
     let stderr = String::from_utf8(

@@ -141,9 +141,7 @@ fn the_official_python_reader_decodes_every_message() {
 
     let script = dir.path().join("read.py");
     std::fs::write(&script, READ_EVERY_MESSAGE).unwrap();
-    let python =
-        std::env::var("CREASE_PYTHON").unwrap_or_else(|_| env!("CREASE_PYTHON").to_string());
-    let output = Command::new(python)
+    let output = Command::new(crate::common::python())
         .arg(&script)
         .arg(&rollout)
         .arg(&sim_episode)
@@ -207,4 +205,59 @@ fn the_official_python_reader_decodes_every_message() {
     assert_eq!(sim["metadata"]["crease.episode"]["seed"], "0");
     assert_eq!(sim["metadata"]["crease.outcome"]["end_reason"], "completed");
     eprintln!("{}", serde_json::to_string_pretty(&files).unwrap());
+}
+
+/// Rerun's own tools accept a crease episode: `rerun mcap check` finds no issue on any topic,
+/// and `rerun mcap convert` turns the cameras into images, `/tf` into transforms, `/log` into
+/// text logs and crease's own messages into their protobuf types.
+#[test]
+fn rerun_checks_and_converts_an_episode_with_every_channel() {
+    let dir = tempfile::tempdir().unwrap();
+    let rollout = dir.path().join("rollout.mcap");
+    write_rollout(&rollout);
+    let rerun = |args: &[&std::ffi::OsStr]| {
+        let output = Command::new(crate::common::rerun())
+            .args(args)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&output.stdout).to_string()
+            + &String::from_utf8_lossy(&output.stderr);
+        assert!(output.status.success(), "rerun {args:?}: {text}");
+        text
+    };
+    let check = rerun(&[
+        "mcap".as_ref(),
+        "check".as_ref(),
+        "--full".as_ref(),
+        rollout.as_ref(),
+    ]);
+    let rows: Vec<&str> = check.lines().filter(|l| l.contains(" /")).collect();
+    assert_eq!(rows.len(), 14, "one row per topic: {check}");
+    for row in rows {
+        assert!(row.trim_start().starts_with("ok"), "{row}");
+    }
+    let rrd = dir.path().join("rollout.rrd");
+    rerun(&[
+        "mcap".as_ref(),
+        "convert".as_ref(),
+        rollout.as_ref(),
+        "-o".as_ref(),
+        rrd.as_ref(),
+    ]);
+    let printed = rerun(&["rrd".as_ref(), "print".as_ref(), rrd.as_ref()]);
+    for (entity, column) in [
+        ("/camera/cam0", "EncodedImage:blob"),
+        ("/tf", "Transform3D:translation"),
+        ("/log", "TextLog:text"),
+        ("/arm/left/state", "crease.ArmState:message"),
+        ("/control/takeover", "crease.TakeoverBoundary:message"),
+        ("/policy/action_chunk", "crease.ActionChunk:message"),
+    ] {
+        assert!(
+            printed
+                .lines()
+                .any(|l| l.contains(&format!("- {entity} -")) && l.contains(column)),
+            "{entity} with {column}: {printed}"
+        );
+    }
 }

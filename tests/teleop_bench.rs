@@ -23,6 +23,10 @@ fn the_teleop_bench_prints_its_figures() {
     ] {
         assert!(report[key].is_number(), "{key} missing: {report}");
     }
+    assert!(
+        matches!(report["build_profile"].as_str(), Some("dev" | "release")),
+        "{report}"
+    );
     let runs = report["runs"].as_array().unwrap();
     assert_eq!(
         runs.iter()

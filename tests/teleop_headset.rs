@@ -5,9 +5,7 @@
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-mod common;
-
-use common::{CREASE, free_port};
+use crate::common::{self, CREASE, free_port};
 
 #[test]
 fn a_stand_in_headset_drives_the_simulated_arm_and_the_episode_is_recorded() {

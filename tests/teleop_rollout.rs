@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-const CREASE: &str = env!("CARGO_BIN_EXE_crease");
+use crate::common::CREASE;
 
 fn crease(args: &[&str]) -> String {
     let out = Command::new(CREASE).args(args).output().unwrap();

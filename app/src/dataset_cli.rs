@@ -59,9 +59,12 @@ pub enum DatasetCommand {
         dir: PathBuf,
         /// Episode id.
         id: String,
-        /// Write this .rrd file instead of streaming to the viewer on 127.0.0.1:9876.
-        #[arg(long)]
+        /// Write this .rrd file instead of streaming to a viewer.
+        #[arg(long, conflicts_with = "viewer")]
         save: Option<PathBuf>,
+        /// The viewer's address; one is started there when none listens.
+        #[arg(long, default_value = crate::rerun_stream::VIEWER_ADDRESS)]
+        viewer: std::net::SocketAddr,
     },
     /// Check every episode file; salvage unfinished ones and report what was kept.
     Recover {
@@ -99,7 +102,12 @@ pub struct LabelArgs {
 pub fn run(command: DatasetCommand) -> Result<()> {
     match command {
         DatasetCommand::Ls { dir, status, json } => ls(dir, status, json),
-        DatasetCommand::Rerun { dir, id, save } => rerun(dir, &id, save),
+        DatasetCommand::Rerun {
+            dir,
+            id,
+            save,
+            viewer,
+        } => rerun(dir, &id, save, viewer),
         DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
         DatasetCommand::Stats { dir, json } => stats(dir, json),
         DatasetCommand::Label(args) => label(args),
@@ -198,7 +206,12 @@ struct ChannelInfo {
     rate_hz: f64,
 }
 
-fn rerun(dir: PathBuf, id: &str, save: Option<PathBuf>) -> Result<()> {
+fn rerun(
+    dir: PathBuf,
+    id: &str,
+    save: Option<PathBuf>,
+    viewer: std::net::SocketAddr,
+) -> Result<()> {
     let dataset = open(&dir)?;
     let row = dataset.catalog().episode(id)?;
     let reader = dataset.open_episode(id)?;
@@ -210,7 +223,7 @@ fn rerun(dir: PathBuf, id: &str, save: Option<PathBuf>) -> Result<()> {
     );
     let mut stream = match &save {
         Some(path) => crate::rerun_stream::RigStream::to_file(&name, path)?,
-        None => crate::rerun_stream::RigStream::connect(&name)?,
+        None => crate::rerun_stream::RigStream::connect(&name, viewer)?,
     };
     let bar = indicatif::ProgressBar::new(100);
     crate::rerun_stream::log_episode(&mut stream, &reader, &mut |done| {
@@ -223,7 +236,7 @@ fn rerun(dir: PathBuf, id: &str, save: Option<PathBuf>) -> Result<()> {
             path.display(),
             path.display()
         ),
-        None => eprintln!("sent episode {id} to the Rerun viewer"),
+        None => eprintln!("sent episode {id} to the Rerun viewer on {viewer}"),
     }
     Ok(())
 }

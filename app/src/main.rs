@@ -1,6 +1,7 @@
 //! The `crease` binary: one window for demonstrators, operators and annotators, and the command
 //! line that scripts, tests and benchmarks use. Each subcommand lives in its own module.
 
+mod bench_output;
 mod dataset_cli;
 mod eval_cli;
 mod experiment_cli;
@@ -11,6 +12,7 @@ mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;
 mod rerun_stream;
+mod rerun_viewer;
 mod rig_cli;
 mod rig_spec;
 mod rollout_cli;

@@ -100,7 +100,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
     }
     let report = bench::run(&config, device, &options)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        println!("{}", crate::bench_output::json(&report)?);
     } else {
         println!(
             "parameters: {} total, {} U-Net, {} encoders",
@@ -134,6 +134,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
             report.train_batch, report.train_samples_per_s, report.train_samples_per_s_rko
         );
         println!("device: {}", report.device);
+        println!("{}", crate::bench_output::profile_line());
     }
     Ok(())
 }

@@ -152,7 +152,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     )?;
     progress.finish_and_clear();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        println!("{}", crate::bench_output::json(&report)?);
     } else {
         println!(
             "{:.1} s: {} frames offered, {} written, {} dropped; {:.2} MB/s; {:.2} CPU s per s; longest flush {:.1} ms",
@@ -164,6 +164,7 @@ fn bench(args: BenchArgs) -> Result<()> {
             report.cpu_seconds_per_wall_second,
             report.max_flush_ms
         );
+        println!("{}", crate::bench_output::profile_line());
     }
     Ok(())
 }

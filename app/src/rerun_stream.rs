@@ -1,9 +1,9 @@
 //! Streaming to a Rerun viewer: the live rig (cameras, arm poses and targets, who is in control,
-//! the policy's predicted chunk) and recorded episodes, on one `rig_time` timeline. The viewer
-//! runs on its own (`pip install rerun-sdk==0.36.*`, then `rerun`); we connect to it over gRPC,
-//! or write an `.rrd` file it opens later.
+//! the policy's predicted chunk) and recorded episodes, on one `rig_time` timeline, over gRPC
+//! to a viewer (started when none listens, [`crate::rerun_viewer`]) or into an `.rrd` file it
+//! opens later.
 
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::path::Path;
 use std::time::Duration;
 
@@ -13,6 +13,11 @@ use rig::{ArmSide, CameraFrame, FramePixels, RigCommand, RigState};
 
 /// Where a Rerun viewer listens by default.
 pub const VIEWER_ADDRESS: &str = "127.0.0.1:9876";
+
+/// [`VIEWER_ADDRESS`], parsed.
+pub fn default_viewer() -> SocketAddr {
+    VIEWER_ADDRESS.parse().expect("a valid address")
+}
 
 /// The timeline everything is logged on: seconds of rig time.
 const TIMELINE: &str = "rig_time";
@@ -34,19 +39,17 @@ pub struct RigStream {
 }
 
 impl RigStream {
-    /// Connects to the viewer at [`VIEWER_ADDRESS`].
-    pub fn connect(name: &str) -> Result<Self> {
-        Self::connect_to(name, VIEWER_ADDRESS.parse().expect("a valid address"))
+    /// Connects to the viewer at `address`, starting one there when none listens.
+    pub fn connect(name: &str, address: SocketAddr) -> Result<Self> {
+        crate::rerun_viewer::ensure_listening(address)?;
+        Self::connect_to(name, address)
     }
 
-    /// Connects to the viewer at `address`; fails at once, saying how to start one, when none
-    /// listens (the SDK would otherwise buffer silently until one appears).
+    /// Connects to the viewer at `address`; fails at once when none listens (the SDK would
+    /// otherwise buffer silently until one appears).
     pub fn connect_to(name: &str, address: SocketAddr) -> Result<Self> {
-        if TcpStream::connect_timeout(&address, Duration::from_millis(300)).is_err() {
-            bail!(
-                "no Rerun viewer listens on {address}: start one with `rerun` (from \
-                 `pip install rerun-sdk==0.36.*`) and try again"
-            );
+        if !crate::rerun_viewer::listening(address) {
+            bail!("no Rerun viewer listens on {address}");
         }
         let rec = rerun::RecordingStreamBuilder::new("crease")
             .recording_name(name)
@@ -259,6 +262,9 @@ mod tests {
             .err()
             .unwrap()
             .to_string();
-        assert!(error.contains("start one with `rerun`"), "{error}");
+        assert!(
+            error.contains(&format!("no Rerun viewer listens on {address}")),
+            "{error}"
+        );
     }
 }

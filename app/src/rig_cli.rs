@@ -133,7 +133,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
     let bench = rig_check::bench(&file, Duration::from_secs_f64(args.duration))?;
     spinner.finish_and_clear();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&bench)?);
+        println!("{}", crate::bench_output::json(&bench)?);
     } else {
         print_bench(&bench);
     }
@@ -158,6 +158,7 @@ fn print_bench(bench: &RigBench) {
             arm.step_limit_m * 1e3
         );
     }
+    println!("{}", crate::bench_output::profile_line());
 }
 
 fn spinner(message: &str) -> ProgressBar {

@@ -265,7 +265,7 @@ fn bench(args: BenchArgs) -> Result<()> {
     report.realtime_factor = round(sim_seconds / wall_seconds.max(1e-9));
     let mut out = std::io::stdout().lock();
     if args.json {
-        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+        writeln!(out, "{}", crate::bench_output::json(&report)?)?;
     } else {
         writeln!(
             out,
@@ -291,6 +291,7 @@ fn bench(args: BenchArgs) -> Result<()> {
                 report.completed[key] * 100.0
             )?;
         }
+        writeln!(out, "{}", crate::bench_output::profile_line())?;
     }
     Ok(())
 }

@@ -136,7 +136,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
     let report = teleop::bench::run(&[72.0, 1000.0], Duration::from_secs_f64(args.duration))?;
     spinner.finish_and_clear();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        println!("{}", crate::bench_output::json(&report)?);
     } else {
         for r in &report.runs {
             println!(
@@ -153,6 +153,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
                 r.frames_per_s
             );
         }
+        println!("{}", crate::bench_output::profile_line());
     }
     Ok(())
 }

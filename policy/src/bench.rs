@@ -162,13 +162,44 @@ fn throughput(
 ) -> Result<[f64; 2]> {
     let mut rates = [0.0; 2];
     for (rate, precision) in rates.iter_mut().zip([Precision::F32, Precision::Bf16]) {
-        trainer.set_precision(precision)?;
-        trainer.step(batch, 1e-5)?;
-        let seconds =
-            sorted_durations(options.train_steps, || trainer.step(batch, 1e-5).map(drop))?;
-        *rate = options.train_batch as f64 / seconds[seconds.len() / 2];
+        let seconds = median_step_seconds(&mut trainer, batch, precision, options.train_steps)?;
+        *rate = options.train_batch as f64 / seconds;
     }
     Ok(rates)
+}
+
+/// Median seconds of one training step of `method` at `batch` in `precision` on `device`, on
+/// synthetic data of `config`'s shapes (after one warm-up step): what a run of that many steps
+/// costs on this machine, data loading aside.
+pub fn training_step_seconds(
+    config: &PolicyConfig,
+    device: Device,
+    method: Method,
+    batch: usize,
+    precision: Precision,
+    steps: usize,
+) -> Result<f64> {
+    tch::manual_seed(0);
+    let policy = DiffusionPolicy::new(config.clone(), synthetic_normalizers(config), device)?;
+    let reference = match method.is_preference() {
+        true => Some(Network::copy_of(config, &policy.network)?),
+        false => None,
+    };
+    let mut trainer = Trainer::new(policy, reference, method)?;
+    let batch = synthetic_batch(config, batch as i64, device);
+    median_step_seconds(&mut trainer, &batch, precision, steps)
+}
+
+fn median_step_seconds(
+    trainer: &mut Trainer,
+    batch: &TrainBatch,
+    precision: Precision,
+    steps: usize,
+) -> Result<f64> {
+    trainer.set_precision(precision)?;
+    trainer.step(batch, 1e-5)?;
+    let seconds = sorted_durations(steps, || trainer.step(batch, 1e-5).map(drop))?;
+    Ok(seconds[seconds.len() / 2])
 }
 
 /// The seconds each of `n` (at least one) calls of `f` took, shortest first.
@@ -292,5 +323,15 @@ mod tests {
         assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
         assert!(report.train_samples_per_s_bf16 > 0.0 && report.train_samples_per_s_rko_bf16 > 0.0);
         assert_eq!(report.ddim_steps, 10);
+    }
+
+    #[test]
+    fn a_step_is_timed_for_ddpm_and_for_a_preference_method_with_its_reference() {
+        for method in [Method::Ddpm, Method::Rko] {
+            let seconds =
+                training_step_seconds(&tiny_config(), Device::Cpu, method, 4, Precision::F32, 2)
+                    .unwrap();
+            assert!(seconds.is_finite() && seconds > 0.0, "{method}: {seconds}");
+        }
     }
 }

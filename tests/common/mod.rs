@@ -7,6 +7,18 @@ use std::process::{Child, Command, Stdio};
 /// The `crease` binary under test.
 pub const CREASE: &str = env!("CARGO_BIN_EXE_crease");
 
+/// The project's Python (`scripts/setup`'s `.venv`), as the build saw it.
+pub fn python() -> PathBuf {
+    std::env::var("CREASE_PYTHON")
+        .unwrap_or_else(|_| env!("CREASE_PYTHON").to_string())
+        .into()
+}
+
+/// The Rerun viewer and CLI `scripts/setup` installs next to that Python.
+pub fn rerun() -> PathBuf {
+    python().with_file_name("rerun")
+}
+
 /// A loopback port nothing listens on now.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use sim::driver::SimDriver;
 use sim::{SimOptions, SimRig, Task, TaskLibrary};
 
+use crate::ab_test::SuccessCount;
 use crate::stepped_policy::{self, SharedPolicy, SteppedPolicy};
 
 /// What [`evaluate`] rolls out: a checkpoint on one task, `runs` seeds from `first_seed`.
@@ -52,13 +53,24 @@ pub struct Report {
     pub runs: Vec<Run>,
     pub score_mean: f64,
     pub score_std: f64,
-    /// Fraction of runs with score >= 0.75 (the paper's success threshold).
+    /// Fraction of runs with score >= [`SUCCESS_SCORE`].
     pub success_rate: f64,
     pub end_reasons: BTreeMap<String, usize>,
     pub device: String,
     /// The number format inference ran in.
     pub precision: Precision,
 }
+
+impl Report {
+    /// Its runs that reached [`SUCCESS_SCORE`], for the Bayesian A/B test.
+    pub fn successes(&self) -> SuccessCount {
+        let scores: Vec<f64> = self.runs.iter().map(|r| r.score).collect();
+        SuccessCount::of_scores(&scores, SUCCESS_SCORE)
+    }
+}
+
+/// The paper's success threshold on the step-wise score.
+pub const SUCCESS_SCORE: f64 = 0.75;
 
 /// The first evaluation seed by default: clear of the seeds demonstrations are recorded with.
 pub const FIRST_SEED: u64 = 1_000_000;
@@ -102,7 +114,7 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
     Ok(Report {
         checkpoint: checkpoint_dir.display().to_string(),
         task: task.key(),
-        success_rate: runs.iter().filter(|r| r.score >= 0.75).count() as f64 / n,
+        success_rate: runs.iter().filter(|r| r.score >= SUCCESS_SCORE).count() as f64 / n,
         runs,
         score_mean: mean,
         score_std: std,

@@ -4,6 +4,7 @@
 //! reader; files are read on worker threads, never on the GUI thread.
 
 use std::collections::{BTreeSet, HashMap};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::{Arc, Mutex};
@@ -144,6 +145,7 @@ struct Playback {
 /// Draws the tab.
 pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
     let dataset = app.settings.dataset.clone();
+    let viewer = app.rerun_viewer();
     let tab = &mut app.annotate;
     tab.refresh(&dataset);
     tab.poll_loading();
@@ -179,7 +181,7 @@ pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 preference_manager(tab, ui);
             })
         });
-    egui::CentralPanel::default_margins().show(ui, |ui| playback(tab, ui));
+    egui::CentralPanel::default_margins().show(ui, |ui| playback(tab, ui, viewer));
 }
 
 impl AnnotateTab {
@@ -752,11 +754,13 @@ fn preference_manager(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
     }
 }
 
-/// "Open in Rerun": sends the episode to a running viewer on a worker thread.
+/// "Open in Rerun": sends the episode to the viewer at `viewer` (started when none listens) on
+/// a worker thread.
 fn open_in_rerun(
     status: &Arc<Mutex<Option<String>>>,
     ui: &mut egui::Ui,
     reader: &Arc<EpisodeReader>,
+    viewer: SocketAddr,
 ) {
     ui.horizontal(|ui| {
         if ui.button("Open in Rerun").clicked() {
@@ -770,11 +774,13 @@ fn open_in_rerun(
                     .file_stem()
                     .map(|s| s.to_string_lossy().into_owned())
                     .unwrap_or_default();
-                let sent = crate::rerun_stream::RigStream::connect(&name).and_then(|mut stream| {
-                    crate::rerun_stream::log_episode(&mut stream, &reader, &mut |done| {
-                        set(format!("sending to Rerun: {:.0} %", done * 100.0))
-                    })
-                });
+                let sent = crate::rerun_stream::RigStream::connect(&name, viewer).and_then(
+                    |mut stream| {
+                        crate::rerun_stream::log_episode(&mut stream, &reader, &mut |done| {
+                            set(format!("sending to Rerun: {:.0} %", done * 100.0))
+                        })
+                    },
+                );
                 set(match sent {
                     Ok(()) => format!("{name} is open in the Rerun viewer"),
                     Err(error) => format!("{error:#}"),
@@ -787,7 +793,7 @@ fn open_in_rerun(
     });
 }
 
-fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
+fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui, viewer: SocketAddr) {
     if let Some((id, _)) = &tab.loading {
         ui.label(format!("Loading episode {id}…"));
         ui.spinner();
@@ -836,7 +842,7 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
         }
     });
     timeline(ui, &reader, play.time_ns);
-    open_in_rerun(&tab.rerun, ui, &reader);
+    open_in_rerun(&tab.rerun, ui, &reader, viewer);
     ui.label(format!(
         "{} · {} · operator {} · seed {}",
         reader.meta().garment,

@@ -118,6 +118,13 @@ impl CreaseApp {
         }
     }
 
+    /// Where *Stream to Rerun* and *Open in Rerun* send to.
+    pub(super) fn rerun_viewer(&self) -> std::net::SocketAddr {
+        self.args
+            .rerun
+            .unwrap_or_else(crate::rerun_stream::default_viewer)
+    }
+
     /// Sends a request to the rig service, if it runs.
     pub(super) fn request(&self, request: Request) {
         if let Some(service) = &self.service {
@@ -269,8 +276,9 @@ impl CreaseApp {
             .clicked()
         {
             let (sender, receiver) = channel();
+            let viewer = self.rerun_viewer();
             std::thread::spawn(move || {
-                let _ = sender.send(RigStream::connect("live rig"));
+                let _ = sender.send(RigStream::connect("live rig", viewer));
             });
             self.rerun_connecting = Some(receiver);
         }

@@ -49,6 +49,10 @@ pub struct GuiArgs {
     /// Save a PNG of the window here once the cameras are live, then close (for docs/).
     #[arg(long)]
     pub screenshot: Option<PathBuf>,
+    /// The Rerun viewer *Stream to Rerun* and *Open in Rerun* send to (started there when none
+    /// listens). Default: 127.0.0.1:9876.
+    #[arg(long)]
+    pub rerun: Option<std::net::SocketAddr>,
     /// Close the window after this many seconds (for measurements).
     #[arg(long)]
     pub exit_after: Option<f64>,

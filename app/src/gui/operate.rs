@@ -159,17 +159,7 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
         }
         ui.end_row();
         for entry in &entries {
-            let name = entry
-                .path
-                .components()
-                .rev()
-                .take(2)
-                .collect::<Vec<_>>()
-                .into_iter()
-                .rev()
-                .collect::<PathBuf>()
-                .display()
-                .to_string();
+            let name = short_name(&entry.path);
             let selected = app.operate.selected.as_ref() == Some(&entry.path);
             if ui.selectable_label(selected, name).clicked() {
                 app.operate.selected = Some(entry.path.clone());
@@ -254,6 +244,16 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     }
 }
 
+/// A checkpoint's run folder and name (`ddpm-pref_1-2/best`): what tells checkpoints apart.
+pub(super) fn short_name(path: &Path) -> String {
+    let tail: Vec<_> = path.components().rev().take(2).collect();
+    tail.into_iter()
+        .rev()
+        .collect::<PathBuf>()
+        .display()
+        .to_string()
+}
+
 /// The checkpoint picked in the list, if any.
 pub(super) fn selected(app: &CreaseApp) -> Option<&Path> {
     app.operate.selected.as_deref()
@@ -290,6 +290,11 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
     app.operate.loading = None;
     match loaded {
         Ok((policy, Purpose::Rollout)) => {
+            // A simulated episode that has ended (the time limit ran out while the operator
+            // trained) would end the rollout at its first tick: start on the next garment.
+            if app.snapshot.episode_end.is_some() {
+                record::next_scene(app);
+            }
             let config = Box::new(policy.config.clone());
             let precision = policy.inference_precision();
             let runner = PolicyRunner::start(policy, RunnerOptions::default(), false);

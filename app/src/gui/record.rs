@@ -608,13 +608,18 @@ fn discard(app: &mut CreaseApp) {
 }
 
 fn next_episode(app: &mut CreaseApp) {
+    next_scene(app);
+    app.request(Request::StartRecording(plan(app)));
+    app.record.phase = Phase::Recording;
+}
+
+/// Lays out the next seed's garment on the simulated rig.
+pub(super) fn next_scene(app: &mut CreaseApp) {
     let seed = current_seed(app) + 1;
     if let RigChoice::Simulated { seed: stored, .. } = &mut app.settings.rig {
         *stored = seed;
     }
     app.request(Request::ResetScene { seed });
-    app.request(Request::StartRecording(plan(app)));
-    app.record.phase = Phase::Recording;
 }
 
 fn current_seed(app: &CreaseApp) -> u64 {

@@ -520,6 +520,19 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     );
 }
 
+/// Steps until the window shows a label containing `text`.
+fn wait_for_label(harness: &mut Harness<'_, CreaseApp>, text: &str, seconds: u64) {
+    let deadline = Instant::now() + Duration::from_secs(seconds);
+    while harness.query_by_label_contains(text).is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "no label with {text:?} within {seconds} s"
+        );
+        harness.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Steps until the Retrain tab's training run has ended, failing with its error if it failed.
 fn wait_for_training(harness: &mut Harness<'_, CreaseApp>) -> std::path::PathBuf {
     let deadline = Instant::now() + Duration::from_secs(120);
@@ -592,6 +605,14 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     );
     harness.state_mut().retrain.steps = 3;
     harness.state_mut().retrain.batch = 4;
+    // Before it starts: how long it will take, from a step time measured now, and what it
+    // would replace.
+    wait_for_label(&mut harness, "Takes about", 60);
+    assert!(
+        harness
+            .query_by_label_contains("Nothing is deployed: the result can start a rollout")
+            .is_some()
+    );
     harness.get_by_label("Start training").click();
     let first = wait_for_training(&mut harness);
     let info = policy::checkpoint::read_info(&first).unwrap();
@@ -624,6 +645,15 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         .click();
     harness.step();
     harness.state_mut().retrain.steps = 2;
+    wait_for_label(
+        &mut harness,
+        &format!(
+            "Deploying the result replaces {}",
+            super::operate::short_name(&first)
+        ),
+        5,
+    );
+    wait_for_label(&mut harness, "Takes about", 60);
     harness.get_by_label("Start training").click();
     harness.step();
     assert_eq!(harness.state().retrain.error, None);
@@ -634,6 +664,17 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         info.training.init.as_deref().map(std::path::Path::new),
         Some(first.as_path())
     );
+    // Before deploying: the new checkpoint side by side with the deployed one in the simulator.
+    harness.state_mut().retrain.compare_runs = 1;
+    harness
+        .get_by_label("Compare with the deployed checkpoint side by side")
+        .click();
+    wait_for_label(
+        &mut harness,
+        "P(the new checkpoint succeeds more often) = ",
+        300,
+    );
+    assert!(harness.query_by_label("deployed").is_some());
     harness.get_by_label("Deploy the best checkpoint").click();
     let deployed = second.display().to_string();
     step_until(&mut harness, "the new checkpoint runs", |app| {
@@ -658,7 +699,10 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     assert_eq!(rollout.status, EpisodeStatus::Complete);
     let listed = workflows::checkpoints::read_indexes_under(&checkpoints).unwrap();
     for best in [&first, &second] {
-        assert!(listed.iter().any(|e| &e.path == best), "{best:?} listed");
+        let entry = listed.iter().find(|e| &e.path == best);
+        let entry = entry.unwrap_or_else(|| panic!("{best:?} not listed"));
+        let runs = entry.evaluation.as_ref().map(|e| e.runs);
+        assert_eq!(runs, Some(1), "the side-by-side evaluations are kept");
     }
 }
 
@@ -1021,4 +1065,74 @@ fn question_mark_opens_the_key_help_where_win_is_not_a_teleop_key() {
     harness.key_press(egui::Key::Questionmark);
     run_for(&mut harness, 0.1);
     assert!(harness.query_by_label("Keys").is_none(), "and closes");
+}
+
+#[test]
+fn the_window_streams_the_live_rig_to_the_rerun_viewer_it_was_given() {
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let address: std::net::SocketAddr = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
+    // The real Rerun server, saving what it receives (the tests have no display), in a process
+    // group of its own to close it with the viewer the pip launcher runs.
+    let received = dir.path().join("live.rrd");
+    let _viewer = ClosedOnDrop(
+        std::process::Command::new(crate::rerun_viewer::executable())
+            .arg("--save")
+            .arg(&received)
+            .args(["--port", &address.port().to_string()])
+            .process_group(0)
+            .spawn()
+            .unwrap(),
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !crate::rerun_viewer::listening(address) {
+        assert!(Instant::now() < deadline, "the Rerun server did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut harness = window_with(
+        GuiArgs {
+            dataset: Some(dir.path().join("dataset")),
+            rerun: Some(address),
+            ..GuiArgs::default()
+        },
+        Tab::Record,
+    );
+    harness.get_by_label("Stream to Rerun").click();
+    step_until(&mut harness, "the rig streams to Rerun", |app| {
+        app.snapshot().rerun
+    });
+    run_for(&mut harness, 1.0);
+    harness.get_by_label("Stop streaming to Rerun").click();
+    step_until(&mut harness, "the stream stops", |app| {
+        !app.snapshot().rerun
+    });
+    let printed = loop {
+        let output = std::process::Command::new(crate::rerun_viewer::executable())
+            .args(["rrd", "print"])
+            .arg(&received)
+            .output()
+            .unwrap();
+        let printed = String::from_utf8_lossy(&output.stdout).to_string();
+        if printed.contains("camera/birdseye") || Instant::now() > deadline {
+            break printed;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    };
+    assert!(printed.contains("camera/birdseye"), "{printed}");
+}
+
+/// A process group ended when the test ends, passed or not.
+struct ClosedOnDrop(std::process::Child);
+
+impl Drop for ClosedOnDrop {
+    fn drop(&mut self) {
+        let group = format!("-{}", self.0.id());
+        let _ = std::process::Command::new("kill")
+            .args(["--", &group])
+            .status();
+        let _ = self.0.wait();
+    }
 }

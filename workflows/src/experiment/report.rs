@@ -12,9 +12,7 @@ use super::calibrate::duration;
 use super::stages::write_json;
 use super::{Evaluated, Results, TargetResults};
 use crate::ab_test::{SuccessCount, probability_better};
-
-/// The paper's success threshold on the step-wise score.
-pub const SUCCESS_SCORE: f64 = 0.75;
+use crate::evaluate::SUCCESS_SCORE;
 
 /// Writes `results.json` and `report.md` into `out`.
 pub fn write(out: &Path, results: &Results) -> Result<()> {
@@ -167,10 +165,10 @@ fn ab_tables(md: &mut String, targets: &[TargetResults]) {
          P(RKO > method) |\n|---|---|---|---|"
     );
     for t in targets {
-        let ddpm = by_method(t, Method::Ddpm).map(successes);
-        let rko = by_method(t, Method::Rko).map(successes);
+        let ddpm = by_method(t, Method::Ddpm).map(|e| e.evaluation.successes());
+        let rko = by_method(t, Method::Rko).map(|e| e.evaluation.successes());
         for e in &t.policies {
-            let this = successes(e);
+            let this = e.evaluation.successes();
             let row = row_name(t, e);
             let cell = |other: Option<SuccessCount>, name: Method, this_first: bool| match other {
                 _ if row == name.name() => "-".into(),
@@ -278,11 +276,6 @@ fn find<'a>(target: &'a TargetResults, row: &str) -> Option<&'a Evaluated> {
 
 fn by_method(target: &TargetResults, method: Method) -> Option<&Evaluated> {
     find(target, method.name())
-}
-
-fn successes(e: &Evaluated) -> SuccessCount {
-    let scores: Vec<f64> = e.evaluation.runs.iter().map(|r| r.score).collect();
-    SuccessCount::of_scores(&scores, SUCCESS_SCORE)
 }
 
 /// Every finished stage's time, in the order the stages finished.

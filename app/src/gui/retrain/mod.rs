@@ -7,6 +7,9 @@
 //! ([`workflows::train`], [`workflows::evaluate`]); the GUI thread only reads the job's shared
 //! progress.
 
+mod compare;
+mod estimate;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -26,6 +29,9 @@ use super::record;
 use crate::live_rig::RigChoice;
 use workflows::evaluate::{self, EvalPlan};
 use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
+
+use compare::SideBySide;
+use estimate::{ModelSource, StepTimeKey, StepTimeProbe};
 
 /// Every method the tab offers, in the order shown.
 /// Presets a policy trained from scratch can use.
@@ -64,6 +70,14 @@ pub struct RetrainTab {
     catalog: Option<(PathBuf, Catalog)>,
     job: Option<Job>,
     evaluation: Option<Job>,
+    /// The step time the estimate before a run multiplies.
+    step_time: StepTimeProbe,
+    /// Simulator runs per checkpoint of a side-by-side evaluation.
+    pub compare_runs: u64,
+    side_by_side: Option<SideBySide>,
+    /// The checkpoint the last run started from, if any: the comparison's baseline when no
+    /// policy is deployed.
+    started_from: Option<PathBuf>,
     pub error: Option<String>,
 }
 
@@ -81,6 +95,10 @@ impl Default for RetrainTab {
             catalog: None,
             job: None,
             evaluation: None,
+            step_time: StepTimeProbe::default(),
+            compare_runs: compare::DEFAULT_RUNS,
+            side_by_side: None,
+            started_from: None,
             error: None,
         }
     }
@@ -216,6 +234,11 @@ pub fn show(app: &mut CreaseApp, ui: &mut egui::Ui) {
             .evaluation
             .as_ref()
             .is_some_and(|j| !j.finished())
+        || app
+            .retrain
+            .side_by_side
+            .as_ref()
+            .is_some_and(|c| !c.finished())
     {
         ui.ctx().request_repaint_after(Duration::from_millis(200));
     }
@@ -299,6 +322,10 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         });
     });
     data_counts(app, ui, &garment, &preference);
+    if !running {
+        estimate_line(app, ui);
+        ui.label(RichText::new(replaced_checkpoint(app)).weak());
+    }
     ui.horizontal(|ui| {
         if running {
             if ui
@@ -383,28 +410,14 @@ fn data_counts(app: &mut CreaseApp, ui: &mut egui::Ui, garment: &str, preference
 /// Starts a training run on a worker thread with the tab's choices.
 fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
     app.retrain.error = None;
-    let tab = &app.retrain;
-    let init = match tab.start_from {
-        StartFrom::Scratch => None,
-        StartFrom::Deployed => match &app.snapshot.rollout {
-            Some(rollout) => Some(PathBuf::from(&rollout.checkpoint)),
-            None => {
-                app.retrain.error = Some(
-                    "No policy is deployed: start a rollout in the Operate tab, or start from \
-                     a new policy or a picked checkpoint."
-                        .into(),
-                );
-                return;
-            }
-        },
-        StartFrom::Selected => match operate::selected(app) {
-            Some(dir) => Some(dir.to_path_buf()),
-            None => {
-                app.retrain.error = Some("Pick a checkpoint in the list below first.".into());
-                return;
-            }
-        },
+    let init = match start_checkpoint(app) {
+        Ok(init) => init,
+        Err(error) => {
+            app.retrain.error = Some(error);
+            return;
+        }
     };
+    let tab = &app.retrain;
     let reference = if tab.method.is_preference() {
         if tab.reference.trim().is_empty() {
             app.retrain.error = Some(format!(
@@ -425,7 +438,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         garment: Some(garment),
         episodes: None,
         reference,
-        init,
+        init: init.clone(),
         preset: tab.preset.clone(),
         steps: tab.steps,
         batch: tab.batch,
@@ -437,6 +450,8 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         seed: 0,
         precision: tab.precision,
     };
+    app.retrain.started_from = init;
+    app.retrain.side_by_side = None;
     app.retrain.job = Some(Job::spawn(move |stop, shared| {
         let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
         let result = train::train_dataset(&request, Some(stop), &mut JobObserver(shared));
@@ -487,8 +502,16 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
             )),
         );
     }
-    for line in &state.log {
-        ui.label(RichText::new(line).weak());
+    // The phase lines (device, data, model) fold away: the new checkpoint's buttons below must
+    // stay in sight.
+    if !state.log.is_empty() {
+        egui::CollapsingHeader::new(format!("Run details ({} lines)", state.log.len()))
+            .id_salt("run_details")
+            .show(ui, |ui| {
+                for line in &state.log {
+                    ui.label(RichText::new(line).weak());
+                }
+            });
     }
     let best = state.best.clone();
     let outcome = state.outcome.clone();
@@ -497,13 +520,126 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
         Some(Ok(line)) => {
             ui.label(RichText::new(line).color(Color32::LIGHT_GREEN));
             if let Some(best) = best {
-                deploy_buttons(app, ui, best);
+                deploy_buttons(app, ui, best.clone());
+                comparison(app, ui, best);
             }
         }
         Some(Err(error)) => {
             ui.label(RichText::new(error).color(Color32::LIGHT_RED));
         }
         None => {}
+    }
+}
+
+/// The checkpoint a run starts from: none for a new policy, else the deployed or the picked
+/// one; what to do instead when that is missing.
+fn start_checkpoint(app: &CreaseApp) -> Result<Option<PathBuf>, String> {
+    match app.retrain.start_from {
+        StartFrom::Scratch => Ok(None),
+        StartFrom::Deployed => match &app.snapshot.rollout {
+            Some(rollout) => Ok(Some(PathBuf::from(&rollout.checkpoint))),
+            None => Err(
+                "No policy is deployed: start a rollout in the Operate tab, or start \
+                         from a new policy or a picked checkpoint."
+                    .into(),
+            ),
+        },
+        StartFrom::Selected => match operate::selected(app) {
+            Some(dir) => Ok(Some(dir.to_path_buf())),
+            None => Err("Pick a checkpoint in the list below first.".into()),
+        },
+    }
+}
+
+/// How long the run the options describe will take, from a step time measured now.
+fn estimate_line(app: &mut CreaseApp, ui: &mut egui::Ui) {
+    let Ok(start) = start_checkpoint(app) else {
+        return;
+    };
+    let tab = &mut app.retrain;
+    let key = StepTimeKey {
+        model: match start {
+            Some(dir) => ModelSource::Checkpoint(dir),
+            None => ModelSource::Preset(tab.preset.clone()),
+        },
+        method: tab.method,
+        batch: tab.batch,
+        precision: tab.precision,
+    };
+    match tab.step_time.seconds(&key) {
+        Some(Ok(seconds)) => {
+            ui.label(estimate::describe(tab.steps, seconds))
+                .on_hover_text(estimate::HOW_MEASURED);
+        }
+        Some(Err(error)) => {
+            ui.label(RichText::new(format!("No estimate: {error}")).color(Color32::LIGHT_RED));
+        }
+        None => {
+            ui.horizontal(|ui| {
+                ui.spinner();
+                ui.label("measuring the step time on this machine…");
+            });
+            ui.ctx().request_repaint_after(Duration::from_millis(200));
+        }
+    }
+}
+
+/// What deploying the run's result would replace.
+fn replaced_checkpoint(app: &CreaseApp) -> String {
+    match &app.snapshot.rollout {
+        Some(rollout) => format!(
+            "Deploying the result replaces {}.",
+            operate::short_name(Path::new(&rollout.checkpoint))
+        ),
+        None => "Nothing is deployed: the result can start a rollout.".into(),
+    }
+}
+
+/// After a run: evaluate the new checkpoint side by side with the one it would replace (the
+/// deployed one, else the one the run started from), in the simulator.
+fn comparison(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
+    let Some(task) = simulated_task(app) else {
+        return;
+    };
+    let baseline = match &app.snapshot.rollout {
+        Some(rollout) => Some((PathBuf::from(&rollout.checkpoint), "deployed")),
+        None => app.retrain.started_from.clone().map(|dir| (dir, "start")),
+    };
+    let Some((baseline, role)) = baseline.filter(|(b, _)| *b != best) else {
+        return;
+    };
+    let tab = &mut app.retrain;
+    let current = tab
+        .side_by_side
+        .as_ref()
+        .filter(|c| c.baseline == baseline && c.candidate == best);
+    let busy = current.is_some_and(|c| !c.finished());
+    ui.horizontal(|ui| {
+        let button = ui.add_enabled(
+            !busy,
+            egui::Button::new(format!("Compare with the {role} checkpoint side by side")),
+        );
+        let runs = ui.label("runs each");
+        ui.add(egui::DragValue::new(&mut tab.compare_runs).range(1..=200))
+            .labelled_by(runs.id);
+        if button.clicked() {
+            tab.side_by_side = Some(SideBySide::start(
+                baseline.clone(),
+                role,
+                best.clone(),
+                task,
+                tab.compare_runs,
+            ));
+        }
+    });
+    if let Some(side_by_side) = &tab.side_by_side
+        && side_by_side.baseline == baseline
+        && side_by_side.candidate == best
+    {
+        compare::show(ui, side_by_side);
+        if side_by_side.finished() {
+            app.operate.refresh();
+        }
     }
 }
 
