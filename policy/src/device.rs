@@ -1,6 +1,8 @@
 //! Device selection: CUDA when libtorch's CUDA library loads and sees a GPU, the CPU otherwise,
 //! with torch's thread pool sized to the machine.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 use tch::Device;
 
 /// Loads `libtorch_cuda.so` (found through the binary's rpath), so that
@@ -21,6 +23,27 @@ pub fn load_cuda_library() {
 /// shared with other jobs, where OpenMP threads that wait on each other lose most of their time).
 pub const THREADS_ENV: &str = "CREASE_TORCH_THREADS";
 
+/// Cores torch's thread pool leaves to the rest of the process; see [`reserve_cores`].
+static RESERVED_CORES: AtomicUsize = AtomicUsize::new(0);
+
+/// Leaves `cores` CPU cores to the rest of the process when [`select_device`] sizes torch's
+/// thread pool (unless `$CREASE_TORCH_THREADS` says otherwise). The window reserves one for
+/// its rendering and the rig's control loop: on two cores under a software renderer, a `lite`
+/// step took 3.47 s with two torch threads, whose OpenMP barriers wait on a descheduled
+/// thread, and 0.62 s with one.
+pub fn reserve_cores(cores: usize) {
+    RESERVED_CORES.store(cores, Ordering::Relaxed);
+}
+
+/// Torch's CPU threads: `$CREASE_TORCH_THREADS` (`requested`) if a positive number, else the
+/// cores not reserved, at least one.
+fn torch_threads(cores: usize, reserved: usize, requested: Option<&str>) -> usize {
+    requested
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| cores.saturating_sub(reserved).max(1))
+}
+
 /// Makes glibc's allocator keep freed memory for reuse rather than hand large blocks back to
 /// the kernel. libtorch frees and allocates the same large tensors on every training step;
 /// with glibc's defaults each block over the mmap threshold went back to the kernel and came
@@ -39,17 +62,18 @@ pub fn keep_freed_memory() -> bool {
     false
 }
 
-/// CUDA device 0 if available, else the CPU; sets torch's CPU threads to the core count (or to
-/// `$CREASE_TORCH_THREADS`) and keeps freed memory for reuse ([`keep_freed_memory`]).
+/// CUDA device 0 if available, else the CPU; sets torch's CPU threads to the cores not
+/// reserved ([`torch_threads`]) and keeps freed memory for reuse ([`keep_freed_memory`]).
 pub fn select_device() -> Device {
     keep_freed_memory();
     load_cuda_library();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = std::env::var(THREADS_ENV)
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .filter(|&n| n > 0)
-        .unwrap_or(cores);
+    let requested = std::env::var(THREADS_ENV).ok();
+    let threads = torch_threads(
+        cores,
+        RESERVED_CORES.load(Ordering::Relaxed),
+        requested.as_deref(),
+    );
     tch::set_num_threads(threads as i32);
     if tch::Cuda::is_available() {
         Device::Cuda(0)
@@ -78,6 +102,21 @@ mod tests {
             libc::getrusage(libc::RUSAGE_THREAD, &mut usage);
             usage.ru_minflt
         }
+    }
+
+    #[test]
+    fn torch_gets_the_cores_not_reserved_unless_told_otherwise() {
+        assert_eq!(torch_threads(8, 0, None), 8);
+        assert_eq!(torch_threads(8, 1, None), 7);
+        assert_eq!(torch_threads(2, 1, None), 1);
+        assert_eq!(torch_threads(1, 1, None), 1, "never none");
+        assert_eq!(torch_threads(8, 1, Some("3")), 3);
+        assert_eq!(
+            torch_threads(8, 1, Some("0")),
+            7,
+            "zero is not a thread count"
+        );
+        assert_eq!(torch_threads(8, 1, Some("many")), 7);
     }
 
     #[test]

@@ -351,7 +351,8 @@ impl CreaseApp {
             return;
         }
         // Give the cameras and the layout a few seconds to settle before the picture.
-        if !shot.requested && cameras_live && self.started.elapsed() > Duration::from_secs(4) {
+        let delay = Duration::from_secs_f64(self.args.screenshot_delay.unwrap_or(4.0).max(0.0));
+        if !shot.requested && cameras_live && self.started.elapsed() > delay {
             shot.requested = true;
             let path = shot.path.clone();
             let done = shot.done.clone();

@@ -49,6 +49,9 @@ pub struct GuiArgs {
     /// Save a PNG of the window here once the cameras are live, then close (for docs/).
     #[arg(long)]
     pub screenshot: Option<PathBuf>,
+    /// Seconds after opening before the screenshot (default 4: the layout has settled).
+    #[arg(long, requires = "screenshot")]
+    pub screenshot_delay: Option<f64>,
     /// The Rerun viewer *Stream to Rerun* and *Open in Rerun* send to (started there when none
     /// listens). Default: 127.0.0.1:9876.
     #[arg(long)]
@@ -60,6 +63,8 @@ pub struct GuiArgs {
 
 /// Opens the window and returns when it is closed.
 pub fn run(args: GuiArgs) -> anyhow::Result<()> {
+    // Training, evaluation and the policy share the machine with the window and the rig.
+    policy::device::reserve_cores(1);
     let tab = match &args.tab {
         Some(name) => Some(settings::Tab::parse(name).ok_or_else(|| {
             anyhow!("--tab {name:?}: expected record, operate, annotate or retrain")
