@@ -23,6 +23,8 @@ pub struct SideBySide {
     /// The new checkpoint.
     pub candidate: PathBuf,
     state: Arc<Mutex<CompareState>>,
+    /// Whether [`SideBySide::newly_finished`] has told of the end.
+    told: bool,
 }
 
 #[derive(Default)]
@@ -68,6 +70,7 @@ impl SideBySide {
             baseline_role,
             candidate,
             state,
+            told: false,
         }
     }
 
@@ -75,6 +78,13 @@ impl SideBySide {
     pub fn finished(&self) -> bool {
         let state = lock(&self.state);
         state.error.is_some() || state.candidate.is_some()
+    }
+
+    /// True once, on the first call after it finished.
+    pub fn newly_finished(&mut self) -> bool {
+        let newly = !self.told && self.finished();
+        self.told |= newly;
+        newly
     }
 }
 

@@ -33,7 +33,6 @@ use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 use compare::SideBySide;
 use estimate::{ModelSource, StepTimeKey, StepTimeProbe};
 
-/// Every method the tab offers, in the order shown.
 /// Presets a policy trained from scratch can use.
 const PRESETS: [&str; 3] = ["lite", "lite-lowdim", "paper"];
 
@@ -632,12 +631,13 @@ fn comparison(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
             ));
         }
     });
-    if let Some(side_by_side) = &tab.side_by_side
+    if let Some(side_by_side) = &mut tab.side_by_side
         && side_by_side.baseline == baseline
         && side_by_side.candidate == best
     {
         compare::show(ui, side_by_side);
-        if side_by_side.finished() {
+        if side_by_side.newly_finished() {
+            // The two evaluations are in the checkpoint list now.
             app.operate.refresh();
         }
     }
