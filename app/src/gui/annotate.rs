@@ -92,6 +92,40 @@ impl LabelFilter {
     }
 }
 
+/// Bounds on one numeric column of the browser; an unset bound admits everything.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Bounds {
+    pub min: Option<f64>,
+    pub max: Option<f64>,
+}
+
+impl Bounds {
+    /// Whether `value` lies within the bounds; a missing value (no score off the simulator)
+    /// only while no bound is set.
+    fn admits(self, value: Option<f64>) -> bool {
+        match value {
+            None => self.min.is_none() && self.max.is_none(),
+            Some(v) => self.min.is_none_or(|min| v >= min) && self.max.is_none_or(|max| v <= max),
+        }
+    }
+}
+
+/// The browser's range filters.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RangeFilters {
+    pub score: Bounds,
+    pub duration_s: Bounds,
+    pub takeovers: Bounds,
+}
+
+impl RangeFilters {
+    fn admits(&self, row: &EpisodeRow) -> bool {
+        self.score.admits(row.score)
+            && self.duration_s.admits(row.duration_s)
+            && self.takeovers.admits(Some(row.takeovers as f64))
+    }
+}
+
 /// An episode file being opened for playback on a worker thread.
 type Loading = (String, Receiver<Result<EpisodeReader, String>>);
 
@@ -111,6 +145,8 @@ pub struct AnnotateTab {
     pub status: Option<EpisodeStatus>,
     /// Only episodes with this label for their garment's active preference.
     pub label_filter: Option<LabelFilter>,
+    /// Only episodes whose score, duration and takeover count lie within these.
+    pub ranges: RangeFilters,
     selected: Option<String>,
     /// Episodes ctrl-clicked into a batch: a label goes to them and the selected one at once.
     marked: BTreeSet<String>,
@@ -446,6 +482,7 @@ impl AnnotateTab {
             .filter(|r| {
                 (self.label_filter).is_none_or(|f| f.admits(self.label_of(r).map(|l| l.outcome)))
             })
+            .filter(|r| self.ranges.admits(r))
             .collect();
         match self.sort {
             SortOrder::Newest => rows.sort_by(|a, b| b.id.cmp(&a.id)),
@@ -497,6 +534,39 @@ fn status_name(status: Option<EpisodeStatus>) -> &'static str {
     status.map_or("all but discarded", EpisodeStatus::name)
 }
 
+/// "Ranges": at least and at most, per numeric column, each bound switched on by its box.
+fn range_filters(ui: &mut egui::Ui, ranges: &mut RangeFilters) {
+    let active = *ranges != RangeFilters::default();
+    egui::CollapsingHeader::new(if active { "Ranges (on)" } else { "Ranges" })
+        .id_salt("browser_ranges")
+        .show(ui, |ui| {
+            egui::Grid::new("browser_range_grid").show(ui, |ui| {
+                bounds_row(ui, "score", &mut ranges.score, 0.75, 0.01);
+                bounds_row(ui, "duration s", &mut ranges.duration_s, 10.0, 0.5);
+                bounds_row(ui, "takeovers", &mut ranges.takeovers, 1.0, 1.0);
+            });
+        });
+}
+
+fn bounds_row(ui: &mut egui::Ui, column: &str, bounds: &mut Bounds, start: f64, speed: f64) {
+    ui.label(column);
+    for (name, bound) in [("at least", &mut bounds.min), ("at most", &mut bounds.max)] {
+        let mut on = bound.is_some();
+        let check = ui.checkbox(&mut on, format!("{column} {name}"));
+        match (on, bound.as_mut()) {
+            (true, Some(value)) => {
+                let field = egui::DragValue::new(value)
+                    .speed(speed)
+                    .range(0.0..=f64::MAX);
+                ui.add(field).labelled_by(check.id);
+            }
+            (true, None) => *bound = Some(start),
+            (false, _) => *bound = None,
+        }
+    }
+    ui.end_row();
+}
+
 fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
     ui.heading("Episodes");
     views::text_field(ui, "Search", &mut tab.search);
@@ -527,6 +597,7 @@ fn browser(tab: &mut AnnotateTab, ui: &mut egui::Ui, dataset: &Path) {
                 ui.selectable_value(&mut tab.label_filter, Some(filter), name);
             }
         });
+    range_filters(ui, &mut tab.ranges);
     if let Some(error) = &tab.error {
         ui.label(RichText::new(error).color(Color32::LIGHT_RED));
     }
@@ -1067,5 +1138,34 @@ mod tests {
         assert_eq!(ids(&tab), ["b", "c"]);
         tab.label_filter = Some(LabelFilter::Win);
         assert!(ids(&tab).is_empty());
+    }
+
+    #[test]
+    fn the_browser_filters_by_score_duration_and_takeover_ranges() {
+        let mut tab = AnnotateTab {
+            rows: vec![
+                row("a", Some(0.2), 1),
+                row("b", None, 3),
+                row("c", Some(0.9), 0),
+            ],
+            ..AnnotateTab::default()
+        };
+        tab.sort = SortOrder::Oldest;
+        tab.ranges.score.min = Some(0.5);
+        assert_eq!(
+            ids(&tab),
+            ["c"],
+            "an episode without a score fails a score bound"
+        );
+        tab.ranges.score = Bounds::default();
+        tab.ranges.takeovers = Bounds {
+            min: Some(1.0),
+            max: Some(2.0),
+        };
+        assert_eq!(ids(&tab), ["a"]);
+        tab.ranges.takeovers.max = None;
+        assert_eq!(ids(&tab), ["a", "b"]);
+        tab.ranges = RangeFilters::default();
+        assert_eq!(ids(&tab), ["a", "b", "c"]);
     }
 }

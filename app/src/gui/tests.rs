@@ -1136,3 +1136,41 @@ impl Drop for ClosedOnDrop {
         let _ = self.0.wait();
     }
 }
+
+#[test]
+fn the_episode_browser_filters_by_a_takeover_range_set_in_the_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
+    let request = workflows::record::RecordRequest {
+        task: sim::TaskLibrary::load_default()
+            .unwrap()
+            .task("trousers", "pref_1")
+            .unwrap(),
+        first_seed: 0,
+        episodes: 2,
+        options: sim::SimOptions::with_image_size(16),
+    };
+    workflows::record::record_expert_episodes(&mut dataset, &request, &mut |_| {}).unwrap();
+    drop(dataset);
+
+    let mut harness = window(dir.path(), Tab::Annotate);
+    step_until(&mut harness, "the episodes are listed", |app| {
+        app.annotate.visible_rows().len() == 2
+    });
+    harness.get_by_label("Ranges").click();
+    harness.step();
+    // Demonstrations have no takeovers: at least one hides both.
+    harness.get_by_label("takeovers at least").click();
+    harness.step();
+    harness.step();
+    assert_eq!(harness.state().annotate.ranges.takeovers.min, Some(1.0));
+    assert!(harness.query_by_label("0 episodes").is_some());
+    assert!(harness.query_by_label("Ranges (on)").is_some());
+    // The bound's value field is named after its box now: click the box.
+    harness
+        .get_by_role_and_label(egui::accesskit::Role::CheckBox, "takeovers at least")
+        .click();
+    harness.step();
+    harness.step();
+    assert!(harness.query_by_label("2 episodes").is_some());
+}
