@@ -1103,20 +1103,25 @@ mod tests {
         }
     }
 
-    fn ids(tab: &AnnotateTab) -> Vec<&str> {
-        tab.visible_rows().iter().map(|r| r.id.as_str()).collect()
-    }
-
-    #[test]
-    fn the_browser_sorts_by_score_and_takeovers_and_filters_by_label() {
-        let mut tab = AnnotateTab {
+    /// Episodes a (score 0.2, one takeover), b (no score, three) and c (0.9, none).
+    fn three_episodes() -> AnnotateTab {
+        AnnotateTab {
             rows: vec![
                 row("a", Some(0.2), 1),
                 row("b", None, 3),
                 row("c", Some(0.9), 0),
             ],
             ..AnnotateTab::default()
-        };
+        }
+    }
+
+    fn ids(tab: &AnnotateTab) -> Vec<&str> {
+        tab.visible_rows().iter().map(|r| r.id.as_str()).collect()
+    }
+
+    #[test]
+    fn the_browser_sorts_by_score_and_takeovers_and_filters_by_label() {
+        let mut tab = three_episodes();
         tab.sort = SortOrder::HighestScore;
         assert_eq!(ids(&tab), ["c", "a", "b"], "no score sorts last");
         tab.sort = SortOrder::MostTakeovers;
@@ -1142,14 +1147,7 @@ mod tests {
 
     #[test]
     fn the_browser_filters_by_score_duration_and_takeover_ranges() {
-        let mut tab = AnnotateTab {
-            rows: vec![
-                row("a", Some(0.2), 1),
-                row("b", None, 3),
-                row("c", Some(0.9), 0),
-            ],
-            ..AnnotateTab::default()
-        };
+        let mut tab = three_episodes();
         tab.sort = SortOrder::Oldest;
         tab.ranges.score.min = Some(0.5);
         assert_eq!(

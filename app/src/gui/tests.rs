@@ -205,23 +205,28 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
     );
 }
 
-#[test]
-fn several_episodes_are_labelled_at_once_and_undone_in_one_step() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
+/// Records `episodes` scripted trousers/pref_1 demonstrations (16x16 cameras) into a dataset
+/// at `dir`; their ids.
+fn record_demonstrations(dir: &Path, episodes: u64) -> Vec<String> {
+    let mut dataset = recorder::Dataset::create_or_open(dir).unwrap();
     let request = workflows::record::RecordRequest {
         task: sim::TaskLibrary::load_default()
             .unwrap()
             .task("trousers", "pref_1")
             .unwrap(),
         first_seed: 0,
-        episodes: 3,
+        episodes,
         options: sim::SimOptions::with_image_size(16),
     };
     let recorded =
         workflows::record::record_expert_episodes(&mut dataset, &request, &mut |_| {}).unwrap();
-    drop(dataset);
-    let ids: Vec<String> = recorded.into_iter().map(|e| e.id).collect();
+    recorded.into_iter().map(|e| e.id).collect()
+}
+
+#[test]
+fn several_episodes_are_labelled_at_once_and_undone_in_one_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let ids = record_demonstrations(dir.path(), 3);
     let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
 
     let mut harness = window(dir.path(), Tab::Annotate);
@@ -1140,18 +1145,7 @@ impl Drop for ClosedOnDrop {
 #[test]
 fn the_episode_browser_filters_by_a_takeover_range_set_in_the_window() {
     let dir = tempfile::tempdir().unwrap();
-    let mut dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
-    let request = workflows::record::RecordRequest {
-        task: sim::TaskLibrary::load_default()
-            .unwrap()
-            .task("trousers", "pref_1")
-            .unwrap(),
-        first_seed: 0,
-        episodes: 2,
-        options: sim::SimOptions::with_image_size(16),
-    };
-    workflows::record::record_expert_episodes(&mut dataset, &request, &mut |_| {}).unwrap();
-    drop(dataset);
+    record_demonstrations(dir.path(), 2);
 
     let mut harness = window(dir.path(), Tab::Annotate);
     step_until(&mut harness, "the episodes are listed", |app| {
