@@ -48,7 +48,7 @@ pub fn executable() -> PathBuf {
 /// Starts `executable` as a viewer listening on `address` and waits until it does. The viewer
 /// gets its own process group (it outlives crease, and a Ctrl-C in crease's terminal leaves
 /// it open); its output goes to a log file named in any error.
-pub fn start(executable: &Path, address: SocketAddr) -> Result<()> {
+fn start(executable: &Path, address: SocketAddr) -> Result<()> {
     check_version(executable)?;
     let log_path = std::env::temp_dir().join(format!("crease-rerun-viewer-{}.log", address.port()));
     let log = File::create(&log_path)

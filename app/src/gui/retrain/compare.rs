@@ -14,12 +14,29 @@ use workflows::evaluate::{self, EvalPlan, Report, SUCCESS_SCORE};
 /// Simulator runs per checkpoint the tab proposes.
 pub const DEFAULT_RUNS: u64 = 10;
 
+/// What the checkpoint the new one is compared with is to the operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Baseline {
+    /// The checkpoint the running policy uses.
+    Deployed,
+    /// The checkpoint the run started from (nothing is deployed).
+    RunStart,
+}
+
+impl Baseline {
+    pub fn name(self) -> &'static str {
+        match self {
+            Baseline::Deployed => "deployed",
+            Baseline::RunStart => "start",
+        }
+    }
+}
+
 /// Two checkpoints evaluated one after the other on a worker thread.
 pub struct SideBySide {
     /// The checkpoint the new one would replace.
     pub baseline: PathBuf,
-    /// What the baseline is to the operator: `deployed`, or `start` (the run's start).
-    baseline_role: &'static str,
+    baseline_role: Baseline,
     /// The new checkpoint.
     pub candidate: PathBuf,
     state: Arc<Mutex<CompareState>>,
@@ -41,7 +58,7 @@ impl SideBySide {
     /// `task`. Each evaluation also lands in the checkpoint list, like the tab's single one.
     pub fn start(
         baseline: PathBuf,
-        baseline_role: &'static str,
+        baseline_role: Baseline,
         candidate: PathBuf,
         task: TaskKey,
         runs: u64,
@@ -72,6 +89,11 @@ impl SideBySide {
             state,
             told: false,
         }
+    }
+
+    /// Whether it compares `candidate` with `baseline`.
+    pub fn compares(&self, baseline: &Path, candidate: &Path) -> bool {
+        self.baseline == baseline && self.candidate == candidate
     }
 
     /// Whether both evaluations have ended, or one failed.
@@ -137,7 +159,10 @@ pub fn show(ui: &mut egui::Ui, side_by_side: &SideBySide) {
                 ui.label(RichText::new(heading).strong());
             }
             ui.end_row();
-            for (role, report) in [(side_by_side.baseline_role, baseline), ("new", candidate)] {
+            for (role, report) in [
+                (side_by_side.baseline_role.name(), baseline),
+                ("new", candidate),
+            ] {
                 ui.label(role);
                 ui.label(&report.checkpoint);
                 ui.label(format!(

@@ -60,7 +60,7 @@ impl StepTimeProbe {
                 return result.filter(|_| probe.key == *key);
             }
         }
-        drop(self.latest.take());
+        // The old probe has finished: dropping it joins a thread that has ended.
         self.latest = Some(Probe::start(key.clone()));
         None
     }

@@ -30,7 +30,7 @@ use crate::live_rig::RigChoice;
 use workflows::evaluate::{self, EvalPlan};
 use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 
-use compare::SideBySide;
+use compare::{Baseline, SideBySide};
 use estimate::{ModelSource, StepTimeKey, StepTimeProbe};
 
 /// Presets a policy trained from scratch can use.
@@ -601,22 +601,22 @@ fn comparison(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
         return;
     };
     let baseline = match &app.snapshot.rollout {
-        Some(rollout) => Some((PathBuf::from(&rollout.checkpoint), "deployed")),
-        None => app.retrain.started_from.clone().map(|dir| (dir, "start")),
+        Some(rollout) => Some((PathBuf::from(&rollout.checkpoint), Baseline::Deployed)),
+        None => (app.retrain.started_from.clone()).map(|dir| (dir, Baseline::RunStart)),
     };
     let Some((baseline, role)) = baseline.filter(|(b, _)| *b != best) else {
         return;
     };
     let tab = &mut app.retrain;
-    let current = tab
-        .side_by_side
-        .as_ref()
-        .filter(|c| c.baseline == baseline && c.candidate == best);
-    let busy = current.is_some_and(|c| !c.finished());
+    let busy =
+        (tab.side_by_side.as_ref()).is_some_and(|c| c.compares(&baseline, &best) && !c.finished());
     ui.horizontal(|ui| {
         let button = ui.add_enabled(
             !busy,
-            egui::Button::new(format!("Compare with the {role} checkpoint side by side")),
+            egui::Button::new(format!(
+                "Compare with the {} checkpoint side by side",
+                role.name()
+            )),
         );
         let runs = ui.label("runs each");
         ui.add(egui::DragValue::new(&mut tab.compare_runs).range(1..=200))
@@ -632,8 +632,7 @@ fn comparison(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
         }
     });
     if let Some(side_by_side) = &mut tab.side_by_side
-        && side_by_side.baseline == baseline
-        && side_by_side.candidate == best
+        && side_by_side.compares(&baseline, &best)
     {
         compare::show(ui, side_by_side);
         if side_by_side.newly_finished() {
