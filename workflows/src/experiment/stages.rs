@@ -74,7 +74,8 @@ impl Stages {
     }
 
     /// Runs stage `name` as `total` items, `item(k)` making item k, keeping each as it ends;
-    /// a resumed stage starts at the first item not kept.
+    /// a resumed stage starts at the first item not kept. A finished stage with fewer items
+    /// than `total` (a plan that now needs more, e.g. a sweep added) is extended, never redone.
     pub fn items<T: Serialize + DeserializeOwned>(
         &self,
         name: &str,
@@ -82,15 +83,23 @@ impl Stages {
         observer: &mut dyn ExperimentObserver,
         mut item: impl FnMut(usize) -> Result<T>,
     ) -> Result<Vec<T>> {
-        if let Some(record) = self.kept::<Vec<T>>(name)? {
-            observer.stage_finished(name, record.seconds, true);
-            return Ok(record.output);
-        }
+        let kept = match self.kept::<Vec<T>>(name)? {
+            Some(record) if record.output.len() >= total => {
+                observer.stage_finished(name, record.seconds, true);
+                return Ok(record.output);
+            }
+            kept => kept,
+        };
         let partial = self.dir.join(format!("{name}.partial.json"));
-        let mut record: StageRecord<Vec<T>> = read_json(&partial)?.unwrap_or(StageRecord {
-            seconds: 0.0,
-            output: Vec::new(),
-        });
+        let in_progress: Option<StageRecord<Vec<T>>> = read_json(&partial)?;
+        let mut record = [kept, in_progress]
+            .into_iter()
+            .flatten()
+            .max_by_key(|r| r.output.len())
+            .unwrap_or(StageRecord {
+                seconds: 0.0,
+                output: Vec::new(),
+            });
         observer.stage_started(name, record.output.len(), total);
         while record.output.len() < total {
             let started = Instant::now();
@@ -211,6 +220,21 @@ pub(crate) mod tests {
         );
         assert!(log.0.contains(&"start demos 2/4".to_string()));
         assert!(!dir.path().join("stages/demos.partial.json").exists());
+
+        // A plan that needs more items extends the finished stage from where it ended.
+        let more = stages
+            .items("demos", 6, &mut log, |k| {
+                made.push(k);
+                Ok(k * 10)
+            })
+            .unwrap();
+        assert_eq!(more, [0, 10, 20, 30, 40, 50]);
+        assert_eq!(made, [0, 1, 2, 3, 4, 5]);
+        assert!(log.0.contains(&"start demos 4/6".to_string()));
+        let fewer: Vec<usize> = stages
+            .items("demos", 2, &mut log, |_| unreachable!())
+            .unwrap();
+        assert_eq!(fewer.len(), 6, "a finished stage keeps every item it made");
 
         // A stage of no items (a plan that asks for no takeovers) finishes at once.
         let none: Vec<usize> = stages.items("none", 0, &mut log, |_| Ok(1)).unwrap();
