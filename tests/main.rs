@@ -7,6 +7,7 @@
 mod common;
 mod experiment_cli;
 mod fake_lite6;
+mod lerobot_export;
 mod policy_cli;
 mod recorder_cli;
 mod recorder_interop;

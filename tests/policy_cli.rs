@@ -171,29 +171,16 @@ fn a_corrupt_checkpoint_is_reported_with_its_file() {
     );
 }
 
-fn record(dataset: &Path, pref: &str, episodes: &str, seed: &str) {
-    ok(&[
-        "record",
-        "sim",
-        "--garment",
-        "trousers",
-        "--pref",
-        pref,
-        "--episodes",
-        episodes,
-        "--seed",
-        seed,
-        "--dataset",
-        dataset.to_str().unwrap(),
-    ]);
+fn record(dataset: &Path, pref: &str, episodes: u32, seed: &str) {
+    crate::common::record_sim(dataset, "trousers", pref, episodes, &["--seed", seed]);
 }
 
 #[test]
 fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = dir.path().join("data");
-    record(&dataset, "pref_1", "2", "0");
-    record(&dataset, "pref_2", "1", "10");
+    record(&dataset, "pref_1", 2, "0");
+    record(&dataset, "pref_2", 1, "10");
     let out = dir.path().join("ref");
     let out_s = out.to_str().unwrap();
     let data = dataset.to_str().unwrap();

@@ -179,20 +179,7 @@ fn sim_episodes_are_listed_shown_labelled_and_counted() {
 
 /// Records one scripted trousers/pref_1 episode into `dataset`; its id.
 fn record_one_episode(dataset: &Path) -> String {
-    ok(crease(
-        &[
-            "record",
-            "sim",
-            "--garment",
-            "trousers",
-            "--pref",
-            "pref_1",
-            "--episodes",
-            "1",
-            "--dataset",
-        ],
-        dataset,
-    ));
+    crate::common::record_sim(dataset, "trousers", "pref_1", 1, &[]);
     episode_ids(dataset).remove(0)
 }
 

@@ -116,22 +116,7 @@ fn the_official_python_reader_decodes_every_message() {
     let rollout = dir.path().join("rollout.mcap");
     write_rollout(&rollout);
     let dataset = dir.path().join("dataset");
-    let status = Command::new(env!("CARGO_BIN_EXE_crease"))
-        .args([
-            "record",
-            "sim",
-            "--garment",
-            "trousers",
-            "--pref",
-            "pref_1",
-            "--episodes",
-            "1",
-            "--dataset",
-        ])
-        .arg(&dataset)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    crate::common::record_sim(&dataset, "trousers", "pref_1", 1, &[]);
     let sim_episode = std::fs::read_dir(dataset.join("episodes"))
         .unwrap()
         .next()

@@ -1,6 +1,7 @@
 //! `crease rollout --auto-takeover`: a barely trained policy stalls, the scripted expert takes
 //! over, finishes the step and hands back; the segments are in the result and in the episode.
 
+use std::path::Path;
 use std::process::Command;
 
 use crate::common::CREASE;
@@ -20,20 +21,13 @@ fn auto_takeover_rollouts_are_recorded_with_their_segments() {
     let dir = tempfile::tempdir().unwrap();
     let path = |name: &str| dir.path().join(name).display().to_string();
     let (demos, checkpoints, rollouts) = (path("demos"), path("checkpoints"), path("rollouts"));
-    crease(&[
-        "record",
-        "sim",
-        "--garment",
+    crate::common::record_sim(
+        Path::new(&demos),
         "trousers",
-        "--pref",
         "pref_1",
-        "--episodes",
-        "1",
-        "--image-size",
-        "32",
-        "--dataset",
-        &demos,
-    ]);
+        1,
+        &["--image-size", "32"],
+    );
     crease(&[
         "train",
         "--dataset",

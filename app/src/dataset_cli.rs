@@ -66,6 +66,9 @@ pub enum DatasetCommand {
         #[arg(long, default_value = crate::rerun_stream::VIEWER_ADDRESS)]
         viewer: std::net::SocketAddr,
     },
+    /// Export episodes for other trainers: LeRobotDataset v3 (parquet tables, one H.264 MP4
+    /// per camera and file), which LeRobot's `LeRobotDataset(repo_id, root=OUT)` loads.
+    Export(ExportArgs),
     /// Check every episode file; salvage unfinished ones and report what was kept.
     Recover {
         /// Dataset directory.
@@ -99,6 +102,41 @@ pub struct LabelArgs {
     annotator: Option<String>,
 }
 
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Dataset directory.
+    dir: PathBuf,
+    /// The format to write.
+    #[arg(long, value_enum, default_value = "lerobot")]
+    format: ExportFormat,
+    /// The folder to create (it must not exist; it appears only once the export is complete).
+    #[arg(long)]
+    out: PathBuf,
+    /// The preference whose labels and description (the task string) the export carries.
+    /// Default: each episode's own.
+    #[arg(long)]
+    pref: Option<String>,
+    /// Only episodes labelled win, lose, or all episodes.
+    #[arg(long, default_value = "all", value_parser = |s: &str| s.parse::<export::LabelFilter>())]
+    label: export::LabelFilter,
+    /// Only these episodes (ids as `crease dataset ls` lists them).
+    #[arg(long, num_args = 1..)]
+    episodes: Vec<String>,
+    /// Frames per second; every episode is resampled to it as `crease train` reads it.
+    #[arg(long, default_value_t = policy::executor::POLICY_RATE_HZ as u32)]
+    fps: u32,
+    /// Size of the exported images, WxH (even sides). Default: as recorded.
+    #[arg(long, value_parser = |s: &str| s.parse::<export::ImageSize>())]
+    image_size: Option<export::ImageSize>,
+}
+
+/// Formats `crease dataset export` writes.
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// LeRobotDataset v3.0.
+    Lerobot,
+}
+
 pub fn run(command: DatasetCommand) -> Result<()> {
     match command {
         DatasetCommand::Ls { dir, status, json } => ls(dir, status, json),
@@ -112,8 +150,48 @@ pub fn run(command: DatasetCommand) -> Result<()> {
         DatasetCommand::Stats { dir, json } => stats(dir, json),
         DatasetCommand::Label(args) => label(args),
         DatasetCommand::Checkpoints { dir, json } => checkpoints(dir, json),
+        DatasetCommand::Export(args) => export(args),
         DatasetCommand::Recover { dir, json } => recover(dir, json),
     }
+}
+
+fn export(args: ExportArgs) -> Result<()> {
+    let ExportFormat::Lerobot = args.format;
+    let request = export::ExportRequest {
+        dataset: args.dir,
+        out: args.out,
+        selection: export::Selection {
+            pref: args.pref,
+            label: args.label,
+            episodes: args.episodes,
+        },
+        fps: args.fps,
+        image_size: args.image_size,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "exporting {bar:30} {pos}/{len} episodes [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("a valid template"),
+    );
+    let summary = export::export_lerobot(&request, &mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "exported {} episodes, {} frames at {} fps, cameras {}, to {}",
+        summary.episodes,
+        summary.frames,
+        request.fps,
+        summary.cameras.join(", "),
+        summary.out.display()
+    );
+    for task in &summary.tasks {
+        println!("task: {task}");
+    }
+    Ok(())
 }
 
 fn open(dir: &PathBuf) -> Result<Dataset> {

@@ -216,7 +216,8 @@ pub enum LabelOutcome {
 }
 
 impl LabelOutcome {
-    fn name(self) -> &'static str {
+    /// The label as the catalog writes it: `win` or `lose`.
+    pub fn name(self) -> &'static str {
         match self {
             LabelOutcome::Win => "win",
             LabelOutcome::Lose => "lose",

@@ -328,6 +328,11 @@ impl EpisodeReader {
         &self.controls
     }
 
+    /// Who had control at `time_ns`: the latest tick's source at or before it.
+    pub fn control_at(&self, time_ns: u64) -> Option<ControlSource> {
+        latest(&self.controls, time_ns, |c| c.0).map(|c| c.1)
+    }
+
     /// Takeover segments, in order.
     pub fn takeovers(&self) -> &[TakeoverSegment] {
         &self.takeovers

@@ -25,4 +25,6 @@ pub use description::{
 pub use hardware::{Camera, DeviceStatus, Rig, RigError, RigFault, Robot};
 pub use pose::{ArmSide, EePose, PerArm};
 pub use safety::{Intervention, SafeCommand, SafetyFilter, SafetyOutput};
-pub use state::{ACTION_DIM, ArmCommand, ArmState, ControlSource, RigCommand, RigState};
+pub use state::{
+    ACTION_DIM, ArmCommand, ArmState, ControlSource, RigCommand, RigState, VECTOR_NAMES,
+};

@@ -7,6 +7,20 @@ use crate::pose::{ArmSide, EePose, PerArm};
 /// Length of the rig's action and state vectors: per arm x, y, z, yaw, gripper, left first.
 pub const ACTION_DIM: usize = 10;
 
+/// The names of the action and state vectors' entries, in order.
+pub const VECTOR_NAMES: [&str; ACTION_DIM] = [
+    "left_x",
+    "left_y",
+    "left_z",
+    "left_yaw",
+    "left_gripper",
+    "right_x",
+    "right_y",
+    "right_z",
+    "right_yaw",
+    "right_gripper",
+];
+
 /// What one arm reports about itself.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ArmState {

@@ -36,6 +36,33 @@ pub fn reach_right_script(dir: &Path) -> PathBuf {
     path
 }
 
+/// Records `episodes` scripted simulator episodes of `garment`/`pref` into `dataset` with
+/// `crease record sim`, `more` arguments after (`--seed`, `--image-size`); fails with crease's
+/// error.
+pub fn record_sim(dataset: &Path, garment: &str, pref: &str, episodes: u32, more: &[&str]) {
+    let output = Command::new(CREASE)
+        .args([
+            "record",
+            "sim",
+            "--garment",
+            garment,
+            "--pref",
+            pref,
+            "--episodes",
+        ])
+        .arg(episodes.to_string())
+        .arg("--dataset")
+        .arg(dataset)
+        .args(more)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "crease record sim: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
 /// Runs `crease quest-sim` with `script` against the endpoint at `listen`; its JSON summary.
 pub fn run_headset(listen: &str, script: &Path) -> serde_json::Value {
     let headset = Command::new(CREASE)
