@@ -92,7 +92,14 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
             continue;
         };
         let Some(preference) = known.iter().find(|p| &p.name == pref) else {
-            continue;
+            // Other garments simply lack the preference; a listed episode must have it.
+            if selection.episodes.is_empty() {
+                continue;
+            }
+            return Err(ExportError::Episode {
+                id: row.id,
+                detail: format!("is of {}, which has no preference {pref}", row.garment),
+            });
         };
         let label = labels.get(&(row.id.clone(), pref.clone())).copied();
         if selection.label.keeps(label) {

@@ -297,6 +297,17 @@ fn labels_and_preferences_choose_the_episodes() {
     assert!(error.contains("preference pref_2"), "{error}");
     assert!(!dir.path().join("other").exists());
 
+    let mut wrong = request(&dataset, &dir.path().join("wrong"));
+    wrong.selection.pref = Some("pref_2".into());
+    wrong.selection.episodes = vec![ids[0].clone()];
+    let error = export_lerobot(&wrong, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("trousers, which has no preference pref_2"),
+        "{error}"
+    );
+
     let mut listed = request(&dataset, &dir.path().join("listed"));
     listed.selection.episodes = vec![ids[1].clone(), "no-such-episode".into()];
     let error = export_lerobot(&listed, &mut |_, _| {})
