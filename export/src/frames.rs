@@ -44,7 +44,7 @@ pub fn read(
     fps: u32,
     size: Option<ImageSize>,
 ) -> Result<EpisodeFrames> {
-    let steps = reader.training_steps(fps as f64, None, 0)?;
+    let mut steps = reader.training_steps(fps as f64, None, 0)?;
     if steps.steps.is_empty() {
         return Err(ExportError::Episode {
             id: episode.row.id.clone(),
@@ -62,11 +62,12 @@ pub fn read(
         .map(|s| (s.landmarks.as_ref()).map(|l| l.iter().flatten().copied().collect()))
         .collect::<Option<Vec<Vec<f32>>>>();
     let mut images = vec![Vec::with_capacity(steps.steps.len()); steps.cameras.len()];
-    for step in &steps.steps {
-        for (camera, image) in images.iter_mut().zip(&step.images) {
+    // The decoded images move into the frames (a copy would double an episode's memory).
+    for step in &mut steps.steps {
+        for (camera, image) in images.iter_mut().zip(std::mem::take(&mut step.images)) {
             camera.push(match size {
-                Some(size) => resize(image, size),
-                None => image.clone(),
+                Some(size) => resize(&image, size),
+                None => image,
             });
         }
     }
