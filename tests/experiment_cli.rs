@@ -83,12 +83,15 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     let sweep = target["sweep"].as_array().unwrap();
     assert_eq!(sweep.len(), 4, "ddpm and rko with 1 and 2 winners");
 
+    check_loop(&out, &results["improvement_loop"]);
+
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for heading in [
         "Table I",
         "Table II",
         "Table III",
         "Sample efficiency",
+        "The improvement loop (pref_1, rko)",
         "## Time",
     ] {
         assert!(report.contains(heading), "no {heading} in\n{report}");
@@ -115,6 +118,42 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
         stderr.contains("was run with other settings (settings."),
         "{stderr}"
     );
+}
+
+/// The loop's rounds at the smoke scale: round 0, then two rounds of two rollouts, each
+/// labelled by whether the policy folded alone and learnt from by the next policy (a losing
+/// rollout through its policy segments, as losers).
+fn check_loop(out: &Path, improvement_loop: &serde_json::Value) {
+    let rounds = improvement_loop["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 3, "{improvement_loop}");
+    assert!(rounds[0]["rollouts"].as_array().unwrap().is_empty());
+    for round in &rounds[1..] {
+        let rollouts = round["rollouts"].as_array().unwrap();
+        assert_eq!(rollouts.len(), 2);
+        let checkpoint = out.join(round["evaluated"]["policy"]["checkpoint"].as_str().unwrap());
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(checkpoint.join("config.json")).unwrap())
+                .unwrap();
+        assert_eq!(info["training"]["method"], "rko");
+        let training = &info["training"];
+        let used: Vec<&str> = ["training_episodes", "validation_episodes"]
+            .iter()
+            .flat_map(|k| training[k].as_array().unwrap())
+            .map(|id| id.as_str().unwrap())
+            .collect();
+        let mut wins = 0;
+        for rollout in rollouts {
+            let id = rollout["id"].as_str().unwrap();
+            // Won: the policy folded it alone, no takeover.
+            let won = rollout["score"].as_f64().unwrap() >= 0.75
+                && rollout["takeovers"].as_u64().unwrap() == 0;
+            wins += won as u64;
+            let policy_parts = used.iter().any(|u| u.starts_with(&format!("{id}#policy")));
+            assert_eq!(policy_parts, !won, "{id} (won: {won}) in {used:?}");
+        }
+        assert_eq!(round["wins"].as_u64().unwrap(), wins);
+    }
+    assert!(out.join("loop-pref_1-rko.png").exists());
 }
 
 #[test]

@@ -48,6 +48,10 @@ pub struct TrainArgs {
     /// Loss temperature beta. Default: the paper's for the method.
     #[arg(long)]
     pub beta: Option<f64>,
+    /// Weight of a DDPM term on the winners added to a preference loss: a guard against
+    /// satisfying the preference by denoising everything worse (0: the paper's losses alone).
+    #[arg(long, default_value_t = 0.0)]
+    pub ddpm_weight: f64,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 500)]
     pub eval_every: usize,
@@ -93,6 +97,7 @@ impl TrainArgs {
             batch: self.batch,
             lr: self.lr,
             beta: self.beta,
+            ddpm_weight: self.ddpm_weight,
             eval_every: self.eval_every,
             out: self.out.clone(),
             resume: self.resume,

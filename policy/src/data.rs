@@ -6,6 +6,7 @@
 //! are clamped to the episode, repeating its first and last steps.
 
 use anyhow::{Result, bail};
+use rig::EpisodePart;
 use tch::{Device, Kind, Tensor};
 
 use crate::config::PolicyConfig;
@@ -21,27 +22,29 @@ pub enum Outcome {
     Lose,
 }
 
-/// What one training episode is: a recorded episode, or one takeover segment of a rollout (the
-/// operator's part, which is all a rollout teaches). Written `EPISODE` or `EPISODE#takeoverK` in
-/// checkpoints' training records.
+/// What one training episode is: a recorded episode, or one segment of a rollout: a takeover
+/// segment (the operator's part, which is all a winning rollout teaches) or a policy segment
+/// (the policy's own part between takeovers, which a losing rollout shows as what not to do).
+/// Written `EPISODE`, `EPISODE#takeoverK` or `EPISODE#policyK` in checkpoints' training records.
 #[derive(
     Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
 )]
 #[serde(into = "String", from = "String")]
 pub struct DataId {
     pub episode: String,
-    pub takeover_segment: Option<usize>,
+    pub part: EpisodePart,
 }
 
-/// How a takeover segment's id is marked in a training record.
+/// How a segment's id is marked in a training record.
 const TAKEOVER_MARK: &str = "#takeover";
+const POLICY_MARK: &str = "#policy";
 
 impl DataId {
     /// A whole episode.
     pub fn episode(id: impl Into<String>) -> Self {
         DataId {
             episode: id.into(),
-            takeover_segment: None,
+            part: EpisodePart::Whole,
         }
     }
 
@@ -49,16 +52,25 @@ impl DataId {
     pub fn takeover(id: impl Into<String>, k: usize) -> Self {
         DataId {
             episode: id.into(),
-            takeover_segment: Some(k),
+            part: EpisodePart::Takeover(k),
+        }
+    }
+
+    /// Policy segment `k` of a rollout.
+    pub fn policy(id: impl Into<String>, k: usize) -> Self {
+        DataId {
+            episode: id.into(),
+            part: EpisodePart::Policy(k),
         }
     }
 }
 
 impl std::fmt::Display for DataId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self.takeover_segment {
-            Some(k) => write!(f, "{}{TAKEOVER_MARK}{k}", self.episode),
-            None => f.write_str(&self.episode),
+        match self.part {
+            EpisodePart::Whole => f.write_str(&self.episode),
+            EpisodePart::Takeover(k) => write!(f, "{}{TAKEOVER_MARK}{k}", self.episode),
+            EpisodePart::Policy(k) => write!(f, "{}{POLICY_MARK}{k}", self.episode),
         }
     }
 }
@@ -69,14 +81,19 @@ impl From<DataId> for String {
     }
 }
 
-/// Reads a training record's id; one that merely contains the mark is an episode id.
+/// Reads a training record's id; one that merely contains a mark is an episode id.
 impl From<String> for DataId {
     fn from(text: String) -> DataId {
-        let segment = (text.rsplit_once(TAKEOVER_MARK))
-            .and_then(|(episode, k)| Some((episode.to_string(), k.parse().ok()?)));
-        match segment {
-            Some((episode, k)) => DataId::takeover(episode, k),
-            None => DataId::episode(text),
+        let segment = |mark: &str| {
+            let (episode, k) = text.rsplit_once(mark)?;
+            Some((episode.to_string(), k.parse::<usize>().ok()?))
+        };
+        if let Some((episode, k)) = segment(TAKEOVER_MARK) {
+            DataId::takeover(episode, k)
+        } else if let Some((episode, k)) = segment(POLICY_MARK) {
+            DataId::policy(episode, k)
+        } else {
+            DataId::episode(text)
         }
     }
 }
@@ -352,17 +369,26 @@ pub(crate) mod tests {
     use crate::diffusion_policy::tests::tiny_config;
 
     #[test]
-    fn takeover_segment_ids_round_trip_through_their_written_form() {
-        for id in [DataId::takeover("ep-1", 3), DataId::episode("ep-2")] {
+    fn segment_ids_round_trip_through_their_written_form() {
+        for id in [
+            DataId::takeover("ep-1", 3),
+            DataId::policy("ep-1", 0),
+            DataId::episode("ep-2"),
+        ] {
             assert_eq!(DataId::from(id.to_string()), id);
             let json = serde_json::to_string(&id).unwrap();
             assert_eq!(serde_json::from_str::<DataId>(&json).unwrap(), id);
         }
         assert_eq!(DataId::takeover("ep-1", 3).to_string(), "ep-1#takeover3");
+        assert_eq!(DataId::policy("ep-1", 2).to_string(), "ep-1#policy2");
         // An id that merely contains the mark is an episode id, not a segment.
         assert_eq!(
             DataId::from("ep#takeoverX".to_string()),
             DataId::episode("ep#takeoverX")
+        );
+        assert_eq!(
+            DataId::from("ep#policy".to_string()),
+            DataId::episode("ep#policy")
         );
     }
 

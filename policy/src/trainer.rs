@@ -67,6 +67,11 @@ pub struct Trainer {
     pub method: Method,
     pub beta: f64,
     pub tau: f64,
+    /// Weight of a DDPM term on the batch's winners added to a preference loss; 0 (the paper's
+    /// losses alone) by default. A preference loss only asks the policy to beat the reference on
+    /// winners by less than it loses to it on losers, which getting worse on both satisfies; the
+    /// term keeps the winners' own denoising error down.
+    pub ddpm_weight: f64,
     /// The number format of a training step's activations ([`Trainer::set_precision`]).
     precision: Precision,
 }
@@ -101,6 +106,7 @@ impl Trainer {
             method,
             beta: method.default_beta(),
             tau: loss::TAU,
+            ddpm_weight: 0.0,
             precision: Precision::F32,
         })
     }
@@ -185,12 +191,14 @@ impl Trainer {
             q: labels.shallow_clone(),
             embeddings: self.method.uses_similarity().then_some(embeddings),
         };
-        Ok(loss::preference_loss(
-            self.method,
-            self.beta,
-            self.tau,
-            &terms,
-        ))
+        let output = loss::preference_loss(self.method, self.beta, self.tau, &terms);
+        if self.ddpm_weight == 0.0 {
+            return Ok(output);
+        }
+        Ok(LossOutput {
+            loss: output.loss + winners_ddpm_loss(&terms) * self.ddpm_weight,
+            ..output
+        })
     }
 
     /// Implicit rewards r - m (B,) of `model` against the reference on a batch with given noise,
@@ -213,6 +221,12 @@ impl Trainer {
             r - m
         }))
     }
+}
+
+/// The DDPM loss of a preference batch's winners: the mean of their denoising errors.
+fn winners_ddpm_loss(terms: &PreferenceTerms) -> Tensor {
+    let winners = terms.q.gt(0.0).to_kind(Kind::Float);
+    (&terms.m * &winners).sum(Kind::Float) / winners.sum(Kind::Float).clamp_min(1.0)
 }
 
 /// The predicted noise, in f32 whatever the format of the observations and noisy actions.
@@ -317,6 +331,30 @@ mod tests {
                 "{method} in {precision}: loser reward {losers}"
             );
         }
+    }
+
+    #[test]
+    fn a_ddpm_weight_adds_the_winners_denoising_error_to_the_preference_loss() {
+        let batch = fixed_batch();
+        let mut trainer = trainer(Method::Rko);
+        tch::manual_seed(3);
+        let (t, eps) = draw_noise(Method::Rko, &batch.actions, 100);
+        let model = &trainer.policy.network.model;
+        let plain =
+            f64::try_from(trainer.loss(model, &batch, &t, &eps, false).unwrap().loss).unwrap();
+        // The winners' (the batch's first four samples') mean denoising error, as DDPM has it.
+        let noisy = trainer.policy.schedule.add_noise(&batch.actions, &eps, &t);
+        let prepared = model.encoder.prepare(&batch.observations, false);
+        let m = loss::per_sample_mse(&predict(model, &prepared, &noisy, &t), &eps);
+        let winners = f64::try_from(m.narrow(0, 0, 4).mean(Kind::Float)).unwrap();
+        trainer.ddpm_weight = 0.5;
+        let model = &trainer.policy.network.model;
+        let guarded =
+            f64::try_from(trainer.loss(model, &batch, &t, &eps, false).unwrap().loss).unwrap();
+        assert!(
+            (guarded - plain - 0.5 * winners).abs() < 1e-5,
+            "{guarded} = {plain} + 0.5 x {winners}"
+        );
     }
 
     #[test]

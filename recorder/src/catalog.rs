@@ -139,6 +139,8 @@ const MIGRATIONS: &[&str] = &[
     CREATE INDEX labels_by_episode ON labels(episode_id, preference, id);",
     // 5: the simulator's step-wise score of an episode, for the browser to show and sort by.
     "ALTER TABLE episodes ADD COLUMN score REAL;",
+    // 6: a checkpoint can learn from a rollout's policy segments (a losing rollout's own part).
+    "ALTER TABLE checkpoint_data ADD COLUMN policy_segment INTEGER;",
 ];
 
 /// The schema version this crease writes.

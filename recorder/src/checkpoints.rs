@@ -5,6 +5,7 @@
 //! with better weights gets a new row, and the newest row of a path describes the weights on disk.
 //! The same holds for evaluations: the newest one of a checkpoint row is its current score.
 
+use rig::EpisodePart;
 use rusqlite::{OptionalExtension, params};
 use serde::Serialize;
 
@@ -30,12 +31,11 @@ pub struct CheckpointEntry {
     pub validation_reward_margin: Option<f64>,
 }
 
-/// One episode, or one takeover segment of a rollout, used by a checkpoint.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+/// One episode, or one segment of a rollout, used by a checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TrainingData {
     pub episode_id: String,
-    /// The takeover segment's index, for the operator-controlled part of a rollout.
-    pub takeover_segment: Option<i64>,
+    pub part: EpisodePart,
     pub role: DataRole,
 }
 
@@ -110,14 +110,21 @@ impl Catalog {
             )?;
             let id = tx.last_insert_rowid();
             let mut insert = tx.prepare(
-                "INSERT INTO checkpoint_data (checkpoint_id, episode_id, takeover_segment, role)
-                 VALUES (?1, ?2, ?3, ?4)",
+                "INSERT INTO checkpoint_data
+                     (checkpoint_id, episode_id, takeover_segment, policy_segment, role)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
             )?;
             for item in data {
+                let (takeover, policy) = match item.part {
+                    EpisodePart::Whole => (None, None),
+                    EpisodePart::Takeover(k) => (Some(k as i64), None),
+                    EpisodePart::Policy(k) => (None, Some(k as i64)),
+                };
                 insert.execute(params![
                     id,
                     item.episode_id,
-                    item.takeover_segment,
+                    takeover,
+                    policy,
                     item.role.name()
                 ])?;
             }
@@ -203,16 +210,21 @@ impl Catalog {
         let mut statement = self
             .db
             .prepare(
-                "SELECT episode_id, takeover_segment, role FROM checkpoint_data
+                "SELECT episode_id, takeover_segment, policy_segment, role FROM checkpoint_data
                  WHERE checkpoint_id = ?1 ORDER BY rowid",
             )
             .map_err(self.sql())?;
         let rows = statement
             .query_map([checkpoint_id], |r| {
+                let part = match (r.get::<_, Option<i64>>(1)?, r.get::<_, Option<i64>>(2)?) {
+                    (Some(k), _) => EpisodePart::Takeover(k as usize),
+                    (None, Some(k)) => EpisodePart::Policy(k as usize),
+                    (None, None) => EpisodePart::Whole,
+                };
                 Ok(TrainingData {
                     episode_id: r.get(0)?,
-                    takeover_segment: r.get(1)?,
-                    role: if r.get::<_, String>(2)? == "training" {
+                    part,
+                    role: if r.get::<_, String>(3)? == "training" {
                         DataRole::Training
                     } else {
                         DataRole::Validation
@@ -290,13 +302,18 @@ mod tests {
         vec![
             TrainingData {
                 episode_id: episode.into(),
-                takeover_segment: None,
+                part: EpisodePart::Whole,
                 role: DataRole::Training,
             },
             TrainingData {
                 episode_id: episode.into(),
-                takeover_segment: Some(2),
+                part: EpisodePart::Takeover(2),
                 role: DataRole::Validation,
+            },
+            TrainingData {
+                episode_id: episode.into(),
+                part: EpisodePart::Policy(1),
+                role: DataRole::Training,
             },
         ]
     }
@@ -336,7 +353,10 @@ mod tests {
         assert_eq!(paths, vec![("/runs/last", 900), ("/runs/best", 800)]);
         assert_eq!(rows[1].id, second);
         assert_eq!(rows[1].evaluation, None);
-        assert_eq!(rows[1].training_items, 1);
+        assert_eq!(
+            rows[1].training_items, 2,
+            "the episode and its policy segment"
+        );
         catalog
             .record_evaluation("/runs/best", &evaluation(0.7))
             .unwrap();

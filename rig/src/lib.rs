@@ -26,5 +26,6 @@ pub use hardware::{Camera, DeviceStatus, Rig, RigError, RigFault, Robot};
 pub use pose::{ArmSide, EePose, PerArm};
 pub use safety::{Intervention, SafeCommand, SafetyFilter, SafetyOutput};
 pub use state::{
-    ACTION_DIM, ArmCommand, ArmState, ControlSource, RigCommand, RigState, VECTOR_NAMES,
+    ACTION_DIM, ArmCommand, ArmState, ControlSource, EpisodePart, RigCommand, RigState,
+    VECTOR_NAMES,
 };

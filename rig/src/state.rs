@@ -159,3 +159,15 @@ impl ControlSource {
         }
     }
 }
+
+/// Which part of a recorded episode something uses: all of it, or one segment of a rollout
+/// under one control source (segments are counted from 0 in time order, per source).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum EpisodePart {
+    /// The whole episode (a demonstration).
+    Whole,
+    /// Takeover segment `k`: the operator in control.
+    Takeover(usize),
+    /// Policy segment `k`: the policy in control, before, between or after the takeovers.
+    Policy(usize),
+}

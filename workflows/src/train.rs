@@ -4,9 +4,10 @@
 //! Data per preference P: winners are episodes labelled `win` for P, plus unlabelled episodes
 //! recorded as demonstrations of P; losers are episodes labelled `lose` for P. DDPM trains on the
 //! winners (a reference policy is a DDPM policy on another preference's demonstrations). Rollouts
-//! count only through their operator-controlled takeover segments, with To - 1 steps of
-//! observation context before each. Episodes are decoded once into memory, resampled to the
-//! policy's rate whatever rate they were recorded at.
+//! count through their segments, each with To - 1 steps of observation context before it: the
+//! operator's takeover segments, and, for a rollout of P labelled `lose` for P, the policy's own
+//! segments as losers (see `training_parts`). Episodes are decoded once into memory, resampled
+//! to the policy's rate whatever rate they were recorded at.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -24,6 +25,7 @@ use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig, Precision};
 use recorder::{Catalog, DataRole, Dataset, EpisodeRow, EpisodeSource, LabelOutcome, TrainingData};
+use rig::EpisodePart;
 use serde::Serialize;
 
 use crate::checkpoints;
@@ -54,6 +56,8 @@ pub struct TrainRequest {
     pub lr: Option<f64>,
     /// Loss temperature beta. `None`: the paper's for the method.
     pub beta: Option<f64>,
+    /// Weight of a DDPM term on the winners added to a preference loss (0: none).
+    pub ddpm_weight: f64,
     /// Validate and checkpoint every this many steps.
     pub eval_every: usize,
     /// Output folder for the `best` and `last` checkpoints (and the index exported there).
@@ -106,6 +110,12 @@ pub fn train_dataset(
     };
     if request.method.is_preference() && request.reference.is_none() {
         bail!("--method {} needs --reference CHECKPOINT", request.method);
+    }
+    if !request.method.is_preference() && request.ddpm_weight != 0.0 {
+        bail!("--ddpm-weight adds a DDPM term to a preference loss; DDPM has no other");
+    }
+    if !request.ddpm_weight.is_finite() {
+        bail!("--ddpm-weight {} is not a number", request.ddpm_weight);
     }
     let base_config = match &start_from {
         Some(dir) => Some(checkpoint::read_info(dir)?.policy),
@@ -233,6 +243,7 @@ pub fn train_dataset(
     if let Some(beta) = request.beta {
         trainer.beta = beta;
     }
+    trainer.ddpm_weight = request.ddpm_weight;
     if let Some(dir) = &init_optimizer {
         checkpoint::load_optimizer(dir, &mut trainer.optimizer)?;
     }
@@ -350,11 +361,13 @@ impl LoadedEpisode {
 pub struct DataCounts {
     /// Demonstrations that win for the preference (labelled so, or recorded for it).
     pub winning_demonstrations: usize,
-    /// Rollouts that win, whose operator takeover segments are demonstrations.
+    /// Rollouts whose operator takeover segments are winning demonstrations: those that win,
+    /// and those of the preference itself that lose (the operator corrected towards it).
     pub winning_rollouts: usize,
-    /// Takeover segments of the winning rollouts.
+    /// Takeover segments of those rollouts.
     pub takeover_segments: usize,
-    /// Episodes labelled as losing for the preference.
+    /// Episodes labelled as losing for the preference (a losing rollout of the preference
+    /// itself through its policy segments).
     pub losing: usize,
     /// Finished episodes of the garment that neither win nor lose (e.g. a reference set).
     pub other: usize,
@@ -395,13 +408,17 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
     for (row, outcome) in episodes_for(catalog, garment, pref)? {
         let rollout = row.source == EpisodeSource::Rollout.name();
         match outcome {
-            Some(Outcome::Win) if rollout => {
-                counts.winning_rollouts += 1;
-                counts.takeover_segments += row.takeovers.max(0) as usize;
-            }
-            Some(Outcome::Win) => counts.winning_demonstrations += 1,
-            Some(Outcome::Lose) => counts.losing += 1,
             None => counts.other += 1,
+            Some(Outcome::Win) if !rollout => counts.winning_demonstrations += 1,
+            Some(Outcome::Win) => {}
+            Some(Outcome::Lose) => counts.losing += 1,
+        }
+        // As `training_parts` reads them: a rollout's takeovers win when it wins or when it is
+        // of this very preference.
+        let own = row.preference.as_deref() == Some(pref);
+        if rollout && (outcome == Some(Outcome::Win) || own && outcome.is_some()) {
+            counts.winning_rollouts += 1;
+            counts.takeover_segments += row.takeovers.max(0) as usize;
         }
     }
     Ok(counts)
@@ -439,17 +456,13 @@ fn load_episodes(
             continue;
         };
         let reader = dataset.open_episode(&row.id)?;
-        let segments: Vec<Option<(u64, u64)>> = if reader.meta().source == EpisodeSource::Rollout {
-            let end = reader.time_range().1;
-            reader
-                .takeovers()
-                .iter()
-                .map(|s| Some((s.start_ns, s.end_ns.unwrap_or(end))))
-                .collect()
-        } else {
-            vec![None]
-        };
-        for (index, segment) in segments.into_iter().enumerate() {
+        let own = row.preference.as_deref() == Some(pref);
+        for TrainingPart {
+            part,
+            range: segment,
+            outcome,
+        } in training_parts(&reader, own, outcome)
+        {
             let context = if segment.is_some() {
                 config.n_obs_steps - 1
             } else {
@@ -458,9 +471,9 @@ fn load_episodes(
             let steps = reader
                 .training_steps(POLICY_RATE_HZ, segment, context)
                 .with_context(|| format!("reading episode {}", row.id))?;
-            let id = match segment {
-                Some(_) => DataId::takeover(&row.id, index),
-                None => DataId::episode(&row.id),
+            let id = DataId {
+                episode: row.id.clone(),
+                part,
             };
             let lowdim = matches!(config.observation, ObservationConfig::LowDim { .. });
             let converted: Vec<Step> = steps
@@ -519,6 +532,66 @@ fn load_episodes(
         }
     }
     Ok(episodes)
+}
+
+/// One part of an episode that trains: which, its time range (`None`: all of it), its outcome.
+struct TrainingPart {
+    part: EpisodePart,
+    range: Option<(u64, u64)>,
+    outcome: Outcome,
+}
+
+/// The parts of an episode that train for a preference, each with its outcome: a demonstration
+/// whole; a rollout through its takeover segments, which carry the episode's outcome unless the
+/// rollout was recorded for this very preference (`own`): then the operator was correcting towards
+/// it, so they win whatever the label. A losing rollout of its own preference also gives its
+/// policy segments as losers: what the policy did that made it lose.
+fn training_parts(
+    reader: &recorder::EpisodeReader,
+    own: bool,
+    outcome: Outcome,
+) -> Vec<TrainingPart> {
+    let part = |part, range, outcome| TrainingPart {
+        part,
+        range,
+        outcome,
+    };
+    if reader.meta().source != EpisodeSource::Rollout {
+        return vec![part(EpisodePart::Whole, None, outcome)];
+    }
+    let (start, end) = reader.time_range();
+    let takeovers: Vec<(u64, u64)> = (reader.takeovers().iter())
+        .map(|s| (s.start_ns, s.end_ns.unwrap_or(end)))
+        .collect();
+    let takeover_outcome = if own { Outcome::Win } else { outcome };
+    let mut parts: Vec<_> = (takeovers.iter().enumerate())
+        .map(|(k, &s)| part(EpisodePart::Takeover(k), Some(s), takeover_outcome))
+        .collect();
+    if own && outcome == Outcome::Lose {
+        let policy = policy_segments((start, end), &takeovers);
+        parts.extend(
+            (policy.into_iter().enumerate())
+                .map(|(k, s)| part(EpisodePart::Policy(k), Some(s), Outcome::Lose)),
+        );
+    }
+    parts
+}
+
+/// The stretches of `range` outside the (time-ordered, disjoint) takeover segments, as
+/// inclusive nanosecond ranges.
+fn policy_segments(range: (u64, u64), takeovers: &[(u64, u64)]) -> Vec<(u64, u64)> {
+    let mut segments = Vec::new();
+    let mut from = range.0;
+    for &(start, end) in takeovers {
+        if start > from {
+            segments.push((from, start - 1));
+        }
+        from = from.max(end.saturating_add(1));
+    }
+    if from <= range.1 {
+        segments.push((from, range.1));
+    }
+    segments
 }
 
 /// A preset adapted to the data: the recorded cameras (in recording order) and image size, or
@@ -593,7 +666,25 @@ fn register(dir: &std::path::Path, catalog: &Catalog, garment: Option<&str>) -> 
 fn training_data(id: &DataId, role: DataRole) -> TrainingData {
     TrainingData {
         episode_id: id.episode.clone(),
-        takeover_segment: id.takeover_segment.map(|k| k as i64),
+        part: id.part,
         role,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn policy_segments_are_the_stretches_between_takeovers() {
+        let takeovers = [(10, 19), (30, 39)];
+        assert_eq!(
+            policy_segments((0, 50), &takeovers),
+            [(0, 9), (20, 29), (40, 50)]
+        );
+        // A rollout that starts or ends under the operator has no policy stretch there.
+        assert_eq!(policy_segments((10, 39), &takeovers), [(20, 29)]);
+        assert_eq!(policy_segments((0, 50), &[]), [(0, 50)]);
+        assert!(policy_segments((0, 50), &[(0, 50)]).is_empty());
     }
 }

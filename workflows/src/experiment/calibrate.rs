@@ -96,6 +96,7 @@ fn measure(
                 batch: plan.settings.batch,
                 lr: Some(plan.settings.scratch_lr),
                 beta: None,
+                ddpm_weight: 0.0,
                 eval_every: STEPS,
                 out: scratch.join(method.name()),
                 resume: false,
@@ -157,19 +158,31 @@ impl Estimate {
         let s = &plan.settings;
         let preferences = super::data::needed_preferences(plan);
         let demos: usize = preferences.iter().map(|(_, n)| n.demos).sum();
-        let takeovers: usize = preferences.iter().map(|(_, n)| n.takeovers).sum();
+        let mut takeovers: usize = preferences.iter().map(|(_, n)| n.takeovers).sum();
         let targets = plan.targets.len();
         let preference_methods = plan.methods.iter().filter(|m| m.is_preference()).count();
         let ddpm_methods = plan.methods.len() - preference_methods;
         let sweep_runs = plan.sweep.len() * s.sweep_winners.len();
         let sweep_preference =
             plan.sweep.iter().filter(|(_, m)| m.is_preference()).count() * s.sweep_winners.len();
-        let ddpm_steps = preferences.len() * s.early_steps
+        let mut ddpm_steps = preferences.len() * s.early_steps
             + targets * (s.reference_steps + ddpm_methods * s.method_steps)
             + (sweep_runs - sweep_preference) * s.method_steps;
-        let preference_steps = (targets * preference_methods + sweep_preference) * s.method_steps;
+        let mut preference_steps =
+            (targets * preference_methods + sweep_preference) * s.method_steps;
         // Per target: the reference on two tasks, every method, every sweep point.
-        let evaluations = (targets * (2 + plan.methods.len()) + sweep_runs) * s.eval_runs as usize;
+        let mut evaluations =
+            (targets * (2 + plan.methods.len()) + sweep_runs) * s.eval_runs as usize;
+        // The loop: round 0 as an early policy, then per round its rollouts and retraining.
+        if let Some(l) = &plan.improvement_loop {
+            ddpm_steps += s.early_steps;
+            match l.method.is_preference() {
+                true => preference_steps += l.rounds * l.steps,
+                false => ddpm_steps += l.rounds * l.steps,
+            }
+            takeovers += l.rounds * l.rollouts;
+            evaluations += (l.rounds + 1) * s.eval_runs as usize;
+        }
         let recording_s = demos as f64 * c.expert_episode_s;
         let rollouts_s = takeovers as f64 * c.policy_episode_s;
         let training_s =

@@ -110,16 +110,14 @@ fn one_preference(
         reference: None,
     }
     .run(plan, context, observer)?;
-    let seeds = first_seed + 5_000;
-    let takeovers = takeover_rollouts(
-        plan,
-        context,
+    let rollouts = Rollouts {
+        stage: format!("takeovers-{pref}"),
         pref,
-        &early,
-        needs.takeovers,
-        seeds,
-        observer,
-    )?;
+        policy: &early,
+        count: needs.takeovers,
+        first_seed: first_seed + 5_000,
+    };
+    let takeovers = rollouts.record(plan, context, observer)?;
     Ok(PreferenceData {
         preference: pref.to_string(),
         demos,
@@ -152,26 +150,37 @@ fn record_demos(
     })
 }
 
-/// `count` recorded rollouts of the early policy on `pref` that the expert takes over when
-/// the score stalls, seeds `first_seed`, +1, ... (a stage).
-fn takeover_rollouts(
-    plan: &CheckedPlan,
-    context: &super::Context,
-    pref: &str,
-    early: &TrainedPolicy,
-    count: usize,
-    first_seed: u64,
-    observer: &mut dyn ExperimentObserver,
-) -> Result<Vec<DataEpisode>> {
-    let name = format!("takeovers-{pref}");
-    context.stages.items(&name, count, observer, |k| {
+/// Recorded rollouts of a policy that the expert takes over when the score stalls (a stage).
+pub struct Rollouts<'a> {
+    pub stage: String,
+    pub pref: &'a str,
+    pub policy: &'a TrainedPolicy,
+    pub count: usize,
+    /// Seeds `first_seed`, +1, ...
+    pub first_seed: u64,
+}
+
+impl Rollouts<'_> {
+    /// Records the rollouts (or reads back those a finished or killed run kept).
+    pub fn record(
+        &self,
+        plan: &CheckedPlan,
+        context: &super::Context,
+        observer: &mut dyn ExperimentObserver,
+    ) -> Result<Vec<DataEpisode>> {
+        (context.stages).items(&self.stage, self.count, observer, |k| {
+            self.one(plan, context, self.first_seed + k as u64)
+        })
+    }
+
+    fn one(&self, plan: &CheckedPlan, context: &super::Context, seed: u64) -> Result<DataEpisode> {
         let request = RolloutRequest {
-            checkpoint: context.out.join(&early.checkpoint),
+            checkpoint: context.out.join(&self.policy.checkpoint),
             assets: context.assets.clone(),
             garment: plan.garment.clone(),
-            preference: pref.to_string(),
+            preference: self.pref.to_string(),
             episodes: 1,
-            first_seed: first_seed + k as u64,
+            first_seed: seed,
             auto_takeover: Some(AutoTakeoverConfig {
                 stall_s: plan.settings.stall_s,
             }),
@@ -187,11 +196,11 @@ fn takeover_rollouts(
             score: rollout.score,
             takeovers: rollout.takeovers.len(),
         })
-    })
+    }
 }
 
 /// How much data of `pref` the plan's roles use: the reference's, each side's of the
-/// preference data, and the sweep's winners.
+/// preference data, the sweep's winners and the loop's demonstrations.
 fn needs(plan: &CheckedPlan, pref: &str) -> Needs {
     let s = &plan.settings;
     let sweep_max = s.sweep_winners.iter().copied().max().unwrap_or(0);
@@ -211,6 +220,11 @@ fn needs(plan: &CheckedPlan, pref: &str) -> Needs {
             need(s.preference_demos, s.preference_takeovers);
             if plan.sweep.iter().any(|(p, _)| p == pref) {
                 need(sweep_max, 0);
+            }
+            if let Some(improvement_loop) =
+                (plan.improvement_loop.as_ref()).filter(|l| l.preference == pref)
+            {
+                need(improvement_loop.demos, 0);
             }
         }
     }

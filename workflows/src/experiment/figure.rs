@@ -1,13 +1,15 @@
-//! The sample-efficiency figure: score against the number of winning demonstrations, a line per
-//! method with its standard deviation as error bars, as the paper plots it, written as a PNG.
+//! The experiment's figures, written as PNGs: sample efficiency (score against the number of
+//! winning demonstrations, a line per method with its standard deviation as error bars, as the
+//! paper plots it) and the improvement loop (score against rounds and against interventions).
 
 use std::path::Path;
 use std::sync::Once;
 
 use anyhow::{Result, anyhow};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::TargetResults;
+use super::{LoopResults, TargetResults};
 
 /// Figure size, pixels.
 const SIZE: (u32, u32) = (800, 500);
@@ -18,83 +20,170 @@ pub fn write_sample_efficiency(out: &Path, targets: &[TargetResults]) -> Result<
     let mut written = Vec::new();
     for target in targets.iter().filter(|t| !t.sweep.is_empty()) {
         let name = format!("sample-efficiency-{}.png", target.roles.winners);
-        let rgb = draw(target)?;
-        crate::png_file::write_rgb(&out.join(&name), SIZE.0, SIZE.1, &rgb)?;
+        write_figure(out, &name, |root| draw(root, target))?;
         written.push(name);
     }
     Ok(written)
 }
 
-/// The figure as RGB bytes.
-fn draw(target: &TargetResults) -> Result<Vec<u8>> {
+/// The sample-efficiency figure.
+fn draw(root: &Canvas<'_>, target: &TargetResults) -> Result<()> {
+    let plot_error = |e: DrawingAreaErrorKind<_>| anyhow!("drawing the figure: {e}");
+    let max_winners = target.sweep.iter().map(|p| p.winners).max().unwrap_or(1);
+    let mut chart = ChartBuilder::on(root)
+        .caption(
+            format!(
+                "{}: score against winning demonstrations",
+                target.roles.winners
+            ),
+            ("sans-serif", 22),
+        )
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..(max_winners as f64 * 1.08), 0f64..1.05)
+        .map_err(plot_error)?;
+    chart
+        .configure_mesh()
+        .x_desc("winning demonstrations")
+        .y_desc("step-wise score")
+        .draw()
+        .map_err(plot_error)?;
+    let mut methods: Vec<_> = target.sweep.iter().map(|p| p.method).collect();
+    methods.dedup();
+    for (k, method) in methods.into_iter().enumerate() {
+        let color = Palette99::pick(k).to_rgba();
+        let points: Vec<(f64, f64, f64)> = (target.sweep.iter())
+            .filter(|p| p.method == method)
+            .map(|p| {
+                let r = &p.evaluated.evaluation;
+                (p.winners as f64, r.score_mean, r.score_std)
+            })
+            .collect();
+        chart
+            .draw_series(LineSeries::new(
+                points.iter().map(|&(x, y, _)| (x, y)),
+                color.stroke_width(2),
+            ))
+            .map_err(plot_error)?
+            .label(method.name())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color.stroke_width(2)));
+        chart
+            .draw_series(points.iter().map(|&(x, y, std)| {
+                ErrorBar::new_vertical(
+                    x,
+                    (y - std).max(0.0),
+                    y,
+                    (y + std).min(1.0),
+                    color.filled(),
+                    8,
+                )
+            }))
+            .map_err(plot_error)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_error)?;
+    Ok(())
+}
+
+/// Writes `out/loop-W-METHOD.png`; returns its name.
+pub fn write_loop(out: &Path, results: &LoopResults) -> Result<String> {
+    let l = &results.settings;
+    let name = format!("loop-{}-{}.png", l.preference, l.method.name());
+    write_figure(out, &name, |root| draw_loop(root, results))?;
+    Ok(name)
+}
+
+/// Two panels: the held-out score of each round's policy against the round, and against the
+/// interventions made so far.
+fn draw_loop(root: &Canvas<'_>, results: &LoopResults) -> Result<()> {
+    let plot_error = |e: DrawingAreaErrorKind<_>| anyhow!("drawing the figure: {e}");
+    let l = &results.settings;
+    let titled = root
+        .titled(
+            &format!(
+                "{}: the loop with {}, score of each round's policy",
+                l.preference,
+                l.method.name()
+            ),
+            ("sans-serif", 22),
+        )
+        .map_err(plot_error)?;
+    let (left, right) = titled.split_horizontally(SIZE.0 / 2);
+    let mut interventions = 0;
+    let points: Vec<(f64, f64, f64, f64)> = (results.rounds.iter())
+        .map(|round| {
+            interventions += round.interventions();
+            let r = &round.evaluated.evaluation;
+            let round = round.round as f64;
+            (round, interventions as f64, r.score_mean, r.score_std)
+        })
+        .collect();
+    let panels = [
+        (
+            left,
+            "round",
+            points.iter().map(|p| (p.0, p.2, p.3)).collect::<Vec<_>>(),
+        ),
+        (
+            right,
+            "interventions so far",
+            points.iter().map(|p| (p.1, p.2, p.3)).collect(),
+        ),
+    ];
+    for (area, label, series) in panels {
+        let max_x = series.iter().map(|p| p.0).fold(1.0, f64::max);
+        let mut chart = ChartBuilder::on(&area)
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-0.05 * max_x..max_x * 1.08, 0f64..1.05)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_labels(series.len().max(2))
+            .x_desc(label)
+            .y_desc("step-wise score")
+            .draw()
+            .map_err(plot_error)?;
+        let color = Palette99::pick(0).to_rgba();
+        chart
+            .draw_series(LineSeries::new(
+                series.iter().map(|&(x, y, _)| (x, y)),
+                color.stroke_width(2),
+            ))
+            .map_err(plot_error)?;
+        chart
+            .draw_series(series.iter().map(|&(x, y, std)| {
+                let (low, high) = ((y - std).max(0.0), (y + std).min(1.0));
+                ErrorBar::new_vertical(x, low, y, high, color.filled(), 8)
+            }))
+            .map_err(plot_error)?;
+    }
+    Ok(())
+}
+
+/// What the figures draw on.
+type Canvas<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+
+/// Draws a figure on a white canvas of [`SIZE`] and writes it as the PNG `out/name`.
+fn write_figure(
+    out: &Path,
+    name: &str,
+    draw: impl FnOnce(&Canvas<'_>) -> Result<()>,
+) -> Result<()> {
     register_font();
     let mut rgb = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
-        let plot_error = |e: DrawingAreaErrorKind<_>| anyhow!("drawing the figure: {e}");
-        let max_winners = target.sweep.iter().map(|p| p.winners).max().unwrap_or(1);
-        let mut chart = ChartBuilder::on(&root)
-            .caption(
-                format!(
-                    "{}: score against winning demonstrations",
-                    target.roles.winners
-                ),
-                ("sans-serif", 22),
-            )
-            .margin(16)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0f64..(max_winners as f64 * 1.08), 0f64..1.05)
-            .map_err(plot_error)?;
-        chart
-            .configure_mesh()
-            .x_desc("winning demonstrations")
-            .y_desc("step-wise score")
-            .draw()
-            .map_err(plot_error)?;
-        let mut methods: Vec<_> = target.sweep.iter().map(|p| p.method).collect();
-        methods.dedup();
-        for (k, method) in methods.into_iter().enumerate() {
-            let color = Palette99::pick(k).to_rgba();
-            let points: Vec<(f64, f64, f64)> = (target.sweep.iter())
-                .filter(|p| p.method == method)
-                .map(|p| {
-                    let r = &p.evaluated.evaluation;
-                    (p.winners as f64, r.score_mean, r.score_std)
-                })
-                .collect();
-            chart
-                .draw_series(LineSeries::new(
-                    points.iter().map(|&(x, y, _)| (x, y)),
-                    color.stroke_width(2),
-                ))
-                .map_err(plot_error)?
-                .label(method.name())
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], color.stroke_width(2))
-                });
-            chart
-                .draw_series(points.iter().map(|&(x, y, std)| {
-                    ErrorBar::new_vertical(
-                        x,
-                        (y - std).max(0.0),
-                        y,
-                        (y + std).min(1.0),
-                        color.filled(),
-                        8,
-                    )
-                }))
-                .map_err(plot_error)?;
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(plot_error)?;
-        root.present().map_err(plot_error)?;
+        draw(&root)?;
+        root.present().map_err(|e| anyhow!("drawing {name}: {e}"))?;
     }
-    Ok(rgb)
+    crate::png_file::write_rgb(&out.join(name), SIZE.0, SIZE.1, &rgb)
 }
 
 /// plotters draws text with a font it is given: egui's own, already in the binary.

@@ -12,11 +12,14 @@
 //!    method (DDPM on the winners, from the reference's weights; the preference methods
 //!    against the frozen reference), `eval-W-POLICY` (the same held-out seeds for every
 //!    policy), and the sample-efficiency sweep `W-METHOD-nN` with N winning demonstrations.
-//! 4. the report: `report.md` and `results.json`, rewritten from the stages every run.
+//! 4. the improvement loop, when the plan has one (see [`improvement_loop`]): `loop-W-METHOD-rR`
+//!    for round R's policy, with its `-rollouts` and `-labels`, and `eval-W-loop-...`.
+//! 5. the report: `report.md` and `results.json`, rewritten from the stages every run.
 //!
 //! Everything lands in one ordinary crease dataset under `OUT/dataset`, checkpoints in its
 //! `checkpoints/` folder, so the window opens the experiment's episodes and policies.
 
+pub mod improvement_loop;
 pub mod plan;
 pub mod report;
 pub mod stages;
@@ -37,7 +40,8 @@ use sim::TaskLibrary;
 
 pub use calibrate::{Calibration, Estimate};
 pub use data::{DataEpisode, PreferenceData};
-pub use plan::{CheckedPlan, Plan, Roles, Scale, Settings};
+pub use improvement_loop::{LoopResults, LoopRound};
+pub use plan::{CheckedPlan, LoopSettings, Plan, Roles, Scale, Settings};
 pub use stages::{ExperimentObserver, Stages};
 pub use training::{HeldOut, TrainedPolicy};
 
@@ -67,6 +71,8 @@ pub struct Results {
     pub estimate: Estimate,
     pub data: Vec<PreferenceData>,
     pub targets: Vec<TargetResults>,
+    #[serde(default)]
+    pub improvement_loop: Option<LoopResults>,
 }
 
 /// The policies of one winners' preference and their evaluations.
@@ -137,6 +143,9 @@ pub fn run_experiment(
     let targets = (plan.targets.iter())
         .map(|roles| one_target(plan, roles, &data, &context, observer))
         .collect::<Result<Vec<_>>>()?;
+    let improvement_loop = (plan.improvement_loop.as_ref())
+        .map(|settings| run_loop(plan, settings, &data, &context, observer))
+        .transpose()?;
     let results = Results {
         garment: plan.garment.clone(),
         scale: plan.scale,
@@ -145,6 +154,7 @@ pub fn run_experiment(
         estimate,
         data,
         targets,
+        improvement_loop,
     };
     report::write(&request.out, &results)?;
     Ok(results)
@@ -189,6 +199,32 @@ fn check_same_settings(out: &Path, plan: &CheckedPlan) -> Result<()> {
 fn setting(value: &serde_json::Value, path: &str) -> String {
     let found = path.split('.').try_fold(value, |v, key| v.get(key));
     found.map_or("none".into(), |v| v.to_string())
+}
+
+/// The improvement loop on its preference's demonstrations and losers.
+fn run_loop(
+    plan: &CheckedPlan,
+    settings: &LoopSettings,
+    data: &[PreferenceData],
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<LoopResults> {
+    let of = |pref: &str| data.iter().find(|d| d.preference == pref);
+    let roles = (plan.targets.iter())
+        .find(|r| r.winners == settings.preference)
+        .expect("checked plan: the loop's preference is a target");
+    let (winners, losers) = (of(&roles.winners), of(&roles.losers));
+    let (Some(winners), Some(losers)) = (winners, losers) else {
+        bail!("no data was recorded for {}", settings.preference);
+    };
+    let demos: Vec<String> = winners.demos.iter().map(|d| d.id.clone()).collect();
+    let s = &plan.settings;
+    let losers = data::role_episodes(losers, s.preference_demos, s.preference_takeovers);
+    let start = improvement_loop::LoopData {
+        demos: &demos,
+        losers: &losers,
+    };
+    improvement_loop::run(plan, settings, start, context, observer)
 }
 
 /// The reference, every method and the sweep for one winners' preference.

@@ -23,6 +23,9 @@ pub struct Plan {
     /// The sample-efficiency sweep, if any.
     #[serde(default)]
     pub sample_efficiency: Option<SweepPlan>,
+    /// The improvement loop, if any.
+    #[serde(default, rename = "loop")]
+    pub improvement_loop: Option<LoopPlan>,
     /// Values that replace the scale's (any field of [`Settings`]).
     #[serde(default)]
     pub settings: toml::Table,
@@ -37,6 +40,37 @@ pub struct SweepPlan {
     /// Methods to sweep; default: the plan's.
     #[serde(default)]
     pub methods: Vec<String>,
+}
+
+/// The loop crease exists for: round 0 a policy on a few demonstrations, then each round its
+/// rollouts taken over by the expert, labelled by score, and a retraining from it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoopPlan {
+    /// The winners' preference the loop folds for (one of the plan's).
+    pub preference: String,
+    /// The method each round retrains with.
+    pub method: String,
+    /// Sizes that replace the scale's (see [`LoopSettings`]).
+    pub rounds: Option<usize>,
+    pub demos: Option<usize>,
+    pub rollouts: Option<usize>,
+    pub steps: Option<usize>,
+}
+
+/// The improvement loop of a checked plan, with its sizes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopSettings {
+    pub preference: String,
+    pub method: Method,
+    /// Rounds after round 0.
+    pub rounds: usize,
+    /// Scripted demonstrations round 0's policy trains on.
+    pub demos: usize,
+    /// Rollouts of the deployed policy per round.
+    pub rollouts: usize,
+    /// Training steps of each round's retraining.
+    pub steps: usize,
 }
 
 /// How big an experiment is.
@@ -177,6 +211,7 @@ pub struct CheckedPlan {
     pub targets: Vec<Roles>,
     /// (winners' preference, method) pairs of the sample-efficiency sweep.
     pub sweep: Vec<(String, Method)>,
+    pub improvement_loop: Option<LoopSettings>,
 }
 
 /// The paper's roles for one winners' preference.
@@ -235,6 +270,9 @@ impl Plan {
             }
         };
         let settings = merge_settings(self.scale, &self.settings)?;
+        let improvement_loop = (self.improvement_loop.as_ref())
+            .map(|l| l.check(self.scale, &self.preferences))
+            .transpose()?;
         Ok(CheckedPlan {
             garment: self.garment.clone(),
             scale: self.scale,
@@ -242,6 +280,43 @@ impl Plan {
             methods,
             targets,
             sweep,
+            improvement_loop,
+        })
+    }
+}
+
+impl LoopPlan {
+    /// The loop's sizes: the scale's, with the plan's in their place.
+    fn check(&self, scale: Scale, preferences: &[String]) -> Result<LoopSettings> {
+        if !preferences.contains(&self.preference) {
+            bail!(
+                "loop.preference: {} is not one of preferences",
+                self.preference
+            );
+        }
+        let method =
+            Method::parse(&self.method).with_context(|| format!("loop.method: {}", self.method))?;
+        let (rounds, demos, rollouts, steps) = match scale {
+            Scale::Smoke => (2, 2, 2, 4),
+            Scale::Cpu => (3, 10, 10, 1000),
+            Scale::Paper => (3, 10, 10, 20_000),
+        };
+        let sizes = [
+            ("rounds", self.rounds.unwrap_or(rounds)),
+            ("demos", self.demos.unwrap_or(demos)),
+            ("rollouts", self.rollouts.unwrap_or(rollouts)),
+            ("steps", self.steps.unwrap_or(steps)),
+        ];
+        if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
+            bail!("loop.{name} must be at least 1");
+        }
+        Ok(LoopSettings {
+            preference: self.preference.clone(),
+            method,
+            rounds: sizes[0].1,
+            demos: sizes[1].1,
+            rollouts: sizes[2].1,
+            steps: sizes[3].1,
         })
     }
 }
@@ -357,6 +432,18 @@ mod tests {
         );
         assert_eq!(checked.methods, [Method::Ddpm, Method::RkoNoRw]);
         assert_eq!(checked.sweep, [("pref_1".to_string(), Method::Rko)]);
+        assert_eq!(checked.improvement_loop, None);
+
+        let looped = plan(
+            r#"garment = "trousers"
+               preferences = ["pref_1"]
+               scale = "cpu"
+               loop = { preference = "pref_1", method = "kto", rounds = 5 }"#,
+        )
+        .unwrap();
+        let settings = looped.improvement_loop.unwrap();
+        assert_eq!((settings.method, settings.rounds), (Method::Kto, 5));
+        assert_eq!((settings.demos, settings.rollouts), (10, 10), "the scale's");
     }
 
     #[test]
@@ -397,5 +484,19 @@ mod tests {
             "{base}preferences = [\"pref_1\"]\nsample_efficiency = {{ preferences = [\"pref_2\"] }}"
         );
         assert!(error(&sweep).contains("pref_2 is not one of preferences"));
+        let looped = |fields: &str| {
+            error(&format!(
+                "{base}preferences = [\"pref_1\"]\nloop = {{ {fields} }}"
+            ))
+        };
+        assert!(
+            looped("preference = \"pref_3\", method = \"rko\"")
+                .contains("loop.preference: pref_3 is not one of preferences")
+        );
+        assert!(looped("preference = \"pref_1\", method = \"sft\"").contains("loop.method: sft"));
+        assert!(
+            looped("preference = \"pref_1\", method = \"rko\", rounds = 0")
+                .contains("loop.rounds must be at least 1")
+        );
     }
 }

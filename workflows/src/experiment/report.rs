@@ -1,6 +1,6 @@
 //! The experiment's report: `results.json` (everything measured) and `report.md` (tables laid
 //! out like the paper's Tables I-III, the A/B probabilities, the held-out measures behind the
-//! checkpoint choice, the sweep and the time each stage took).
+//! checkpoint choice, the sweep, the improvement loop and the time each stage took).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -10,17 +10,20 @@ use policy::loss::Method;
 
 use super::calibrate::duration;
 use super::stages::write_json;
-use super::{Evaluated, Results, TargetResults};
+use super::{Evaluated, LoopResults, Results, TargetResults};
 use crate::ab_test::{SuccessCount, probability_better};
 use crate::evaluate::SUCCESS_SCORE;
 
 /// Writes `results.json` and `report.md` into `out`.
 pub fn write(out: &Path, results: &Results) -> Result<()> {
     write_json(&out.join("results.json"), results)?;
-    let figures = super::figure::write_sample_efficiency(out, &results.targets)?;
+    let mut figures = super::figure::write_sample_efficiency(out, &results.targets)?;
+    if let Some(improvement_loop) = &results.improvement_loop {
+        figures.push(super::figure::write_loop(out, improvement_loop)?);
+    }
     let mut text = markdown(results, &stage_times(out)?);
     if !figures.is_empty() {
-        text.push_str("## Figures\n\n");
+        text.push_str("\n## Figures\n\n");
     }
     for figure in figures {
         text.push_str(&format!("![{figure}]({figure})\n\n"));
@@ -57,6 +60,9 @@ pub fn markdown(results: &Results, stage_times: &[(String, f64)]) -> String {
     ab_tables(&mut md, &results.targets);
     held_out_table(&mut md, &results.targets);
     sweep_table(&mut md, &results.targets);
+    if let Some(improvement_loop) = &results.improvement_loop {
+        loop_table(&mut md, improvement_loop);
+    }
     let total: f64 = stage_times.iter().map(|(_, t)| t).sum();
     let _ = writeln!(
         md,
@@ -243,6 +249,49 @@ fn sweep_table(md: &mut String, targets: &[TargetResults]) {
                 r.success_rate
             );
         }
+    }
+    md.push('\n');
+}
+
+/// The improvement loop: a row per round.
+fn loop_table(md: &mut String, results: &LoopResults) {
+    let l = &results.settings;
+    let _ = writeln!(
+        md,
+        "## The improvement loop ({}, {})\n\n\
+         Round 0: DDPM on {} demonstrations; each round: {} rollouts of the deployed policy \
+         with the expert taking over when it stalls, a rollout labelled win when the policy \
+         reached a score of at least {SUCCESS_SCORE} with no takeover, then {} steps of {} \
+         from the deployed policy on everything so far. A rollout's score includes what the \
+         expert did after taking over.\n\n\
+         | round | rollouts: mean score (wins) | interventions | held-out score | success |\n\
+         |---|---|---|---|---|",
+        l.preference,
+        l.method.name(),
+        l.demos,
+        l.rollouts,
+        l.steps,
+        l.method.name(),
+    );
+    for round in &results.rounds {
+        let rollouts = match round.rollouts.len() {
+            0 => "-".to_string(),
+            n => format!(
+                "{:.2} ({} of {n})",
+                round.rollouts.iter().map(|r| r.score).sum::<f64>() / n as f64,
+                round.wins
+            ),
+        };
+        let r = &round.evaluated.evaluation;
+        let _ = writeln!(
+            md,
+            "| {} | {rollouts} | {} | {:.2} +- {:.2} | {:.2} |",
+            round.round,
+            round.interventions(),
+            r.score_mean,
+            r.score_std,
+            r.success_rate
+        );
     }
     md.push('\n');
 }

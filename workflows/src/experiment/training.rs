@@ -130,6 +130,7 @@ impl TrainStage {
             batch: settings.batch,
             lr: Some(self.lr),
             beta: None,
+            ddpm_weight: 0.0,
             eval_every: settings.eval_every,
             out,
             resume,

@@ -443,6 +443,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         batch: tab.batch,
         lr: None,
         beta: None,
+        ddpm_weight: 0.0,
         eval_every: (tab.steps / 10).clamp(1, 500),
         out,
         resume: false,
