@@ -1,11 +1,11 @@
 //! The loop crease exists for, measured in the simulator: round 0 is a DDPM policy on a few
 //! demonstrations of the winners' preference; each later round rolls the deployed policy out
 //! with the expert taking over when it stalls, labels every rollout (see [`policy_won`]),
-//! retrains from the deployed policy with
-//! the loop's method on everything gathered so far, and evaluates the result on the held-out
-//! seeds. Training reads the rollouts as `crease train` does: the expert's takeover segments are
-//! winners, a losing rollout's policy segments losers; a preference method also gets the plan's
-//! losers (the other preference's demonstrations, labelled `lose`), as a lab has them.
+//! retrains from the deployed policy with the loop's method on everything gathered so far, and
+//! evaluates the result on the held-out seeds. Training reads the rollouts as `crease train`
+//! does: the expert's takeover segments are winners, a losing rollout's policy segments losers;
+//! a preference method also gets the plan's losers (the other preference's data, labelled
+//! `lose`), as a lab has them.
 
 use anyhow::Result;
 use policy::loss::Method;
