@@ -65,7 +65,8 @@ pub fn run(
     let name = |round: usize| format!("loop-{pref}-{}-r{round}", settings.method.name());
     let mut episodes: Vec<String> = data.demos.iter().take(settings.demos).cloned().collect();
     let mut deployed = TrainStage {
-        name: name(0),
+        // Round 0 is DDPM whatever the method: loops of every method share it.
+        name: format!("loop-{pref}-r0"),
         method: Method::Ddpm,
         pref: pref.to_string(),
         episodes: episodes.clone(),

@@ -12,8 +12,9 @@
 //!    method (DDPM on the winners, from the reference's weights; the preference methods
 //!    against the frozen reference), `eval-W-POLICY` (the same held-out seeds for every
 //!    policy), and the sample-efficiency sweep `W-METHOD-nN` with N winning demonstrations.
-//! 4. the improvement loop, when the plan has one (see [`improvement_loop`]): `loop-W-METHOD-rR`
-//!    for round R's policy, with its `-rollouts` and `-labels`, and `eval-W-loop-...`.
+//! 4. the improvement loop, when the plan has one (see [`improvement_loop`]): `loop-W-r0` (round
+//!    0, shared by loops of every method), then `loop-W-METHOD-rR` for round R's policy, with its
+//!    `-rollouts` and `-labels`, and `eval-W-loop-...`.
 //! 5. the report: `report.md` and `results.json`, rewritten from the stages every run.
 //!
 //! Everything lands in one ordinary crease dataset under `OUT/dataset`, checkpoints in its
@@ -214,9 +215,10 @@ fn run_loop(
         .find(|r| r.winners == settings.preference)
         .expect("checked plan: the loop's preference is a target");
     let (winners, losers) = (of(&roles.winners), of(&roles.losers));
-    let (Some(winners), Some(losers)) = (winners, losers) else {
-        bail!("no data was recorded for {}", settings.preference);
-    };
+    let (winners, losers) = (
+        winners.expect("data was recorded for every role"),
+        losers.expect("data was recorded for every role"),
+    );
     let demos: Vec<String> = winners.demos.iter().map(|d| d.id.clone()).collect();
     let s = &plan.settings;
     let losers = data::role_episodes(losers, s.preference_demos, s.preference_takeovers);
