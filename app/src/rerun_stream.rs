@@ -8,6 +8,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use re_sdk_types::archetypes::{EncodedImage, Image, LineStrips3D, Points3D, Scalars, TextLog};
+use re_sdk_types::components::Color;
 use recorder::{ControlSource, EpisodeReader};
 use rig::{ArmSide, CameraFrame, FramePixels, RigCommand, RigState};
 
@@ -23,17 +25,17 @@ pub fn default_viewer() -> SocketAddr {
 const TIMELINE: &str = "rig_time";
 
 /// Arm colours in the viewer, as in the window (left blue, right orange), at opacity `alpha`.
-fn arm_color(side: ArmSide, alpha: u8) -> rerun::Color {
+fn arm_color(side: ArmSide, alpha: u8) -> Color {
     let [r, g, b] = match side {
         ArmSide::Left => [80, 160, 255],
         ArmSide::Right => [255, 150, 60],
     };
-    rerun::Color::from_unmultiplied_rgba(r, g, b, alpha)
+    Color::from_unmultiplied_rgba(r, g, b, alpha)
 }
 
 /// A recording stream into a viewer or a file, with the rig's vocabulary.
 pub struct RigStream {
-    rec: rerun::RecordingStream,
+    rec: re_sdk::RecordingStream,
     /// Who commanded at the last logged tick, so only changes become log lines.
     last_control: Option<ControlSource>,
 }
@@ -51,7 +53,7 @@ impl RigStream {
         if !crate::rerun_viewer::listening(address) {
             bail!("no Rerun viewer listens on {address}");
         }
-        let rec = rerun::RecordingStreamBuilder::new("crease")
+        let rec = re_sdk::RecordingStreamBuilder::new("crease")
             .recording_name(name)
             .connect_grpc_opts(format!("rerun+http://{address}/proxy"))
             .context("connecting to the Rerun viewer")?;
@@ -63,7 +65,7 @@ impl RigStream {
 
     /// Writes an `.rrd` file instead (`rerun FILE` opens it).
     pub fn to_file(name: &str, path: &Path) -> Result<Self> {
-        let rec = rerun::RecordingStreamBuilder::new("crease")
+        let rec = re_sdk::RecordingStreamBuilder::new("crease")
             .recording_name(name)
             .save(path)
             .with_context(|| format!("creating {}", path.display()))?;
@@ -93,20 +95,18 @@ impl RigStream {
             let color = arm_color(side, 255);
             self.rec.log(
                 format!("rig/{side}/effector"),
-                &rerun::Points3D::new([position(arm.pose.position)])
+                &Points3D::new([position(arm.pose.position)])
                     .with_radii([0.012])
                     .with_colors([color]),
             )?;
             self.rec.log(
                 format!("rig/{side}/target"),
-                &rerun::Points3D::new([position(target.target.position)])
+                &Points3D::new([position(target.target.position)])
                     .with_radii([0.02])
                     .with_colors([arm_color(side, 120)]),
             )?;
-            self.rec.log(
-                format!("gripper/{side}"),
-                &rerun::Scalars::single(arm.gripper),
-            )?;
+            self.rec
+                .log(format!("gripper/{side}"), &Scalars::single(arm.gripper))?;
             if !chunk.is_empty() {
                 let path: Vec<[f32; 3]> = chunk
                     .iter()
@@ -114,14 +114,14 @@ impl RigStream {
                     .collect();
                 self.rec.log(
                     format!("policy/chunk/{side}"),
-                    &rerun::LineStrips3D::new([path]).with_colors([color]),
+                    &LineStrips3D::new([path]).with_colors([color]),
                 )?;
             }
         }
         if self.last_control != Some(control) {
             self.rec.log(
                 "control",
-                &rerun::TextLog::new(format!("{} in control", control.as_str())),
+                &TextLog::new(format!("{} in control", control.as_str())),
             )?;
             self.last_control = Some(control);
         }
@@ -135,12 +135,11 @@ impl RigStream {
         match &frame.pixels {
             FramePixels::Rgb8(rgb) => self.rec.log(
                 entity,
-                &rerun::Image::from_rgb24(rgb.clone(), [frame.width, frame.height]),
+                &Image::from_rgb24(rgb.clone(), [frame.width, frame.height]),
             )?,
-            FramePixels::Jpeg(jpeg) => self.rec.log(
-                entity,
-                &rerun::EncodedImage::from_file_contents(jpeg.clone()),
-            )?,
+            FramePixels::Jpeg(jpeg) => self
+                .rec
+                .log(entity, &EncodedImage::from_file_contents(jpeg.clone()))?,
         }
         Ok(())
     }
@@ -148,7 +147,7 @@ impl RigStream {
     /// A note on the timeline (a takeover boundary, an episode log line).
     pub fn log_text(&self, time_ns: u64, entity: &str, text: &str) -> Result<()> {
         self.at(time_ns);
-        self.rec.log(entity, &rerun::TextLog::new(text))?;
+        self.rec.log(entity, &TextLog::new(text))?;
         Ok(())
     }
 
@@ -180,7 +179,7 @@ pub fn log_episode(
             .set_duration_secs(TIMELINE, frame.capture_ns as f64 * 1e-9);
         stream.rec.log(
             format!("camera/{}", frame.camera),
-            &rerun::EncodedImage::from_file_contents(frame.jpeg.clone()),
+            &EncodedImage::from_file_contents(frame.jpeg.clone()),
         )?;
         if k % 100 == 0 {
             progress(k as f64 / total);

@@ -94,7 +94,7 @@ fn start(executable: &Path, address: SocketAddr) -> Result<()> {
 
 /// Refuses a viewer missing or of another minor version than the SDK's, saying what to install.
 fn check_version(executable: &Path) -> Result<()> {
-    let sdk = rerun::build_info().version;
+    let sdk = re_sdk::build_info().version;
     let install = format!(
         "`bash scripts/setup` installs the matching viewer into .venv, or `pip install \
          rerun-sdk=={sdk}`; `{VIEWER_ENV}=PATH` names another executable"
@@ -171,7 +171,7 @@ mod tests {
     #[test]
     fn a_viewer_that_fails_to_start_is_reported_with_its_log() {
         let dir = tempfile::tempdir().unwrap();
-        let version = rerun::build_info().version.to_string();
+        let version = re_sdk::build_info().version.to_string();
         let viewer = script(dir.path(), &version, "echo 'no display' >&2; exit 3");
         let text = format!("{:#}", start(&viewer, free_address()).unwrap_err());
         assert!(text.contains("exited at start") && text.contains("crease-rerun-viewer-"));
@@ -179,7 +179,7 @@ mod tests {
 
     #[test]
     fn setup_installs_the_viewer_of_the_sdk_version_crease_links() {
-        let sdk = rerun::build_info().version.to_string();
+        let sdk = re_sdk::build_info().version.to_string();
         let setup = include_str!("../../scripts/setup");
         assert!(
             setup.contains(&format!("rerun_version=\"{sdk}\"")),
