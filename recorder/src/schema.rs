@@ -2,16 +2,15 @@
 
 use std::borrow::Cow;
 
-/// crease's own Protobuf messages, generated from `proto/crease.proto`.
+/// crease's own Protobuf messages, generated from `proto/crease.proto` by `proto/generate`.
 pub mod proto {
     #![allow(missing_docs, clippy::all)]
-    include!(concat!(env!("OUT_DIR"), "/crease.rs"));
+    include!("../proto/crease.rs");
 }
 
 /// The FileDescriptorSet of `proto/crease.proto` with its imports, embedded as the schema of every
 /// channel that carries a crease message.
-pub const CREASE_DESCRIPTORS: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/crease_descriptors.bin"));
+pub const CREASE_DESCRIPTORS: &[u8] = include_bytes!("../proto/crease.descriptors.bin");
 
 /// Topic names, shared by the writer, the reader and the tests.
 pub mod topic {
@@ -126,6 +125,22 @@ mod tests {
                 "{wanted} missing from {names:?}"
             );
         }
+    }
+
+    #[test]
+    fn checked_in_messages_were_generated_from_the_current_schema() {
+        let schema = include_bytes!("../proto/crease.proto");
+        let hash = schema
+            .iter()
+            .fold(0xcbf2_9ce4_8422_2325_u64, |hash, &byte| {
+                (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3)
+            });
+        let header = format!("// Generated from proto/crease.proto (FNV-1a {hash:016x})");
+        assert!(
+            include_str!("../proto/crease.rs").starts_with(&header),
+            "recorder/proto/crease.proto changed after crease.rs was generated from it: run \
+             `cargo run --manifest-path recorder/proto/generate/Cargo.toml`"
+        );
     }
 
     #[test]
