@@ -11,6 +11,7 @@ use std::error::Error;
 use std::path::Path;
 
 use prost::Message;
+use prost_build::Module;
 
 fn main() -> Result<(), Box<dyn Error>> {
     let proto_dir = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -22,13 +23,15 @@ fn main() -> Result<(), Box<dyn Error>> {
         descriptors.encode_to_vec(),
     )?;
 
-    let generated_dir = std::env::temp_dir().join(format!("generate-proto-{}", std::process::id()));
-    std::fs::create_dir_all(&generated_dir)?;
-    prost_build::Config::new()
-        .out_dir(&generated_dir)
-        .compile_fds(descriptors)?;
-    let code = std::fs::read_to_string(generated_dir.join("crease.rs"))?;
-    std::fs::remove_dir_all(&generated_dir)?;
+    let requests = descriptors
+        .file
+        .into_iter()
+        .map(|file| (Module::from_protobuf_package_name(file.package()), file))
+        .collect();
+    let mut modules = prost_build::Config::new().generate(requests)?;
+    let code = modules
+        .remove(&Module::from_protobuf_package_name("crease"))
+        .ok_or("crease.proto generated no `crease` module")?;
 
     let schema = std::fs::read(proto_dir.join("crease.proto"))?;
     let header = format!(
