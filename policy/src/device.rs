@@ -49,8 +49,10 @@ fn torch_threads(cores: usize, reserved: usize, requested: Option<&str>) -> usiz
 /// with glibc's defaults each block over the mmap threshold went back to the kernel and came
 /// back as fresh pages, zeroed on first touch: 12.8% of a `paper` training run's samples were
 /// kernel time. With these settings the bench's DDPM throughput rose 12 to 27% and RKO's 6 to
-/// 11% (three alternating pairs). The process keeps its peak heap instead. Returns whether the
-/// allocator took the settings (only glibc has them).
+/// 11% (three alternating pairs, training on the main thread). The process keeps its peak heap
+/// instead. On other threads (the window's training) a block too large for the thread's heap
+/// still gets a heap of its own, which glibc unmaps when the block is freed, whatever the
+/// settings. Returns whether the allocator took the settings (only glibc has them).
 pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes the allocator's thresholds; any value is valid.
@@ -119,8 +121,26 @@ mod tests {
         assert_eq!(torch_threads(8, 1, Some("many")), 7);
     }
 
+    /// Set in the process that [`freed_large_blocks_are_reused_without_fresh_pages`] starts.
+    const FRESH_PROCESS: &str = "CREASE_TEST_FRESH_PROCESS";
+
     #[test]
     fn freed_large_blocks_are_reused_without_fresh_pages() {
+        // A test thread may get the arena of a test that has ended, whose heap a large block
+        // does not fit: glibc then maps a heap for it and unmaps the heap when it is freed,
+        // whatever the settings. A process of its own gives the check a fresh arena.
+        if std::env::var_os(FRESH_PROCESS).is_none() {
+            let name = "device::tests::freed_large_blocks_are_reused_without_fresh_pages";
+            let run = std::process::Command::new(std::env::current_exe().unwrap())
+                .args(["--exact", name, "--test-threads=1"])
+                .env(FRESH_PROCESS, "1")
+                .output()
+                .unwrap();
+            let output = String::from_utf8_lossy(&run.stdout);
+            assert!(run.status.success(), "in a fresh process: {output}");
+            assert!(output.contains("1 passed"), "in a fresh process: {output}");
+            return;
+        }
         assert!(keep_freed_memory(), "glibc takes the settings");
         // Over glibc's largest automatic mmap threshold (32 MiB), so that its defaults would
         // map and unmap the block every time, and under a thread arena's heap size (64 MiB),
