@@ -332,6 +332,30 @@ impl CreaseApp {
         }
     }
 
+    /// Closing the window while a run trains stops the run and closes once it has written and
+    /// registered its last checkpoint (see [`RetrainTab::stop_for_close`]).
+    fn close_after_training(&mut self, ctx: &egui::Context) {
+        if ctx.input(|i| i.viewport().close_requested()) && self.retrain.stop_for_close() {
+            ctx.send_viewport_cmd(egui::ViewportCommand::CancelClose);
+        }
+        match self.retrain.waiting_to_close() {
+            Some(true) => {
+                egui::Modal::new(egui::Id::unique("closing")).show(ctx, |ui| {
+                    ui.horizontal(|ui| {
+                        ui.spinner();
+                        ui.label(
+                            "Closing: training stops after this step and writes its last \
+                             checkpoint.",
+                        );
+                    });
+                });
+                ctx.request_repaint_after(Duration::from_millis(100));
+            }
+            Some(false) => ctx.send_viewport_cmd(egui::ViewportCommand::Close),
+            None => {}
+        }
+    }
+
     fn screenshot_and_exit(&mut self, ctx: &egui::Context) {
         if let Some(after) = self.args.exit_after
             && self.started.elapsed().as_secs_f64() >= after
@@ -414,6 +438,7 @@ impl eframe::App for CreaseApp {
             ctx.request_repaint();
         }
         self.screenshot_and_exit(&ctx);
+        self.close_after_training(&ctx);
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {

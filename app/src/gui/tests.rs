@@ -838,6 +838,53 @@ fn the_checkpoint_folder_defaults_to_one_inside_the_dataset() {
     );
 }
 
+#[test]
+fn closing_the_window_while_training_stops_the_run_and_keeps_its_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("dataset");
+    let demo = record_demonstrations(&dataset, 1).remove(0);
+    let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
+    catalog
+        .label(&demo, "pref_1", LabelOutcome::Win, "test")
+        .unwrap();
+    let mut harness = window(&dataset, Tab::Retrain);
+    harness.state_mut().retrain.steps = 100_000;
+    harness.state_mut().retrain.batch = 2;
+    harness.get_by_label("Start training").click();
+    step_until_within(&mut harness, 120.0, "training takes a step", |app| {
+        app.retrain.steps_taken().is_some()
+    });
+
+    let close_commands = |harness: &Harness<'_, CreaseApp>| {
+        let output = &harness.output().viewport_output[&egui::ViewportId::ROOT];
+        let is = |wanted: &egui::ViewportCommand| {
+            output.commands.iter().filter(|c| *c == wanted).count()
+        };
+        (
+            is(&egui::ViewportCommand::CancelClose),
+            is(&egui::ViewportCommand::Close),
+        )
+    };
+    let root = egui::ViewportId::ROOT;
+    let viewport = harness.input_mut().viewports.get_mut(&root).unwrap();
+    viewport.events.push(egui::ViewportEvent::Close);
+    harness.step();
+    assert_eq!(close_commands(&harness), (1, 0), "the window stays open");
+    wait_for_label(&mut harness, "training stops after this step", 5);
+    let best = wait_for_training(&mut harness);
+    harness.step();
+    assert_eq!(close_commands(&harness), (0, 1), "then it closes");
+
+    let last = best.with_file_name(policy::train::LAST);
+    let steps = policy::checkpoint::read_info(&last).unwrap().training.step;
+    assert!(steps < 100_000, "the run stopped early, at step {steps}");
+    let listed = workflows::checkpoints::read_indexes_under(&dataset.join("checkpoints")).unwrap();
+    assert!(
+        listed.iter().any(|entry| entry.path == last),
+        "the stopped run's last checkpoint is listed: {listed:?}"
+    );
+}
+
 /// Two fake Lite6 controllers on loopback and a rig file for them in `dir`.
 fn fake_arms(dir: &Path) -> (rig::PerArm<lite6::fake::FakeController>, std::path::PathBuf) {
     let (fakes, text) = lite6::fake::loopback_pair(Duration::from_millis(300)).unwrap();

@@ -77,6 +77,8 @@ pub struct RetrainTab {
     /// The checkpoint the last run started from, if any: the comparison's baseline when no
     /// policy is deployed.
     started_from: Option<PathBuf>,
+    /// The window was asked to close while a run trained: it closes once the run has stopped.
+    closing: bool,
     pub error: Option<String>,
 }
 
@@ -98,12 +100,44 @@ impl Default for RetrainTab {
             compare_runs: compare::DEFAULT_RUNS,
             side_by_side: None,
             started_from: None,
+            closing: false,
             error: None,
         }
     }
 }
 
 impl RetrainTab {
+    /// Asks a training run that has taken steps to stop because the window is closing, and
+    /// returns whether the window must wait for it: the run writes `last` after its current
+    /// step and registers its checkpoints in the catalog, which a run killed with the process
+    /// would not. A run still reading its data has nothing to keep and holds nothing up.
+    pub fn stop_for_close(&mut self) -> bool {
+        let Some(job) = &self.job else {
+            return false;
+        };
+        let state = job.state();
+        if state.outcome.is_some() || state.latest.is_none() {
+            return false;
+        }
+        drop(state);
+        job.stop.store(true, Ordering::Relaxed);
+        self.closing = true;
+        true
+    }
+
+    /// Whether the window is closing and waits for a stopped run: `Some(true)` while it
+    /// runs, `Some(false)` once it has ended (close now), `None` if the window is not closing.
+    pub fn waiting_to_close(&self) -> Option<bool> {
+        self.closing
+            .then(|| self.job.as_ref().is_some_and(|job| !job.finished()))
+    }
+
+    /// Steps the current training run has taken, if it has taken any.
+    #[cfg(test)]
+    pub fn steps_taken(&self) -> Option<usize> {
+        self.job.as_ref()?.state().latest.map(|p| p.step)
+    }
+
     /// How the last training run ended: its best checkpoint, or what went wrong; `None` while
     /// it runs or before the first.
     #[cfg(test)]
