@@ -55,6 +55,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         runs: args.runs,
         first_seed: args.seed,
         precision: args.precision,
+        stop: None,
     };
     let report = evaluate(&plan, &mut |run| {
         bar.set_message(format!("last score {:.2}", run.score));

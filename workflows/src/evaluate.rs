@@ -8,6 +8,7 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
@@ -32,6 +33,8 @@ pub struct EvalPlan<'a> {
     pub runs: u64,
     pub first_seed: u64,
     pub precision: Precision,
+    /// Set from another thread to fail before the next run.
+    pub stop: Option<&'a AtomicBool>,
 }
 
 /// One evaluation episode.
@@ -76,7 +79,8 @@ pub const SUCCESS_SCORE: f64 = 0.75;
 pub const FIRST_SEED: u64 = 1_000_000;
 
 /// Rolls the plan's checkpoint out `runs` times on its task (seeds `first_seed`, +1, ...) and
-/// scores every run; `on_run` sees each as it ends.
+/// scores every run; `on_run` sees each as it ends. Fails before the next run once the plan's
+/// `stop` is set.
 pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report> {
     let EvalPlan {
         checkpoint: checkpoint_dir,
@@ -99,6 +103,9 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
     let policy = Arc::new(Mutex::new(SteppedPolicy::new(SteppedExecutor::new(policy))));
     let runs: Vec<Run> = (0..runs)
         .map(|k| {
+            if plan.stop.is_some_and(|stop| stop.load(Ordering::Relaxed)) {
+                bail!("stopped after {k} of {runs} runs");
+            }
             let run = rollout(&policy, &task, first_seed + k, image_size, &mut |_, _| {})?;
             on_run(&run);
             Ok(run)
@@ -217,5 +224,37 @@ impl Report {
             success_rate: self.success_rate,
             precision: self.precision.name().into(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::tests::{Quiet, one_winner};
+
+    #[test]
+    fn a_stop_ends_the_evaluation_before_its_next_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let request = one_winner(dir.path());
+        let trained = crate::train::train_dataset(&request, None, &mut Quiet).unwrap();
+        let stop = AtomicBool::new(false);
+        let plan = EvalPlan {
+            checkpoint: &trained.last,
+            assets: None,
+            garment: "trousers",
+            pref: "pref_1",
+            runs: 3,
+            first_seed: FIRST_SEED,
+            precision: Precision::F32,
+            stop: Some(&stop),
+        };
+        let mut ended = 0;
+        let error = evaluate(&plan, &mut |_| {
+            ended += 1;
+            stop.store(true, Ordering::Relaxed);
+        })
+        .unwrap_err();
+        assert_eq!(format!("{error:#}"), "stopped after 1 of 3 runs");
+        assert_eq!(ended, 1);
     }
 }

@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -82,7 +82,7 @@ pub trait TrainObserver {
 /// Trains as `request` says: reads the catalog's winners and losers for the preference, holds
 /// out a validation split, trains, and registers `last` and `best` in the catalog (and the
 /// index exported from it). `observer` hears of every phase and step; `stop` ends the run
-/// early with `last` written.
+/// early with `last` written, or with an error while it still reads the data.
 pub fn train_dataset(
     request: &TrainRequest,
     stop: Option<Arc<AtomicBool>>,
@@ -127,11 +127,10 @@ pub fn train_dataset(
     let preset = PolicyConfig::preset(&request.preset)?;
     let mut episodes = load_episodes(
         &dataset,
-        request.garment.as_deref(),
-        request.episodes.as_deref(),
-        &request.pref,
+        request,
         base_config.as_ref().unwrap_or(&preset),
         base_config.is_none(),
+        stop.as_deref(),
         observer,
     )?;
     let config = match &base_config {
@@ -424,16 +423,21 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
     Ok(counts)
 }
 
-/// Reads winners and losers of `pref` from the catalog, resampled to the policy rate.
+/// Reads the request's winners and losers from the catalog, resampled to the policy rate;
+/// fails between two episodes once `stop` is set.
 fn load_episodes(
     dataset: &Dataset,
-    garment: Option<&str>,
-    only: Option<&[String]>,
-    pref: &str,
+    request: &TrainRequest,
     config: &PolicyConfig,
     fitting: bool,
+    stop: Option<&AtomicBool>,
     observer: &mut dyn TrainObserver,
 ) -> Result<Vec<LoadedEpisode>> {
+    let (garment, only, pref) = (
+        request.garment.as_deref(),
+        request.episodes.as_deref(),
+        request.pref.as_str(),
+    );
     let mut rows = episodes_for(dataset.catalog(), garment, pref)?;
     if let Some(only) = only {
         if let Some(missing) = only
@@ -451,6 +455,9 @@ fn load_episodes(
     let total = rows.len();
     let mut episodes = Vec::new();
     for (done, (row, outcome)) in rows.into_iter().enumerate() {
+        if stop.is_some_and(|stop| stop.load(Ordering::Relaxed)) {
+            bail!("stopped while reading the data ({done} of {total} episodes), before any step");
+        }
         observer.decoding(done, total);
         let Some(outcome) = outcome else {
             continue;
@@ -672,8 +679,70 @@ fn training_data(id: &DataId, role: DataRole) -> TrainingData {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// Ignores what a run tells.
+    pub(crate) struct Quiet;
+
+    impl TrainObserver for Quiet {
+        fn phase(&mut self, _: &str) {}
+        fn decoding(&mut self, _: usize, _: usize) {}
+        fn step(&mut self, _: &Progress) {}
+    }
+
+    /// A dataset in `dir` with one trousers/pref_1 demonstration labelled a win (16x16
+    /// cameras), and a one-step DDPM request on it into `dir/run`.
+    pub(crate) fn one_winner(dir: &std::path::Path) -> TrainRequest {
+        let dataset = dir.join("dataset");
+        let mut opened = Dataset::create_or_open(&dataset).unwrap();
+        let task = sim::TaskLibrary::load_default().unwrap();
+        let record = crate::record::RecordRequest {
+            task: task.task("trousers", "pref_1").unwrap(),
+            first_seed: 0,
+            episodes: 1,
+            options: sim::SimOptions::with_image_size(16),
+        };
+        let recorded =
+            crate::record::record_expert_episodes(&mut opened, &record, &mut |_| {}).unwrap();
+        let catalog = opened.catalog();
+        catalog
+            .label(&recorded[0].id, "pref_1", LabelOutcome::Win, "test")
+            .unwrap();
+        TrainRequest {
+            dataset,
+            method: Method::Ddpm,
+            pref: "pref_1".into(),
+            garment: None,
+            episodes: None,
+            reference: None,
+            init: None,
+            preset: "lite".into(),
+            steps: 1,
+            batch: 2,
+            lr: None,
+            beta: None,
+            ddpm_weight: 0.0,
+            eval_every: 1,
+            out: dir.join("run"),
+            resume: false,
+            seed: 0,
+            precision: Precision::F32,
+        }
+    }
+
+    #[test]
+    fn a_stop_set_while_the_data_is_read_ends_the_run_before_any_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let request = one_winner(dir.path());
+        let stop = Arc::new(AtomicBool::new(true));
+        let error = train_dataset(&request, Some(stop), &mut Quiet).unwrap_err();
+        assert_eq!(
+            format!("{error:#}"),
+            "stopped while reading the data (0 of 1 episodes), before any step"
+        );
+        assert!(!request.out.join(train::LAST).exists());
+    }
 
     #[test]
     fn policy_segments_are_the_stretches_between_takeovers() {

@@ -51,6 +51,8 @@ pub struct CreaseApp {
     screenshot: Option<ScreenshotState>,
     /// Whether the key help (`?`) is open.
     key_help: bool,
+    /// The window was asked to close and waits for its worker threads.
+    pub(super) closing: bool,
 }
 
 struct ScreenshotState {
@@ -114,6 +116,7 @@ impl CreaseApp {
             args,
             started: Instant::now(),
             key_help: false,
+            closing: false,
             screenshot,
         }
     }
@@ -332,28 +335,37 @@ impl CreaseApp {
         }
     }
 
-    /// Closing the window while a run trains stops the run and closes once it has written and
-    /// registered its last checkpoint (see [`RetrainTab::stop_for_close`]).
-    fn close_after_training(&mut self, ctx: &egui::Context) {
-        if ctx.input(|i| i.viewport().close_requested()) && self.retrain.stop_for_close() {
+    /// Closing the window while a worker thread computes stops what can stop and closes once
+    /// none computes: libtorch torn down at exit under a computing thread crashes the process
+    /// (a segfault, closing during a `paper` run's first step), and a training run killed with
+    /// it loses its steps since the last checkpoint and its place in the catalog.
+    fn close_when_workers_end(&mut self, ctx: &egui::Context) {
+        let mut busy = self.retrain.busy_with();
+        if self.operate.is_loading() {
+            busy.push("the checkpoint being loaded is read");
+        }
+        if ctx.input(|i| i.viewport().close_requested()) && !busy.is_empty() {
+            self.retrain.stop_for_close();
+            self.closing = true;
             ctx.send_viewport_cmd(egui::ViewportCommand::CancelClose);
         }
-        match self.retrain.waiting_to_close() {
-            Some(true) => {
-                egui::Modal::new(egui::Id::unique("closing")).show(ctx, |ui| {
-                    ui.horizontal(|ui| {
-                        ui.spinner();
-                        ui.label(
-                            "Closing: training stops after this step and writes its last \
-                             checkpoint.",
-                        );
-                    });
-                });
-                ctx.request_repaint_after(Duration::from_millis(100));
-            }
-            Some(false) => ctx.send_viewport_cmd(egui::ViewportCommand::Close),
-            None => {}
+        if !self.closing {
+            return;
         }
+        if busy.is_empty() {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+            return;
+        }
+        egui::Modal::new(egui::Id::unique("closing")).show(ctx, |ui| {
+            ui.horizontal(|ui| {
+                ui.spinner();
+                ui.label(RichText::new("Closing once").strong());
+            });
+            for what in busy {
+                ui.label(what);
+            }
+        });
+        ctx.request_repaint_after(Duration::from_millis(100));
     }
 
     fn screenshot_and_exit(&mut self, ctx: &egui::Context) {
@@ -438,7 +450,7 @@ impl eframe::App for CreaseApp {
             ctx.request_repaint();
         }
         self.screenshot_and_exit(&ctx);
-        self.close_after_training(&ctx);
+        self.close_when_workers_end(&ctx);
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {

@@ -41,6 +41,11 @@ pub struct OperateTab {
 }
 
 impl OperateTab {
+    /// Whether a checkpoint is being loaded on a worker thread.
+    pub fn is_loading(&self) -> bool {
+        self.loading.is_some()
+    }
+
     /// The checkpoints of the folder and its run folders, re-read once a second.
     fn entries(&mut self) -> Result<Vec<IndexEntry>, String> {
         let stale = self
@@ -288,6 +293,10 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
     };
     let name = name.clone();
     app.operate.loading = None;
+    if app.closing {
+        // A rollout or deployment asked for before the close is not started after it.
+        return;
+    }
     match loaded {
         Ok((policy, Purpose::Rollout)) => {
             // A simulated episode that has ended (the time limit ran out while the operator

@@ -870,10 +870,14 @@ fn closing_the_window_while_training_stops_the_run_and_keeps_its_last_checkpoint
     viewport.events.push(egui::ViewportEvent::Close);
     harness.step();
     assert_eq!(close_commands(&harness), (1, 0), "the window stays open");
-    wait_for_label(&mut harness, "training stops after this step", 5);
+    wait_for_label(&mut harness, "training stops after its current step", 5);
     let best = wait_for_training(&mut harness);
-    harness.step();
-    assert_eq!(close_commands(&harness), (0, 1), "then it closes");
+    // Then it closes, once the step-time measurement (if one runs) has ended too.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while close_commands(&harness) != (0, 1) {
+        assert!(Instant::now() < deadline, "the window did not close");
+        harness.step();
+    }
 
     let last = best.with_file_name(policy::train::LAST);
     let steps = policy::checkpoint::read_info(&last).unwrap().training.step;

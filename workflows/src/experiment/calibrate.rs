@@ -123,6 +123,7 @@ fn measure(
             runs: 1,
             first_seed: FIRST_SEED,
             precision: Precision::F32,
+            stop: None,
         },
         &mut |_| {},
     )?;

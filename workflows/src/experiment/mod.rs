@@ -365,6 +365,7 @@ fn evaluate_stage(
             runs,
             first_seed: FIRST_SEED,
             precision: Precision::F32,
+            stop: None,
         };
         let mut done = 0;
         evaluate(&eval, &mut |_| {

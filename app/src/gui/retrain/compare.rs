@@ -4,6 +4,7 @@
 //! Bayesian A/B test of the paper's evaluation).
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use eframe::egui::{self, Color32, RichText};
@@ -40,6 +41,8 @@ pub struct SideBySide {
     /// The new checkpoint.
     pub candidate: PathBuf,
     state: Arc<Mutex<CompareState>>,
+    /// Set to fail the evaluation before its next run.
+    stop: Arc<AtomicBool>,
     /// Whether [`SideBySide::newly_finished`] has told of the end.
     told: bool,
 }
@@ -68,10 +71,12 @@ impl SideBySide {
             ..CompareState::default()
         }));
         let shared = state.clone();
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread_stop = stop.clone();
         let dirs = [baseline.clone(), candidate.clone()];
         std::thread::spawn(move || {
             for (index, dir) in dirs.iter().enumerate() {
-                match evaluate_one(dir, &task, runs, &shared) {
+                match evaluate_one(dir, &task, runs, &thread_stop, &shared) {
                     Ok(report) if index == 0 => lock(&shared).baseline = Some(report),
                     Ok(report) => lock(&shared).candidate = Some(report),
                     Err(error) => {
@@ -87,8 +92,14 @@ impl SideBySide {
             baseline_role,
             candidate,
             state,
+            stop,
             told: false,
         }
+    }
+
+    /// Ends the evaluation before its next run (it then reports that it stopped).
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
     }
 
     /// Whether it compares `candidate` with `baseline`.
@@ -118,6 +129,7 @@ fn evaluate_one(
     dir: &Path,
     task: &TaskKey,
     runs: u64,
+    stop: &AtomicBool,
     shared: &Mutex<CompareState>,
 ) -> anyhow::Result<Report> {
     let plan = EvalPlan {
@@ -128,6 +140,7 @@ fn evaluate_one(
         runs,
         first_seed: evaluate::FIRST_SEED,
         precision: policy::Precision::F32,
+        stop: Some(stop),
     };
     let report = evaluate::evaluate(&plan, &mut |_| lock(shared).runs_done += 1)?;
     workflows::checkpoints::record_evaluation(dir, &report.record())?;

@@ -66,6 +66,16 @@ impl StepTimeProbe {
     }
 }
 
+impl StepTimeProbe {
+    /// Whether a measurement is running.
+    pub fn measuring(&self) -> bool {
+        let running = |thread: &JoinHandle<()>| !thread.is_finished();
+        self.latest
+            .as_ref()
+            .is_some_and(|probe| probe.thread.as_ref().is_some_and(running))
+    }
+}
+
 impl Probe {
     fn start(key: StepTimeKey) -> Probe {
         let result = Measurement::default();

@@ -77,8 +77,6 @@ pub struct RetrainTab {
     /// The checkpoint the last run started from, if any: the comparison's baseline when no
     /// policy is deployed.
     started_from: Option<PathBuf>,
-    /// The window was asked to close while a run trained: it closes once the run has stopped.
-    closing: bool,
     pub error: Option<String>,
 }
 
@@ -100,36 +98,40 @@ impl Default for RetrainTab {
             compare_runs: compare::DEFAULT_RUNS,
             side_by_side: None,
             started_from: None,
-            closing: false,
             error: None,
         }
     }
 }
 
 impl RetrainTab {
-    /// Asks a training run that has taken steps to stop because the window is closing, and
-    /// returns whether the window must wait for it: the run writes `last` after its current
-    /// step and registers its checkpoints in the catalog, which a run killed with the process
-    /// would not. A run still reading its data has nothing to keep and holds nothing up.
-    pub fn stop_for_close(&mut self) -> bool {
-        let Some(job) = &self.job else {
-            return false;
-        };
-        let state = job.state();
-        if state.outcome.is_some() || state.latest.is_none() {
-            return false;
+    /// Stops what can stop because the window is closing: training after its current step
+    /// (it writes `last` and registers its checkpoints, which a run killed with the process
+    /// would not) and evaluations before their next run.
+    pub fn stop_for_close(&self) {
+        for job in [&self.job, &self.evaluation].into_iter().flatten() {
+            job.stop.store(true, Ordering::Relaxed);
         }
-        drop(state);
-        job.stop.store(true, Ordering::Relaxed);
-        self.closing = true;
-        true
+        if let Some(side_by_side) = &self.side_by_side {
+            side_by_side.stop();
+        }
     }
 
-    /// Whether the window is closing and waits for a stopped run: `Some(true)` while it
-    /// runs, `Some(false)` once it has ended (close now), `None` if the window is not closing.
-    pub fn waiting_to_close(&self) -> Option<bool> {
-        self.closing
-            .then(|| self.job.as_ref().is_some_and(|job| !job.finished()))
+    /// What the tab's worker threads still compute, in words; empty when none does.
+    pub fn busy_with(&self) -> Vec<&'static str> {
+        let running = |job: &Option<Job>| job.as_ref().is_some_and(|job| !job.finished());
+        let comparing = self.side_by_side.as_ref().is_some_and(|s| !s.finished());
+        [
+            (running(&self.job), "training stops after its current step"),
+            (
+                running(&self.evaluation),
+                "the evaluation stops after its run",
+            ),
+            (comparing, "the side-by-side evaluation stops after its run"),
+            (self.step_time.measuring(), "the step-time measurement ends"),
+        ]
+        .into_iter()
+        .filter_map(|(busy, what)| busy.then_some(what))
+        .collect()
     }
 
     /// Steps the current training run has taken, if it has taken any.
@@ -529,12 +531,15 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
         ui.add(egui::ProgressBar::new(fraction).text(text));
     } else if state.outcome.is_none() {
         let (done, total) = state.decoded;
-        ui.add(
-            egui::ProgressBar::new(done as f32 / total.max(1) as f32).text(format!(
-                "reading and decoding the data: episode {done} of {total} ({:.0} s)",
-                job.started.elapsed().as_secs_f64()
-            )),
-        );
+        let seconds = job.started.elapsed().as_secs_f64();
+        let text = if done == total && total > 0 {
+            format!(
+                "{total} episodes read; building the model and taking the first step ({seconds:.0} s)"
+            )
+        } else {
+            format!("reading and decoding the data: episode {done} of {total} ({seconds:.0} s)")
+        };
+        ui.add(egui::ProgressBar::new(done as f32 / total.max(1) as f32).text(text));
     }
     // The phase lines (device, data, model) fold away: the new checkpoint's buttons below must
     // stay in sight.
@@ -719,7 +724,7 @@ fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         .clicked()
         && let Some(dir) = chosen
     {
-        app.retrain.evaluation = Some(Job::spawn(move |_, shared| {
+        app.retrain.evaluation = Some(Job::spawn(move |stop, shared| {
             let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
             lock().runs = (0, EVAL_RUNS);
             let plan = EvalPlan {
@@ -730,6 +735,7 @@ fn evaluation_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 runs: EVAL_RUNS,
                 first_seed: evaluate::FIRST_SEED,
                 precision: policy::Precision::F32,
+                stop: Some(&stop),
             };
             let result =
                 evaluate::evaluate(&plan, &mut |_| lock().runs.0 += 1).and_then(|report| {
