@@ -64,9 +64,7 @@ impl StepTimeProbe {
         self.latest = Some(Probe::start(key.clone()));
         None
     }
-}
 
-impl StepTimeProbe {
     /// Whether a measurement is running.
     pub fn measuring(&self) -> bool {
         let running = |thread: &JoinHandle<()>| !thread.is_finished();
