@@ -72,6 +72,8 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // Before any thread starts, so that every thread allocates from the main arena.
+    policy::device::keep_freed_memory();
     let cli = Cli::parse();
     // What the crates log (a headset connecting, a frame dropped and why, a policy failing) goes
     // to stderr; CREASE_LOG takes a filter such as `debug` or `teleop=debug`.

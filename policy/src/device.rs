@@ -50,15 +50,22 @@ fn torch_threads(cores: usize, reserved: usize, requested: Option<&str>) -> usiz
 /// back as fresh pages, zeroed on first touch: 12.8% of a `paper` training run's samples were
 /// kernel time. With these settings the bench's DDPM throughput rose 12 to 27% and RKO's 6 to
 /// 11% (three alternating pairs, training on the main thread). The process keeps its peak heap
-/// instead. On other threads (the window's training) a block too large for the thread's heap
-/// still gets a heap of its own, which glibc unmaps when the block is freed, whatever the
-/// settings. Returns whether the allocator took the settings (only glibc has them).
+/// instead.
+///
+/// Every thread created afterwards shares the main arena (`M_ARENA_MAX` 1), so the binary
+/// calls this first thing: another thread's arena grows in heaps of at most 64 MiB, and glibc
+/// unmaps a heap that a freed block leaves empty, whatever the trim threshold. The bench's
+/// training moved onto a worker thread (as the window trains) took 673k and 761k minor page
+/// faults and 3.2 s and 2.9 s of kernel time, against 190k and 193k faults and 0.8 s on the
+/// main thread, and 191k and 198k faults and 0.5 s and 0.6 s on the worker thread with one
+/// arena. Returns whether the allocator took the settings (only glibc has them).
 pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes the allocator's thresholds; any value is valid.
     unsafe {
         libc::mallopt(libc::M_MMAP_MAX, 0) == 1
             && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+            && libc::mallopt(libc::M_ARENA_MAX, 1) == 1
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     false
@@ -121,16 +128,15 @@ mod tests {
         assert_eq!(torch_threads(8, 1, Some("many")), 7);
     }
 
-    /// Set in the process that [`freed_large_blocks_are_reused_without_fresh_pages`] starts.
+    /// Set in the process that [`freed_large_blocks_are_reused_on_a_worker_thread`] starts.
     const FRESH_PROCESS: &str = "CREASE_TEST_FRESH_PROCESS";
 
     #[test]
-    fn freed_large_blocks_are_reused_without_fresh_pages() {
-        // A test thread may get the arena of a test that has ended, whose heap a large block
-        // does not fit: glibc then maps a heap for it and unmaps the heap when it is freed,
-        // whatever the settings. A process of its own gives the check a fresh arena.
+    fn freed_large_blocks_are_reused_on_a_worker_thread() {
+        // The check needs threads that start after the settings, in arenas no other test has
+        // used: a process of its own.
         if std::env::var_os(FRESH_PROCESS).is_none() {
-            let name = "device::tests::freed_large_blocks_are_reused_without_fresh_pages";
+            let name = "device::tests::freed_large_blocks_are_reused_on_a_worker_thread";
             let run = std::process::Command::new(std::env::current_exe().unwrap())
                 .args(["--exact", name, "--test-threads=1"])
                 .env(FRESH_PROCESS, "1")
@@ -143,14 +149,20 @@ mod tests {
         }
         assert!(keep_freed_memory(), "glibc takes the settings");
         // Over glibc's largest automatic mmap threshold (32 MiB), so that its defaults would
-        // map and unmap the block every time, and under a thread arena's heap size (64 MiB),
-        // which glibc maps whatever the settings (tests run on threads).
+        // map and unmap the block every time; with a 24 MiB block kept beside it, more than a
+        // thread arena's 64 MiB heap can hold, so that glibc would give it a heap of its own.
         const SIZE: usize = 48 << 20;
-        drop(std::hint::black_box(vec![1u8; SIZE]));
-        let before = page_faults();
-        let again = std::hint::black_box(vec![2u8; SIZE]);
-        let faults = page_faults() - before;
-        assert_eq!(again[SIZE - 1], 2);
+        let faults = std::thread::spawn(|| {
+            let kept = std::hint::black_box(vec![1u8; 24 << 20]);
+            drop(std::hint::black_box(vec![1u8; SIZE]));
+            let before = page_faults();
+            let again = std::hint::black_box(vec![2u8; SIZE]);
+            let faults = page_faults() - before;
+            assert_eq!(again[SIZE - 1] + kept[0], 3);
+            faults
+        })
+        .join()
+        .unwrap();
         // Fresh pages would fault once per 4 KiB page: 12288 times.
         assert!(faults < (SIZE / 4096 / 4) as i64, "{faults} page faults");
     }
