@@ -340,11 +340,15 @@ impl CreaseApp {
     /// (a segfault, closing during a `paper` run's first step), and a training run killed with
     /// it loses its steps since the last checkpoint and its place in the catalog.
     fn close_when_workers_end(&mut self, ctx: &egui::Context) {
+        let requested = ctx.input(|i| i.viewport().close_requested());
+        if !requested && !self.closing {
+            return;
+        }
         let mut busy = self.retrain.busy_with();
         if self.operate.is_loading() {
             busy.push("the checkpoint being loaded is read");
         }
-        if ctx.input(|i| i.viewport().close_requested()) && !busy.is_empty() {
+        if requested && !busy.is_empty() {
             self.retrain.stop_for_close();
             self.closing = true;
             ctx.send_viewport_cmd(egui::ViewportCommand::CancelClose);

@@ -109,7 +109,7 @@ impl RetrainTab {
     /// would not) and evaluations before their next run.
     pub fn stop_for_close(&self) {
         for job in [&self.job, &self.evaluation].into_iter().flatten() {
-            job.stop.store(true, Ordering::Relaxed);
+            job.request_stop();
         }
         if let Some(side_by_side) = &self.side_by_side {
             side_by_side.stop();
@@ -231,6 +231,12 @@ impl Job {
 
     fn state(&self) -> std::sync::MutexGuard<'_, JobState> {
         self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Asks the worker to end: training after its current step, an evaluation before its next
+    /// run.
+    fn request_stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
     }
 
     fn finished(&self) -> bool {
@@ -368,7 +374,7 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 .clicked()
                 && let Some(job) = &app.retrain.job
             {
-                job.stop.store(true, Ordering::Relaxed);
+                job.request_stop();
             }
         } else if ui
             .button(RichText::new("Start training").size(16.0))
@@ -533,8 +539,10 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
         let (done, total) = state.decoded;
         let seconds = job.started.elapsed().as_secs_f64();
         let text = if done == total && total > 0 {
+            let plural = if total == 1 { "" } else { "s" };
             format!(
-                "{total} episodes read; building the model and taking the first step ({seconds:.0} s)"
+                "{total} episode{plural} read; building the model and taking the first step \
+                 ({seconds:.0} s)"
             )
         } else {
             format!("reading and decoding the data: episode {done} of {total} ({seconds:.0} s)")
