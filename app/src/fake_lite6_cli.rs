@@ -32,6 +32,10 @@ pub struct FakeLite6Args {
     /// Answer every command this many milliseconds late.
     #[arg(long, default_value_t = 0)]
     reply_delay_ms: u64,
+    /// Stop sending reports after this many on a connection, keeping it open (a hung report
+    /// thread): the driver must fault within its report deadline.
+    #[arg(long)]
+    silence_reports_after: Option<u64>,
     /// Stop after this many seconds (default: run until interrupted).
     #[arg(long)]
     duration: Option<f64>,
@@ -57,6 +61,7 @@ pub fn run(args: FakeLite6Args) -> Result<()> {
             error_after: args.error_after,
             drop_after: args.drop_after,
             reply_delay: Duration::from_millis(args.reply_delay_ms),
+            silence_reports_after: args.silence_reports_after,
         },
         ..FakeOptions::default()
     };

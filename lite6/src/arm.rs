@@ -104,6 +104,8 @@ struct Shared {
     status: Mutex<Status>,
     emergency_stop: AtomicBool,
     clear: AtomicBool,
+    /// From a clear's request until its start-up sequence has finished, well or not.
+    clearing: AtomicBool,
     quit: AtomicBool,
 }
 
@@ -198,10 +200,17 @@ impl Lite6Arm {
         self.shared.emergency_stop.store(true, Ordering::SeqCst);
     }
 
-    /// Runs the start-up sequence again, then streams from where the arm is measured.
+    /// Runs the start-up sequence again on the streaming thread, then streams from where the
+    /// arm is measured; returns at once ([`Lite6Arm::clearing`] says when it is done).
     pub fn clear_fault(&self) {
         self.hold();
+        self.shared.clearing.store(true, Ordering::SeqCst);
         self.shared.clear.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a clear is on its way: its fault, if any, is the one being cleared.
+    pub fn clearing(&self) -> bool {
+        self.shared.clearing.load(Ordering::SeqCst)
     }
 }
 
@@ -241,6 +250,9 @@ struct Streamer {
     gripper_closed: Option<bool>,
     /// When a dropped connection was last tried again.
     last_attempt: Option<Instant>,
+    /// When the current connection was made: a report stream that never starts is as stale as
+    /// one that stopped.
+    connected_at: Instant,
 }
 
 /// One control target's move, spread over the servo periods until the next target.
@@ -264,6 +276,7 @@ impl Streamer {
             leg: None,
             gripper_closed: None,
             last_attempt: None,
+            connected_at: Instant::now(),
         }
     }
 
@@ -288,6 +301,10 @@ impl Streamer {
         }
         if shared.clear.swap(false, Ordering::SeqCst) {
             self.restart(shared);
+            // A clear asked for again meanwhile is still on its way.
+            if !shared.clear.load(Ordering::SeqCst) {
+                shared.clearing.store(false, Ordering::SeqCst);
+            }
         }
         if self.session.is_none() {
             self.reconnect(shared);
@@ -328,6 +345,7 @@ impl Streamer {
         match Session::start(self.config.endpoint) {
             Ok(session) => {
                 self.session = Some(session);
+                self.connected_at = Instant::now();
                 lock(&shared.status).fault = None;
             }
             Err(error) => self.fail(shared, &error),
@@ -346,6 +364,7 @@ impl Streamer {
         self.last_attempt = Some(Instant::now());
         if let Ok(session) = Session::connect(self.config.endpoint) {
             self.session = Some(session);
+            self.connected_at = Instant::now();
             let mut status = lock(&shared.status);
             let before = status.fault.take();
             status.fault = Some(ArmFault {
@@ -358,11 +377,16 @@ impl Streamer {
         }
     }
 
+    /// Reads the newest report; one older than the report deadline is a fault, since every
+    /// servo step is taken from a measured pose and the arm must not move on an estimate.
     fn measure(&mut self, shared: &Shared) {
         let Some(session) = &self.session else {
             return;
         };
         let Some(received) = session.reports.latest() else {
+            if self.connected_at.elapsed() > self.config.report_max_age {
+                self.report_stalled(shared, None);
+            }
             return;
         };
         let pose = self.config.base.to_table(received.report.pose);
@@ -371,9 +395,28 @@ impl Streamer {
         status.measured = Some((pose, received.at));
         status.report_rate_hz = received.rate_hz;
         drop(status);
-        if received.at.elapsed() <= self.config.report_max_age {
+        let age = received.at.elapsed();
+        if age <= self.config.report_max_age {
             self.servo.get_or_insert(pose);
+        } else {
+            self.report_stalled(shared, Some(age));
         }
+    }
+
+    /// Stops commanding an arm whose reports stopped (`age`: of the last one, if any came).
+    fn report_stalled(&mut self, shared: &Shared, age: Option<Duration>) {
+        self.servo = None;
+        self.leg = None;
+        let last = age.map_or("none since connecting".into(), |age| {
+            format!("the last {} ms ago", age.as_millis())
+        });
+        lock(&shared.status).fault.get_or_insert(ArmFault {
+            code: None,
+            detail: format!(
+                "no report for {} ms ({last}): stopped commanding the arm",
+                self.config.report_max_age.as_millis()
+            ),
+        });
     }
 
     /// One servo step towards `target`, and the gripper if it changed.
@@ -639,6 +682,33 @@ mod tests {
             stopped_at,
             "the arm does not move after the stop"
         );
+        fake.shut_down();
+    }
+
+    #[test]
+    fn a_silent_report_stream_is_a_fault_that_stops_the_streaming() {
+        let (fake, arm) = arm(FaultPlan::default());
+        let start = measured(&arm);
+        arm.command(shifted(start, -0.1));
+        assert!(until(2.0, || fake.arm().servo_commands > 5));
+        fake.inject(FaultPlan {
+            silence_reports_after: Some(0),
+            ..FaultPlan::default()
+        });
+        assert!(until(10.0, || arm.fault().is_some()));
+        let detail = arm.fault().unwrap().detail;
+        assert!(detail.contains("no report for 200 ms"), "{detail}");
+        let sent = fake.arm().servo_commands;
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(
+            fake.arm().servo_commands,
+            sent,
+            "nothing is sent unmeasured"
+        );
+        // Reports back, the clear runs the start-up sequence and the arm is measured again.
+        fake.inject(FaultPlan::default());
+        arm.clear_fault();
+        assert!(until(10.0, || arm.fault().is_none() && arm.state().is_ok()));
         fake.shut_down();
     }
 

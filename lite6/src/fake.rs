@@ -28,6 +28,9 @@ pub struct FaultPlan {
     pub drop_after: Option<u64>,
     /// Every reply this late.
     pub reply_delay: Duration,
+    /// After this many reports on one connection, send no more but keep it open (a hung report
+    /// thread on the controller, a congested link).
+    pub silence_reports_after: Option<u64>,
 }
 
 /// How the fake is set up.
@@ -317,9 +320,17 @@ fn serve_commands(stream: TcpStream, shared: &Shared) -> io::Result<()> {
     Ok(())
 }
 
-/// Pushes a report every 10 ms until the client leaves or the fake stops.
+/// Pushes a report every 10 ms until the client leaves or the fake stops (or goes silent, as
+/// the fault plan says).
 fn serve_reports(mut stream: TcpStream, shared: &Shared) -> io::Result<()> {
+    let mut sent = 0u64;
     while !shared.stopping() {
+        let silent = lock(&shared.options).faults.silence_reports_after;
+        if silent.is_some_and(|n| sent >= n) {
+            std::thread::sleep(REPORT_PERIOD);
+            continue;
+        }
+        sent += 1;
         let report = {
             let arm = shared.arm();
             RealReport {

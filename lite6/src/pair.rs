@@ -16,8 +16,6 @@ use crate::rig_file::Lite6RigFile;
 
 /// How long an opened arm may take to send its first report.
 const FIRST_REPORT_TIMEOUT: Duration = Duration::from_secs(2);
-/// How long a clear may take to bring both arms up again.
-const CLEAR_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// Two Lite6 arms, driven together.
 pub struct ArmPair {
@@ -135,12 +133,15 @@ impl Rig for ArmPair {
         Ok(Vec::new())
     }
 
+    /// Each arm's fault, but for an arm being cleared: its old fault is on its way out (the
+    /// arm holds meanwhile), and a failed start-up shows as its fault once it is done.
     fn faults(&self) -> Vec<RigFault> {
         ArmSide::BOTH
             .into_iter()
             .filter_map(|side| {
                 let arm = self.arms.get(side);
-                arm.fault().map(|fault| RigFault {
+                let fault = arm.fault().filter(|_| !arm.clearing());
+                fault.map(|fault| RigFault {
                     device: format!("{} arm", arm.name()),
                     detail: fault.detail,
                 })
@@ -171,29 +172,14 @@ impl Rig for ArmPair {
         }
     }
 
-    /// Runs both arms' start-up sequences and waits for them.
+    /// Starts both arms' start-up sequences on their own threads and returns: the control loop
+    /// keeps ticking (both arms hold until neither is faulted), and an arm whose start-up fails
+    /// reports its fault, which latches the loop again.
     fn clear_faults(&mut self) -> Result<(), RigError> {
         for side in ArmSide::BOTH {
             self.arms.get(side).clear_fault();
         }
-        let deadline = Instant::now() + CLEAR_TIMEOUT;
-        while Instant::now() < deadline {
-            if !self.faulted() {
-                return Ok(());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let faults = self.faults();
-        Err(RigError::Fault {
-            device: faults
-                .first()
-                .map_or_else(|| "an arm".into(), |f| f.device.clone()),
-            detail: faults
-                .iter()
-                .map(|f| f.detail.as_str())
-                .collect::<Vec<_>>()
-                .join("; "),
-        })
+        Ok(())
     }
 }
 
@@ -302,8 +288,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_fault_on_one_arm_latches_the_loop_holds_both_and_clears_on_the_operators_word() {
+    /// A real-time loop on two fake arms whose operator moves the left arm 1 mm a tick
+    /// towards the table's centre.
+    fn nudged_loop() -> (PerArm<FakeController>, ControlLoop<ArmPair>) {
         let (fakes, mut pair) = pair();
         wait_for_state(&mut pair);
         let config = LoopConfig {
@@ -311,12 +298,17 @@ mod tests {
             wake_on_input: false,
             ..LoopConfig::default()
         };
-        // The left arm moves 1 mm a tick towards the table's centre.
         let nudge = Nudge {
             side: ArmSide::Left,
             step: 0.001,
         };
-        let mut control = ControlLoop::new(pair, config).with_operator(Box::new(nudge));
+        let control = ControlLoop::new(pair, config).with_operator(Box::new(nudge));
+        (fakes, control)
+    }
+
+    #[test]
+    fn a_fault_on_one_arm_latches_the_loop_holds_both_and_clears_on_the_operators_word() {
+        let (fakes, mut control) = nudged_loop();
         let run = |control: &mut ControlLoop<ArmPair>, ticks: usize| {
             for _ in 0..ticks {
                 control.tick().unwrap();
@@ -344,6 +336,17 @@ mod tests {
         );
         control.clear_estop();
         assert_eq!(control.estop_reason(), None);
+        // The start-up sequence runs on the arm's thread while the loop ticks on, holding.
+        let cleared = Instant::now();
+        while control.rig().arm(ArmSide::Right).fault().is_some() {
+            assert!(cleared.elapsed() < Duration::from_secs(10), "never cleared");
+            run(&mut control, 1);
+        }
+        assert_eq!(
+            control.estop_reason(),
+            None,
+            "the fault being cleared latches nothing"
+        );
         assert_eq!(
             fakes.right.arm().error,
             0,
@@ -357,6 +360,93 @@ mod tests {
         for side in ArmSide::BOTH {
             assert_eq!(fakes.get(side).arm().state, MotionState::Stopped, "{side}");
         }
+        drop(control);
+        fakes.left.shut_down();
+        fakes.right.shut_down();
+    }
+
+    #[test]
+    fn a_clear_returns_at_once_and_the_loop_ticks_and_holds_while_the_arm_starts_up() {
+        let (fakes, mut control) = nudged_loop();
+        let tick = |control: &mut ControlLoop<ArmPair>| {
+            control.tick().unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        fakes.right.raise_error(31);
+        let raised = Instant::now();
+        while control.estop_reason().is_none() {
+            assert!(raised.elapsed() < Duration::from_secs(10), "never latched");
+            tick(&mut control);
+        }
+        // Every reply of the start-up sequence comes 150 ms late (its deadline is 300 ms).
+        fakes.right.inject(FaultPlan {
+            reply_delay: Duration::from_millis(150),
+            ..FaultPlan::default()
+        });
+        control.clear_estop();
+        let right = |control: &ControlLoop<ArmPair>| control.rig().arm(ArmSide::Right).clearing();
+        assert!(right(&control), "the clear did not wait for the start-up");
+        assert_ne!(fakes.right.arm().error, 0);
+        let held = fakes.left.arm().pose[0];
+        let mut ticks = 0;
+        while right(&control) {
+            assert!(ticks < 1000, "the start-up never finished");
+            tick(&mut control);
+            ticks += 1;
+        }
+        assert!(
+            ticks > 5,
+            "the loop ticked while the arm started up ({ticks} ticks)"
+        );
+        assert!(
+            (fakes.left.arm().pose[0] - held).abs() < 0.5,
+            "both arms held meanwhile"
+        );
+        assert_eq!(control.estop_reason(), None);
+        assert_eq!(fakes.right.arm().error, 0);
+        drop(control);
+        fakes.left.shut_down();
+        fakes.right.shut_down();
+    }
+
+    #[test]
+    fn a_report_stream_that_goes_silent_latches_the_loop_and_stops_commanding_that_arm() {
+        let (fakes, mut control) = nudged_loop();
+        let tick = |control: &mut ControlLoop<ArmPair>| {
+            control.tick().unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        for _ in 0..10 {
+            tick(&mut control);
+        }
+        // The report connection stays open and sends nothing while the operator drives on.
+        fakes.left.inject(FaultPlan {
+            silence_reports_after: Some(0),
+            ..FaultPlan::default()
+        });
+        let silenced = Instant::now();
+        // Generous for a loaded host: the deadline is 200 ms, the check runs every 10 ms.
+        while control.estop_reason().is_none() {
+            assert!(
+                silenced.elapsed() < Duration::from_secs(10),
+                "never latched"
+            );
+            tick(&mut control);
+        }
+        let reason = control.estop_reason().unwrap().to_string();
+        assert!(
+            reason.contains("left arm") && reason.contains("no report for 200 ms"),
+            "{reason}"
+        );
+        let sent = fakes.left.arm().servo_commands;
+        for _ in 0..15 {
+            tick(&mut control);
+        }
+        assert_eq!(
+            fakes.left.arm().servo_commands,
+            sent,
+            "nothing is commanded to an arm that is not measured"
+        );
         drop(control);
         fakes.left.shut_down();
         fakes.right.shut_down();

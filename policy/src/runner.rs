@@ -168,7 +168,7 @@ impl PolicyRunner {
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
-        self.shared.state.lock().expect("runner state poisoned")
+        self.shared.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
 
@@ -228,7 +228,7 @@ fn clear(state: &mut State) {
 
 fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions) {
     let mut noise = options.noise.clone();
-    let mut state = shared.state.lock().expect("runner state poisoned");
+    let mut state = shared.state.lock().unwrap_or_else(|e| e.into_inner());
     loop {
         if state.stop {
             return;
@@ -247,13 +247,13 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
             None
         };
         let Some((time_ns, steps)) = observed else {
-            state = shared.wake.wait(state).expect("runner state poisoned");
+            state = shared.wake.wait(state).unwrap_or_else(|e| e.into_inner());
             continue;
         };
         let generation = state.generation;
         drop(state);
         let result = tch::no_grad(|| noise.act(&policy, &steps));
-        state = shared.state.lock().expect("runner state poisoned");
+        state = shared.state.lock().unwrap_or_else(|e| e.into_inner());
         match result {
             Err(error) => state.error = Some(format!("{error:#}")),
             Ok(actions) if generation == state.generation && !state.paused => {
@@ -272,7 +272,7 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
             && (state.schedule.queued() > options.refill_at
                 || state.schedule.newest_observation_ns() == Some(time_ns))
         {
-            state = shared.wake.wait(state).expect("runner state poisoned");
+            state = shared.wake.wait(state).unwrap_or_else(|e| e.into_inner());
         }
     }
 }

@@ -7,7 +7,9 @@
 //! default, a real rig's rate), and its cameras deliver at [`crate::CAMERA_RATE_HZ`].
 
 use rig::task::{Demonstrator, ScoredTask, TaskProgress};
-use rig::{CameraFrame, Rig, RigCommand, RigDescription, RigError, RigState, Robot, SafeCommand};
+use rig::{
+    CameraFrame, Rig, RigCommand, RigDescription, RigError, RigFault, RigState, Robot, SafeCommand,
+};
 
 #[cfg(doc)]
 use crate::SimOptions;
@@ -20,6 +22,8 @@ pub struct SimDriver {
     /// Time owed to the physics, run in whole control periods so that a real-time loop's
     /// uneven ticks still step the cloth by the period it is tuned for.
     pending_s: f64,
+    /// A camera the simulator could not render, until the operator clears it.
+    render_fault: Option<RigFault>,
 }
 
 impl SimDriver {
@@ -29,6 +33,7 @@ impl SimDriver {
             rig,
             next_capture_ns: 0,
             pending_s: 0.0,
+            render_fault: None,
         }
     }
 
@@ -91,7 +96,24 @@ impl Rig for SimDriver {
         };
         // Stay on the frame grid, skipping frames if the loop fell behind.
         self.next_capture_ns = (now / period_ns.max(1) + 1).saturating_mul(period_ns);
-        Ok(self.rig.render_all())
+        match self.rig.render_all() {
+            Ok(frames) => Ok(frames),
+            // A fault the loop latches its e-stop on, not a panic of the control thread.
+            Err(fault) => {
+                self.render_fault = Some(fault);
+                Ok(Vec::new())
+            }
+        }
+    }
+
+    fn faults(&self) -> Vec<RigFault> {
+        self.render_fault.iter().cloned().collect()
+    }
+
+    /// Renders again from the next frame on; a camera that still cannot faults again.
+    fn clear_faults(&mut self) -> Result<(), RigError> {
+        self.render_fault = None;
+        Ok(())
     }
 }
 
@@ -224,6 +246,27 @@ mod tests {
         assert_eq!(segment.reason, TakeoverReason::WentWrong);
         assert!(segment.detail.contains("hem_right"), "{}", segment.detail);
         assert_eq!(control.rig().sim().score().wrong_lifts, 1);
+    }
+
+    #[test]
+    fn a_camera_that_cannot_render_latches_the_loop_instead_of_panicking_it() {
+        let mut task = task();
+        task.garment.cameras.push("ceiling".into());
+        let rig = SimDriver::new(SimRig::new(&task, 1, SimOptions::default()));
+        let mut control =
+            ControlLoop::new(rig, LoopConfig::fixed_periods(RATE_HZ, Pacing::Stepped));
+        control.tick().unwrap();
+        let reason = control.estop_reason().expect("latched").to_string();
+        assert!(
+            reason.contains("ceiling camera") && reason.contains("no camera `ceiling`"),
+            "{reason}"
+        );
+        // Cleared, it renders again and faults again while the camera is still missing.
+        control.clear_estop();
+        for _ in 0..ticks(0.5) {
+            control.tick().unwrap();
+        }
+        assert!(control.estop_reason().is_some());
     }
 
     #[test]

@@ -546,19 +546,17 @@ impl SimRig {
     }
 
     /// One frame from every camera of the task, at the options' image size, stamped with the sim
-    /// time.
-    pub fn render_all(&self) -> Vec<CameraFrame> {
+    /// time; a camera that cannot render is a fault of that camera.
+    pub fn render_all(&self) -> Result<Vec<CameraFrame>, rig::RigFault> {
         let (w, h) = (self.options.image_width, self.options.image_height);
         let now = self.time_ns();
-        self.task
-            .garment
-            .cameras
-            .iter()
-            .map(|name| {
-                let rgb = self
-                    .render(name, w, h)
-                    .unwrap_or_else(|e| panic!("camera {name}: {e}"));
-                CameraFrame::rgb(name.clone(), now, w, h, rgb)
+        (self.task.garment.cameras.iter())
+            .map(|name| match self.render(name, w, h) {
+                Ok(rgb) => Ok(CameraFrame::rgb(name.clone(), now, w, h, rgb)),
+                Err(error) => Err(rig::RigFault {
+                    device: format!("{name} camera"),
+                    detail: format!("the simulator cannot render it: {error}"),
+                }),
             })
             .collect()
     }
@@ -902,7 +900,7 @@ damping = 0.5
                 ..SimOptions::default()
             },
         );
-        let frames = rig.render_all();
+        let frames = rig.render_all().unwrap();
         let names: Vec<&str> = frames.iter().map(|f| f.camera.as_str()).collect();
         assert_eq!(names, ["birdseye", "left_wrist", "right_wrist"]);
         assert!(

@@ -126,6 +126,9 @@ pub enum Request {
     /// The Quest endpoint's headset state and the calibration to drive with, or none when the
     /// endpoint stopped.
     Headset(Option<(Arc<LatestSlot<HeadsetState>>, Calibration)>),
+    /// Panics on the service thread, as a bug would: what the tests of that path send.
+    #[cfg(test)]
+    Panic(&'static str),
 }
 
 /// Where and as whom to record the next episode.
@@ -323,6 +326,13 @@ impl Drop for RigService {
     }
 }
 
+/// How one cycle of the service ended.
+enum Cycle {
+    Served,
+    /// The window closed the request channel: the service ends.
+    WindowGone,
+}
+
 /// The state of the service thread.
 struct Loop {
     inbox: Receiver<Request>,
@@ -419,35 +429,75 @@ impl Loop {
         self.apply_mode();
     }
 
+    /// Serves and ticks until the window is gone. A panic of the service (a bug) e-stops the
+    /// rig, keeps the recording and says so in the last snapshot, so the window shows it and
+    /// nothing moves an arm meanwhile.
     fn run(mut self) {
         let mut next_tick = Instant::now();
         loop {
-            let rate_hz = self.control.as_ref().map_or(IDLE_RATE_HZ, |c| c.rate_hz());
-            let period = Duration::from_secs_f64(1.0 / rate_hz);
-            // Serve requests until the tick is due; a closed channel means the window is gone.
-            loop {
-                let now = Instant::now();
-                if now >= next_tick {
-                    break;
+            let cycle = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                self.cycle(&mut next_tick)
+            }));
+            match cycle {
+                Ok(Cycle::Served) => {}
+                Ok(Cycle::WindowGone) => return,
+                Err(payload) => {
+                    let message = crate::gui::panic_message(payload.as_ref()).to_string();
+                    self.stop_after_panic(&message);
+                    return;
                 }
-                match self.inbox.recv_timeout(next_tick - now) {
-                    Ok(request) => self.handle(request),
-                    Err(RecvTimeoutError::Timeout) => break,
-                    Err(RecvTimeoutError::Disconnected) => {
-                        self.finish_recording(true);
-                        return;
-                    }
-                }
-            }
-            self.tick();
-            self.publish();
-            next_tick += period;
-            // After a stall, skip the missed ticks instead of racing to catch up.
-            let now = Instant::now();
-            if next_tick < now {
-                next_tick = now;
             }
         }
+    }
+
+    /// E-stops the rig, keeps what was recorded and publishes why the service stopped.
+    fn stop_after_panic(&mut self, message: &str) {
+        let stopped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if let Some(control) = &mut self.control {
+                control.engage_estop(format!("the rig service stopped: {message}"));
+            }
+            self.finish_recording(true);
+        }));
+        self.error = Some(format!(
+            "The rig service stopped on an internal error ({message}). The arms were e-stopped \
+             and hold{}. Close crease and start it again; please report the error.",
+            if stopped.is_ok() {
+                ", and the recording so far is kept"
+            } else {
+                ""
+            }
+        ));
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.publish()));
+    }
+
+    /// Serves requests until the next tick is due, then ticks and publishes.
+    fn cycle(&mut self, next_tick: &mut Instant) -> Cycle {
+        let rate_hz = self.control.as_ref().map_or(IDLE_RATE_HZ, |c| c.rate_hz());
+        let period = Duration::from_secs_f64(1.0 / rate_hz);
+        // Serve requests until the tick is due; a closed channel means the window is gone.
+        loop {
+            let now = Instant::now();
+            if now >= *next_tick {
+                break;
+            }
+            match self.inbox.recv_timeout(*next_tick - now) {
+                Ok(request) => self.handle(request),
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => {
+                    self.finish_recording(true);
+                    return Cycle::WindowGone;
+                }
+            }
+        }
+        self.tick();
+        self.publish();
+        *next_tick += period;
+        // After a stall, skip the missed ticks instead of racing to catch up.
+        let now = Instant::now();
+        if *next_tick < now {
+            *next_tick = now;
+        }
+        Cycle::Served
     }
 
     fn handle(&mut self, request: Request) {
@@ -506,6 +556,8 @@ impl Loop {
             } => self.start_rollout(*runner, checkpoint, precision, &config, &plan),
             Request::StopRollout => self.stop_rollout(),
             Request::Rerun(stream) => self.rerun = stream,
+            #[cfg(test)]
+            Request::Panic(message) => panic!("{message}"),
             Request::Headset(headset) => {
                 // Only the modes the headset drives in get it (or lose it) now.
                 let drives = matches!(self.mode, ControlMode::Quest | ControlMode::Policy);

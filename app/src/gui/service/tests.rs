@@ -385,3 +385,23 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
         );
     }
 }
+
+#[test]
+fn a_panic_of_the_service_e_stops_the_rig_and_its_last_snapshot_says_why() {
+    let service = start();
+    service.send(Request::SetMode(ControlMode::Keyboard));
+    key(&service, Key::Char('d'), true);
+    service.send(Request::Panic("index out of bounds in a test"));
+    let last = wait_for(&service, "the service's last snapshot", |s| {
+        s.error
+            .as_ref()
+            .is_some_and(|e| e.contains("index out of bounds"))
+    });
+    let error = last.error.as_deref().unwrap();
+    assert!(
+        error.contains("The rig service stopped") && error.contains("e-stopped"),
+        "{error}"
+    );
+    let reason = last.estop.as_deref().expect("the e-stop latched");
+    assert!(reason.contains("the rig service stopped"), "{reason}");
+}
