@@ -11,8 +11,15 @@ const PLAN: &str = concat!(
 
 /// `crease experiment` of the shipped plan at `scale` into `out`.
 fn experiment(out: &Path, scale: &str) -> Output {
+    experiment_of(Path::new(PLAN), out, scale)
+}
+
+/// `crease experiment` of `plan` at `scale` into `out`.
+fn experiment_of(plan: &Path, out: &Path, scale: &str) -> Output {
     Command::new(env!("CARGO_BIN_EXE_crease"))
-        .args(["experiment", PLAN, "--scale", scale, "--out"])
+        .arg("experiment")
+        .arg(plan)
+        .args(["--scale", scale, "--out"])
         .arg(out)
         .output()
         .expect("running crease")
@@ -109,6 +116,32 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     let redone: Vec<&str> = third.lines().filter(|l| l.contains("done in")).collect();
     assert_eq!(redone.len(), 1, "{third}");
     assert!(redone[0].starts_with("eval-pref_1-pref_1-rko:"), "{third}");
+
+    // The losers were marked where they part from pref_1's fold (pref_2 places its first pick
+    // elsewhere), and a variant added to the plan trains from the same reference on the same
+    // data: only its own training and evaluation run.
+    let marks: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("stages/lose-from-pref_1.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(marks["output"].as_u64().unwrap() >= 2, "{marks}");
+    let with_variant = dir.path().join("with-variant.toml");
+    let variant = "[[variants]]\nname = \"marked\"\nmethods = [\"kto\"]\nwinners = [1]\n";
+    let plan = std::fs::read_to_string(PLAN).unwrap();
+    std::fs::write(&with_variant, format!("{plan}\n{variant}")).unwrap();
+    let fourth = stdout_of(experiment_of(&with_variant, &out, "smoke"));
+    let redone: Vec<&str> = fourth.lines().filter(|l| l.contains("done in")).collect();
+    assert_eq!(redone.len(), 2, "{fourth}");
+    assert!(redone[0].starts_with("pref_1-kto-marked-n1:"), "{fourth}");
+    assert!(
+        redone[1].starts_with("eval-pref_1-pref_1-kto-marked-n1:"),
+        "{fourth}"
+    );
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        report.contains("| pref_1 | marked | kto | 1 | 1 |"),
+        "{report}"
+    );
 
     // The folder's stages mean the smoke settings: another scale is refused, not mixed in.
     let other = experiment(&out, "cpu");

@@ -97,6 +97,10 @@ pub struct LabelArgs {
     /// Take the label back: the episode has none for the preference (the history keeps it).
     #[arg(long, conflicts_with = "win")]
     retract: bool,
+    /// With --lose: where the episode went wrong, seconds from its start; only what follows
+    /// trains as a loser.
+    #[arg(long, requires = "lose")]
+    lose_from: Option<f64>,
     /// Who gives the label. Default: $USER.
     #[arg(long)]
     annotator: Option<String>,
@@ -479,7 +483,15 @@ fn label(args: LabelArgs) -> Result<()> {
     let (id, pref) = (&args.id, &args.pref);
     let (garment, at) = match change {
         LabelChange::Labelled(outcome) => {
-            let label = catalog.label(id, pref, outcome, &annotator)?;
+            let label = match args.lose_from {
+                Some(s) if !(s.is_finite() && s >= 0.0) => {
+                    bail!("--lose-from {s}: give the seconds from the episode's start")
+                }
+                Some(s) => {
+                    catalog.label_lose_from(id, pref, (s * 1e9).round() as u64, &annotator)?
+                }
+                None => catalog.label(id, pref, outcome, &annotator)?,
+            };
             (label.garment, label.labelled_at)
         }
         LabelChange::Retracted => {
@@ -488,7 +500,10 @@ fn label(args: LabelArgs) -> Result<()> {
         }
     };
     let done = match change {
-        LabelChange::Labelled(outcome) => format!("labelled {id} a {outcome:?}"),
+        LabelChange::Labelled(outcome) => match args.lose_from {
+            Some(s) => format!("labelled {id} a {outcome:?} from {s:.2} s on"),
+            None => format!("labelled {id} a {outcome:?}"),
+        },
         LabelChange::Retracted => format!("retracted the label of {id}"),
     };
     println!("{done} for {garment}/{pref} (by {annotator}, {at})");

@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use policy::Precision;
 use policy::loss::{self, Method};
 use policy::train::Progress;
-use workflows::train::{TrainObserver, TrainRequest, train_dataset};
+use workflows::train::{LoserParts, TrainObserver, TrainRequest, train_dataset};
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
@@ -71,6 +71,14 @@ pub struct TrainArgs {
     /// episode with a role for the preference.
     #[arg(long, num_args = 1..)]
     pub episodes: Vec<String>,
+    /// Train losers whole, ignoring lose-from marks and takeover windows (as crease did before
+    /// labels could say where an episode went wrong).
+    #[arg(long)]
+    pub whole_losers: bool,
+    /// Seconds of the policy's own steps before each takeover that a losing rollout teaches
+    /// as losers (where its label has no lose-from mark).
+    #[arg(long, default_value_t = 2.0, conflicts_with = "whole_losers")]
+    pub loser_window: f64,
 }
 
 /// Parses `f32` or `bf16`; int8 is an inference format.
@@ -103,6 +111,12 @@ impl TrainArgs {
             resume: self.resume,
             seed: self.seed,
             precision: self.precision,
+            losers: match self.whole_losers {
+                true => LoserParts::Whole,
+                false => LoserParts::Marked {
+                    window_s: self.loser_window,
+                },
+            },
         }
     }
 }

@@ -28,6 +28,7 @@ pub struct Layout {
 pub enum Column {
     Action,
     Label,
+    Losing,
     EpisodeIndex,
     FrameIndex,
     Index,
@@ -46,6 +47,8 @@ pub struct EpisodePlace {
     pub first_index: i64,
     pub task_index: i64,
     pub label: Option<LabelOutcome>,
+    /// A loss's lose-from mark, nanoseconds from the episode's start.
+    pub lose_from_ns: Option<u64>,
     pub fps: u32,
 }
 
@@ -87,6 +90,7 @@ impl Layout {
         let mut columns = vec![
             Column::Action,
             Column::Label,
+            Column::Losing,
             Column::EpisodeIndex,
             Column::FrameIndex,
             Column::Index,
@@ -118,6 +122,7 @@ impl Column {
         match self {
             Column::Action => "action",
             Column::Label => "crease.label",
+            Column::Losing => "crease.losing",
             Column::EpisodeIndex => "episode_index",
             Column::FrameIndex => "frame_index",
             Column::Index => "index",
@@ -161,7 +166,7 @@ impl Column {
                 self.width(layout) as i32,
             ),
             Column::Timestamp => DataType::Float32,
-            Column::Intervention => DataType::Boolean,
+            Column::Intervention | Column::Losing => DataType::Boolean,
             _ => DataType::Int64,
         }
     }
@@ -197,6 +202,15 @@ impl Column {
                 None => -1,
             }),
             Column::Intervention => Values::Bools(frames.intervention.clone()),
+            Column::Losing => Values::Bools(
+                (0..n)
+                    .map(|k| {
+                        let t_ns = k as u64 * 1_000_000_000 / place.fps as u64;
+                        place.label == Some(LabelOutcome::Lose)
+                            && place.lose_from_ns.is_none_or(|from| t_ns >= from)
+                    })
+                    .collect(),
+            ),
         }
     }
 }

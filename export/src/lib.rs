@@ -21,6 +21,8 @@
 //!   frame (LeRobot's DAgger flag; every frame of a demonstration, the takeovers of a rollout).
 //! - `crease.label` (int64): the episode's label for the exported preference, 1 win, 0 lose,
 //!   -1 none. Outside the `observation.` and `action` prefixes, so no policy takes it as input.
+//! - `crease.losing` (bool): the frame is in the losing part of a lose-labelled episode: from
+//!   its lose-from mark on (where the annotator said it went wrong), or every frame without one.
 //! - `observation.environment_state`: the cloth landmarks, flattened, when every episode has them
 //!   (the simulator's), the input of crease's low-dimensional preset.
 //!

@@ -33,6 +33,8 @@ pub struct ChosenEpisode {
     pub row: EpisodeRow,
     /// Its label for the exported preference.
     pub label: Option<LabelOutcome>,
+    /// A loss's lose-from mark, nanoseconds from the episode's start.
+    pub lose_from_ns: Option<u64>,
     /// The preference's description ("legs first, then in half"), else the episode's task.
     pub task: String,
 }
@@ -69,9 +71,10 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
             .collect(),
         false => listed_episodes(dataset, &selection.episodes)?,
     };
-    let labels: HashMap<(String, String), LabelOutcome> = (catalog.current_labels()?.into_iter())
-        .map(|l| ((l.episode_id, l.preference), l.outcome))
-        .collect();
+    let labels: HashMap<(String, String), (LabelOutcome, Option<u64>)> =
+        (catalog.current_labels()?.into_iter())
+            .map(|l| ((l.episode_id, l.preference), (l.outcome, l.lose_from_ns)))
+            .collect();
     let mut descriptions = HashMap::new();
     let mut chosen = Vec::new();
     for row in rows {
@@ -86,6 +89,7 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
                 chosen.push(ChosenEpisode {
                     row,
                     label: None,
+                    lose_from_ns: None,
                     task,
                 });
             }
@@ -101,12 +105,14 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
                 detail: format!("is of {}, which has no preference {pref}", row.garment),
             });
         };
-        let label = labels.get(&(row.id.clone(), pref.clone())).copied();
+        let labelled = labels.get(&(row.id.clone(), pref.clone())).copied();
+        let label = labelled.map(|(outcome, _)| outcome);
         if selection.label.keeps(label) {
             chosen.push(ChosenEpisode {
                 task: preference.description.clone(),
                 row,
                 label,
+                lose_from_ns: labelled.and_then(|(_, from)| from),
             });
         }
     }

@@ -118,6 +118,7 @@ impl LeRobotWriter {
             first_index: self.frames as i64,
             task_index: task_index as i64,
             label: episode.label,
+            lose_from_ns: episode.lose_from_ns,
             fps: self.fps,
         };
         let columns = layout.columns();

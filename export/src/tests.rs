@@ -36,8 +36,9 @@ fn two_episode_dataset(dir: &Path) -> (PathBuf, Vec<String>) {
     catalog
         .label(&demo, "pref_1", LabelOutcome::Win, "tester")
         .unwrap();
+    // It went wrong 1.2 s in.
     catalog
-        .label(&rollout, "pref_1", LabelOutcome::Lose, "tester")
+        .label_lose_from(&rollout, "pref_1", 1_200_000_000, "tester")
         .unwrap();
     (root, vec![demo, rollout])
 }
@@ -208,6 +209,10 @@ fn an_export_holds_what_crease_reads_frame_by_frame() {
         .to_vec();
     assert_eq!(labels[0], 1);
     assert_eq!(labels[total - 1], 0);
+    // Only the rollout's frames from its lose-from mark on are losing.
+    let losing = column::<BooleanArray>(&data, "crease.losing");
+    let lost: Vec<usize> = (0..total).filter(|&k| losing.value(k)).collect();
+    assert_eq!(lost, (demo_len + 12..total).collect::<Vec<_>>());
 
     let episodes = read_table(&out.join("meta/episodes/chunk-000/file-000.parquet"));
     let to_index = column::<Int64Array>(&episodes, "dataset_to_index")

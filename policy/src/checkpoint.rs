@@ -40,7 +40,8 @@ pub struct TrainingRecord {
     pub method: Method,
     /// Optimiser steps taken.
     pub step: usize,
-    /// Training loss at the last step.
+    /// Training loss at the last step (NaN before the first, written `null`).
+    #[serde(deserialize_with = "nan_when_null")]
     pub loss: f64,
     /// The preference the data was labelled for.
     pub preference: Option<String>,
@@ -68,10 +69,19 @@ pub struct TrainingRecord {
     /// whether a margin grew by fitting the winners or by unlearning the losers.
     #[serde(default)]
     pub validation_preference: Option<PreferenceHeldOut>,
+    /// The held-out winners' action error of the policy a preference run started from: a
+    /// checkpoint that samples the winners worse is never selected as `best`.
+    #[serde(default)]
+    pub starting_action_mse: Option<f64>,
     /// The number format the training steps computed in; records written before it existed
     /// were f32.
     #[serde(default)]
     pub precision: Precision,
+}
+
+/// A number that JSON wrote as `null` because it was NaN.
+fn nan_when_null<'de, D: serde::Deserializer<'de>>(numbers: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(numbers)?.unwrap_or(f64::NAN))
 }
 
 /// Held-out measures of a preference method beyond the reward margin, EMA weights.
@@ -271,6 +281,7 @@ mod tests {
             validation_reward_margin: None,
             validation_action_mse: None,
             validation_preference: None,
+            starting_action_mse: None,
             precision: Precision::F32,
         }
     }

@@ -87,7 +87,14 @@ pub struct TrainSummary {
     pub best: PathBuf,
     pub best_metric: Option<f64>,
     pub final_loss: f64,
+    /// A preference run none of whose checkpoints sampled the held-out winners as well as the
+    /// policy it started from: `best` is that starting policy (the run only unlearnt).
+    pub kept_start: bool,
 }
+
+/// Seeds the noise of every held-out evaluation, so that two checkpoints' sampled action
+/// errors differ by their weights, not by their draws.
+const VALIDATION_SEED: i64 = 0x5EED;
 
 /// Trains from `trainer`'s current step to `options.steps`, writing checkpoints into
 /// `options.out`. `record` describes the run (data ids, method, ...); its step, loss and
@@ -140,6 +147,26 @@ pub fn train(
             options.steps
         );
     }
+    // The guard: the policy a preference run starts from is its first `best`, and a later
+    // checkpoint replaces it only if it samples the held-out winners no worse.
+    record.starting_action_mse = match &validation {
+        Some((batch, t, eps)) if method.is_preference() => {
+            let kept = checkpoint::read_info(&last).ok();
+            match kept.and_then(|info| info.training.starting_action_mse) {
+                Some(mse) => Some(mse),
+                None => {
+                    let start = held_out(trainer, batch, t, eps, options.seed)?;
+                    record.step = start_step;
+                    record.starting_action_mse = Some(start.action_mse);
+                    start.write_into(&mut record, method);
+                    checkpoint::save(&best, &trainer.policy, &record, None)?;
+                    best_metric = Some(start.metric);
+                    Some(start.action_mse)
+                }
+            }
+        }
+        _ => None,
+    };
     let started = Instant::now();
     let mut final_loss = f64::NAN;
     let mut steps_done = start_step;
@@ -172,7 +199,7 @@ pub fn train(
             .is_some_and(|stop| stop.load(Ordering::Relaxed));
         if done % options.eval_every == 0 || done == options.steps || stopped {
             let held_out = match &validation {
-                Some((batch, t, eps)) => Some(held_out(trainer, batch, t, eps)?),
+                Some((batch, t, eps)) => Some(held_out(trainer, batch, t, eps, options.seed)?),
                 None => None,
             };
             let metric = held_out.as_ref().map(|h| h.metric);
@@ -191,11 +218,15 @@ pub fn train(
             }
             checkpoint::save(&last, &trainer.policy, &record, Some(&trainer.optimizer))?;
             append_metrics(&options.out, &record, lr)?;
-            let improved = match (metric, best_metric) {
-                (Some(m), Some(b)) => is_better(method, m, b),
-                (Some(_), None) => true,
-                (None, _) => true,
-            };
+            let guarded = (record.starting_action_mse)
+                .zip(latest_action_mse)
+                .is_none_or(|(start, now)| now <= start);
+            let improved = guarded
+                && match (metric, best_metric) {
+                    (Some(m), Some(b)) => is_better(method, m, b),
+                    (Some(_), None) => true,
+                    (None, _) => true,
+                };
             if improved {
                 checkpoint::save(&best, &trainer.policy, &record, None)?;
                 best_metric = metric;
@@ -216,6 +247,8 @@ pub fn train(
             break;
         }
     }
+    let kept_start = record.starting_action_mse.is_some()
+        && checkpoint::read_info(&best).is_ok_and(|info| info.training.step == 0);
     Ok(TrainSummary {
         steps: steps_done,
         stopped,
@@ -223,6 +256,7 @@ pub fn train(
         best,
         best_metric,
         final_loss,
+        kept_start,
     })
 }
 
@@ -297,9 +331,41 @@ struct HeldOut {
     preference: Option<PreferenceHeldOut>,
 }
 
+impl HeldOut {
+    /// Fills a checkpoint record's held-out fields.
+    fn write_into(&self, record: &mut TrainingRecord, method: Method) {
+        record.validation_action_mse = Some(self.action_mse);
+        record.validation_preference = self.preference;
+        match method {
+            Method::Ddpm => record.validation_loss = Some(self.metric),
+            _ => record.validation_reward_margin = Some(self.metric),
+        }
+    }
+}
+
 /// DDPM: the loss; preference methods: mean implicit reward of held-out winners minus losers,
-/// and each side on its own. Both: the action error of sampled chunks.
-fn held_out(trainer: &Trainer, batch: &TrainBatch, t: &Tensor, eps: &Tensor) -> Result<HeldOut> {
+/// and each side on its own. Both: the action error of sampled chunks, with the same noise at
+/// every evaluation; training's noise then continues from `seed` and the step.
+fn held_out(
+    trainer: &Trainer,
+    batch: &TrainBatch,
+    t: &Tensor,
+    eps: &Tensor,
+    seed: u64,
+) -> Result<HeldOut> {
+    tch::manual_seed(VALIDATION_SEED);
+    let measured = held_out_measures(trainer, batch, t, eps);
+    let step = trainer.optimizer.steps_taken() as u64;
+    tch::manual_seed(seed.wrapping_add(step).wrapping_mul(0x9E37_79B9) as i64);
+    measured
+}
+
+fn held_out_measures(
+    trainer: &Trainer,
+    batch: &TrainBatch,
+    t: &Tensor,
+    eps: &Tensor,
+) -> Result<HeldOut> {
     let model = &trainer.policy.ema.model;
     let action_errors = sampled_action_errors(trainer, batch);
     let Some(labels) = batch
@@ -389,6 +455,7 @@ mod tests {
             validation_reward_margin: None,
             validation_action_mse: None,
             validation_preference: None,
+            starting_action_mse: None,
             precision: crate::Precision::F32,
         }
     }
@@ -547,5 +614,81 @@ mod tests {
         assert!((sides.winner_reward - sides.loser_reward - margin).abs() < 1e-6);
         assert!(sides.loser_action_mse > 0.0);
         assert!(last.training.validation_action_mse.unwrap() > 0.0);
+        // The guard: `best` samples the held-out winners no worse than the starting policy.
+        let start = last
+            .training
+            .starting_action_mse
+            .expect("measured at the start");
+        assert!(best.training.validation_action_mse.unwrap() <= start);
+        assert_eq!(summary.kept_start, best.training.step == 0);
+    }
+
+    #[test]
+    fn no_checkpoint_that_samples_the_winners_worse_than_the_start_replaces_best() {
+        tch::manual_seed(2);
+        let config = tiny_config();
+        let episodes: Vec<_> = (0..4)
+            .map(|i| counting_episode(&format!("e{i}"), 10, 0, &config))
+            .collect();
+        let normalizers = fit_normalizers(&episodes.iter().collect::<Vec<_>>()).unwrap();
+        let set = |e: &[crate::data::Episode]| {
+            EpisodeSet::new(&e.iter().collect::<Vec<_>>(), &config, &normalizers).unwrap()
+        };
+        let data = TrainData::Preference {
+            winners: set(&episodes[..1]),
+            losers: set(&episodes[1..2]),
+            validation: Some(Box::new((set(&episodes[2..3]), set(&episodes[3..])))),
+        };
+        let policy =
+            DiffusionPolicy::new(config.clone(), normalizers.clone(), Device::Cpu).unwrap();
+        let references = [(); 2].map(|_| Network::copy_of(&config, &policy.network).unwrap());
+        let [reference, reference_again] = references;
+        let mut trainer = Trainer::new(policy, Some(reference), Method::Kto).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let first = train(
+            &mut trainer,
+            &data,
+            &options(dir.path(), 10),
+            record(Method::Kto),
+            &mut |_| {},
+        )
+        .unwrap();
+        let best = checkpoint::read_info(&first.best).unwrap().training;
+        let start = best.starting_action_mse.expect("the start measured");
+        if best.step == 0 {
+            assert!(first.kept_start);
+            assert_eq!(
+                best.validation_action_mse,
+                Some(start),
+                "the start is the first best"
+            );
+        }
+
+        // A bar no policy reaches (a perfect start) and a `best` whose margin every checkpoint
+        // beats: only the guard keeps a resumed run from replacing it.
+        let edit = |dir: &Path, field: &str, value: f64| {
+            let info = dir.join("config.json");
+            let mut json: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+            json["training"][field] = serde_json::json!(value);
+            std::fs::write(&info, json.to_string()).unwrap();
+        };
+        edit(&first.last, "starting_action_mse", 0.0);
+        edit(&first.best, "validation_reward_margin", -1e9);
+        let (resumed_policy, _) = checkpoint::load(&first.last, Device::Cpu).unwrap();
+        let mut resumed = Trainer::new(resumed_policy, Some(reference_again), Method::Kto).unwrap();
+        checkpoint::load_optimizer(&first.last, &mut resumed.optimizer).unwrap();
+        let second = train(
+            &mut resumed,
+            &data,
+            &options(dir.path(), 20),
+            record(Method::Kto),
+            &mut |_| {},
+        )
+        .unwrap();
+        let last = checkpoint::read_info(&second.last).unwrap().training;
+        assert_eq!((last.step, last.starting_action_mse), (20, Some(0.0)));
+        let kept = checkpoint::read_info(&second.best).unwrap().training;
+        assert_eq!(kept.step, best.step, "no later checkpoint passed the bar");
     }
 }

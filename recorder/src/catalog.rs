@@ -141,6 +141,9 @@ const MIGRATIONS: &[&str] = &[
     "ALTER TABLE episodes ADD COLUMN score REAL;",
     // 6: a checkpoint can learn from a rollout's policy segments (a losing rollout's own part).
     "ALTER TABLE checkpoint_data ADD COLUMN policy_segment INTEGER;",
+    // 7: a losing label can say where the episode went wrong: nanoseconds from its start, before
+    // which it is neither win nor lose (NULL: the whole episode loses, as before).
+    "ALTER TABLE labels ADD COLUMN lose_from_ns INTEGER;",
 ];
 
 /// The schema version this crease writes.
@@ -296,6 +299,8 @@ pub struct Label {
     pub garment: String,
     pub preference: String,
     pub outcome: LabelOutcome,
+    /// For a loss, where the episode went wrong (nanoseconds from its start); `None`: all of it.
+    pub lose_from_ns: Option<u64>,
     pub annotator: String,
     pub labelled_at: String,
 }
@@ -307,8 +312,28 @@ pub struct LabelEntry {
     pub garment: String,
     pub preference: String,
     pub change: LabelChange,
+    /// The loss's start, for a `lose` row that marks one.
+    pub lose_from_ns: Option<u64>,
     pub annotator: String,
     pub labelled_at: String,
+}
+
+impl LabelEntry {
+    /// The label this history row gives; `None` for a retraction.
+    fn into_label(self) -> Option<Label> {
+        let LabelChange::Labelled(outcome) = self.change else {
+            return None;
+        };
+        Some(Label {
+            episode_id: self.episode_id,
+            garment: self.garment,
+            preference: self.preference,
+            outcome,
+            lose_from_ns: self.lose_from_ns,
+            annotator: self.annotator,
+            labelled_at: self.labelled_at,
+        })
+    }
 }
 
 /// A named folding style for a garment.
@@ -578,15 +603,33 @@ impl Catalog {
         outcome: LabelOutcome,
         annotator: &str,
     ) -> Result<Label> {
-        let entry = self.change_label(id, preference, LabelChange::Labelled(outcome), annotator)?;
-        Ok(Label {
-            episode_id: entry.episode_id,
-            garment: entry.garment,
-            preference: entry.preference,
-            outcome,
-            annotator: entry.annotator,
-            labelled_at: entry.labelled_at,
-        })
+        let change = LabelChange::Labelled(outcome);
+        let entry = self.change_label(id, preference, change, None, annotator)?;
+        Ok(entry.into_label().expect("a labelling row"))
+    }
+
+    /// Labels episode `id` a loss for `preference` from `from_ns` (nanoseconds from its start)
+    /// on: what came before is neither win nor lose. A time past the episode's end is refused.
+    pub fn label_lose_from(
+        &self,
+        id: &str,
+        preference: &str,
+        from_ns: u64,
+        annotator: &str,
+    ) -> Result<Label> {
+        let duration_s = self.episode(id)?.duration_s.unwrap_or(0.0);
+        if from_ns as f64 * 1e-9 > duration_s {
+            return Err(RecorderError::Invalid {
+                what: format!("lose-from time of episode {id}"),
+                detail: format!(
+                    "{:.2} s is past its end at {duration_s:.2} s",
+                    from_ns as f64 * 1e-9
+                ),
+            });
+        }
+        let change = LabelChange::Labelled(LabelOutcome::Lose);
+        let entry = self.change_label(id, preference, change, Some(from_ns), annotator)?;
+        Ok(entry.into_label().expect("a labelling row"))
     }
 
     /// Takes back episode `id`'s label for `preference`: it has none until labelled again, and
@@ -601,7 +644,7 @@ impl Catalog {
                 preference: preference.into(),
             });
         }
-        self.change_label(id, preference, LabelChange::Retracted, annotator)
+        self.change_label(id, preference, LabelChange::Retracted, None, annotator)
     }
 
     /// Appends a change to the label history, once the episode and preference are known.
@@ -610,6 +653,7 @@ impl Catalog {
         id: &str,
         preference: &str,
         change: LabelChange,
+        lose_from_ns: Option<u64>,
         annotator: &str,
     ) -> Result<LabelEntry> {
         let episode = self.episode(id)?;
@@ -631,20 +675,23 @@ impl Catalog {
             garment: episode.garment,
             preference: preference.into(),
             change,
+            lose_from_ns,
             annotator: annotator.into(),
             labelled_at: humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string(),
         };
         self.db
             .execute(
-                "INSERT INTO labels (episode_id, garment, preference, outcome, annotator, labelled_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                "INSERT INTO labels
+                 (episode_id, garment, preference, outcome, annotator, labelled_at, lose_from_ns)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
                 params![
                     entry.episode_id,
                     entry.garment,
                     entry.preference,
                     change.name(),
                     entry.annotator,
-                    entry.labelled_at
+                    entry.labelled_at,
+                    entry.lose_from_ns.map(|ns| ns as i64),
                 ],
             )
             .map_err(self.sql())?;
@@ -668,17 +715,7 @@ impl Catalog {
         )?;
         Ok(newest
             .into_iter()
-            .filter_map(|entry| match entry.change {
-                LabelChange::Labelled(outcome) => Some(Label {
-                    episode_id: entry.episode_id,
-                    garment: entry.garment,
-                    preference: entry.preference,
-                    outcome,
-                    annotator: entry.annotator,
-                    labelled_at: entry.labelled_at,
-                }),
-                LabelChange::Retracted => None,
-            })
+            .filter_map(LabelEntry::into_label)
             .collect())
     }
 
@@ -735,11 +772,13 @@ impl Catalog {
                         rusqlite::types::Type::Text,
                     )
                 })?;
+                let lose_from_ns: Option<i64> = r.get("lose_from_ns")?;
                 Ok(LabelEntry {
                     episode_id: r.get("episode_id")?,
                     garment: r.get("garment")?,
                     preference: r.get("preference")?,
                     change,
+                    lose_from_ns: lose_from_ns.map(|ns| ns as u64),
                     annotator: r.get("annotator")?,
                     labelled_at: r.get("labelled_at")?,
                 })
@@ -810,6 +849,40 @@ mod tests {
         // A reopened catalog (as after a crash) has every acknowledged label.
         let reopened = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
         assert_eq!(reopened.label_history(&id).unwrap(), history);
+    }
+
+    #[test]
+    fn a_lose_from_mark_is_kept_in_the_label_and_its_history_and_a_plain_label_clears_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut catalog, id) = catalog_with_episode(dir.path());
+        (catalog.mark_finished(&id, EpisodeStatus::Complete, 10.0, &[], None)).unwrap();
+        let label = catalog
+            .label_lose_from(&id, "pref_1", 4_000_000_000, "ann")
+            .unwrap();
+        assert_eq!(
+            (label.outcome, label.lose_from_ns),
+            (LabelOutcome::Lose, Some(4_000_000_000))
+        );
+        let error = (catalog.label_lose_from(&id, "pref_1", 12_000_000_000, "ann")).unwrap_err();
+        assert!(
+            error
+                .to_string()
+                .contains("12.00 s is past its end at 10.00 s"),
+            "{error}"
+        );
+        drop(catalog);
+        let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+        let current = catalog.current_labels().unwrap();
+        assert_eq!(current[0].lose_from_ns, Some(4_000_000_000));
+        catalog
+            .label(&id, "pref_1", LabelOutcome::Lose, "bob")
+            .unwrap();
+        assert_eq!(catalog.current_labels().unwrap()[0].lose_from_ns, None);
+        let marks: Vec<_> = (catalog.label_history(&id).unwrap().into_iter())
+            .map(|e| e.lose_from_ns)
+            .collect();
+        assert_eq!(marks, [Some(4_000_000_000), None]);
+        catalog.integrity_check().unwrap();
     }
 
     #[test]

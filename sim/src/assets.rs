@@ -284,6 +284,46 @@ pub enum Target {
     Point([f64; 2]),
 }
 
+/// Where a fold made one preference's way parts from another's, for one arm: the arm's
+/// gripper changes before it (each pick closes the gripper, each place opens it), so that a
+/// recorded episode's commands give the time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Departure {
+    pub arm: ArmSide,
+    /// 2k when the arm's pick k differs (it departs as it lets go of place k - 1), 2k + 1 when
+    /// only its place k does (it departs once it holds pick k).
+    pub gripper_changes: usize,
+}
+
+impl Preference {
+    /// Where folding this preference's way departs from `other`'s, for each arm whose sequence
+    /// of picks and places differs (none when every arm's is the same).
+    pub fn departures_from(&self, other: &Preference) -> Vec<Departure> {
+        let of_arm = |pref: &Preference, arm: ArmSide| -> Vec<(usize, Target)> {
+            (pref.steps.iter().flat_map(|s| &s.actions))
+                .filter(|a| a.arm == arm)
+                .map(|a| (a.pick, a.place))
+                .collect()
+        };
+        ArmSide::BOTH
+            .into_iter()
+            .filter_map(|arm| {
+                let (mine, theirs) = (of_arm(self, arm), of_arm(other, arm));
+                let shared = mine.iter().zip(&theirs).take_while(|(a, b)| a == b).count();
+                let gripper_changes = match (mine.get(shared), theirs.get(shared)) {
+                    (None, None) => return None,
+                    (Some(a), Some(b)) if a.0 == b.0 => 2 * shared + 1,
+                    _ => 2 * shared,
+                };
+                Some(Departure {
+                    arm,
+                    gripper_changes,
+                })
+            })
+            .collect()
+    }
+}
+
 /// A garment and one of its preferences: one of the nine tasks.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Task {
@@ -1022,5 +1062,21 @@ mod tests {
         );
         let e = lib.task("tshirt", "pref_9").unwrap_err().to_string();
         assert!(e.contains("pref_9"), "{e}");
+    }
+
+    #[test]
+    fn a_preference_departs_from_another_at_its_first_differing_pick_or_place() {
+        let library = TaskLibrary::builtin();
+        let trousers = library.garment("trousers").unwrap();
+        let pref = |name: &str| trousers.preference(name).unwrap();
+        // pref_2 picks hem_left as pref_1 does, then places it elsewhere: it departs once it
+        // holds the pick (one gripper change). pref_3's first pick already differs.
+        let right = |changes| Departure {
+            arm: ArmSide::Right,
+            gripper_changes: changes,
+        };
+        assert_eq!(pref("pref_2").departures_from(pref("pref_1")), [right(1)]);
+        assert_eq!(pref("pref_3").departures_from(pref("pref_1")), [right(0)]);
+        assert!(pref("pref_1").departures_from(pref("pref_1")).is_empty());
     }
 }

@@ -16,7 +16,7 @@
 //! rig.advance(dt_s)               // physics towards the targets last sent; sim clock starts at 0 ns
 //! sim::driver::SimDriver::new(rig)   // impl rig::Rig: what the control loop drives
 //! rig.time_ns() -> u64
-//! rig.render_all() -> Vec<rig::CameraFrame>  // the task's cameras, RGB, capture_ns = sim time
+//! rig.render_all() -> Result<Vec<rig::CameraFrame>, RigFault>  // RGB, capture_ns = sim time
 //! rig.render(camera, width, height)          // any camera at any size (512x512 for people)
 //! rig.landmarks() -> Vec<(String, [f64; 3])> // named landmarks, fixed (name) order
 //! rig.score() -> ScoreReport                 // { score, steps, end, end_detail, events, .. }
@@ -51,7 +51,7 @@ pub mod rng;
 pub mod score;
 pub mod simrig;
 
-pub use assets::{Garment, Preference, SimError, Target, Task, TaskLibrary};
+pub use assets::{Departure, Garment, Preference, SimError, Target, Task, TaskLibrary};
 pub use expert::Expert;
 pub use rig::task::WrongLift;
 pub use score::{

@@ -72,6 +72,14 @@ impl Report {
     }
 }
 
+/// The mean and (population) standard deviation of scores; (0, 0) for none.
+pub(crate) fn mean_std(scores: &[f64]) -> (f64, f64) {
+    let n = scores.len().max(1) as f64;
+    let mean = scores.iter().sum::<f64>() / n;
+    let variance = scores.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / n;
+    (mean, variance.sqrt())
+}
+
 /// The paper's success threshold on the step-wise score.
 pub const SUCCESS_SCORE: f64 = 0.75;
 
@@ -112,8 +120,7 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
         })
         .collect::<Result<_>>()?;
     let n = runs.len() as f64;
-    let mean = runs.iter().map(|r| r.score).sum::<f64>() / n;
-    let std = (runs.iter().map(|r| (r.score - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let (mean, std) = mean_std(&runs.iter().map(|r| r.score).collect::<Vec<_>>());
     let mut end_reasons = BTreeMap::new();
     for run in &runs {
         *end_reasons.entry(run.end_reason.clone()).or_insert(0) += 1;

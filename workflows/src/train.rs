@@ -6,8 +6,10 @@
 //! winners (a reference policy is a DDPM policy on another preference's demonstrations). Rollouts
 //! count through their segments, each with To - 1 steps of observation context before it: the
 //! operator's takeover segments, and, for a rollout of P labelled `lose` for P, the policy's own
-//! segments as losers (see `training_parts`). Episodes are decoded once into memory, resampled
-//! to the policy's rate whatever rate they were recorded at.
+//! segments as losers (see `training_parts`). A loser teaches only where it went wrong when the
+//! request says so ([`LoserParts::Marked`]): from its label's lose-from mark on, and a losing
+//! rollout through the policy's last seconds before each takeover. Episodes are decoded once into
+//! memory, resampled to the policy's rate whatever rate they were recorded at.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -67,6 +69,29 @@ pub struct TrainRequest {
     pub seed: u64,
     /// Number format of training (f32, or bf16 mixed precision).
     pub precision: Precision,
+    /// Which parts of a losing episode are losers.
+    pub losers: LoserParts,
+}
+
+/// Which parts of a losing episode train as losers. Steps left out still serve as the
+/// observation context of the first step kept.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "mode")]
+pub enum LoserParts {
+    /// All of it: a losing demonstration whole, a losing rollout's every policy segment.
+    Whole,
+    /// Where it went wrong: from the label's lose-from mark on, if it has one; else a losing
+    /// rollout's policy steps in the `window_s` seconds before each takeover (all of them if
+    /// it was never taken over), and a losing demonstration whole.
+    Marked { window_s: f64 },
+}
+
+impl Default for LoserParts {
+    /// The marks, and two seconds before a takeover (the span LeRobot's FlowDAgger drops from
+    /// its autonomous frames as the operator's reaction time).
+    fn default() -> Self {
+        LoserParts::Marked { window_s: 2.0 }
+    }
 }
 
 /// What a training run tells its caller while it runs.
@@ -301,12 +326,19 @@ pub fn train_dataset(
         validation_reward_margin: None,
         validation_action_mse: None,
         validation_preference: None,
+        starting_action_mse: None,
         precision: request.precision,
     };
 
     let summary = train::train(&mut trainer, &data, &options, record, &mut |p| {
         observer.step(p)
     })?;
+    if summary.kept_start {
+        observer.phase(
+            "no checkpoint sampled the held-out winners as well as the starting policy: the run \
+             only unlearnt the losers, so `best` is the policy it started from",
+        );
+    }
     for dir in [&summary.last, &summary.best] {
         register(dir, dataset.catalog(), request.garment.as_deref())?;
     }
@@ -372,17 +404,25 @@ pub struct DataCounts {
     pub other: usize,
 }
 
+/// An episode's role for the preference trained: win or lose, and where a marked loss began.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Role {
+    outcome: Outcome,
+    /// Nanoseconds from the episode's start.
+    lose_from_ns: Option<u64>,
+}
+
 /// The finished episodes of the catalog, of `garment` if given, with their role for `pref`.
 fn episodes_for(
     catalog: &Catalog,
     garment: Option<&str>,
     pref: &str,
-) -> Result<Vec<(EpisodeRow, Option<Outcome>)>> {
-    let labels: BTreeMap<String, LabelOutcome> = catalog
+) -> Result<Vec<(EpisodeRow, Option<Role>)>> {
+    let labels: BTreeMap<String, (LabelOutcome, Option<u64>)> = catalog
         .current_labels()?
         .into_iter()
         .filter(|l| l.preference == pref)
-        .map(|l| (l.episode_id, l.outcome))
+        .map(|l| (l.episode_id, (l.outcome, l.lose_from_ns)))
         .collect();
     let mut rows = catalog.episodes_with_status(recorder::EpisodeStatus::Complete)?;
     rows.extend(catalog.episodes_with_status(recorder::EpisodeStatus::Recovered)?);
@@ -390,13 +430,17 @@ fn episodes_for(
         .into_iter()
         .filter(|row| garment.is_none_or(|g| row.garment == g))
         .map(|row| {
-            let outcome = match labels.get(&row.id) {
-                Some(LabelOutcome::Win) => Some(Outcome::Win),
-                Some(LabelOutcome::Lose) => Some(Outcome::Lose),
-                None if row.preference.as_deref() == Some(pref) => Some(Outcome::Win),
+            let role = |outcome, lose_from_ns| Role {
+                outcome,
+                lose_from_ns,
+            };
+            let role = match labels.get(&row.id) {
+                Some(&(LabelOutcome::Win, _)) => Some(role(Outcome::Win, None)),
+                Some(&(LabelOutcome::Lose, from)) => Some(role(Outcome::Lose, from)),
+                None if row.preference.as_deref() == Some(pref) => Some(role(Outcome::Win, None)),
                 None => None,
             };
-            (row, outcome)
+            (row, role)
         })
         .collect())
 }
@@ -404,7 +448,8 @@ fn episodes_for(
 /// Counts what training for `pref` (of `garment`, if given) would use, from a dataset's catalog.
 pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Result<DataCounts> {
     let mut counts = DataCounts::default();
-    for (row, outcome) in episodes_for(catalog, garment, pref)? {
+    for (row, role) in episodes_for(catalog, garment, pref)? {
+        let outcome = role.map(|r| r.outcome);
         let rollout = row.source == EpisodeSource::Rollout.name();
         match outcome {
             None => counts.other += 1,
@@ -454,21 +499,28 @@ fn load_episodes(
     }
     let total = rows.len();
     let mut episodes = Vec::new();
-    for (done, (row, outcome)) in rows.into_iter().enumerate() {
+    for (done, (row, role)) in rows.into_iter().enumerate() {
         if stop.is_some_and(|stop| stop.load(Ordering::Relaxed)) {
             bail!("stopped while reading the data ({done} of {total} episodes), before any step");
         }
         observer.decoding(done, total);
-        let Some(outcome) = outcome else {
+        let Some(role) = role else {
             continue;
         };
         let reader = dataset.open_episode(&row.id)?;
         let own = row.preference.as_deref() == Some(pref);
+        let recorded = EpisodeTimes {
+            range: reader.time_range(),
+            is_rollout: reader.meta().source == EpisodeSource::Rollout,
+            takeovers: (reader.takeovers().iter())
+                .map(|s| (s.start_ns, s.end_ns.unwrap_or(reader.time_range().1)))
+                .collect(),
+        };
         for TrainingPart {
             part,
             range: segment,
             outcome,
-        } in training_parts(&reader, own, outcome)
+        } in training_parts(&recorded, own, role, request.losers)
         {
             let context = if segment.is_some() {
                 config.n_obs_steps - 1
@@ -542,44 +594,73 @@ fn load_episodes(
 }
 
 /// One part of an episode that trains: which, its time range (`None`: all of it), its outcome.
+#[derive(Debug, Clone, PartialEq)]
 struct TrainingPart {
     part: EpisodePart,
     range: Option<(u64, u64)>,
     outcome: Outcome,
 }
 
+/// What `training_parts` needs of a recorded episode: its time range (inclusive nanoseconds),
+/// whether it is a rollout, and its takeover segments (time-ordered, disjoint).
+struct EpisodeTimes {
+    range: (u64, u64),
+    is_rollout: bool,
+    takeovers: Vec<(u64, u64)>,
+}
+
 /// The parts of an episode that train for a preference, each with its outcome: a demonstration
 /// whole; a rollout through its takeover segments, which carry the episode's outcome unless the
 /// rollout was recorded for this very preference (`own`): then the operator was correcting towards
 /// it, so they win whatever the label. A losing rollout of its own preference also gives its
-/// policy segments as losers: what the policy did that made it lose.
+/// policy segments as losers: what the policy did that made it lose. `losers` says how much of
+/// each losing part counts.
 fn training_parts(
-    reader: &recorder::EpisodeReader,
+    episode: &EpisodeTimes,
     own: bool,
-    outcome: Outcome,
+    role: Role,
+    losers: LoserParts,
 ) -> Vec<TrainingPart> {
     let part = |part, range, outcome| TrainingPart {
         part,
         range,
         outcome,
     };
-    if reader.meta().source != EpisodeSource::Rollout {
-        return vec![part(EpisodePart::Whole, None, outcome)];
-    }
-    let (start, end) = reader.time_range();
-    let takeovers: Vec<(u64, u64)> = (reader.takeovers().iter())
-        .map(|s| (s.start_ns, s.end_ns.unwrap_or(end)))
-        .collect();
-    let takeover_outcome = if own { Outcome::Win } else { outcome };
-    let mut parts: Vec<_> = (takeovers.iter().enumerate())
-        .map(|(k, &s)| part(EpisodePart::Takeover(k), Some(s), takeover_outcome))
-        .collect();
-    if own && outcome == Outcome::Lose {
-        let policy = policy_segments((start, end), &takeovers);
-        parts.extend(
-            (policy.into_iter().enumerate())
-                .map(|(k, s)| part(EpisodePart::Policy(k), Some(s), Outcome::Lose)),
-        );
+    let outcome = role.outcome;
+    let mut parts = if !episode.is_rollout {
+        vec![part(EpisodePart::Whole, None, outcome)]
+    } else {
+        let takeover_outcome = if own { Outcome::Win } else { outcome };
+        let mut parts: Vec<_> = (episode.takeovers.iter().enumerate())
+            .map(|(k, &s)| part(EpisodePart::Takeover(k), Some(s), takeover_outcome))
+            .collect();
+        if own && outcome == Outcome::Lose {
+            let policy = policy_segments(episode.range, &episode.takeovers);
+            parts.extend(
+                (policy.into_iter().enumerate())
+                    .map(|(k, s)| part(EpisodePart::Policy(k), Some(s), Outcome::Lose)),
+            );
+        }
+        parts
+    };
+    if let LoserParts::Marked { window_s } = losers {
+        let window_ns = (window_s.max(0.0) * 1e9) as u64;
+        parts.retain_mut(|p| match (p.outcome, role.lose_from_ns) {
+            (Outcome::Win, _) => true,
+            (Outcome::Lose, Some(from)) => {
+                let (start, end) = p.range.unwrap_or(episode.range);
+                p.range = Some((start.max(episode.range.0 + from), end));
+                episode.range.0 + from <= end
+            }
+            (Outcome::Lose, None) => match p.part {
+                EpisodePart::Policy(_) if !episode.takeovers.is_empty() => {
+                    let (start, end) = p.range.expect("a policy segment has a range");
+                    p.range = Some((start.max((end + 1).saturating_sub(window_ns)), end));
+                    (episode.takeovers.iter()).any(|&(taken, _)| taken == end + 1)
+                }
+                _ => true,
+            },
+        });
     }
     parts
 }
@@ -728,6 +809,7 @@ pub(crate) mod tests {
             resume: false,
             seed: 0,
             precision: Precision::F32,
+            losers: LoserParts::default(),
         }
     }
 
@@ -755,5 +837,81 @@ pub(crate) mod tests {
         assert_eq!(policy_segments((10, 39), &takeovers), [(20, 29)]);
         assert_eq!(policy_segments((0, 50), &[]), [(0, 50)]);
         assert!(policy_segments((0, 50), &[(0, 50)]).is_empty());
+    }
+
+    const S: u64 = 1_000_000_000;
+
+    fn parts(episode: &EpisodeTimes, own: bool, role: Role, losers: LoserParts) -> Vec<String> {
+        (training_parts(episode, own, role, losers).into_iter())
+            .map(|p| {
+                let range = p.range.map(|(a, b)| format!(" {}..{}", a / S, (b + 1) / S));
+                format!("{:?} {:?}{}", p.part, p.outcome, range.unwrap_or_default())
+            })
+            .collect()
+    }
+
+    fn lose(from_s: Option<u64>) -> Role {
+        Role {
+            outcome: Outcome::Lose,
+            lose_from_ns: from_s.map(|s| s * S),
+        }
+    }
+
+    #[test]
+    fn a_marked_loser_trains_only_from_its_mark_and_a_rollout_only_before_its_takeovers() {
+        let marked = LoserParts::Marked { window_s: 2.0 };
+        // A 20 s demonstration that started at 100 s of the rig's clock.
+        let demo = EpisodeTimes {
+            range: (100 * S, 120 * S - 1),
+            is_rollout: false,
+            takeovers: Vec::new(),
+        };
+        assert_eq!(
+            parts(&demo, false, lose(Some(7)), marked),
+            ["Whole Lose 107..120"]
+        );
+        assert_eq!(parts(&demo, false, lose(None), marked), ["Whole Lose"]);
+        assert_eq!(
+            parts(&demo, false, lose(Some(7)), LoserParts::Whole),
+            ["Whole Lose"]
+        );
+        // A rollout taken over at 5 s and 14 s for 3 s each, its own preference: the takeovers
+        // win, the policy's 2 s before each takeover lose, the rest after the last is neither.
+        let rollout = EpisodeTimes {
+            range: (0, 20 * S - 1),
+            is_rollout: true,
+            takeovers: vec![(5 * S, 8 * S - 1), (14 * S, 17 * S - 1)],
+        };
+        assert_eq!(
+            parts(&rollout, true, lose(None), marked),
+            [
+                "Takeover(0) Win 5..8",
+                "Takeover(1) Win 14..17",
+                "Policy(0) Lose 3..5",
+                "Policy(1) Lose 12..14"
+            ]
+        );
+        assert_eq!(
+            parts(&rollout, true, lose(None), LoserParts::Whole)[2..],
+            [
+                "Policy(0) Lose 0..5",
+                "Policy(1) Lose 8..14",
+                "Policy(2) Lose 17..20"
+            ]
+        );
+        // A mark wins over the window: the policy's steps from 10 s on.
+        assert_eq!(
+            parts(&rollout, true, lose(Some(10)), marked)[2..],
+            ["Policy(1) Lose 10..14", "Policy(2) Lose 17..20"]
+        );
+        // Never taken over, the whole policy run lost.
+        let alone = EpisodeTimes {
+            takeovers: Vec::new(),
+            ..rollout
+        };
+        assert_eq!(
+            parts(&alone, true, lose(None), marked),
+            ["Policy(0) Lose 0..20"]
+        );
     }
 }

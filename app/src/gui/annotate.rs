@@ -1,6 +1,7 @@
 //! The annotator's tab: the episode browser, playback of an episode from its MCAP file with the
 //! takeover segments on the timeline, win / lose labels for the active preference with undo and
-//! history, and the preference manager. Everything goes through the recorder's catalog and
+//! history (a loss can be marked from the playhead on: where the episode went wrong), and the
+//! preference manager. Everything goes through the recorder's catalog and
 //! reader; files are read on worker threads, never on the GUI thread.
 
 use std::collections::{BTreeSet, HashMap};
@@ -23,6 +24,9 @@ use super::views::{self, CameraTextures};
 /// Label keys, shown on the buttons.
 pub const WIN_KEY: Key = Key::Y;
 pub const LOSE_KEY: Key = Key::L;
+/// Labels the selected episode a loss from the playhead on: what came before is neither win
+/// nor lose in training.
+pub const LOSE_FROM_KEY: Key = Key::M;
 pub const UNDO_KEY: Key = Key::U;
 /// Takes the selected episode's label back.
 pub const RETRACT_KEY: Key = Key::Backspace;
@@ -162,11 +166,12 @@ pub struct AnnotateTab {
     rerun: Arc<Mutex<Option<String>>>,
 }
 
-/// A label change of one episode and the label it replaced (`None`: there was none).
+/// A label change of one episode and the label it replaced (`None`: there was none), with
+/// the replaced loss's lose-from mark.
 struct UndoEntry {
     episode_id: String,
     preference: String,
-    previous: Option<LabelOutcome>,
+    previous: Option<(LabelOutcome, Option<u64>)>,
 }
 
 struct Playback {
@@ -391,7 +396,7 @@ impl AnnotateTab {
                 row.garment
             ));
         };
-        let previous = self.label_of(row).map(|l| l.outcome);
+        let previous = self.label_of(row).map(|l| (l.outcome, l.lose_from_ns));
         let Some((_, catalog)) = &self.catalog else {
             return Err("no dataset is open".into());
         };
@@ -424,12 +429,43 @@ impl AnnotateTab {
         for entry in batch.iter().rev() {
             let (id, preference) = (&entry.episode_id, &entry.preference);
             let result = match entry.previous {
-                Some(outcome) => catalog.label(id, preference, outcome, annotator).map(drop),
+                Some((LabelOutcome::Lose, Some(from))) => catalog
+                    .label_lose_from(id, preference, from, annotator)
+                    .map(drop),
+                Some((outcome, _)) => catalog.label(id, preference, outcome, annotator).map(drop),
                 None => catalog.retract_label(id, preference, annotator).map(drop),
             };
             if let Err(error) = result {
                 self.error = Some(error.to_string());
             }
+        }
+        self.reload();
+    }
+
+    /// Labels the episode being played back a loss from the playhead on (one undo step).
+    fn lose_from_playhead(&mut self, annotator: &str) {
+        let (Some(row), Some(play)) = (self.selected_row().cloned(), &self.playback) else {
+            self.error = Some("Select an episode and play it to where it went wrong.".into());
+            return;
+        };
+        let from_ns = play.time_ns.saturating_sub(play.reader.time_range().0);
+        let (Some(preference), Some((_, catalog))) =
+            (self.active_preference(&row.garment), &self.catalog)
+        else {
+            self.error = Some(format!("{} has no preferences yet.", row.garment));
+            return;
+        };
+        let previous = self.label_of(&row).map(|l| (l.outcome, l.lose_from_ns));
+        match catalog.label_lose_from(&row.id, &preference, from_ns, annotator) {
+            Ok(_) => {
+                self.error = None;
+                self.undo.push(vec![UndoEntry {
+                    episode_id: row.id,
+                    preference,
+                    previous,
+                }]);
+            }
+            Err(error) => self.error = Some(format!("{}: {error}", row.id)),
         }
         self.reload();
     }
@@ -453,6 +489,15 @@ impl AnnotateTab {
     #[cfg(test)]
     pub fn is_playing_back(&self) -> bool {
         self.playback.is_some()
+    }
+
+    /// Moves the playhead to `seconds` from the episode's start, as the slider does.
+    #[cfg(test)]
+    pub fn seek(&mut self, seconds: f64) {
+        if let Some(play) = &mut self.playback {
+            play.time_ns = play.reader.time_range().0 + (seconds * 1e9) as u64;
+            play.playing = false;
+        }
     }
 
     fn selected_row(&self) -> Option<&EpisodeRow> {
@@ -510,10 +555,11 @@ fn label_keys(tab: &mut AnnotateTab, ctx: &egui::Context, annotator: &str) {
     if ctx.egui_wants_keyboard_input() {
         return;
     }
-    let (win, lose, retract, undo) = ctx.input(|i| {
+    let (win, lose, lose_from, retract, undo) = ctx.input(|i| {
         (
             i.key_pressed(WIN_KEY),
             i.key_pressed(LOSE_KEY),
+            i.key_pressed(LOSE_FROM_KEY),
             i.key_pressed(RETRACT_KEY),
             i.key_pressed(UNDO_KEY) || (i.modifiers.command && i.key_pressed(Key::Z)),
         )
@@ -522,6 +568,8 @@ fn label_keys(tab: &mut AnnotateTab, ctx: &egui::Context, annotator: &str) {
         tab.change_label(LabelChange::Labelled(LabelOutcome::Win), annotator);
     } else if lose {
         tab.change_label(LabelChange::Labelled(LabelOutcome::Lose), annotator);
+    } else if lose_from {
+        tab.lose_from_playhead(annotator);
     } else if retract {
         tab.change_label(LabelChange::Retracted, annotator);
     } else if undo {
@@ -755,6 +803,14 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         if ui.add(lose).clicked() {
             tab.change_label(LabelChange::Labelled(LabelOutcome::Lose), annotator);
         }
+        let lose_from =
+            egui::Button::new(format!("Lose from playhead  ({})", LOSE_FROM_KEY.name()));
+        if (ui.add_enabled(tab.playback.is_some(), lose_from))
+            .on_hover_text("Only what follows the playhead trains as a loser.")
+            .clicked()
+        {
+            tab.lose_from_playhead(annotator);
+        }
         let labelled = (tab.label_targets().iter()).any(|r| tab.label_of(r).is_some());
         let retract = egui::Button::new(format!("Retract  ({})", RETRACT_KEY.name()));
         if ui.add_enabled(labelled, retract).clicked() {
@@ -770,6 +826,9 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
             tab.undo_label(annotator);
         }
     });
+    if let Some(from) = tab.label_of(&row).and_then(|l| l.lose_from_ns) {
+        ui.label(format!("Loses from {} on", seconds(from)));
+    }
     ui.label(RichText::new("History").strong());
     let history = tab
         .catalog
@@ -780,11 +839,23 @@ fn label_panel(tab: &mut AnnotateTab, ui: &mut egui::Ui, annotator: &str) {
         ui.label(RichText::new("never labelled").weak());
     }
     for entry in history.iter().rev() {
+        let from = entry
+            .lose_from_ns
+            .map(|ns| format!(" from {}", seconds(ns)));
         ui.label(format!(
-            "{} · {}: {} · {}",
-            entry.labelled_at, entry.preference, entry.change, entry.annotator
+            "{} · {}: {}{} · {}",
+            entry.labelled_at,
+            entry.preference,
+            entry.change,
+            from.unwrap_or_default(),
+            entry.annotator
         ));
     }
+}
+
+/// Nanoseconds from an episode's start, as the playback's clock reads them.
+fn seconds(ns: u64) -> String {
+    format!("{:.2} s", ns as f64 * 1e-9)
 }
 
 fn preference_manager(tab: &mut AnnotateTab, ui: &mut egui::Ui) {
@@ -870,6 +941,9 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui, viewer: SocketAddr) {
         ui.spinner();
         return;
     }
+    let lose_from = (tab.selected_row())
+        .and_then(|row| tab.label_of(row))
+        .and_then(|label| label.lose_from_ns);
     let Some(play) = &mut tab.playback else {
         ui.label("Select an episode to play it back.");
         return;
@@ -912,7 +986,7 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui, viewer: SocketAddr) {
             play.playing = false;
         }
     });
-    timeline(ui, &reader, play.time_ns);
+    timeline(ui, &reader, play.time_ns, lose_from);
     open_in_rerun(&tab.rerun, ui, &reader, viewer);
     ui.label(format!(
         "{} · {} · operator {} · seed {}",
@@ -972,8 +1046,9 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui, viewer: SocketAddr) {
 }
 
 /// The episode's timeline: who was in control (operator green, policy blue, hold yellow), the
-/// takeover segments in orange above, and the playhead.
-fn timeline(ui: &mut egui::Ui, reader: &EpisodeReader, now_ns: u64) {
+/// takeover segments in orange above, a loss's lose-from mark in red with what it loses
+/// underlined, and the playhead.
+fn timeline(ui: &mut egui::Ui, reader: &EpisodeReader, now_ns: u64, lose_from: Option<u64>) {
     let (start, end) = reader.time_range();
     let (rect, _) = ui.allocate_exact_size(Vec2::new(ui.available_width(), 30.0), Sense::hover());
     let painter = ui.painter();
@@ -997,6 +1072,18 @@ fn timeline(ui: &mut egui::Ui, reader: &EpisodeReader, now_ns: u64) {
             rect.top()..=rect.center().y,
         );
         painter.rect_filled(band, 0.0, Color32::from_rgb(255, 150, 40));
+    }
+    if let Some(from) = lose_from {
+        let red = Color32::from_rgb(220, 40, 40);
+        let mark = x(start + from);
+        let lost =
+            egui::Rect::from_x_y_ranges(mark..=rect.right(), rect.bottom() - 4.0..=rect.bottom());
+        painter.rect_filled(lost, 0.0, red);
+        let top = egui::pos2(mark, rect.top());
+        painter.line_segment(
+            [top, egui::pos2(mark, rect.bottom())],
+            Stroke::new(3.0, red),
+        );
     }
     let head = x(now_ns);
     painter.line_segment(
@@ -1134,6 +1221,7 @@ mod tests {
             garment: "trousers".into(),
             preference: "pref_1".into(),
             outcome: LabelOutcome::Lose,
+            lose_from_ns: None,
             annotator: "ann".into(),
             labelled_at: "2026-12-15T11:00:00Z".into(),
         }];

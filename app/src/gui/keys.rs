@@ -5,7 +5,7 @@
 use eframe::egui::{self, Key, RichText};
 use teleop::keyboard::{Key as TeleopKey, KeyBindings};
 
-use super::annotate::{LOSE_KEY, PLAY_KEY, RETRACT_KEY, UNDO_KEY, WIN_KEY};
+use super::annotate::{LOSE_FROM_KEY, LOSE_KEY, PLAY_KEY, RETRACT_KEY, UNDO_KEY, WIN_KEY};
 use super::app::{CLEAR_ESTOP_KEY, ESTOP_KEY};
 use super::record::{DISCARD_KEY, NEXT_KEY, START_KEY, STOP_KEY};
 
@@ -38,6 +38,7 @@ pub fn all() -> Vec<Binding> {
     let annotate = [
         (WIN_KEY, "label win (yes: folded the preferred way)"),
         (LOSE_KEY, "label lose"),
+        (LOSE_FROM_KEY, "label lose from the playhead on"),
         (RETRACT_KEY, "retract the label (the history keeps it)"),
         (UNDO_KEY, "undo the last label"),
         (PLAY_KEY, "play or pause"),

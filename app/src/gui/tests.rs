@@ -224,6 +224,49 @@ fn record_demonstrations(dir: &Path, episodes: u64) -> Vec<String> {
 }
 
 #[test]
+fn a_loss_marked_from_the_playhead_is_shown_kept_in_the_history_and_undone() {
+    let dir = tempfile::tempdir().unwrap();
+    record_demonstrations(dir.path(), 1);
+    let catalog = Catalog::open(dir.path().join("catalog.sqlite")).unwrap();
+    let mut harness = window(dir.path(), Tab::Annotate);
+    step_until(&mut harness, "the episode plays back", |app| {
+        app.annotate.is_playing_back()
+    });
+    harness.state_mut().annotate.seek(3.0);
+    harness.key_press(egui::Key::M);
+    harness.step();
+    let mark = |catalog: &Catalog| {
+        let labels = catalog.current_labels().unwrap();
+        labels.first().map(|l| (l.outcome, l.lose_from_ns))
+    };
+    assert_eq!(
+        mark(&catalog),
+        Some((LabelOutcome::Lose, Some(3_000_000_000)))
+    );
+    harness.step();
+    assert!(harness.query_by_label("Loses from 3.00 s on").is_some());
+    assert!(
+        harness
+            .query_by_label_contains("pref_1: lose from 3.00 s")
+            .is_some(),
+        "the history shows the mark"
+    );
+    // A plain win replaces the mark; undo brings the marked loss back, and undo again none.
+    harness.key_press(egui::Key::Y);
+    harness.step();
+    assert_eq!(mark(&catalog), Some((LabelOutcome::Win, None)));
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert_eq!(
+        mark(&catalog),
+        Some((LabelOutcome::Lose, Some(3_000_000_000)))
+    );
+    harness.key_press(egui::Key::U);
+    harness.step();
+    assert_eq!(mark(&catalog), None);
+}
+
+#[test]
 fn several_episodes_are_labelled_at_once_and_undone_in_one_step() {
     let dir = tempfile::tempdir().unwrap();
     let ids = record_demonstrations(dir.path(), 3);
@@ -432,6 +475,7 @@ pub(crate) fn untrained_checkpoint(dir: &Path) {
         validation_reward_margin: None,
         validation_action_mse: None,
         validation_preference: None,
+        starting_action_mse: None,
         precision: policy::Precision::F32,
     };
     let best = dir.join("best");

@@ -102,6 +102,7 @@ fn measure(
                 resume: false,
                 seed: 0,
                 precision: Precision::F32,
+                losers: crate::train::LoserParts::Whole,
             };
             let mut rate = StepRate {
                 observer,
@@ -174,6 +175,17 @@ impl Estimate {
         // Per target: the reference on two tasks, every method, every sweep point.
         let mut evaluations =
             (targets * (2 + plan.methods.len()) + sweep_runs) * s.eval_runs as usize;
+        // The variants: every method at every winners count and seed, each evaluated.
+        for v in &plan.variants {
+            let runs = targets * v.winners.len() * v.seeds.len();
+            for method in &v.methods {
+                match method.is_preference() {
+                    true => preference_steps += runs * v.steps,
+                    false => ddpm_steps += runs * v.steps,
+                }
+                evaluations += runs * s.eval_runs as usize;
+            }
+        }
         // The loop: round 0 as an early policy, then per round its rollouts and retraining.
         if let Some(l) = &plan.improvement_loop {
             ddpm_steps += s.early_steps;

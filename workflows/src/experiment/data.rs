@@ -6,13 +6,14 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use policy::Precision;
 use recorder::{Dataset, LabelOutcome};
+use rig::{ArmSide, RigCommand};
 use serde::{Deserialize, Serialize};
 use sim::{SimOptions, TaskLibrary};
 use teleop::supervisor::AutoTakeoverConfig;
 
 use super::plan::{CheckedPlan, Roles};
 use super::stages::ExperimentObserver;
-use super::training::{TrainStage, TrainedPolicy};
+use super::training::{TrainStage, TrainedPolicy, Tuning};
 use crate::record::record_expert_episode;
 use crate::rollout::{RolloutRequest, roll_out};
 
@@ -108,6 +109,7 @@ fn one_preference(
         lr: plan.settings.scratch_lr,
         init: None,
         reference: None,
+        tuning: Tuning::default(),
     }
     .run(plan, context, observer)?;
     let rollouts = Rollouts {
@@ -262,6 +264,61 @@ pub fn label_losers(
         })
 }
 
+/// Marks where each loser departs from the winners' preference (once; a stage), as the
+/// simulator's step comparison says (`sim::Preference::departures_from`): the time of the
+/// departing arm's gripper change in the episode's commands, the earliest over arms. Before it
+/// the loser folded as a winner would, so it is neither win nor lose there. A loser that never
+/// makes that change keeps its whole-episode label. Returns how many were marked.
+pub fn mark_lose_from(
+    garment: &str,
+    roles: &Roles,
+    losers: &[String],
+    context: &super::Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<usize> {
+    let name = format!("lose-from-{}", roles.winners);
+    context.stages.once(&name, observer, |_| {
+        let garment = context.library.garment(garment)?;
+        let departures = (garment.preference(&roles.losers)?)
+            .departures_from(garment.preference(&roles.winners)?);
+        let dataset = context.dataset()?;
+        let mut marked = 0;
+        for id in losers {
+            let reader = dataset.open_episode(id)?;
+            let start = reader.time_range().0;
+            let departed = (departures.iter())
+                .filter_map(|d| nth_gripper_change(reader.commands(), d.arm, d.gripper_changes))
+                .min();
+            if let Some(at) = departed {
+                let from_ns = at.saturating_sub(start);
+                let annotator = "crease experiment (the scorer's departure)";
+                (dataset.catalog()).label_lose_from(id, &roles.winners, from_ns, annotator)?;
+                marked += 1;
+            }
+        }
+        Ok(marked)
+    })
+}
+
+/// When `arm`'s commanded gripper crosses half open for the `n`th time (the first command's
+/// time for n = 0); `None` if it changes fewer times.
+fn nth_gripper_change(commands: &[(u64, RigCommand)], arm: ArmSide, n: usize) -> Option<u64> {
+    let closed = |command: &RigCommand| command.arms.get(arm).gripper < 0.5;
+    let (first_time, first) = commands.first()?;
+    if n == 0 {
+        return Some(*first_time);
+    }
+    let mut state = closed(first);
+    (commands.iter())
+        .filter(|(_, command)| {
+            let changed = closed(command) != state;
+            state = closed(command);
+            changed
+        })
+        .nth(n - 1)
+        .map(|(time, _)| *time)
+}
+
 /// Opens the experiment's dataset, creating it (with the garment's preferences) the first time.
 pub fn open_dataset(path: &Path, library: &TaskLibrary, garment: &str) -> Result<Dataset> {
     let dataset = Dataset::create_or_open(path)?;
@@ -273,4 +330,37 @@ pub fn open_dataset(path: &Path, library: &TaskLibrary, garment: &str) -> Result
         })?;
     }
     Ok(dataset)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rig::{ArmCommand, EePose, PerArm};
+
+    #[test]
+    fn the_nth_gripper_change_is_found_in_an_arms_commands() {
+        let command = |right_gripper: f64| RigCommand {
+            arms: PerArm {
+                left: ArmCommand {
+                    target: EePose::default(),
+                    gripper: 1.0,
+                },
+                right: ArmCommand {
+                    target: EePose::default(),
+                    gripper: right_gripper,
+                },
+            },
+        };
+        // Open, closing over two commands, closed, opening: changes at 30 and 60.
+        let commands: Vec<_> = [(10, 1.0), (20, 0.7), (30, 0.3), (40, 0.0), (60, 0.9)]
+            .into_iter()
+            .map(|(t, g)| (t, command(g)))
+            .collect();
+        let change = |arm, n| nth_gripper_change(&commands, arm, n);
+        assert_eq!(change(ArmSide::Right, 0), Some(10));
+        assert_eq!(change(ArmSide::Right, 1), Some(30));
+        assert_eq!(change(ArmSide::Right, 2), Some(60));
+        assert_eq!(change(ArmSide::Right, 3), None);
+        assert_eq!(change(ArmSide::Left, 1), None);
+    }
 }

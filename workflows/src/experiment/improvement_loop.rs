@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::data::{DataEpisode, Rollouts};
 use super::plan::{CheckedPlan, LoopSettings};
 use super::stages::ExperimentObserver;
-use super::training::{TrainStage, TrainedPolicy};
+use super::training::{TrainStage, TrainedPolicy, Tuning};
 use super::{Context, Evaluated, evaluate_stage};
 use crate::evaluate::SUCCESS_SCORE;
 
@@ -74,6 +74,7 @@ pub fn run(
         lr: plan.settings.scratch_lr,
         init: None,
         reference: None,
+        tuning: Tuning::default(),
     }
     .run(plan, context, observer)?;
     let mut rounds = vec![LoopRound {
@@ -165,5 +166,6 @@ fn retrain(
         lr: plan.settings.method_lr,
         init: None,
         reference: Some(deployed.checkpoint.clone()),
+        tuning: Tuning::default(),
     }
 }

@@ -12,6 +12,10 @@
 //!    method (DDPM on the winners, from the reference's weights; the preference methods
 //!    against the frozen reference), `eval-W-POLICY` (the same held-out seeds for every
 //!    policy), and the sample-efficiency sweep `W-METHOD-nN` with N winning demonstrations.
+//!    With the losers labelled, `lose-from-W` marks each where it departs from W's fold (the
+//!    scorer's step comparison); the plan's variants then train `W-METHOD-VARIANT[-nN][-sS]`
+//!    (N winning demonstrations, seed S) from the same reference on the same data, with
+//!    `eval-W-...` each.
 //! 4. the improvement loop, when the plan has one (see [`improvement_loop`]): `loop-W-r0` (round
 //!    0, shared by loops of every method), then `loop-W-METHOD-rR` for round R's policy, with its
 //!    `-rollouts` and `-labels`, and `eval-W-loop-...`.
@@ -42,12 +46,12 @@ use sim::TaskLibrary;
 pub use calibrate::{Calibration, Estimate};
 pub use data::{DataEpisode, PreferenceData};
 pub use improvement_loop::{LoopResults, LoopRound};
-pub use plan::{CheckedPlan, LoopSettings, Plan, Roles, Scale, Settings};
+pub use plan::{CheckedPlan, LoopSettings, Plan, Roles, Scale, Settings, Variant};
 pub use stages::{ExperimentObserver, Stages};
 pub use training::{HeldOut, TrainedPolicy};
 
 use crate::evaluate::{EvalPlan, FIRST_SEED, Report, evaluate};
-use training::TrainStage;
+use training::{TrainStage, Tuning};
 
 /// The checkpoints' folder, relative to the experiment folder.
 pub const CHECKPOINTS: &str = "dataset/checkpoints";
@@ -86,6 +90,20 @@ pub struct TargetResults {
     pub policies: Vec<Evaluated>,
     /// The sample-efficiency sweep: method, winners, evaluation.
     pub sweep: Vec<SweepPoint>,
+    /// The plan's variants, a run per method, winners count and seed.
+    #[serde(default)]
+    pub variants: Vec<VariantRun>,
+}
+
+/// One training run of a variant, evaluated.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct VariantRun {
+    pub variant: String,
+    pub method: Method,
+    /// First N winning demonstrations; `None`: the main runs' winners.
+    pub winners: Option<usize>,
+    pub seed: u64,
+    pub evaluated: Evaluated,
 }
 
 /// A trained policy and its evaluation on a task.
@@ -247,6 +265,7 @@ fn one_target(
     let winners = data::role_episodes(of(&roles.winners), demos, takeovers);
     let losers = data::role_episodes(of(&roles.losers), demos, takeovers);
     data::label_losers(roles, &losers, context, observer)?;
+    data::mark_lose_from(&plan.garment, roles, &losers, context, observer)?;
     let reference = TrainStage {
         name: format!("reference-{}", roles.winners),
         method: Method::Ddpm,
@@ -260,6 +279,7 @@ fn one_target(
         lr: s.scratch_lr,
         init: None,
         reference: None,
+        tuning: Tuning::default(),
     }
     .run(plan, context, observer)?;
     let evaluate_on = |policy: TrainedPolicy, pref: &str, observer: &mut dyn ExperimentObserver| {
@@ -281,12 +301,68 @@ fn one_target(
         context,
         observer,
     )?;
+    let variants = (plan.variants.iter())
+        .map(|variant| {
+            let data = (of(&roles.winners), &winners[..], &losers[..]);
+            run_variant(plan, roles, variant, data, &reference, context, observer)
+        })
+        .collect::<Result<Vec<_>>>()?
+        .concat();
     Ok(TargetResults {
         roles: roles.clone(),
         reference_on_own,
         policies,
         sweep,
+        variants,
     })
+}
+
+/// A variant's runs: each method at each winners count and seed, trained from the reference
+/// and evaluated. `data`: the winners' recorded data, the main runs' winners, the losers.
+fn run_variant(
+    plan: &CheckedPlan,
+    roles: &Roles,
+    variant: &Variant,
+    (recorded, main_winners, losers): (&PreferenceData, &[String], &[String]),
+    reference: &TrainedPolicy,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<VariantRun>> {
+    let mut runs = Vec::new();
+    for &method in &variant.methods {
+        for &winners in &variant.winners {
+            let demos = match winners {
+                Some(n) => data::role_episodes(recorded, n, 0),
+                None => main_winners.to_vec(),
+            };
+            for &seed in &variant.seeds {
+                let mut stage = method_stage(plan, roles, method, reference, &demos, losers);
+                stage.name = format!("{}-{}", stage.name, variant.name);
+                if let Some(n) = winners {
+                    stage.name = format!("{}-n{n}", stage.name);
+                }
+                if seed != 0 {
+                    stage.name = format!("{}-s{seed}", stage.name);
+                }
+                (stage.steps, stage.lr) = (variant.steps, variant.lr);
+                stage.tuning = Tuning {
+                    beta: variant.beta,
+                    ddpm_weight: variant.ddpm_weight,
+                    losers: variant.losers,
+                    seed,
+                };
+                let trained = stage.run(plan, context, observer)?;
+                runs.push(VariantRun {
+                    variant: variant.name.clone(),
+                    method,
+                    winners,
+                    seed,
+                    evaluated: evaluate_stage(plan, trained, &roles.winners, context, observer)?,
+                });
+            }
+        }
+    }
+    Ok(runs)
 }
 
 /// The sweep's methods trained and evaluated with the first N winning demonstrations (no
@@ -342,6 +418,7 @@ fn method_stage(
         init: None,
         // DDPM ignores the reference as a loss term and starts from its weights.
         reference: Some(reference.checkpoint.clone()),
+        tuning: Tuning::default(),
     }
 }
 

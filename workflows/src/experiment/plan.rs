@@ -7,6 +7,8 @@ use anyhow::{Context, Result, bail};
 use policy::loss::Method;
 use serde::{Deserialize, Serialize};
 
+use crate::train::LoserParts;
+
 /// An experiment plan, as written in its file.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -29,6 +31,49 @@ pub struct Plan {
     /// Values that replace the scale's (any field of [`Settings`]).
     #[serde(default)]
     pub settings: toml::Table,
+    /// Configurations run beside the main runs on the same data and reference.
+    #[serde(default)]
+    pub variants: Vec<VariantPlan>,
+}
+
+/// A configuration of training settings for some methods, trained from the folder's reference
+/// on its data, as `[[variants]]` in a plan. Unset fields take the main runs' values.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VariantPlan {
+    /// Part of its stages' names: letters, digits, `-` and `_`.
+    pub name: String,
+    pub methods: Vec<String>,
+    /// Which parts of the losers train: `{ mode = "whole" }` or `{ mode = "marked", window_s =
+    /// 2.0 }` (the default: from the scorer's lose-from marks on).
+    pub losers: Option<LoserParts>,
+    /// Loss temperature; default: the paper's for the method.
+    pub beta: Option<f64>,
+    /// Weight of a DDPM term on the winners (preference methods only).
+    #[serde(default)]
+    pub ddpm_weight: f64,
+    pub lr: Option<f64>,
+    pub steps: Option<usize>,
+    /// Training seeds, one run each; default `[0]`.
+    pub seeds: Option<Vec<u64>>,
+    /// Train on only the first N winning demonstrations (no takeovers), one run per N, as the
+    /// sample-efficiency sweep does; default: the main runs' winners.
+    pub winners: Option<Vec<usize>>,
+}
+
+/// A checked variant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Variant {
+    pub name: String,
+    pub methods: Vec<Method>,
+    pub losers: LoserParts,
+    pub beta: Option<f64>,
+    pub ddpm_weight: f64,
+    pub lr: f64,
+    pub steps: usize,
+    pub seeds: Vec<u64>,
+    /// `None`: the main runs' winners.
+    pub winners: Vec<Option<usize>>,
 }
 
 /// The sweep over the number of winning demonstrations.
@@ -212,6 +257,7 @@ pub struct CheckedPlan {
     /// (winners' preference, method) pairs of the sample-efficiency sweep.
     pub sweep: Vec<(String, Method)>,
     pub improvement_loop: Option<LoopSettings>,
+    pub variants: Vec<Variant>,
 }
 
 /// The paper's roles for one winners' preference.
@@ -273,6 +319,14 @@ impl Plan {
         let improvement_loop = (self.improvement_loop.as_ref())
             .map(|l| l.check(self.scale, &self.preferences))
             .transpose()?;
+        let mut variants: Vec<Variant> = Vec::new();
+        for plan in &self.variants {
+            let variant = plan.check(&settings)?;
+            if variants.iter().any(|v| v.name == variant.name) {
+                bail!("variants: two are named {}", variant.name);
+            }
+            variants.push(variant);
+        }
         Ok(CheckedPlan {
             garment: self.garment.clone(),
             scale: self.scale,
@@ -281,6 +335,48 @@ impl Plan {
             targets,
             sweep,
             improvement_loop,
+            variants,
+        })
+    }
+}
+
+impl VariantPlan {
+    fn check(&self, settings: &Settings) -> Result<Variant> {
+        let at = format!("variants.{}", self.name);
+        let named = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
+        if self.name.is_empty() || !self.name.chars().all(named) {
+            bail!("{at}: a variant's name is letters, digits, `-` and `_`");
+        }
+        let methods = parse_methods(&self.methods, &format!("{at}.methods"))?;
+        if methods.is_empty() {
+            bail!("{at}.methods: name at least one method");
+        }
+        if self.ddpm_weight != 0.0 && methods.contains(&Method::Ddpm) {
+            bail!("{at}.ddpm_weight: adds a DDPM term to a preference loss; ddpm has no other");
+        }
+        if let Some(LoserParts::Marked { window_s }) = self.losers
+            && !(window_s.is_finite() && window_s >= 0.0)
+        {
+            bail!("{at}.losers.window_s: {window_s} is not a number of seconds");
+        }
+        let seeds = self.seeds.clone().unwrap_or_else(|| vec![0]);
+        let winners = match &self.winners {
+            None => vec![None],
+            Some(counts) => counts.iter().map(|&n| Some(n)).collect(),
+        };
+        if seeds.is_empty() || winners.is_empty() || winners.contains(&Some(0)) {
+            bail!("{at}: seeds and winners need at least one entry, and winners no 0");
+        }
+        Ok(Variant {
+            name: self.name.clone(),
+            methods,
+            losers: self.losers.unwrap_or_default(),
+            beta: self.beta,
+            ddpm_weight: self.ddpm_weight,
+            lr: self.lr.unwrap_or(settings.method_lr),
+            steps: self.steps.unwrap_or(settings.method_steps),
+            seeds,
+            winners,
         })
     }
 }
@@ -451,10 +547,41 @@ mod tests {
         for text in [
             include_str!("../../../assets/experiments/trousers-pref_1.toml"),
             include_str!("../../../assets/experiments/trousers-pref_1-diagnosis.toml"),
+            include_str!("../../../assets/experiments/trousers-pref_1-screen.toml"),
         ] {
             let checked = plan(text).unwrap();
             assert_eq!(checked.targets[0].winners, "pref_1");
         }
+    }
+
+    #[test]
+    fn variants_take_the_main_runs_settings_where_they_set_none() {
+        let checked = plan(
+            r#"garment = "trousers"
+               preferences = ["pref_1"]
+               scale = "cpu"
+               [[variants]]
+               name = "kto-beta120"
+               methods = ["kto", "rko"]
+               beta = 120.0
+               seeds = [0, 1, 2]
+               winners = [20]
+               [[variants]]
+               name = "whole"
+               methods = ["ddpm"]
+               losers = { mode = "whole" }"#,
+        )
+        .unwrap();
+        let [marked, whole] = &checked.variants[..] else {
+            panic!("{:?}", checked.variants);
+        };
+        assert_eq!(marked.methods, [Method::Kto, Method::Rko]);
+        assert_eq!(marked.losers, LoserParts::default());
+        assert_eq!((marked.beta, marked.lr), (Some(120.0), 1e-4));
+        assert_eq!((marked.seeds.len(), &marked.winners), (3, &vec![Some(20)]));
+        assert_eq!(whole.losers, LoserParts::Whole);
+        assert_eq!((&whole.seeds, &whole.winners), (&vec![0], &vec![None]));
+        assert_eq!(whole.steps, Scale::Cpu.settings().method_steps);
     }
 
     #[test]
@@ -484,11 +611,8 @@ mod tests {
             "{base}preferences = [\"pref_1\"]\nsample_efficiency = {{ preferences = [\"pref_2\"] }}"
         );
         assert!(error(&sweep).contains("pref_2 is not one of preferences"));
-        let looped = |fields: &str| {
-            error(&format!(
-                "{base}preferences = [\"pref_1\"]\nloop = {{ {fields} }}"
-            ))
-        };
+        let of_pref_1 = |rest: &str| error(&format!("{base}preferences = [\"pref_1\"]\n{rest}"));
+        let looped = |fields: &str| of_pref_1(&format!("loop = {{ {fields} }}"));
         assert!(
             looped("preference = \"pref_3\", method = \"rko\"")
                 .contains("loop.preference: pref_3 is not one of preferences")
@@ -497,6 +621,18 @@ mod tests {
         assert!(
             looped("preference = \"pref_1\", method = \"rko\", rounds = 0")
                 .contains("loop.rounds must be at least 1")
+        );
+        let variant = |fields: &str| of_pref_1(&format!("[[variants]]\n{fields}"));
+        assert!(
+            variant("name = \"a b\"\nmethods = [\"kto\"]")
+                .contains("variants.a b: a variant's name is letters")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"ddpm\"]\nddpm_weight = 10.0")
+                .contains("variants.x.ddpm_weight")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"kto\"]\nwinners = [0]").contains("winners no 0")
         );
     }
 }

@@ -12,7 +12,7 @@ use super::calibrate::duration;
 use super::stages::write_json;
 use super::{Evaluated, LoopResults, Results, TargetResults};
 use crate::ab_test::{SuccessCount, probability_better};
-use crate::evaluate::SUCCESS_SCORE;
+use crate::evaluate::{SUCCESS_SCORE, mean_std};
 
 /// Writes `results.json` and `report.md` into `out`.
 pub fn write(out: &Path, results: &Results) -> Result<()> {
@@ -60,6 +60,7 @@ pub fn markdown(results: &Results, stage_times: &[(String, f64)]) -> String {
     ab_tables(&mut md, &results.targets);
     held_out_table(&mut md, &results.targets);
     sweep_table(&mut md, &results.targets);
+    variants_table(&mut md, &results.targets);
     if let Some(improvement_loop) = &results.improvement_loop {
         loop_table(&mut md, improvement_loop);
     }
@@ -203,11 +204,13 @@ fn held_out_table(md: &mut String, targets: &[TargetResults]) {
          fits the sample better than the reference). Action error: DDIM chunks against held-out \
          actions, normalised units.\n\n\
          | policy | selected step | val loss | margin | winners' reward | losers' reward | \
-         winners' action error | losers' action error |\n|---|---|---|---|---|---|---|---|"
+         winners' action error (at the start) | losers' action error |\n\
+         |---|---|---|---|---|---|---|---|"
     );
     let cell = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
     for t in targets {
-        for e in &t.policies {
+        let variants = t.variants.iter().map(|v| &v.evaluated);
+        for e in t.policies.iter().chain(variants) {
             let h = &e.policy.best;
             let _ = writeln!(
                 md,
@@ -218,7 +221,10 @@ fn held_out_table(md: &mut String, targets: &[TargetResults]) {
                 cell(h.reward_margin),
                 cell(h.winner_reward),
                 cell(h.loser_reward),
-                cell(h.action_mse),
+                match h.starting_action_mse {
+                    Some(start) => format!("{} ({start:.4})", cell(h.action_mse)),
+                    None => cell(h.action_mse),
+                },
                 cell(h.loser_action_mse),
             );
         }
@@ -251,6 +257,81 @@ fn sweep_table(md: &mut String, targets: &[TargetResults]) {
         }
     }
     md.push('\n');
+}
+
+/// The variants: a row per variant, method and winners count, its seeds pooled; P(> DDPM)
+/// against every DDPM run on as many winners (the variants', else the main run or the sweep's).
+fn variants_table(md: &mut String, targets: &[TargetResults]) {
+    if targets.iter().all(|t| t.variants.is_empty()) {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "## Variants\n\nEach trained from the reference on the same data; seeds pooled.\n\n\
+         | task | variant | method | winners | seeds | score | success | P(> DDPM) |\n\
+         |---|---|---|---|---|---|---|---|"
+    );
+    for t in targets {
+        let mut groups: Vec<(&str, Method, Option<usize>)> = Vec::new();
+        for run in &t.variants {
+            let key = (run.variant.as_str(), run.method, run.winners);
+            if !groups.contains(&key) {
+                groups.push(key);
+            }
+        }
+        for (variant, method, winners) in groups {
+            let runs: Vec<_> = (t.variants.iter())
+                .filter(|r| (r.variant.as_str(), r.method, r.winners) == (variant, method, winners))
+                .collect();
+            let scores: Vec<f64> = (runs.iter())
+                .flat_map(|r| r.evaluated.evaluation.runs.iter().map(|run| run.score))
+                .collect();
+            let (mean, std) = mean_std(&scores);
+            let pooled = SuccessCount::of_scores(&scores, SUCCESS_SCORE);
+            let p = ddpm_scores(t, winners)
+                .filter(|_| method != Method::Ddpm)
+                .map(|ddpm| SuccessCount::of_scores(&ddpm, SUCCESS_SCORE))
+                .map_or("-".into(), |ddpm| {
+                    format!("{:.2}", probability_better(pooled, ddpm))
+                });
+            let _ = writeln!(
+                md,
+                "| {} | {variant} | {} | {} | {} | {mean:.2} +- {std:.2} | {:.2} | {p} |",
+                t.roles.winners,
+                method.name(),
+                winners.map_or("main".into(), |n| n.to_string()),
+                runs.len(),
+                pooled.successes as f64 / pooled.runs.max(1) as f64,
+            );
+        }
+    }
+    md.push('\n');
+}
+
+/// Every DDPM evaluation run on `winners` winning demonstrations (`None`: the main runs'):
+/// the variants' if any, else the main DDPM run's or the sweep's point.
+fn ddpm_scores(t: &TargetResults, winners: Option<usize>) -> Option<Vec<f64>> {
+    let scores = |e: &Evaluated| {
+        e.evaluation
+            .runs
+            .iter()
+            .map(|r| r.score)
+            .collect::<Vec<_>>()
+    };
+    let variants: Vec<f64> = (t.variants.iter())
+        .filter(|r| r.method == Method::Ddpm && r.winners == winners)
+        .flat_map(|r| scores(&r.evaluated))
+        .collect();
+    if !variants.is_empty() {
+        return Some(variants);
+    }
+    match winners {
+        None => (t.policies.iter()).find(|e| e.policy.method == Method::Ddpm),
+        Some(n) => (t.sweep.iter())
+            .find(|p| p.method == Method::Ddpm && p.winners == n)
+            .map(|p| &p.evaluated),
+    }
+    .map(scores)
 }
 
 /// The improvement loop: a row per round.

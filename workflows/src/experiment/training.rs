@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::plan::CheckedPlan;
 use super::stages::ExperimentObserver;
-use crate::train::{TrainObserver, TrainRequest, train_dataset};
+use crate::train::{LoserParts, TrainObserver, TrainRequest, train_dataset};
 
 /// One training run of the experiment.
 #[derive(Debug, Clone)]
@@ -30,6 +30,29 @@ pub struct TrainStage {
     pub init: Option<PathBuf>,
     /// The frozen reference of a preference method, relative to the experiment folder.
     pub reference: Option<PathBuf>,
+    pub tuning: Tuning,
+}
+
+/// The loss and data settings a variant may change; the default is the main runs'.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tuning {
+    /// `None`: the paper's beta for the method.
+    pub beta: Option<f64>,
+    pub ddpm_weight: f64,
+    pub losers: LoserParts,
+    pub seed: u64,
+}
+
+impl Default for Tuning {
+    /// The main runs: the paper's losses, losers whole, seed 0.
+    fn default() -> Self {
+        Tuning {
+            beta: None,
+            ddpm_weight: 0.0,
+            losers: LoserParts::Whole,
+            seed: 0,
+        }
+    }
 }
 
 /// A finished training run.
@@ -57,6 +80,9 @@ pub struct HeldOut {
     /// DDIM chunks against the held-out (winning) demonstrations' actions.
     pub action_mse: Option<f64>,
     pub loser_action_mse: Option<f64>,
+    /// The winners' action error of the policy a preference run started from (the guard's bar).
+    #[serde(default)]
+    pub starting_action_mse: Option<f64>,
 }
 
 impl HeldOut {
@@ -70,6 +96,7 @@ impl HeldOut {
             loser_reward: sides.map(|s| s.loser_reward),
             action_mse: record.validation_action_mse,
             loser_action_mse: sides.map(|s| s.loser_action_mse),
+            starting_action_mse: record.starting_action_mse,
         }
     }
 }
@@ -129,13 +156,14 @@ impl TrainStage {
             steps: self.steps,
             batch: settings.batch,
             lr: Some(self.lr),
-            beta: None,
-            ddpm_weight: 0.0,
+            beta: self.tuning.beta,
+            ddpm_weight: self.tuning.ddpm_weight,
             eval_every: settings.eval_every,
             out,
             resume,
-            seed: 0,
+            seed: self.tuning.seed,
             precision: Precision::F32,
+            losers: self.tuning.losers,
         }
     }
 }

@@ -221,7 +221,19 @@ impl Job {
         let stop = Arc::new(AtomicBool::new(false));
         let shared = Arc::new(Mutex::new(JobState::default()));
         let (thread_stop, thread_shared) = (stop.clone(), shared.clone());
-        std::thread::spawn(move || work(thread_stop, &thread_shared));
+        std::thread::spawn(move || {
+            let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                work(thread_stop, &thread_shared)
+            }));
+            // A worker that panicked still finishes: the window shows why, and can close.
+            if let Err(payload) = ran {
+                let mut state = thread_shared.lock().unwrap_or_else(|e| e.into_inner());
+                state.outcome = Some(Err(format!(
+                    "the worker stopped on an internal error: {}",
+                    crate::gui::panic_message(payload.as_ref())
+                )));
+            }
+        });
         Job {
             stop,
             shared,
@@ -491,6 +503,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         resume: false,
         seed: 0,
         precision: tab.precision,
+        losers: train::LoserParts::default(),
     };
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
@@ -848,7 +861,23 @@ fn format_duration(seconds: f64) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::format_duration;
+    use super::{Job, format_duration};
+
+    #[test]
+    fn a_worker_that_panics_finishes_with_its_message() {
+        let job = Job::spawn(|_, _| panic!("tensor shape mismatch"));
+        // Generous for a loaded host: the worker only has to unwind.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        while !job.finished() {
+            assert!(std::time::Instant::now() < deadline, "never finished");
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        let outcome = job.state().outcome.clone().unwrap();
+        assert_eq!(
+            outcome,
+            Err("the worker stopped on an internal error: tensor shape mismatch".into())
+        );
+    }
 
     #[test]
     fn durations_read_in_the_largest_useful_units() {
