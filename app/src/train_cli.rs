@@ -79,6 +79,14 @@ pub struct TrainArgs {
     /// as losers (where its label has no lose-from mark).
     #[arg(long, default_value_t = 2.0, conflicts_with = "whole_losers")]
     pub loser_window: f64,
+    /// Clip the gradients' global norm to this each step (the reference preference codes use
+    /// 1.0); default: no clipping.
+    #[arg(long)]
+    pub clip_grad_norm: Option<f64>,
+    /// DPO and RPO: pair each winner with the loser nearest to it in state (of a batch's
+    /// worth of random ones), as Diffusion-DPO's pairs share a prompt; default: random pairs.
+    #[arg(long)]
+    pub nearest_pairs: bool,
 }
 
 /// Parses `f32` or `bf16`; int8 is an inference format.
@@ -111,6 +119,8 @@ impl TrainArgs {
             resume: self.resume,
             seed: self.seed,
             precision: self.precision,
+            clip_grad_norm: self.clip_grad_norm,
+            nearest_pairs: self.nearest_pairs,
             losers: match self.whole_losers {
                 true => LoserParts::Whole,
                 false => LoserParts::Marked {

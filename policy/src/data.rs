@@ -252,6 +252,12 @@ impl EpisodeSet {
     }
 
     /// The windows of the given samples as a batch (on the CPU).
+    /// (B, Ds) normalised states of the samples' current steps.
+    pub fn current_states(&self, sample_indices: &[usize]) -> Tensor {
+        let steps: Vec<i64> = sample_indices.iter().map(|&i| self.samples[i].1).collect();
+        self.state.index_select(0, &Tensor::from_slice(&steps))
+    }
+
     pub fn batch(
         &self,
         sample_indices: &[usize],
@@ -319,6 +325,34 @@ impl BatchSampler {
             actions: actions.to_device(device),
             labels: None,
         }
+    }
+
+    /// `size / 2` winners, each paired with the loser whose current state is nearest to its
+    /// own among `candidates` random ones, labelled +1 / -1 as [`BatchSampler::preference`]
+    /// lays them out: pairs that share their condition, as Diffusion-DPO's share a prompt.
+    pub fn nearest_pairs(
+        &mut self,
+        winners: &EpisodeSet,
+        losers: &EpisodeSet,
+        size: usize,
+        candidates: usize,
+        config: &PolicyConfig,
+        device: Device,
+    ) -> TrainBatch {
+        let half = (size / 2).max(1);
+        let w: Vec<usize> = (0..half).map(|_| self.next_index(winners.len())).collect();
+        let pool: Vec<usize> = (0..candidates.max(1))
+            .map(|_| self.next_index(losers.len()))
+            .collect();
+        let distances = tch::no_grad(|| {
+            let (a, b) = (winners.current_states(&w), losers.current_states(&pool));
+            (a.unsqueeze(1) - b.unsqueeze(0))
+                .square()
+                .sum_dim_intlist(2, false, Kind::Float)
+        });
+        let nearest: Vec<i64> = Vec::try_from(distances.argmin(1, false)).expect("indices");
+        let l: Vec<usize> = nearest.iter().map(|&k| pool[k as usize]).collect();
+        preference_batch(winners, &w, losers, &l, config, device)
     }
 
     /// `size / 2` winners then `size / 2` losers, labelled +1 / -1; winner k and loser k form
@@ -461,6 +495,22 @@ pub(crate) mod tests {
         let labels: Vec<f32> = Vec::try_from(batch.labels.unwrap()).unwrap();
         assert_eq!(labels, vec![1.0, 1.0, 1.0, -1.0, -1.0, -1.0]);
         assert_eq!(batch.actions.size(), vec![6, 8, 10]);
+    }
+
+    #[test]
+    fn nearest_pairs_put_each_winner_beside_the_loser_in_the_same_state() {
+        let config = tiny_config();
+        let w = counting_episode("w", 6, 0, &config);
+        let l = counting_episode("l", 6, 0, &config);
+        let normalizers = fit_normalizers(&[&w, &l]).unwrap();
+        let winners = EpisodeSet::new(&[&w], &config, &normalizers).unwrap();
+        let losers = EpisodeSet::new(&[&l], &config, &normalizers).unwrap();
+        let mut sampler = BatchSampler::new(3);
+        let batch = sampler.nearest_pairs(&winners, &losers, 8, 64, &config, Device::Cpu);
+        // Both episodes count the same steps: each pair is one step of both.
+        let state = batch.observations.state.select(1, 1);
+        let (pair_w, pair_l) = (state.narrow(0, 0, 4), state.narrow(0, 4, 4));
+        assert!(f64::try_from((pair_w - pair_l).abs().max()).unwrap() < 1e-6);
     }
 
     #[test]

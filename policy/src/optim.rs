@@ -4,8 +4,8 @@
 use std::collections::HashMap;
 
 use anyhow::{Result, bail};
-use tch::Tensor;
 use tch::nn::VarStore;
+use tch::{Kind, Tensor};
 
 /// AdamW (PyTorch semantics, decoupled weight decay) over a var store's trainable variables.
 #[derive(Debug)]
@@ -19,6 +19,9 @@ pub struct AdamW {
     pub betas: (f64, f64),
     pub eps: f64,
     pub weight_decay: f64,
+    /// Gradients whose global norm is above this are scaled down to it (the reference
+    /// preference codes clip at 1.0); `None`: no clipping, Chi et al.'s setting.
+    pub max_grad_norm: Option<f64>,
 }
 
 impl AdamW {
@@ -46,6 +49,7 @@ impl AdamW {
             betas: (0.95, 0.999),
             eps: 1e-8,
             weight_decay: 1e-6,
+            max_grad_norm: None,
         }
     }
 
@@ -91,7 +95,10 @@ impl AdamW {
         // The gradients come back as fresh tensors rather than accumulating into each
         // parameter's `.grad`: that would cost a pass to zero them and one to add into them.
         let params: Vec<&Tensor> = self.params.iter().map(|(_, p)| p).collect();
-        let grads = Tensor::run_backward(&[loss], &params, false, false);
+        let mut grads = Tensor::run_backward(&[loss], &params, false, false);
+        if let Some(max) = self.max_grad_norm {
+            clip_by_global_norm(&mut grads, max);
+        }
         self.step += 1;
         let (b1, b2) = self.betas;
         let bias1 = 1.0 - b1.powi(self.step as i32);
@@ -379,10 +386,43 @@ pub fn ema_decay(step: i64) -> f64 {
     (1.0 - (1.0 + step as f64).powf(-0.75)).clamp(0.0, 0.9999)
 }
 
+/// Scales `grads` (undefined ones are skipped) so that their global L2 norm is at most `max`;
+/// returns the norm they had.
+pub fn clip_by_global_norm(grads: &mut [Tensor], max: f64) -> f64 {
+    tch::no_grad(|| {
+        let squares: f64 = (grads.iter())
+            .filter(|g| g.defined())
+            .map(|g| g.square().sum(Kind::Double).double_value(&[]))
+            .sum();
+        let norm = squares.sqrt();
+        if norm > max {
+            let scale = max / (norm + 1e-6);
+            for g in grads.iter_mut().filter(|g| g.defined()) {
+                let _ = g.g_mul_scalar_(scale);
+            }
+        }
+        norm
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use tch::{Device, Kind, nn};
+
+    #[test]
+    fn gradients_above_the_norm_are_scaled_to_it_and_others_kept() {
+        let mut grads = vec![Tensor::from_slice(&[3.0f32]), Tensor::from_slice(&[4.0f32])];
+        assert!((clip_by_global_norm(&mut grads, 1.0) - 5.0).abs() < 1e-9);
+        let clipped: Vec<f32> = grads.iter().map(|g| g.double_value(&[0]) as f32).collect();
+        assert!(
+            (clipped[0] - 0.6).abs() < 1e-5 && (clipped[1] - 0.8).abs() < 1e-5,
+            "{clipped:?}"
+        );
+        clip_by_global_norm(&mut grads, 10.0);
+        let kept: Vec<f32> = grads.iter().map(|g| g.double_value(&[0]) as f32).collect();
+        assert_eq!(kept, clipped, "under the norm nothing changes");
+    }
 
     #[test]
     fn adamw_matches_a_hand_computed_first_and_second_step() {

@@ -35,6 +35,9 @@ pub struct TrainOptions {
     pub eval_every: usize,
     /// Held-out samples used for validation, per role.
     pub validation_samples: usize,
+    /// DPO and RPO: pair each winner with the nearest of this many random losers (by current
+    /// state); `None`: random pairs.
+    pub nearest_pairs: Option<usize>,
     pub seed: u64,
     /// Folder for the `last` and `best` checkpoints.
     pub out: PathBuf,
@@ -178,7 +181,17 @@ pub fn train(
             }
             TrainData::Preference {
                 winners, losers, ..
-            } => sampler.preference(winners, losers, options.batch_size, &config, device),
+            } => match options.nearest_pairs.filter(|_| method.is_paired()) {
+                Some(pool) => sampler.nearest_pairs(
+                    winners,
+                    losers,
+                    options.batch_size,
+                    pool,
+                    &config,
+                    device,
+                ),
+                None => sampler.preference(winners, losers, options.batch_size, &config, device),
+            },
         };
         let lr = learning_rate(
             options.learning_rate,
@@ -469,6 +482,7 @@ mod tests {
             warmup_steps: 2,
             eval_every: 5,
             validation_samples: 8,
+            nearest_pairs: None,
             seed: 3,
             out: out.to_path_buf(),
         }

@@ -71,7 +71,15 @@ pub struct TrainRequest {
     pub precision: Precision,
     /// Which parts of a losing episode are losers.
     pub losers: LoserParts,
+    /// Clip the gradients' global norm to this (`None`: no clipping).
+    pub clip_grad_norm: Option<f64>,
+    /// DPO and RPO: pair each winner with the loser nearest to it in state (of
+    /// [`NEAREST_OF`] random ones) rather than a random loser.
+    pub nearest_pairs: bool,
 }
+
+/// How many random losers a winner's nearest pair is chosen from: a batch's worth.
+pub const NEAREST_OF: usize = 64;
 
 /// Which parts of a losing episode train as losers. Steps left out still serve as the
 /// observation context of the first step kept.
@@ -138,6 +146,11 @@ pub fn train_dataset(
     }
     if !request.method.is_preference() && request.ddpm_weight != 0.0 {
         bail!("--ddpm-weight adds a DDPM term to a preference loss; DDPM has no other");
+    }
+    if let Some(norm) = request.clip_grad_norm
+        && !(norm.is_finite() && norm > 0.0)
+    {
+        bail!("a gradient norm of {norm} to clip to is not a positive number");
     }
     if !request.ddpm_weight.is_finite() {
         bail!("--ddpm-weight {} is not a number", request.ddpm_weight);
@@ -268,6 +281,7 @@ pub fn train_dataset(
         trainer.beta = beta;
     }
     trainer.ddpm_weight = request.ddpm_weight;
+    trainer.optimizer.max_grad_norm = request.clip_grad_norm;
     if let Some(dir) = &init_optimizer {
         checkpoint::load_optimizer(dir, &mut trainer.optimizer)?;
     }
@@ -298,6 +312,7 @@ pub fn train_dataset(
         },
         eval_every: request.eval_every.max(1),
         validation_samples: 64,
+        nearest_pairs: request.nearest_pairs.then_some(NEAREST_OF),
         seed: request.seed,
         out: request.out.clone(),
         stop,
@@ -810,6 +825,8 @@ pub(crate) mod tests {
             seed: 0,
             precision: Precision::F32,
             losers: LoserParts::default(),
+            clip_grad_norm: None,
+            nearest_pairs: false,
         }
     }
 

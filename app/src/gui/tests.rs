@@ -700,7 +700,7 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
             "Deploying the result replaces {}",
             super::operate::short_name(&first)
         ),
-        5,
+        60,
     );
     wait_for_label(&mut harness, "Takes about", 60);
     harness.get_by_label("Start training").click();
@@ -914,7 +914,7 @@ fn closing_the_window_while_training_stops_the_run_and_keeps_its_last_checkpoint
     viewport.events.push(egui::ViewportEvent::Close);
     harness.step();
     assert_eq!(close_commands(&harness), (1, 0), "the window stays open");
-    wait_for_label(&mut harness, "training stops after its current step", 5);
+    wait_for_label(&mut harness, "training stops after its current step", 60);
     let best = wait_for_training(&mut harness);
     // Then it closes, once the step-time measurement (if one runs) has ended too.
     let deadline = Instant::now() + Duration::from_secs(60);

@@ -103,6 +103,8 @@ fn measure(
                 seed: 0,
                 precision: Precision::F32,
                 losers: crate::train::LoserParts::Whole,
+                clip_grad_norm: None,
+                nearest_pairs: false,
             };
             let mut rate = StepRate {
                 observer,

@@ -350,6 +350,8 @@ fn run_variant(
                     ddpm_weight: variant.ddpm_weight,
                     losers: variant.losers,
                     seed,
+                    clip_grad_norm: variant.clip_grad_norm,
+                    nearest_pairs: variant.nearest_pairs,
                 };
                 let trained = stage.run(plan, context, observer)?;
                 runs.push(VariantRun {

@@ -59,6 +59,11 @@ pub struct VariantPlan {
     /// Train on only the first N winning demonstrations (no takeovers), one run per N, as the
     /// sample-efficiency sweep does; default: the main runs' winners.
     pub winners: Option<Vec<usize>>,
+    /// Clip the gradients' global norm to this (the reference codes use 1.0); default: none.
+    pub clip_grad_norm: Option<f64>,
+    /// DPO and RPO: pair each winner with the loser nearest in state; default: random pairs.
+    #[serde(default)]
+    pub nearest_pairs: bool,
 }
 
 /// A checked variant.
@@ -74,6 +79,8 @@ pub struct Variant {
     pub seeds: Vec<u64>,
     /// `None`: the main runs' winners.
     pub winners: Vec<Option<usize>>,
+    pub clip_grad_norm: Option<f64>,
+    pub nearest_pairs: bool,
 }
 
 /// The sweep over the number of winning demonstrations.
@@ -364,6 +371,11 @@ impl VariantPlan {
             None => vec![None],
             Some(counts) => counts.iter().map(|&n| Some(n)).collect(),
         };
+        if let Some(norm) = self.clip_grad_norm
+            && !(norm.is_finite() && norm > 0.0)
+        {
+            bail!("{at}.clip_grad_norm: {norm} is not a positive norm");
+        }
         if seeds.is_empty() || winners.is_empty() || winners.contains(&Some(0)) {
             bail!("{at}: seeds and winners need at least one entry, and winners no 0");
         }
@@ -377,6 +389,8 @@ impl VariantPlan {
             steps: self.steps.unwrap_or(settings.method_steps),
             seeds,
             winners,
+            clip_grad_norm: self.clip_grad_norm,
+            nearest_pairs: self.nearest_pairs,
         })
     }
 }

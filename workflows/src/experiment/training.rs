@@ -41,6 +41,8 @@ pub struct Tuning {
     pub ddpm_weight: f64,
     pub losers: LoserParts,
     pub seed: u64,
+    pub clip_grad_norm: Option<f64>,
+    pub nearest_pairs: bool,
 }
 
 impl Default for Tuning {
@@ -51,6 +53,8 @@ impl Default for Tuning {
             ddpm_weight: 0.0,
             losers: LoserParts::Whole,
             seed: 0,
+            clip_grad_norm: None,
+            nearest_pairs: false,
         }
     }
 }
@@ -164,6 +168,8 @@ impl TrainStage {
             seed: self.tuning.seed,
             precision: Precision::F32,
             losers: self.tuning.losers,
+            clip_grad_norm: self.tuning.clip_grad_norm,
+            nearest_pairs: self.tuning.nearest_pairs,
         }
     }
 }

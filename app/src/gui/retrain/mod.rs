@@ -504,6 +504,8 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         seed: 0,
         precision: tab.precision,
         losers: train::LoserParts::default(),
+        clip_grad_norm: None,
+        nearest_pairs: false,
     };
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
