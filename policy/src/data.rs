@@ -483,14 +483,19 @@ pub(crate) mod tests {
         assert_eq!(second, vec![3, 4, 4, 4, 4, 4, 4, 4]);
     }
 
+    /// A winner and a loser set of one six-step counting episode each.
+    fn counting_winner_and_loser(config: &PolicyConfig) -> (EpisodeSet, EpisodeSet) {
+        let w = counting_episode("w", 6, 0, config);
+        let l = counting_episode("l", 6, 0, config);
+        let normalizers = fit_normalizers(&[&w, &l]).unwrap();
+        let set = |e: &Episode| EpisodeSet::new(&[e], config, &normalizers).unwrap();
+        (set(&w), set(&l))
+    }
+
     #[test]
     fn preference_batches_put_winners_first_with_labels() {
         let config = tiny_config();
-        let w = counting_episode("w", 6, 0, &config);
-        let l = counting_episode("l", 6, 0, &config);
-        let normalizers = fit_normalizers(&[&w, &l]).unwrap();
-        let winners = EpisodeSet::new(&[&w], &config, &normalizers).unwrap();
-        let losers = EpisodeSet::new(&[&l], &config, &normalizers).unwrap();
+        let (winners, losers) = counting_winner_and_loser(&config);
         let batch = BatchSampler::new(1).preference(&winners, &losers, 6, &config, Device::Cpu);
         let labels: Vec<f32> = Vec::try_from(batch.labels.unwrap()).unwrap();
         assert_eq!(labels, vec![1.0, 1.0, 1.0, -1.0, -1.0, -1.0]);
@@ -500,11 +505,7 @@ pub(crate) mod tests {
     #[test]
     fn nearest_pairs_put_each_winner_beside_the_loser_in_the_same_state() {
         let config = tiny_config();
-        let w = counting_episode("w", 6, 0, &config);
-        let l = counting_episode("l", 6, 0, &config);
-        let normalizers = fit_normalizers(&[&w, &l]).unwrap();
-        let winners = EpisodeSet::new(&[&w], &config, &normalizers).unwrap();
-        let losers = EpisodeSet::new(&[&l], &config, &normalizers).unwrap();
+        let (winners, losers) = counting_winner_and_loser(&config);
         let mut sampler = BatchSampler::new(3);
         let batch = sampler.nearest_pairs(&winners, &losers, 8, 64, &config, Device::Cpu);
         // Both episodes count the same steps: each pair is one step of both.
