@@ -12,7 +12,7 @@ use lite6::{ArmPair, Lite6RigFile};
 use rig::Camera as _;
 use rig::task::TaskKey;
 use rig::{
-    CameraFrame, DeviceStatus, Rig, RigDescription, RigError, RigFault, RigState, Robot,
+    CameraFrame, DeviceStatus, EStopLine, Rig, RigDescription, RigError, RigFault, RigState, Robot,
     SafeCommand,
 };
 use serde::{Deserialize, Serialize};
@@ -291,6 +291,10 @@ impl Rig for HardwareRig {
 
     fn emergency_stop(&mut self) {
         self.arms.emergency_stop()
+    }
+
+    fn estop_line(&self) -> Option<EStopLine> {
+        self.arms.estop_line()
     }
 
     /// The arms' start-up sequences; a camera clears itself when its frames come back.

@@ -13,7 +13,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use rig::pose::angle_difference;
-use rig::{ArmCommand, ArmState, EePose};
+use rig::{ArmCommand, ArmState, EStopLine, EePose};
 
 use crate::client::{GripperCommand, Lite6Error};
 use crate::codes::ErrorCode;
@@ -196,8 +196,13 @@ impl Lite6Arm {
 
     /// Sends the controller's stop state now and stops streaming until cleared.
     pub fn emergency_stop(&self) {
-        self.hold();
-        self.shared.emergency_stop.store(true, Ordering::SeqCst);
+        request_stop(&self.shared);
+    }
+
+    /// [`Lite6Arm::emergency_stop`] for another thread: the streaming thread acts on it.
+    pub fn estop_line(&self) -> EStopLine {
+        let shared = self.shared.clone();
+        EStopLine::new(move || request_stop(&shared))
     }
 
     /// Runs the start-up sequence again on the streaming thread, then streams from where the
@@ -221,6 +226,12 @@ impl Drop for Lite6Arm {
             let _ = thread.join();
         }
     }
+}
+
+/// No target from now on, and the controller's stop state at the next servo period.
+fn request_stop(shared: &Shared) {
+    *lock(&shared.target) = None;
+    shared.emergency_stop.store(true, Ordering::SeqCst);
 }
 
 /// One answered servo command: its reply time and the step it asked for.

@@ -6,8 +6,8 @@
 use std::time::{Duration, Instant};
 
 use rig::{
-    ArmSide, ArmState, CameraFrame, DeviceStatus, PerArm, Rig, RigDescription, RigError, RigFault,
-    RigState, Robot, SafeCommand,
+    ArmSide, ArmState, CameraFrame, DeviceStatus, EStopLine, PerArm, Rig, RigDescription, RigError,
+    RigFault, RigState, Robot, SafeCommand,
 };
 
 use crate::arm::Lite6Arm;
@@ -170,6 +170,13 @@ impl Rig for ArmPair {
         for side in ArmSide::BOTH {
             self.arms.get(side).emergency_stop();
         }
+    }
+
+    fn estop_line(&self) -> Option<EStopLine> {
+        let lines = ArmSide::BOTH.map(|side| self.arms.get(side).estop_line());
+        Some(EStopLine::new(move || {
+            lines.iter().for_each(EStopLine::pull)
+        }))
     }
 
     /// Starts both arms' start-up sequences on their own threads and returns: the control loop

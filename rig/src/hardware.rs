@@ -1,6 +1,8 @@
 //! The traits a robot, a camera and a whole rig implement: the simulated rig now, Lite6 arms and
 //! UVC cameras later. All are driven from the control loop's thread, hence `Send`.
 
+use std::sync::Arc;
+
 use crate::camera::CameraFrame;
 use crate::description::{CameraDescription, RigDescription};
 use crate::safety::SafeCommand;
@@ -65,6 +67,31 @@ pub trait Robot: Send {
     fn send(&mut self, command: &SafeCommand) -> Result<(), RigError>;
 }
 
+/// Stops a rig's hardware from any thread, apart from its control loop: the window pulls it
+/// when the operator presses the e-stop, so a control thread that hangs or died cannot swallow
+/// the stop. Pulling must be quick and never block (it raises a flag that the hardware's own
+/// thread acts on); the loop's latch is engaged as well, through the loop.
+#[derive(Clone)]
+pub struct EStopLine(Arc<dyn Fn() + Send + Sync>);
+
+impl EStopLine {
+    /// A line that calls `stop` when pulled.
+    pub fn new(stop: impl Fn() + Send + Sync + 'static) -> Self {
+        EStopLine(Arc::new(stop))
+    }
+
+    /// Stops the hardware now.
+    pub fn pull(&self) {
+        (self.0)()
+    }
+}
+
+impl std::fmt::Debug for EStopLine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("EStopLine")
+    }
+}
+
 /// One camera.
 pub trait Camera: Send {
     /// What this camera is.
@@ -103,6 +130,12 @@ pub trait Rig: Robot {
     /// The e-stop was engaged: stop the hardware itself now (an arm controller's stop state),
     /// beyond the hold the safety filter commands.
     fn emergency_stop(&mut self) {}
+
+    /// The same stop for other threads, where the hardware has its own (none on a simulated
+    /// rig, which only moves when its loop ticks).
+    fn estop_line(&self) -> Option<EStopLine> {
+        None
+    }
 
     /// The operator cleared the e-stop: bring faulted hardware up again (an arm's start-up
     /// sequence). A rig that cannot stays faulted, and the loop latches again.
@@ -146,6 +179,10 @@ impl<R: Rig + ?Sized> Rig for Box<R> {
 
     fn emergency_stop(&mut self) {
         (**self).emergency_stop()
+    }
+
+    fn estop_line(&self) -> Option<EStopLine> {
+        (**self).estop_line()
     }
 
     fn clear_faults(&mut self) -> Result<(), RigError> {

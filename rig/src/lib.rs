@@ -22,7 +22,7 @@ pub use camera::{CameraFrame, FramePixels};
 pub use description::{
     ArmDescription, CameraDescription, CameraMount, MotionLimits, RigDescription, WorkspaceBox,
 };
-pub use hardware::{Camera, DeviceStatus, Rig, RigError, RigFault, Robot};
+pub use hardware::{Camera, DeviceStatus, EStopLine, Rig, RigError, RigFault, Robot};
 pub use pose::{ArmSide, EePose, PerArm};
 pub use safety::{Intervention, SafeCommand, SafetyFilter, SafetyOutput};
 pub use state::{

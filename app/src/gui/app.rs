@@ -135,6 +135,13 @@ impl CreaseApp {
         }
     }
 
+    /// The e-stop, straight to the rig's hardware as well as through the service.
+    fn emergency_stop(&self, reason: &str) {
+        if let Some(service) = &self.service {
+            service.emergency_stop(reason.into());
+        }
+    }
+
     /// The newest snapshot shown.
     #[cfg(test)]
     pub fn snapshot(&self) -> &Snapshot {
@@ -192,7 +199,7 @@ impl CreaseApp {
             .fill(Color32::from_rgb(200, 30, 30))
             .min_size(egui::vec2(150.0, 34.0));
         if ui.add(button).clicked() {
-            self.request(Request::EStop("e-stop button".into()));
+            self.emergency_stop("e-stop button");
         }
     }
 
@@ -326,7 +333,7 @@ impl CreaseApp {
     fn global_keys(&mut self, ctx: &egui::Context) {
         // The e-stop works even while a text field has focus.
         if ctx.input(|i| i.key_pressed(ESTOP_KEY)) {
-            self.request(Request::EStop("e-stop key (Esc)".into()));
+            self.emergency_stop("e-stop key (Esc)");
         } else if self.snapshot.estop.is_some()
             && !ctx.egui_wants_keyboard_input()
             && ctx.input(|i| i.key_pressed(CLEAR_ESTOP_KEY))

@@ -19,7 +19,8 @@ use policy::runner::PolicyRunner;
 use policy::{DiffusionPolicy, PolicyConfig, Precision};
 use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
 use rig::{
-    ArmSide, CameraFrame, ControlSource, DeviceStatus, RigCommand, RigDescription, RigState, Robot,
+    ArmSide, CameraFrame, ControlSource, DeviceStatus, EStopLine, Rig as _, RigCommand,
+    RigDescription, RigState, Robot,
 };
 use serde::{Deserialize, Serialize};
 use teleop::arbiter::{Operator, PolicySource};
@@ -129,6 +130,9 @@ pub enum Request {
     /// Panics on the service thread, as a bug would: what the tests of that path send.
     #[cfg(test)]
     Panic(&'static str),
+    /// Blocks the service thread, as a stuck call would.
+    #[cfg(test)]
+    Hang(Duration),
 }
 
 /// Where and as whom to record the next episode.
@@ -281,6 +285,8 @@ impl Snapshot {
 pub struct RigService {
     requests: Sender<Request>,
     snapshot: Arc<LatestSlot<Arc<Snapshot>>>,
+    /// The open rig's hardware stop, pulled by the e-stop without waiting for the service.
+    estop_line: Arc<Mutex<Option<EStopLine>>>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -293,15 +299,30 @@ impl RigService {
         let (requests, inbox) = channel();
         let snapshot = Arc::new(LatestSlot::new(Arc::new(Snapshot::empty())));
         let published = snapshot.clone();
+        let estop_line = Arc::new(Mutex::new(None));
+        let line = estop_line.clone();
         let thread = std::thread::Builder::new()
             .name("rig-service".into())
-            .spawn(move || Loop::new(choice, inbox, published, Box::new(repaint)).run())
+            .spawn(move || Loop::new(choice, inbox, published, line, Box::new(repaint)).run())
             .context("starting the rig service thread")?;
         Ok(RigService {
             requests,
             snapshot,
+            estop_line,
             thread: Some(thread),
         })
+    }
+
+    /// The e-stop: the rig's hardware is stopped from this thread at once (a real rig's
+    /// controllers, through its [`EStopLine`]), then the service latches its loop, so a
+    /// service that is stuck or gone cannot swallow the stop.
+    pub fn emergency_stop(&self, reason: String) {
+        let line = self.estop_line.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(line) = line.as_ref() {
+            line.pull();
+        }
+        drop(line);
+        self.send(Request::EStop(reason));
     }
 
     /// Sends a request; a stopped service ignores it (its last snapshot says why).
@@ -337,6 +358,8 @@ enum Cycle {
 struct Loop {
     inbox: Receiver<Request>,
     published: Arc<LatestSlot<Arc<Snapshot>>>,
+    /// Where the open rig's hardware stop is kept for the window's e-stop.
+    estop_line: Arc<Mutex<Option<EStopLine>>>,
     repaint: Box<dyn Fn() + Send>,
     /// The control loop and the rig in it. Once a rig has opened it lives as long as the
     /// service: reopening swaps the rig inside it, so its safety filter, the one place the e-stop
@@ -372,11 +395,13 @@ impl Loop {
         choice: RigChoice,
         inbox: Receiver<Request>,
         published: Arc<LatestSlot<Arc<Snapshot>>>,
+        estop_line: Arc<Mutex<Option<EStopLine>>>,
         repaint: Box<dyn Fn() + Send>,
     ) -> Self {
         let mut service = Loop {
             inbox,
             published,
+            estop_line,
             repaint,
             control: None,
             rig_open: false,
@@ -405,6 +430,7 @@ impl Loop {
         self.finish_recording(true);
         match live_rig::open(choice, None) {
             Ok(rig) => {
+                *self.estop_line.lock().unwrap_or_else(|e| e.into_inner()) = rig.estop_line();
                 self.camera_times = vec![VecDeque::new(); rig.description().cameras.len()];
                 match &mut self.control {
                     Some(control) => drop(control.replace_rig(rig)),
@@ -558,6 +584,8 @@ impl Loop {
             Request::Rerun(stream) => self.rerun = stream,
             #[cfg(test)]
             Request::Panic(message) => panic!("{message}"),
+            #[cfg(test)]
+            Request::Hang(duration) => std::thread::sleep(duration),
             Request::Headset(headset) => {
                 // Only the modes the headset drives in get it (or lose it) now.
                 let drives = matches!(self.mode, ControlMode::Quest | ControlMode::Policy);

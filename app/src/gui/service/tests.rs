@@ -405,3 +405,50 @@ fn a_panic_of_the_service_e_stops_the_rig_and_its_last_snapshot_says_why() {
     let reason = last.estop.as_deref().expect("the e-stop latched");
     assert!(reason.contains("the rig service stopped"), "{reason}");
 }
+
+#[test]
+fn the_estop_reaches_real_arms_while_the_service_is_stuck() {
+    let dir = tempfile::tempdir().unwrap();
+    let (fakes, text) = lite6::fake::loopback_pair(Duration::from_millis(300)).unwrap();
+    let config = dir.path().join("loopback.toml");
+    std::fs::write(&config, text).unwrap();
+    let task = rig::task::TaskKey::new("trousers", "pref_1");
+    let service = RigService::start(RigChoice::Hardware { config, task }, || {}).unwrap();
+    wait_for(&service, "the rig's first tick", |s| s.rig.is_some());
+    service.send(Request::Hang(Duration::from_secs(10)));
+    // Stuck: the snapshots stop coming.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let stuck = loop {
+        let before = service.latest().1;
+        std::thread::sleep(Duration::from_millis(300));
+        if service.latest().1 == before {
+            break before;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the service never stopped publishing"
+        );
+    };
+    service.emergency_stop("test".into());
+    let stopped = || {
+        ArmSide::BOTH
+            .iter()
+            .all(|&side| fakes.get(side).arm().state == lite6::protocol::MotionState::Stopped)
+    };
+    let pulled = Instant::now();
+    while !stopped() {
+        assert!(
+            pulled.elapsed() < Duration::from_secs(8),
+            "the controllers never got their stop state"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(
+        service.latest().1,
+        stuck,
+        "the service was still stuck when they stopped"
+    );
+    drop(service);
+    fakes.left.shut_down();
+    fakes.right.shut_down();
+}
