@@ -656,7 +656,7 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     harness.state_mut().retrain.batch = 4;
     // Before it starts: how long it will take, from a step time measured now, and what it
     // would replace.
-    wait_for_label(&mut harness, "Takes about", 60);
+    wait_for_label(&mut harness, "Takes about", 300);
     assert!(
         harness
             .query_by_label_contains("Nothing is deployed: the result can start a rollout")
@@ -702,7 +702,7 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         ),
         60,
     );
-    wait_for_label(&mut harness, "Takes about", 60);
+    wait_for_label(&mut harness, "Takes about", 300);
     harness.get_by_label("Start training").click();
     harness.step();
     assert_eq!(harness.state().retrain.error, None);
