@@ -313,6 +313,22 @@ mod tests {
         (fakes, control)
     }
 
+    /// One real-time tick of the loop.
+    fn tick(control: &mut ControlLoop<ArmPair>) {
+        control.tick().unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    /// Ticks until the loop's e-stop latches, failing after a deadline generous for a loaded
+    /// host.
+    fn tick_until_latched(control: &mut ControlLoop<ArmPair>) {
+        let since = Instant::now();
+        while control.estop_reason().is_none() {
+            assert!(since.elapsed() < Duration::from_secs(10), "never latched");
+            tick(control);
+        }
+    }
+
     #[test]
     fn a_fault_on_one_arm_latches_the_loop_holds_both_and_clears_on_the_operators_word() {
         let (fakes, mut control) = nudged_loop();
@@ -375,16 +391,8 @@ mod tests {
     #[test]
     fn a_clear_returns_at_once_and_the_loop_ticks_and_holds_while_the_arm_starts_up() {
         let (fakes, mut control) = nudged_loop();
-        let tick = |control: &mut ControlLoop<ArmPair>| {
-            control.tick().unwrap();
-            std::thread::sleep(Duration::from_millis(20));
-        };
         fakes.right.raise_error(31);
-        let raised = Instant::now();
-        while control.estop_reason().is_none() {
-            assert!(raised.elapsed() < Duration::from_secs(10), "never latched");
-            tick(&mut control);
-        }
+        tick_until_latched(&mut control);
         // Every reply of the start-up sequence comes 150 ms late (its deadline is 300 ms).
         fakes.right.inject(FaultPlan {
             reply_delay: Duration::from_millis(150),
@@ -419,10 +427,6 @@ mod tests {
     #[test]
     fn a_report_stream_that_goes_silent_latches_the_loop_and_stops_commanding_that_arm() {
         let (fakes, mut control) = nudged_loop();
-        let tick = |control: &mut ControlLoop<ArmPair>| {
-            control.tick().unwrap();
-            std::thread::sleep(Duration::from_millis(20));
-        };
         for _ in 0..10 {
             tick(&mut control);
         }
@@ -431,15 +435,7 @@ mod tests {
             silence_reports_after: Some(0),
             ..FaultPlan::default()
         });
-        let silenced = Instant::now();
-        // Generous for a loaded host: the deadline is 200 ms, the check runs every 10 ms.
-        while control.estop_reason().is_none() {
-            assert!(
-                silenced.elapsed() < Duration::from_secs(10),
-                "never latched"
-            );
-            tick(&mut control);
-        }
+        tick_until_latched(&mut control);
         let reason = control.estop_reason().unwrap().to_string();
         assert!(
             reason.contains("left arm") && reason.contains("no report for 200 ms"),
