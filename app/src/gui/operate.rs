@@ -15,6 +15,7 @@ use recorder::EpisodeSource;
 use super::app::{CreaseApp, control_badge};
 use super::record;
 use super::service::{RecordingPlan, Request};
+use crate::live_rig::RigChoice;
 use workflows::checkpoints::{IndexEntry, read_indexes_under};
 
 /// How often the checkpoint index is re-read (training adds to it while the window is open).
@@ -299,9 +300,10 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
     }
     match loaded {
         Ok((policy, Purpose::Rollout)) => {
-            // A simulated episode that has ended (the time limit ran out while the operator
-            // trained) would end the rollout at its first tick: start on the next garment.
-            if app.snapshot.episode_end.is_some() {
+            // Each simulated rollout starts on the next garment, as each evaluation run does:
+            // on the scene left from before (its time limit spent while the operator trained,
+            // its cloth moved by an earlier run) it would end within ticks or score that run.
+            if matches!(app.settings.rig, RigChoice::Simulated { .. }) {
                 record::next_scene(app);
             }
             let config = Box::new(policy.config.clone());

@@ -71,10 +71,11 @@ fn step_until_within(
         let state = harness.state();
         assert!(
             Instant::now() < deadline,
-            "timed out waiting until {what}; the window shows: {:?} {:?} {:?}",
+            "timed out waiting until {what}; the window shows: {:?} {:?} {:?}, the episode: {:?}",
             state.snapshot().error,
             state.operate.error,
-            state.snapshot().rollout
+            state.snapshot().rollout,
+            state.snapshot().episode_end,
         );
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -573,13 +574,37 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
 fn wait_for_label(harness: &mut Harness<'_, CreaseApp>, text: &str, seconds: u64) {
     let deadline = Instant::now() + Duration::from_secs(seconds);
     while harness.query_by_label_contains(text).is_none() {
-        assert!(
-            Instant::now() < deadline,
-            "no label with {text:?} within {seconds} s"
-        );
+        if Instant::now() >= deadline {
+            let estimate = harness
+                .query_by_label_contains("estimate")
+                .or_else(|| harness.query_by_label_contains("measuring"))
+                .map(|node| format!("{node:?}"));
+            panic!("no label with {text:?} within {seconds} s; shown: {estimate:?}");
+        }
         harness.step();
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Steps until the live rollout runs the policy of `checkpoint`.
+fn wait_for_rollout_of(harness: &mut Harness<'_, CreaseApp>, checkpoint: &std::path::Path) {
+    let checkpoint = checkpoint.display().to_string();
+    step_until(harness, "the rollout runs the checkpoint", |app| {
+        app.snapshot()
+            .rollout
+            .as_ref()
+            .is_some_and(|r| r.checkpoint == checkpoint)
+    });
+}
+
+/// Stops the live rollout from the Operate tab and waits until its episode is kept.
+fn stop_rollout(harness: &mut Harness<'_, CreaseApp>) {
+    harness.get_by_label("Operate  (operator)").click();
+    run_for(harness, 0.2);
+    harness.get_by_label("Stop rollout").click();
+    step_until(harness, "the rollout is finished", |app| {
+        app.snapshot().rollout.is_none() && app.snapshot().last_episode.is_some()
+    });
 }
 
 /// Steps until the Retrain tab's training run has ended, failing with its error if it failed.
@@ -643,7 +668,10 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         LabelOutcome::Win
     );
 
-    // Train: DDPM from scratch, a few small steps; the tab counts the data first.
+    // Train: DDPM from scratch, a few small steps; the tab counts the data first. The run's
+    // size is set before the tab opens, so that the step time is measured only for it.
+    harness.state_mut().retrain.steps = 3;
+    harness.state_mut().retrain.batch = 4;
     harness.get_by_label("Retrain  (operator)").click();
     harness.step();
     assert!(
@@ -652,8 +680,6 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
             .is_some(),
         "the data the run will use is shown"
     );
-    harness.state_mut().retrain.steps = 3;
-    harness.state_mut().retrain.batch = 4;
     // Before it starts: how long it will take, from a step time measured now, and what it
     // would replace.
     wait_for_label(&mut harness, "Takes about", 300);
@@ -687,8 +713,12 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     step_until(&mut harness, "the policy is back in control", |app| {
         app.snapshot().in_control != rig::ControlSource::Operator
     });
+    stop_rollout(&mut harness);
 
-    // Retrain from this loop: warm-start from the deployed policy, then deploy the result.
+    // Retrain from this loop, after its rollout ended: warm-start from the policy it ran,
+    // then roll out the result and hot-swap the first policy back in.
+    harness.get_by_label("Retrain  (operator)").click();
+    harness.step();
     harness
         .get_by_label("the deployed policy (retrain from this loop)")
         .click();
@@ -724,28 +754,35 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
         300,
     );
     assert!(harness.query_by_label("deployed").is_some());
-    harness.get_by_label("Deploy the best checkpoint").click();
-    let deployed = second.display().to_string();
-    step_until(&mut harness, "the new checkpoint runs", |app| {
-        app.snapshot()
-            .rollout
-            .as_ref()
-            .is_some_and(|r| r.checkpoint == deployed)
+    harness
+        .get_by_label("Start a rollout with the best checkpoint")
+        .click();
+    wait_for_rollout_of(&mut harness, &second);
+    // The operator holds the arms through the swap, so that an untrained policy cannot end
+    // the simulated episode (the garment off the table, a gripper in it) before it.
+    harness.key_down(egui::Key::Space);
+    step_until(&mut harness, "the operator takes over", |app| {
+        app.snapshot().in_control == rig::ControlSource::Operator
     });
     harness.get_by_label("Operate  (operator)").click();
-    run_for(&mut harness, 0.2);
-    harness.get_by_label("Stop rollout").click();
-    step_until(&mut harness, "the rollout is finished", |app| {
-        app.snapshot().rollout.is_none() && app.snapshot().last_episode.is_some()
-    });
+    harness.step();
+    harness
+        .get_by_label(&super::operate::short_name(&first))
+        .click();
+    harness.step();
+    harness.get_by_label("Deploy to the running policy").click();
+    wait_for_rollout_of(&mut harness, &first);
+    harness.key_up(egui::Key::Space);
+    stop_rollout(&mut harness);
 
-    // The catalog holds the demonstration and the rollout with its takeover segment; the
-    // checkpoint index lists both runs.
+    // The catalog holds the demonstration and both rollouts, each with its takeover segment;
+    // the checkpoint index lists both runs.
     let rows = catalog.episodes().unwrap();
-    assert_eq!(rows.len(), 2);
-    let rollout = rows.iter().find(|r| r.source == "rollout").unwrap();
-    assert_eq!(rollout.takeovers, 1);
-    assert_eq!(rollout.status, EpisodeStatus::Complete);
+    assert_eq!(rows.len(), 3);
+    let rollouts: Vec<_> = rows.iter().filter(|r| r.source == "rollout").collect();
+    assert_eq!(rollouts.len(), 2);
+    assert!(rollouts.iter().all(|r| r.status == EpisodeStatus::Complete));
+    assert!(rollouts.iter().all(|r| r.takeovers == 1));
     let listed = workflows::checkpoints::read_indexes_under(&checkpoints).unwrap();
     for best in [&first, &second] {
         let entry = listed.iter().find(|e| &e.path == best);

@@ -598,8 +598,8 @@ fn training_status(app: &mut CreaseApp, ui: &mut egui::Ui) {
 fn start_checkpoint(app: &CreaseApp) -> Result<Option<PathBuf>, String> {
     match app.retrain.start_from {
         StartFrom::Scratch => Ok(None),
-        StartFrom::Deployed => match &app.snapshot.rollout {
-            Some(rollout) => Ok(Some(PathBuf::from(&rollout.checkpoint))),
+        StartFrom::Deployed => match &app.snapshot.deployed {
+            Some(checkpoint) => Ok(Some(PathBuf::from(checkpoint))),
             None => Err(
                 "No policy is deployed: start a rollout in the Operate tab, or start \
                          from a new policy or a picked checkpoint."
@@ -648,10 +648,10 @@ fn estimate_line(app: &mut CreaseApp, ui: &mut egui::Ui) {
 
 /// What deploying the run's result would replace.
 fn replaced_checkpoint(app: &CreaseApp) -> String {
-    match &app.snapshot.rollout {
-        Some(rollout) => format!(
+    match &app.snapshot.deployed {
+        Some(checkpoint) => format!(
             "Deploying the result replaces {}.",
-            operate::short_name(Path::new(&rollout.checkpoint))
+            operate::short_name(Path::new(checkpoint))
         ),
         None => "Nothing is deployed: the result can start a rollout.".into(),
     }
@@ -663,8 +663,8 @@ fn comparison(app: &mut CreaseApp, ui: &mut egui::Ui, best: PathBuf) {
     let Some(task) = simulated_task(app) else {
         return;
     };
-    let baseline = match &app.snapshot.rollout {
-        Some(rollout) => Some((PathBuf::from(&rollout.checkpoint), Baseline::Deployed)),
+    let baseline = match &app.snapshot.deployed {
+        Some(checkpoint) => Some((PathBuf::from(checkpoint), Baseline::Deployed)),
         None => (app.retrain.started_from.clone()).map(|dir| (dir, Baseline::RunStart)),
     };
     let Some((baseline, role)) = baseline.filter(|(b, _)| *b != best) else {

@@ -244,6 +244,9 @@ pub struct Snapshot {
     pub last_episode: Option<FinishedEpisode>,
     /// The running policy's checkpoint, chunks computed and takeovers so far.
     pub rollout: Option<RolloutStatus>,
+    /// The checkpoint the newest rollout on this rig ran, kept after the rollout ends: what
+    /// "retrain from this loop" starts from and what deploying a new result replaces.
+    pub deployed: Option<String>,
     /// Whether the live rig streams to a Rerun viewer.
     pub rerun: bool,
     /// The newest problem, with what to do about it.
@@ -275,6 +278,7 @@ impl Snapshot {
             recording: None,
             last_episode: None,
             rollout: None,
+            deployed: None,
             rerun: false,
             error: None,
         }
@@ -380,6 +384,8 @@ struct Loop {
     writer: Arc<Mutex<Option<EpisodeWriter>>>,
     recording: Option<RecordingStatus>,
     rollout: Option<Rollout>,
+    /// See [`Snapshot::deployed`].
+    deployed: Option<String>,
     /// The dataset recorded into, opened on the first recording.
     dataset: Option<Dataset>,
     last_episode: Option<FinishedEpisode>,
@@ -416,6 +422,7 @@ impl Loop {
             writer: Arc::new(Mutex::new(None)),
             recording: None,
             rollout: None,
+            deployed: None,
             dataset: None,
             last_episode: None,
             error: None,
@@ -571,6 +578,7 @@ impl Loop {
             Request::ResetScene { seed } => self.reset_scene(seed),
             Request::Reopen(choice) => {
                 self.stop_rollout();
+                self.deployed = None;
                 self.open(&choice);
             }
             Request::StartRollout {
@@ -691,6 +699,7 @@ impl Loop {
             self.error = Some(format!("{error:#}"));
         }
         let source = RunnerSource::new(runner, ObservationBuilder::new(config));
+        self.deployed = Some(checkpoint.clone());
         self.rollout = Some(Rollout {
             runner: Arc::new(Mutex::new(source)),
             checkpoint,
@@ -727,6 +736,7 @@ impl Loop {
         let swapped = lock(&rollout.runner).runner.swap(policy);
         match swapped {
             Ok(()) => {
+                self.deployed = Some(checkpoint.clone());
                 rollout.checkpoint = checkpoint;
                 rollout.precision = precision;
             }
@@ -1095,6 +1105,7 @@ impl Loop {
                     queued: source.runner.queued(),
                 }
             }),
+            deployed: self.deployed.clone(),
             rerun: self.rerun.is_some(),
             error: self.error.clone(),
         };
