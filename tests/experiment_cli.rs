@@ -1,7 +1,7 @@
 //! End-to-end: `crease experiment` at the smoke scale: every stage makes what the next one
 //! reads, the report holds the paper's tables, and a second run keeps every finished stage.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 const PLAN: &str = concat!(
@@ -126,22 +126,62 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     .unwrap();
     assert!(marks["output"].as_u64().unwrap() >= 2, "{marks}");
     let with_variant = dir.path().join("with-variant.toml");
-    let variant = "[[variants]]\nname = \"marked\"\nmethods = [\"kto\"]\nwinners = [1]\n";
+    // The third starts from the second's DDPM run and holds it as its reference.
+    let variants = "[[variants]]\nname = \"marked\"\nmethods = [\"kto\"]\nwinners = [1]\n\
+        [[variants]]\nname = \"sft\"\nmethods = [\"ddpm\"]\nwinners = [1]\n\
+        [[variants]]\nname = \"after-sft\"\nmethods = [\"kto\"]\nwinners = [1]\nafter = \"sft\"\n\
+        score_every = 2\nscore_runs = 1\n";
     let plan = std::fs::read_to_string(PLAN).unwrap();
-    std::fs::write(&with_variant, format!("{plan}\n{variant}")).unwrap();
+    std::fs::write(&with_variant, format!("{plan}\n{variants}")).unwrap();
     let fourth = stdout_of(experiment_of(&with_variant, &out, "smoke"));
     let redone: Vec<&str> = fourth.lines().filter(|l| l.contains("done in")).collect();
-    assert_eq!(redone.len(), 2, "{fourth}");
-    assert!(redone[0].starts_with("pref_1-kto-marked-n1:"), "{fourth}");
-    assert!(
-        redone[1].starts_with("eval-pref_1-pref_1-kto-marked-n1:"),
+    let stages: Vec<&str> = redone
+        .iter()
+        .map(|l| l.split(':').next().unwrap())
+        .collect();
+    let after_sft = "pref_1-kto-after-sft-n1";
+    assert_eq!(
+        stages,
+        [
+            "pref_1-kto-marked-n1",
+            "eval-pref_1-pref_1-kto-marked-n1",
+            "pref_1-ddpm-sft-n1",
+            "eval-pref_1-pref_1-ddpm-sft-n1",
+            after_sft,
+            // Its score curve: the weights kept at steps 2 and 4, one run each.
+            &format!("eval-pref_1-{after_sft}-step-2"),
+            &format!("eval-pref_1-{after_sft}-step-4"),
+            &format!("eval-pref_1-{after_sft}"),
+        ],
         "{fourth}"
+    );
+    let training_of = |stage: &str| -> serde_json::Value {
+        let config = out.join(format!("dataset/checkpoints/{stage}/best/config.json"));
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(config).unwrap()).unwrap();
+        info["training"].clone()
+    };
+    let after = training_of("pref_1-kto-after-sft-n1");
+    let sft = out.join("dataset/checkpoints/pref_1-ddpm-sft-n1/best");
+    assert_eq!(
+        after["reference"].as_str().map(PathBuf::from),
+        Some(sft),
+        "{after}"
+    );
+    let marked = training_of("pref_1-kto-marked-n1");
+    assert!(
+        marked["reference"]
+            .as_str()
+            .unwrap()
+            .ends_with("reference-pref_1/best")
     );
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
         report.contains("| pref_1 | marked | kto | 1 | 1 |"),
         "{report}"
     );
+    assert!(report.contains("![score-steps-pref_1.png]"), "{report}");
+    assert!(out.join("score-steps-pref_1.png").exists());
 
     // The folder's stages mean the smoke settings: another scale is refused, not mixed in.
     let other = experiment(&out, "cpu");

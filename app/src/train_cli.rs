@@ -55,6 +55,10 @@ pub struct TrainArgs {
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 500)]
     pub eval_every: usize,
+    /// Also keep the weights every this many steps as OUT/step-N, to evaluate each later
+    /// (`crease eval --checkpoint OUT/step-N`): a score-against-steps curve.
+    #[arg(long)]
+    pub keep_every: Option<usize>,
     /// Output folder for the `best` and `last` checkpoints and checkpoints.json.
     #[arg(long, default_value = "checkpoints")]
     pub out: PathBuf,
@@ -115,6 +119,7 @@ impl TrainArgs {
             beta: self.beta,
             ddpm_weight: self.ddpm_weight,
             eval_every: self.eval_every,
+            keep_every: self.keep_every,
             out: self.out.clone(),
             resume: self.resume,
             seed: self.seed,

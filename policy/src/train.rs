@@ -33,6 +33,9 @@ pub struct TrainOptions {
     pub warmup_steps: usize,
     /// Validate and write checkpoints every this many steps (and at the end).
     pub eval_every: usize,
+    /// Also keep the weights at every multiple of this many steps, as `step-N` (a
+    /// score-against-steps curve evaluates them); `None`: only `last` and `best`.
+    pub keep_every: Option<usize>,
     /// Held-out samples used for validation, per role.
     pub validation_samples: usize,
     /// DPO and RPO: pair each winner with the nearest of this many random losers (by current
@@ -210,7 +213,8 @@ pub fn train(
             .stop
             .as_ref()
             .is_some_and(|stop| stop.load(Ordering::Relaxed));
-        if done % options.eval_every == 0 || done == options.steps || stopped {
+        let keep = options.keep_every.is_some_and(|every| done % every == 0);
+        if done % options.eval_every == 0 || keep || done == options.steps || stopped {
             let held_out = match &validation {
                 Some((batch, t, eps)) => Some(held_out(trainer, batch, t, eps, options.seed)?),
                 None => None,
@@ -230,6 +234,14 @@ pub fn train(
                 _ => record.validation_reward_margin = metric,
             }
             checkpoint::save(&last, &trainer.policy, &record, Some(&trainer.optimizer))?;
+            if keep {
+                checkpoint::save(
+                    &options.out.join(kept_step(done)),
+                    &trainer.policy,
+                    &record,
+                    None,
+                )?;
+            }
             append_metrics(&options.out, &record, lr)?;
             let guarded = (record.starting_action_mse)
                 .zip(latest_action_mse)
@@ -423,6 +435,11 @@ fn sampled_action_errors(trainer: &Trainer, batch: &TrainBatch) -> Tensor {
 
 /// One line per held-out evaluation in `OUT/metrics.jsonl`, so a run's curves outlive the
 /// checkpoints that replace each other.
+/// The folder name of the weights kept at `step` ([`TrainOptions::keep_every`]).
+pub fn kept_step(step: usize) -> String {
+    format!("step-{step}")
+}
+
 fn append_metrics(out: &Path, record: &TrainingRecord, learning_rate: f64) -> Result<()> {
     use std::io::Write;
     let line = serde_json::json!({
@@ -481,11 +498,48 @@ mod tests {
             learning_rate: 1e-3,
             warmup_steps: 2,
             eval_every: 5,
+            keep_every: None,
             validation_samples: 8,
             nearest_pairs: None,
             seed: 3,
             out: out.to_path_buf(),
         }
+    }
+
+    #[test]
+    fn weights_are_kept_at_every_multiple_of_keep_every_with_their_step() {
+        tch::manual_seed(0);
+        let config = tiny_config();
+        let episodes: Vec<_> = (0..2)
+            .map(|i| counting_episode(&format!("e{i}"), 12, 0, &config))
+            .collect();
+        let refs: Vec<_> = episodes.iter().collect();
+        let normalizers = fit_normalizers(&refs).unwrap();
+        let data = TrainData::Demonstrations {
+            train: EpisodeSet::new(&refs, &config, &normalizers).unwrap(),
+            validation: None,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let policy = DiffusionPolicy::new(config, normalizers, Device::Cpu).unwrap();
+        let mut trainer = Trainer::new(policy, None, Method::Ddpm).unwrap();
+        // Every 3 steps, which the validation every 5 does not meet.
+        let options = TrainOptions {
+            keep_every: Some(3),
+            ..options(dir.path(), 10)
+        };
+        train(
+            &mut trainer,
+            &data,
+            &options,
+            record(Method::Ddpm),
+            &mut |_| {},
+        )
+        .unwrap();
+        for step in [3, 6, 9] {
+            let info = checkpoint::read_info(&dir.path().join(kept_step(step))).unwrap();
+            assert_eq!(info.training.step, step);
+        }
+        assert!(!dir.path().join(kept_step(10)).exists());
     }
 
     #[test]

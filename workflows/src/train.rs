@@ -62,6 +62,8 @@ pub struct TrainRequest {
     pub ddpm_weight: f64,
     /// Validate and checkpoint every this many steps.
     pub eval_every: usize,
+    /// Also keep the weights every this many steps, as `step-N` ([`policy::train::kept_step`]).
+    pub keep_every: Option<usize>,
     /// Output folder for the `best` and `last` checkpoints (and the index exported there).
     pub out: PathBuf,
     /// Continue from OUT/last (weights, EMA, optimiser, data split).
@@ -311,6 +313,7 @@ pub fn train_dataset(
             500.min(request.steps / 10)
         },
         eval_every: request.eval_every.max(1),
+        keep_every: request.keep_every.filter(|&every| every > 0),
         validation_samples: 64,
         nearest_pairs: request.nearest_pairs.then_some(NEAREST_OF),
         seed: request.seed,
@@ -820,6 +823,7 @@ pub(crate) mod tests {
             beta: None,
             ddpm_weight: 0.0,
             eval_every: 1,
+            keep_every: None,
             out: dir.join("run"),
             resume: false,
             seed: 0,

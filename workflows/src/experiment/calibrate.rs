@@ -98,6 +98,7 @@ fn measure(
                 beta: None,
                 ddpm_weight: 0.0,
                 eval_every: STEPS,
+                keep_every: None,
                 out: scratch.join(method.name()),
                 resume: false,
                 seed: 0,

@@ -1,6 +1,7 @@
 //! The experiment's figures, written as PNGs: sample efficiency (score against the number of
 //! winning demonstrations, a line per method with its standard deviation as error bars, as the
-//! paper plots it) and the improvement loop (score against rounds and against interventions).
+//! paper plots it), the variants' score against training steps beside their held-out margin,
+//! and the improvement loop (score against rounds and against interventions).
 
 use std::path::Path;
 use std::sync::Once;
@@ -9,7 +10,7 @@ use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::{LoopResults, TargetResults};
+use super::{LoopResults, TargetResults, VariantRun};
 
 /// Figure size, pixels.
 const SIZE: (u32, u32) = (800, 500);
@@ -87,6 +88,102 @@ fn draw(root: &Canvas<'_>, target: &TargetResults) -> Result<()> {
         .border_style(BLACK)
         .draw()
         .map_err(plot_error)?;
+    Ok(())
+}
+
+/// Writes `out/score-steps-W.png` for each winners' preference whose variants scored their
+/// weights during training; returns the files written.
+pub fn write_score_curves(out: &Path, targets: &[TargetResults]) -> Result<Vec<String>> {
+    let mut written = Vec::new();
+    for target in targets {
+        let runs: Vec<&VariantRun> = target
+            .variants
+            .iter()
+            .filter(|r| !r.curve.is_empty())
+            .collect();
+        if runs.is_empty() {
+            continue;
+        }
+        let name = format!("score-steps-{}.png", target.roles.winners);
+        let title = format!(
+            "{}: score and held-out margin against training steps",
+            target.roles.winners
+        );
+        write_figure(out, &name, |root| draw_score_curves(root, &title, &runs))?;
+        written.push(name);
+    }
+    Ok(written)
+}
+
+/// Two panels, a line per run: the simulator score of the weights at each kept step, and their
+/// held-out reward margin (a preference loss's own measure of progress).
+fn draw_score_curves(root: &Canvas<'_>, title: &str, runs: &[&VariantRun]) -> Result<()> {
+    let plot_error = |e: DrawingAreaErrorKind<_>| anyhow!("drawing the figure: {e}");
+    let titled = root.titled(title, ("sans-serif", 22)).map_err(plot_error)?;
+    let (left, right) = titled.split_horizontally(SIZE.0 / 2);
+    let series = |value: fn(&super::CurvePoint) -> Option<f64>| -> Vec<Vec<(f64, f64)>> {
+        (runs.iter())
+            .map(|run| {
+                (run.curve.iter())
+                    .filter_map(|p| value(p).map(|v| (p.step as f64, v)))
+                    .collect()
+            })
+            .collect()
+    };
+    let scores = series(|p| Some(p.evaluation.score_mean));
+    let margins = series(|p| p.held_out.reward_margin);
+    let max_step = runs
+        .iter()
+        .flat_map(|r| r.curve.last())
+        .map(|p| p.step)
+        .max()
+        .unwrap_or(1);
+    let x_range = 0f64..max_step as f64 * 1.05;
+    let margin_range = {
+        let values = margins.iter().flatten().map(|p| p.1);
+        let (low, high) = values.fold((0f64, 0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+        (low - 0.1)..(high + 0.1)
+    };
+    let panels = [
+        (left, "step-wise score", x_range.clone(), 0f64..1.05, scores),
+        (
+            right,
+            "held-out reward margin",
+            x_range,
+            margin_range,
+            margins,
+        ),
+    ];
+    for (area, label, x, y, lines) in panels {
+        let mut chart = ChartBuilder::on(&area)
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x, y)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("training step")
+            .y_desc(label)
+            .draw()
+            .map_err(plot_error)?;
+        for (k, (run, line)) in runs.iter().zip(lines).enumerate() {
+            let color = Palette99::pick(k).to_rgba();
+            chart
+                .draw_series(LineSeries::new(line, color.stroke_width(2)))
+                .map_err(plot_error)?
+                .label(format!("{} {}", run.method.name(), run.variant))
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_error)?;
+    }
     Ok(())
 }
 

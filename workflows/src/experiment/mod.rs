@@ -46,7 +46,7 @@ use sim::TaskLibrary;
 pub use calibrate::{Calibration, Estimate};
 pub use data::{DataEpisode, PreferenceData};
 pub use improvement_loop::{LoopResults, LoopRound};
-pub use plan::{CheckedPlan, LoopSettings, Plan, Roles, Scale, Settings, Variant};
+pub use plan::{CheckedPlan, LoopSettings, Plan, Roles, Scale, ScoreCurve, Settings, Variant};
 pub use stages::{ExperimentObserver, Stages};
 pub use training::{HeldOut, TrainedPolicy};
 
@@ -104,6 +104,16 @@ pub struct VariantRun {
     pub winners: Option<usize>,
     pub seed: u64,
     pub evaluated: Evaluated,
+    /// The simulator score of the weights kept during training, if the variant asked for it.
+    pub curve: Vec<CurvePoint>,
+}
+
+/// The weights of one training step, scored in the simulator beside their held-out measures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub step: usize,
+    pub held_out: HeldOut,
+    pub evaluation: Report,
 }
 
 /// A trained policy and its evaluation on a task.
@@ -301,13 +311,16 @@ fn one_target(
         context,
         observer,
     )?;
-    let variants = (plan.variants.iter())
-        .map(|variant| {
-            let data = (of(&roles.winners), &winners[..], &losers[..]);
-            run_variant(plan, roles, variant, data, &reference, context, observer)
-        })
-        .collect::<Result<Vec<_>>>()?
-        .concat();
+    let mut variants = Vec::new();
+    for variant in &plan.variants {
+        let data = (of(&roles.winners), &winners[..], &losers[..]);
+        let start = VariantStart {
+            reference: &reference,
+            earlier: &variants,
+        };
+        let runs = run_variant(plan, roles, variant, data, start, context, observer)?;
+        variants.extend(runs);
+    }
     Ok(TargetResults {
         roles: roles.clone(),
         reference_on_own,
@@ -317,14 +330,38 @@ fn one_target(
     })
 }
 
+/// What a variant's runs start from: the reference policy, or an earlier variant's DDPM run.
+struct VariantStart<'a> {
+    reference: &'a TrainedPolicy,
+    /// The runs of the variants before it.
+    earlier: &'a [VariantRun],
+}
+
+impl VariantStart<'_> {
+    /// The policy a run of `variant` at `winners` and `seed` starts from and is anchored to.
+    fn of(&self, variant: &Variant, winners: Option<usize>, seed: u64) -> &TrainedPolicy {
+        let Some(after) = &variant.after else {
+            return self.reference;
+        };
+        let run = self.earlier.iter().find(|run| {
+            (&run.variant, run.method, run.winners, run.seed)
+                == (after, Method::Ddpm, winners, seed)
+        });
+        &run.expect("checked plan: the earlier variant trains DDPM at these winners and seeds")
+            .evaluated
+            .policy
+    }
+}
+
 /// A variant's runs: each method at each winners count and seed, trained from the reference
-/// and evaluated. `data`: the winners' recorded data, the main runs' winners, the losers.
+/// (or the earlier variant's DDPM run it names) and evaluated. `data`: the winners' recorded
+/// data, the main runs' winners, the losers.
 fn run_variant(
     plan: &CheckedPlan,
     roles: &Roles,
     variant: &Variant,
     (recorded, main_winners, losers): (&PreferenceData, &[String], &[String]),
-    reference: &TrainedPolicy,
+    start: VariantStart<'_>,
     context: &Context,
     observer: &mut dyn ExperimentObserver,
 ) -> Result<Vec<VariantRun>> {
@@ -336,6 +373,7 @@ fn run_variant(
                 None => main_winners.to_vec(),
             };
             for &seed in &variant.seeds {
+                let reference = start.of(variant, winners, seed);
                 let mut stage = method_stage(plan, roles, method, reference, &demos, losers);
                 stage.name = format!("{}-{}", stage.name, variant.name);
                 if let Some(n) = winners {
@@ -352,14 +390,22 @@ fn run_variant(
                     seed,
                     clip_grad_norm: variant.clip_grad_norm,
                     nearest_pairs: variant.nearest_pairs,
+                    keep_every: variant.score_curve.map(|curve| curve.every),
                 };
                 let trained = stage.run(plan, context, observer)?;
+                let curve = match variant.score_curve {
+                    Some(curve) => {
+                        score_curve(plan, &trained, curve, &roles.winners, context, observer)?
+                    }
+                    None => Vec::new(),
+                };
                 runs.push(VariantRun {
                     variant: variant.name.clone(),
                     method,
                     winners,
                     seed,
                     evaluated: evaluate_stage(plan, trained, &roles.winners, context, observer)?,
+                    curve,
                 });
             }
         }
@@ -424,6 +470,34 @@ fn method_stage(
     }
 }
 
+/// Scores the weights a run kept every `curve.every` steps, each on `pref` (a stage each).
+fn score_curve(
+    plan: &CheckedPlan,
+    trained: &TrainedPolicy,
+    curve: ScoreCurve,
+    pref: &str,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<CurvePoint>> {
+    let folder = context.out.join(CHECKPOINTS).join(&trained.name);
+    let last = trained.last.step;
+    (1..=last / curve.every)
+        .map(|k| {
+            let step = k * curve.every;
+            let weights = folder.join(policy::train::kept_step(step));
+            let held_out = HeldOut::of(&policy::checkpoint::read_info(&weights)?.training);
+            let name = format!("eval-{pref}-{}-step-{step}", trained.name);
+            let evaluation =
+                evaluate_checkpoint(plan, &name, &weights, pref, curve.runs, context, observer)?;
+            Ok(CurvePoint {
+                step,
+                held_out,
+                evaluation,
+            })
+        })
+        .collect()
+}
+
 /// Evaluates a policy on `pref` over the plan's held-out seeds (a stage).
 fn evaluate_stage(
     plan: &CheckedPlan,
@@ -435,9 +509,24 @@ fn evaluate_stage(
     let name = format!("eval-{pref}-{}", policy.name);
     let checkpoint = context.out.join(&policy.checkpoint);
     let runs = plan.settings.eval_runs;
-    let evaluation = context.stages.once(&name, observer, |observer| {
+    let evaluation = evaluate_checkpoint(plan, &name, &checkpoint, pref, runs, context, observer)?;
+    Ok(Evaluated { policy, evaluation })
+}
+
+/// Evaluates `checkpoint` on `pref` in `runs` runs from the first held-out seed, as the
+/// stage `name`.
+fn evaluate_checkpoint(
+    plan: &CheckedPlan,
+    name: &str,
+    checkpoint: &Path,
+    pref: &str,
+    runs: u64,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Report> {
+    context.stages.once(name, observer, |observer| {
         let eval = EvalPlan {
-            checkpoint: &checkpoint,
+            checkpoint,
             assets: context.assets.as_deref(),
             garment: &plan.garment,
             pref,
@@ -449,10 +538,9 @@ fn evaluate_stage(
         let mut done = 0;
         evaluate(&eval, &mut |_| {
             done += 1;
-            observer.stage_progress(&name, done, runs as usize);
+            observer.stage_progress(name, done, runs as usize);
         })
-    })?;
-    Ok(Evaluated { policy, evaluation })
+    })
 }
 
 /// The experiment folder's report files.

@@ -64,6 +64,29 @@ pub struct VariantPlan {
     /// DPO and RPO: pair each winner with the loser nearest in state; default: random pairs.
     #[serde(default)]
     pub nearest_pairs: bool,
+    /// Preference methods: start from, and hold as the frozen reference, the DDPM run of this
+    /// earlier variant at the same winners and seed, instead of the reference policy. DPO's
+    /// authors do this when the reference did not produce the data ("Preferred-FT"): here the
+    /// reference folds another preference, and a loss anchored to it cannot move far from it.
+    pub after: Option<String>,
+    /// Also score the weights every this many steps in the simulator (a score-against-steps
+    /// curve beside the held-out margin); default: only the selected checkpoint.
+    pub score_every: Option<usize>,
+    /// Simulator runs per point of that curve; default [`CURVE_RUNS`].
+    pub score_runs: Option<u64>,
+}
+
+/// Simulator runs per point of a score-against-steps curve: a fifth of a full evaluation's
+/// time each, enough to see a trend that the final 20 runs then measure.
+pub const CURVE_RUNS: u64 = 4;
+
+/// When a variant's weights are scored during training.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScoreCurve {
+    /// Steps between points.
+    pub every: usize,
+    /// Simulator runs per point.
+    pub runs: u64,
 }
 
 /// A checked variant.
@@ -81,6 +104,9 @@ pub struct Variant {
     pub winners: Vec<Option<usize>>,
     pub clip_grad_norm: Option<f64>,
     pub nearest_pairs: bool,
+    /// The earlier variant whose DDPM runs this one starts from and is anchored to.
+    pub after: Option<String>,
+    pub score_curve: Option<ScoreCurve>,
 }
 
 /// The sweep over the number of winning demonstrations.
@@ -332,6 +358,9 @@ impl Plan {
             if variants.iter().any(|v| v.name == variant.name) {
                 bail!("variants: two are named {}", variant.name);
             }
+            if let Some(after) = &variant.after {
+                check_after(&variant, variants.iter().find(|v| &v.name == after))?;
+            }
             variants.push(variant);
         }
         Ok(CheckedPlan {
@@ -379,6 +408,23 @@ impl VariantPlan {
         if seeds.is_empty() || winners.is_empty() || winners.contains(&Some(0)) {
             bail!("{at}: seeds and winners need at least one entry, and winners no 0");
         }
+        let steps = self.steps.unwrap_or(settings.method_steps);
+        let score_curve = match (self.score_every, self.score_runs) {
+            (None, None) => None,
+            (None, Some(_)) => bail!("{at}.score_runs: set score_every too"),
+            (Some(every), runs) => {
+                if every == 0 || every >= steps || runs == Some(0) {
+                    bail!(
+                        "{at}.score_every: {every} is not a step count between 1 and the \
+                         run's {steps} steps, or score_runs is 0"
+                    );
+                }
+                Some(ScoreCurve {
+                    every,
+                    runs: runs.unwrap_or(CURVE_RUNS),
+                })
+            }
+        };
         Ok(Variant {
             name: self.name.clone(),
             methods,
@@ -386,13 +432,38 @@ impl VariantPlan {
             beta: self.beta,
             ddpm_weight: self.ddpm_weight,
             lr: self.lr.unwrap_or(settings.method_lr),
-            steps: self.steps.unwrap_or(settings.method_steps),
+            steps,
             seeds,
             winners,
             clip_grad_norm: self.clip_grad_norm,
             nearest_pairs: self.nearest_pairs,
+            after: self.after.clone(),
+            score_curve,
         })
     }
+}
+
+/// Checks that `variant` can start from `earlier`'s DDPM runs: a preference method at winners
+/// counts and seeds that `earlier` trained DDPM at.
+fn check_after(variant: &Variant, earlier: Option<&Variant>) -> Result<()> {
+    let at = format!("variants.{}.after", variant.name);
+    let after = variant.after.as_deref().unwrap_or_default();
+    let Some(earlier) = earlier else {
+        bail!("{at}: {after} is not a variant named before this one");
+    };
+    if !earlier.methods.contains(&Method::Ddpm) {
+        bail!("{at}: {after} trains no ddpm run to start from");
+    }
+    if variant.methods.contains(&Method::Ddpm) {
+        bail!("{at}: starts preference methods from a DDPM run; ddpm would only go on with it");
+    }
+    let covered = |w: &Option<usize>| earlier.winners.contains(w);
+    if !variant.winners.iter().all(covered)
+        || !variant.seeds.iter().all(|s| earlier.seeds.contains(s))
+    {
+        bail!("{at}: {after} trains other winners counts or seeds than this variant");
+    }
+    Ok(())
 }
 
 impl LoopPlan {
@@ -647,6 +718,29 @@ mod tests {
         );
         assert!(
             variant("name = \"x\"\nmethods = [\"kto\"]\nwinners = [0]").contains("winners no 0")
+        );
+        let base = "[[variants]]\nname = \"base\"\nmethods = [\"ddpm\"]\nwinners = [20]\n";
+        let after =
+            |fields: &str| of_pref_1(&format!("{base}[[variants]]\nname = \"y\"\n{fields}"));
+        assert!(
+            after("methods = [\"kto\"]\nafter = \"sft\"")
+                .contains("variants.y.after: sft is not a variant named before this one")
+        );
+        assert!(
+            after("methods = [\"kto\"]\nwinners = [40]\nafter = \"base\"")
+                .contains("base trains other winners counts or seeds")
+        );
+        assert!(
+            after("methods = [\"ddpm\"]\nwinners = [20]\nafter = \"base\"")
+                .contains("ddpm would only")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"kto\"]\nscore_every = 5000")
+                .contains("variants.x.score_every: 5000 is not a step count")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"kto\"]\nscore_runs = 3")
+                .contains("variants.x.score_runs: set score_every too")
         );
     }
 }

@@ -18,6 +18,7 @@ use crate::evaluate::{SUCCESS_SCORE, mean_std};
 pub fn write(out: &Path, results: &Results) -> Result<()> {
     write_json(&out.join("results.json"), results)?;
     let mut figures = super::figure::write_sample_efficiency(out, &results.targets)?;
+    figures.extend(super::figure::write_score_curves(out, &results.targets)?);
     if let Some(improvement_loop) = &results.improvement_loop {
         figures.push(super::figure::write_loop(out, improvement_loop)?);
     }
@@ -267,7 +268,8 @@ fn variants_table(md: &mut String, targets: &[TargetResults]) {
     }
     let _ = writeln!(
         md,
-        "## Variants\n\nEach trained from the reference on the same data; seeds pooled.\n\n\
+        "## Variants\n\nEach trained on the same data from the reference (a variant `after` \
+         another: from that variant's DDPM run, held as its reference); seeds pooled.\n\n\
          | task | variant | method | winners | seeds | score | success | P(> DDPM) |\n\
          |---|---|---|---|---|---|---|---|"
     );

@@ -43,6 +43,8 @@ pub struct Tuning {
     pub seed: u64,
     pub clip_grad_norm: Option<f64>,
     pub nearest_pairs: bool,
+    /// Keep the weights every this many steps, for a score-against-steps curve.
+    pub keep_every: Option<usize>,
 }
 
 impl Default for Tuning {
@@ -55,6 +57,7 @@ impl Default for Tuning {
             seed: 0,
             clip_grad_norm: None,
             nearest_pairs: false,
+            keep_every: None,
         }
     }
 }
@@ -90,7 +93,7 @@ pub struct HeldOut {
 }
 
 impl HeldOut {
-    fn of(record: &TrainingRecord) -> Self {
+    pub(super) fn of(record: &TrainingRecord) -> Self {
         let sides = record.validation_preference;
         HeldOut {
             step: record.step,
@@ -163,6 +166,7 @@ impl TrainStage {
             beta: self.tuning.beta,
             ddpm_weight: self.tuning.ddpm_weight,
             eval_every: settings.eval_every,
+            keep_every: self.tuning.keep_every,
             out,
             resume,
             seed: self.tuning.seed,
