@@ -680,6 +680,12 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
             .is_some(),
         "the data the run will use is shown"
     );
+    assert!(
+        harness
+            .query_by_label_contains("ddpm: Best measured")
+            .is_some(),
+        "what the method did in the measured comparison is shown"
+    );
     // Before it starts: how long it will take, from a step time measured now, and what it
     // would replace.
     wait_for_label(&mut harness, "Takes about", 300);
@@ -761,11 +767,14 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     // The operator holds the arms through the swap, so that an untrained policy cannot end
     // the simulated episode (the garment off the table, a gripper in it) before it.
     harness.key_down(egui::Key::Space);
-    step_until(&mut harness, "the operator takes over", |app| {
-        app.snapshot().in_control == rig::ControlSource::Operator
-    });
+    step_until(
+        &mut harness,
+        "the operator takes over the new policy",
+        |app| app.snapshot().in_control == rig::ControlSource::Operator,
+    );
     harness.get_by_label("Operate  (operator)").click();
-    harness.step();
+    // Let the checkpoint list settle: a click lands where the row was drawn last.
+    run_for(&mut harness, 0.5);
     harness
         .get_by_label(&super::operate::short_name(&first))
         .click();

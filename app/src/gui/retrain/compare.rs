@@ -75,16 +75,15 @@ impl SideBySide {
         let thread_stop = stop.clone();
         let dirs = [baseline.clone(), candidate.clone()];
         std::thread::spawn(move || {
-            for (index, dir) in dirs.iter().enumerate() {
-                match evaluate_one(dir, &task, runs, &thread_stop, &shared) {
-                    Ok(report) if index == 0 => lock(&shared).baseline = Some(report),
-                    Ok(report) => lock(&shared).candidate = Some(report),
-                    Err(error) => {
-                        lock(&shared).error =
-                            Some(format!("evaluating {}: {error:#}", dir.display()));
-                        return;
-                    }
-                }
+            let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                evaluate_both(&dirs, &task, runs, &thread_stop, &shared)
+            }));
+            // A worker that panicked still finishes: the window shows why, and can close.
+            if let Err(payload) = ran {
+                lock(&shared).error = Some(format!(
+                    "the side-by-side evaluation stopped on an internal error: {}",
+                    crate::gui::panic_message(payload.as_ref())
+                ));
             }
         });
         SideBySide {
@@ -118,6 +117,26 @@ impl SideBySide {
         let newly = !self.told && self.finished();
         self.told |= newly;
         newly
+    }
+}
+
+/// Evaluates the baseline, then the candidate, into `shared`; stops at the first failure.
+fn evaluate_both(
+    dirs: &[PathBuf; 2],
+    task: &TaskKey,
+    runs: u64,
+    stop: &AtomicBool,
+    shared: &Mutex<CompareState>,
+) {
+    for (index, dir) in dirs.iter().enumerate() {
+        match evaluate_one(dir, task, runs, stop, shared) {
+            Ok(report) if index == 0 => lock(shared).baseline = Some(report),
+            Ok(report) => lock(shared).candidate = Some(report),
+            Err(error) => {
+                lock(shared).error = Some(format!("evaluating {}: {error:#}", dir.display()));
+                return;
+            }
+        }
     }
 }
 

@@ -9,6 +9,7 @@
 
 mod compare;
 mod estimate;
+mod measured;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -374,6 +375,9 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             ui.end_row();
         });
     });
+    let method = app.retrain.method;
+    ui.label(RichText::new(format!("{}: {}", method.name(), measured::line(method))).weak())
+        .on_hover_text(measured::MEASURED_ON);
     data_counts(app, ui, &garment, &preference);
     if !running {
         estimate_line(app, ui);
@@ -499,6 +503,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         beta: None,
         ddpm_weight: 0.0,
         eval_every: (tab.steps / 10).clamp(1, 500),
+        keep_every: None,
         out,
         resume: false,
         seed: 0,

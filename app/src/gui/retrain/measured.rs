@@ -1,0 +1,41 @@
+//! What each method did in crease's own measured comparison, one line per method under the
+//! method picker, so that an operator chooses knowing it. The figures are the first screen of
+//! issue 25 (`assets/experiments/trousers-pref_1-screen.toml`); docs/experiments.md has the
+//! tables, every setting and the command that reproduces them.
+
+use policy::loss::Method;
+
+/// What the figures were measured on, for the line's hover text.
+pub const MEASURED_ON: &str = "Measured in the simulator on trousers: winners fold pref_1, \
+    losers pref_2, the reference policy was trained on pref_3 (the paper's roles); `cpu` scale, \
+    one training seed. The first screen: 20 winning demonstrations, 20 evaluation runs per \
+    policy; the `cpu` run: 60 winners, 10 runs. Score: the step-wise fold score, 0 to 1. \
+    docs/experiments.md has every setting and the command.";
+
+/// The method's result in that comparison, in one line.
+pub fn line(method: Method) -> &'static str {
+    match method {
+        Method::Ddpm => {
+            "Best measured: 0.78 mean score (16 of 20 runs folded) fine-tuned on the winners \
+             from the reference. The default."
+        }
+        Method::Kto => {
+            "Below DDPM in every setting measured: 0.33 at beta 50 with marked losers, 0.22 at \
+             the paper's beta 12, 0.16 with whole losing episodes."
+        }
+        Method::Rko => {
+            "Below DDPM in every setting measured: 0.40 with a DDPM term of weight 10, 0.28 at \
+             beta 50, 0.09 at the paper's beta 12, 0.03 with whole losing episodes."
+        }
+        Method::Dpo => {
+            "Below DDPM: 0.00 in the `cpu` run (DDPM 0.55 there); with nearest-state pairs its \
+             held-out winners' action error rose from 0.10 to 0.36, and the guard kept the \
+             starting policy."
+        }
+        Method::Rpo => "Below DDPM: 0.00 in the `cpu` run (DDPM 0.55 there).",
+        Method::RkoNoRw => {
+            "Below DDPM: KTO's loss (RKO without its similarity weights), the same 0.06 as KTO \
+             in the `cpu` run (DDPM 0.55 there)."
+        }
+    }
+}
