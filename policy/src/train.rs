@@ -672,10 +672,24 @@ mod tests {
         );
         assert!((stored - reported).abs() < 1e-9, "{stored} vs {reported}");
         let last = checkpoint::read_info(&summary.last).unwrap();
-        assert!(
-            best.training.validation_reward_margin.unwrap()
-                >= last.training.validation_reward_margin.unwrap()
-        );
+        let start = last
+            .training
+            .starting_action_mse
+            .expect("measured at the start");
+        // `best` has the highest margin of the validations that the guard let through (those
+        // that sample the held-out winners no worse than the start).
+        let metrics = std::fs::read_to_string(dir.path().join(METRICS)).unwrap();
+        let guarded_margins = metrics.lines().filter_map(|line| {
+            let row: serde_json::Value = serde_json::from_str(line).unwrap();
+            let action_mse = row["validation_action_mse"].as_f64().unwrap();
+            (action_mse <= start).then(|| row["validation_reward_margin"].as_f64().unwrap())
+        });
+        for margin in guarded_margins {
+            assert!(
+                stored >= margin,
+                "best {stored} below a guarded validation's {margin}"
+            );
+        }
         // The margin is the winners' reward minus the losers'.
         let sides = last.training.validation_preference.unwrap();
         let margin = last.training.validation_reward_margin.unwrap();
@@ -683,10 +697,6 @@ mod tests {
         assert!(sides.loser_action_mse > 0.0);
         assert!(last.training.validation_action_mse.unwrap() > 0.0);
         // The guard: `best` samples the held-out winners no worse than the starting policy.
-        let start = last
-            .training
-            .starting_action_mse
-            .expect("measured at the start");
         assert!(best.training.validation_action_mse.unwrap() <= start);
         assert_eq!(summary.kept_start, best.training.step == 0);
     }

@@ -163,6 +163,8 @@ fn draw_score_curves(root: &Canvas<'_>, title: &str, runs: &[&VariantRun]) -> Re
             .map_err(plot_error)?;
         chart
             .configure_mesh()
+            .x_labels(5)
+            .x_label_formatter(&|step| format!("{step:.0}"))
             .x_desc("training step")
             .y_desc(label)
             .draw()

@@ -633,6 +633,7 @@ mod tests {
             include_str!("../../../assets/experiments/trousers-pref_1.toml"),
             include_str!("../../../assets/experiments/trousers-pref_1-diagnosis.toml"),
             include_str!("../../../assets/experiments/trousers-pref_1-screen.toml"),
+            include_str!("../../../assets/experiments/tshirt-pref_1-screen.toml"),
         ] {
             let checked = plan(text).unwrap();
             assert_eq!(checked.targets[0].winners, "pref_1");

@@ -20,19 +20,25 @@ pub fn line(method: Method) -> &'static str {
              from the reference. The default."
         }
         Method::Kto => {
-            "Below DDPM in every setting measured: 0.33 at beta 50 with marked losers, 0.22 at \
-             the paper's beta 12, 0.16 with whole losing episodes."
+            "Below DDPM in every setting measured: 0.57 started from (and anchored to) a DDPM \
+             run on the winners, 0.33 at beta 50 with marked losers, 0.22 at the paper's beta \
+             12, 0.16 with whole losing episodes."
         }
         Method::Rko => {
             "Below DDPM in every setting measured: 0.40 with a DDPM term of weight 10, 0.28 at \
-             beta 50, 0.09 at the paper's beta 12, 0.03 with whole losing episodes."
+             beta 50, 0.09 at the paper's beta 12, 0.03 with whole losing episodes; started \
+             from a DDPM run it denoised the winners worse, and the guard kept that run."
         }
         Method::Dpo => {
             "Below DDPM: 0.00 in the `cpu` run (DDPM 0.55 there); with nearest-state pairs its \
-             held-out winners' action error rose from 0.10 to 0.36, and the guard kept the \
+             held-out winners' action error rose from 0.10 to 0.30 to 0.38, and the guard kept \
+             the starting policy."
+        }
+        Method::Rpo => {
+            "Below DDPM: 0.00 in the `cpu` run (DDPM 0.55 there); with nearest-state pairs it \
+             denoised the held-out winners worse from step 250 on, and the guard kept the \
              starting policy."
         }
-        Method::Rpo => "Below DDPM: 0.00 in the `cpu` run (DDPM 0.55 there).",
         Method::RkoNoRw => {
             "Below DDPM: KTO's loss (RKO without its similarity weights), the same 0.06 as KTO \
              in the `cpu` run (DDPM 0.55 there)."
