@@ -485,7 +485,14 @@ fn score_curve(
         .map(|k| {
             let step = k * curve.every;
             let weights = folder.join(policy::train::kept_step(step));
-            let held_out = HeldOut::of(&policy::checkpoint::read_info(&weights)?.training);
+            let kept = policy::checkpoint::read_info(&weights).with_context(|| {
+                format!(
+                    "{} kept no weights at step {step}: it was trained before its variant set \
+                     score_every; remove its stage file and checkpoint folder to train it again",
+                    trained.name
+                )
+            })?;
+            let held_out = HeldOut::of(&kept.training);
             let name = format!("eval-{pref}-{}-step-{step}", trained.name);
             let evaluation =
                 evaluate_checkpoint(plan, &name, &weights, pref, curve.runs, context, observer)?;
