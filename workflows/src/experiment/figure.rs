@@ -8,6 +8,7 @@ use std::sync::Once;
 
 use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use super::{LoopResults, TargetResults, VariantRun};
@@ -82,13 +83,7 @@ fn draw(root: &Canvas<'_>, target: &TargetResults) -> Result<()> {
             }))
             .map_err(plot_error)?;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_error)?;
-    Ok(())
+    draw_legend(&mut chart)
 }
 
 /// Writes `out/score-steps-W.png` for each winners' preference whose variants scored their
@@ -179,12 +174,7 @@ fn draw_score_curves(root: &Canvas<'_>, title: &str, runs: &[&VariantRun]) -> Re
                     PathElement::new([(x, y), (x + 20, y)], color.stroke_width(2))
                 });
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }
@@ -268,6 +258,20 @@ fn draw_loop(root: &Canvas<'_>, results: &LoopResults) -> Result<()> {
 
 /// What the figures draw on.
 type Canvas<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+
+/// A chart of the figures: numbers against numbers.
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The series' names in a box over the chart.
+fn draw_legend<'a>(chart: &mut Chart<'a, 'a>) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| anyhow!("drawing the figure's legend: {e}"))
+}
 
 /// Draws a figure on a white canvas of [`SIZE`] and writes it as the PNG `out/name`.
 fn write_figure(
