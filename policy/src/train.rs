@@ -506,22 +506,30 @@ mod tests {
         }
     }
 
-    #[test]
-    fn weights_are_kept_at_every_multiple_of_keep_every_with_their_step() {
+    /// A fresh DDPM trainer of the tiny config and its data: `episodes` counting episodes, the
+    /// last `held_out` of them for validation.
+    fn ddpm_run(episodes: usize, held_out: usize) -> (Trainer, TrainData) {
         tch::manual_seed(0);
         let config = tiny_config();
-        let episodes: Vec<_> = (0..2)
+        let episodes: Vec<_> = (0..episodes)
             .map(|i| counting_episode(&format!("e{i}"), 12, 0, &config))
             .collect();
         let refs: Vec<_> = episodes.iter().collect();
         let normalizers = fit_normalizers(&refs).unwrap();
+        let (train, validation) = refs.split_at(refs.len() - held_out);
         let data = TrainData::Demonstrations {
-            train: EpisodeSet::new(&refs, &config, &normalizers).unwrap(),
-            validation: None,
+            train: EpisodeSet::new(train, &config, &normalizers).unwrap(),
+            validation: (held_out > 0)
+                .then(|| EpisodeSet::new(validation, &config, &normalizers).unwrap()),
         };
-        let dir = tempfile::tempdir().unwrap();
         let policy = DiffusionPolicy::new(config, normalizers, Device::Cpu).unwrap();
-        let mut trainer = Trainer::new(policy, None, Method::Ddpm).unwrap();
+        (Trainer::new(policy, None, Method::Ddpm).unwrap(), data)
+    }
+
+    #[test]
+    fn weights_are_kept_at_every_multiple_of_keep_every_with_their_step() {
+        let (mut trainer, data) = ddpm_run(2, 0);
+        let dir = tempfile::tempdir().unwrap();
         // Every 3 steps, which the validation every 5 does not meet.
         let options = TrainOptions {
             keep_every: Some(3),
@@ -544,20 +552,8 @@ mod tests {
 
     #[test]
     fn ddpm_training_writes_last_and_best_and_resumes_to_the_target_step() {
-        tch::manual_seed(0);
-        let config = tiny_config();
-        let episodes: Vec<_> = (0..3)
-            .map(|i| counting_episode(&format!("e{i}"), 12, 0, &config))
-            .collect();
-        let refs: Vec<_> = episodes.iter().collect();
-        let normalizers = fit_normalizers(&refs).unwrap();
-        let data = TrainData::Demonstrations {
-            train: EpisodeSet::new(&refs[..2], &config, &normalizers).unwrap(),
-            validation: Some(EpisodeSet::new(&refs[2..], &config, &normalizers).unwrap()),
-        };
+        let (mut trainer, data) = ddpm_run(3, 1);
         let dir = tempfile::tempdir().unwrap();
-        let policy = DiffusionPolicy::new(config.clone(), normalizers, Device::Cpu).unwrap();
-        let mut trainer = Trainer::new(policy, None, Method::Ddpm).unwrap();
         let mut seen = Vec::new();
         let summary = train(
             &mut trainer,
