@@ -7,10 +7,12 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use lite6::{Endpoint, ErrorCode, Lite6Error, Lite6RigFile, Session};
+use drivers::RigFile;
+use drivers::lite6_arm::SERVO_RATE_HZ;
+use lite6::{BasePose, Endpoint, ErrorCode, Lite6Error, Session};
 use rig::ArmSide;
 
-use crate::common::{self, CREASE};
+use crate::common::{self, CREASE, crease_json};
 
 /// Starts `crease fake-lite6` on free loopback ports with `extra` arguments; where it listens.
 fn spawn_fake(extra: &[&str]) -> (Child, Endpoint) {
@@ -85,22 +87,8 @@ fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
     let ((mut left, left_at), (mut right, right_at)) = (fake(&logs[0]), fake(&logs[1]));
     let rig = dir.path().join("loopback.toml");
     std::fs::write(&rig, lite6::fake::loopback_rig_file(&left_at, &right_at)).unwrap();
-    let file = Lite6RigFile::load(&rig).unwrap();
-    let script = common::reach_right_script(dir.path());
-    let dataset = dir.path().join("dataset");
-    let listen = format!("127.0.0.1:{}", common::free_port());
-    let rig_args = [
-        rig.as_os_str(),
-        "--task".as_ref(),
-        "trousers/pref_1".as_ref(),
-    ];
-    let teleop = common::spawn_teleop(rig_args, &listen, &dataset);
-    std::thread::sleep(Duration::from_millis(700));
-    common::run_headset(&listen, &script);
-    let teleop = teleop.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&teleop.stderr);
-    assert!(teleop.status.success(), "{stderr}");
-    let summary: serde_json::Value = serde_json::from_slice(&teleop.stdout).unwrap();
+    let file = RigFile::load(&rig).unwrap();
+    let summary = common::reach_right_on_rig_file(&rig, dir.path());
     let travel = summary["right_arm_travel_m"].as_f64().unwrap();
     assert!(
         (0.06..0.13).contains(&travel),
@@ -124,7 +112,16 @@ fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
         (&mut right, &logs[1], ArmSide::Right),
     ] {
         assert!(fake.wait().unwrap().success());
-        let (arm, limits) = (file.arms.get(side), file.description.arms.get(side));
+        let limits = file.description.arms.get(side);
+        // The demo file's bases face each other across the table.
+        let base = BasePose {
+            position: limits.base,
+            yaw: if side == ArmSide::Left {
+                0.0
+            } else {
+                std::f64::consts::PI
+            },
+        };
         let (min, max) = (limits.workspace.min, limits.workspace.max);
         let targets: Vec<[f64; 3]> = std::fs::read_to_string(log)
             .unwrap()
@@ -132,7 +129,7 @@ fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
             .map(|line| {
                 let record: serde_json::Value = serde_json::from_str(line).unwrap();
                 let pose: [f32; 6] = serde_json::from_value(record["pose"].clone()).unwrap();
-                arm.base.to_table(pose).position
+                base.to_table(pose).position
             })
             .collect();
         assert!(targets.len() > 100, "{} servo targets", targets.len());
@@ -145,7 +142,7 @@ fn a_headset_drives_two_fake_lite6_arms_from_a_rig_file_within_the_limits() {
             }
         }
         // The servo stream runs at 100 Hz: no step longer than the speed limit allows in 10 ms.
-        let max_step = limits.limits.max_speed / arm.servo_rate_hz;
+        let max_step = limits.limits.max_speed / SERVO_RATE_HZ;
         let largest = targets
             .windows(2)
             .map(|w| {
@@ -174,30 +171,12 @@ fn spawn_fake_pair(dir: &Path, right_extra: &[&str]) -> ([Child; 2], std::path::
     ([left, right], rig)
 }
 
-/// Runs `crease ARGS` and parses its JSON output; the exit status too.
-fn crease_json(args: &[&std::ffi::OsStr]) -> (bool, serde_json::Value) {
-    let out = Command::new(CREASE).args(args).output().unwrap();
-    let json = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
-    (out.status.success(), json)
-}
-
 #[test]
 fn rig_check_reads_and_jogs_both_fakes_and_rig_bench_measures_the_streaming() {
     let dir = tempfile::tempdir().unwrap();
     let (mut fakes, rig) = spawn_fake_pair(dir.path(), &[]);
-    let (ok, check) = crease_json(&[
-        "rig".as_ref(),
-        "check".as_ref(),
-        rig.as_os_str(),
-        "--jog".as_ref(),
-        "--json".as_ref(),
-    ]);
-    assert!(ok, "{check}");
-    for arm in check["arms"].as_array().unwrap() {
+    for arm in common::rig_check_and_jog(&rig) {
         assert_eq!(arm["problem"], serde_json::Value::Null, "{arm}");
-        let out = arm["jog"]["out_m"].as_f64().unwrap();
-        assert!((0.008..0.012).contains(&out), "{arm}");
     }
     let (ok, bench) = crease_json(&[
         "rig".as_ref(),

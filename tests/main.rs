@@ -12,6 +12,7 @@ mod policy_cli;
 mod recorder_cli;
 mod recorder_interop;
 mod recorder_kill;
+mod rig_drivers;
 mod sim_cli;
 mod teleop_bench;
 mod teleop_headset;

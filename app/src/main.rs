@@ -2,19 +2,18 @@
 //! line that scripts, tests and benchmarks use. Each subcommand lives in its own module.
 
 mod bench_output;
+mod calibration;
 mod dataset_cli;
 mod eval_cli;
 mod experiment_cli;
 mod fake_lite6_cli;
 mod gui;
-mod live_rig;
 mod policy_cli;
 mod quest_sim_cli;
 mod record_cli;
 mod rerun_stream;
 mod rerun_viewer;
 mod rig_cli;
-mod rig_spec;
 mod rollout_cli;
 mod sim_cli;
 mod teleop_cli;

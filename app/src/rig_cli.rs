@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
+use drivers::RigFile;
 use indicatif::{ProgressBar, ProgressStyle};
-use lite6::Lite6RigFile;
 use workflows::rig_check::{self, RigBench, RigCheck};
 
 #[derive(Subcommand)]
@@ -18,6 +18,8 @@ pub enum RigCommand {
     Check(CheckArgs),
     /// Stream both arms round small circles on the control loop and measure the streaming.
     Bench(BenchArgs),
+    /// List the arm drivers a rig file's `driver` field may name, with their own fields.
+    Drivers,
 }
 
 #[derive(Args)]
@@ -52,11 +54,17 @@ pub fn run(command: RigCommand) -> Result<()> {
     match command {
         RigCommand::Check(args) => run_check(args),
         RigCommand::Bench(args) => run_bench(args),
+        RigCommand::Drivers => {
+            for driver in drivers::registry::arm_drivers() {
+                println!("{:8} {}", driver.name, driver.about);
+            }
+            Ok(())
+        }
     }
 }
 
 fn run_check(args: CheckArgs) -> Result<()> {
-    let file = Lite6RigFile::load(&args.file)?;
+    let file = RigFile::load(&args.file)?;
     let spinner = spinner(if args.jog {
         "checking every controller, then jogging each arm"
     } else {
@@ -125,7 +133,7 @@ fn run_bench(args: BenchArgs) -> Result<()> {
             args.duration
         );
     }
-    let file = Lite6RigFile::load(&args.rig)?;
+    let file = RigFile::load(&args.rig)?;
     let spinner = spinner(&format!(
         "streaming both arms round 2 cm circles for {} s",
         args.duration

@@ -22,8 +22,8 @@ use teleop::supervisor::AutoTakeoverConfig;
 use workflows::live_policy::{self, LiveRolloutRequest};
 use workflows::rollout::{RolloutRequest, roll_out};
 
-use crate::live_rig::{self, LiveRig, RigChoice};
-use crate::rig_spec::RigSpec;
+use drivers::RigSpec;
+use drivers::{LiveRig, RigChoice};
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -137,7 +137,7 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
         Some(task) => choice.with_task(task.clone()),
         None => choice,
     };
-    let rig = live_rig::open(&choice, args.assets.as_deref())
+    let rig = drivers::open(&choice, args.assets.as_deref())
         .with_context(|| format!("opening the rig {}", args.rig))?;
     let task = rig.task();
     let mut operators: Vec<Box<dyn Operator<Box<dyn LiveRig>>>> = Vec::new();
@@ -150,7 +150,7 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
             eprintln!("{}", describe_addresses(&endpoint.status()));
             let clutch = Clutch::new(
                 ClutchConfig::default(),
-                live_rig::calibration(&choice, None),
+                crate::calibration::for_rig(&choice, None),
             );
             operators.push(Box::new(QuestOperator::new(
                 endpoint.headset(),

@@ -18,8 +18,8 @@ use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
 use teleop::clutch::{Clutch, ClutchConfig};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 
-use crate::live_rig::{self, RigChoice};
-use crate::rig_spec::RigSpec;
+use drivers::RigChoice;
+use drivers::RigSpec;
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
@@ -242,9 +242,9 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     let choice = rig_choice(&args)?;
     let calibration = match &args.calibration {
         Some(path) => Calibration::load(path)?,
-        None => live_rig::calibration(&choice, None),
+        None => crate::calibration::for_rig(&choice, None),
     };
-    let rig = live_rig::open(&choice, args.assets.as_deref())
+    let rig = drivers::open(&choice, args.assets.as_deref())
         .with_context(|| format!("opening the rig {}", args.rig))?;
     let description = rig.description().clone();
     let task = rig.task();
@@ -335,14 +335,15 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     bar.finish_and_clear();
     result?;
     let end = control.rig_mut().read_state()?;
-    let score = control.rig().score();
-    let end_reason = control.rig().sim().and_then(|sim| {
-        let report = sim.sim().score();
-        report
-            .end_detail
-            .clone()
-            .or_else(|| report.end.map(|e| e.to_string()))
-    });
+    let episode_score = control.rig().episode_score();
+    let score = episode_score.map(|s| s.score());
+    let end_reason =
+        episode_score
+            .and_then(|s| s.end())
+            .map(|(reason, detail)| match detail.is_empty() {
+                true => reason.to_string(),
+                false => detail,
+            });
     let status = endpoint.status();
     let writer = episode.lock().unwrap_or_else(|e| e.into_inner()).take();
     let episode_path = match (dataset.as_mut(), writer) {

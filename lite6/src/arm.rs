@@ -6,14 +6,13 @@
 //! runs the start-up sequence again; a dropped connection is reconnected in the background, and
 //! nothing is queued meanwhile: the arm streams the newest target once it is cleared.
 
-use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use rig::pose::angle_difference;
-use rig::{ArmCommand, ArmState, EStopLine, EePose};
+use rig::{ArmCommand, ArmState, DeviceStatus, EStopLine, EePose, RigFault, StreamStats};
 
 use crate::client::{GripperCommand, Lite6Error};
 use crate::codes::ErrorCode;
@@ -74,17 +73,6 @@ pub struct ArmHealth {
     pub report_rate_hz: Option<f64>,
     /// How long the last servo command took to be answered.
     pub reply_latency: Option<Duration>,
-}
-
-/// What the streaming has sent, for `crease rig bench`.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct StreamStats {
-    /// Servo targets sent and answered.
-    pub commands: u64,
-    /// The longest distance between two consecutive servo targets, metres.
-    pub largest_step_m: f64,
-    /// Reply times of the most recent servo commands (up to [`LATENCIES_KEPT`]).
-    pub reply_latencies: VecDeque<Duration>,
 }
 
 /// How many recent reply times [`StreamStats`] keeps.
@@ -191,7 +179,18 @@ impl Lite6Arm {
 
     /// What the streaming has sent since the arm started.
     pub fn stream_stats(&self) -> StreamStats {
-        lock(&self.shared.status).stream.clone()
+        StreamStats {
+            step_limit_m: self.config.max_speed / self.config.servo_rate_hz,
+            ..lock(&self.shared.status).stream.clone()
+        }
+    }
+
+    /// A fault of this arm as the operator is shown it.
+    fn rig_fault(&self, fault: ArmFault) -> RigFault {
+        RigFault {
+            device: rig::Arm::device(self),
+            detail: fault.detail,
+        }
     }
 
     /// Sends the controller's stop state now and stops streaming until cleared.
@@ -216,6 +215,59 @@ impl Lite6Arm {
     /// Whether a clear is on its way: its fault, if any, is the one being cleared.
     pub fn clearing(&self) -> bool {
         self.shared.clearing.load(Ordering::SeqCst)
+    }
+}
+
+impl rig::Arm for Lite6Arm {
+    fn device(&self) -> String {
+        format!("{} arm", self.config.name)
+    }
+
+    fn state(&self) -> Result<ArmState, RigFault> {
+        Lite6Arm::state(self).map_err(|fault| self.rig_fault(fault))
+    }
+
+    fn command(&self, command: ArmCommand) {
+        Lite6Arm::command(self, command)
+    }
+
+    fn hold(&self) {
+        Lite6Arm::hold(self)
+    }
+
+    fn fault(&self) -> Option<RigFault> {
+        Lite6Arm::fault(self).map(|fault| self.rig_fault(fault))
+    }
+
+    fn clearing(&self) -> bool {
+        Lite6Arm::clearing(self)
+    }
+
+    fn status(&self) -> DeviceStatus {
+        let health = self.health();
+        DeviceStatus {
+            device: rig::Arm::device(self),
+            fault: health.fault.map(|fault| fault.detail),
+            rate_hz: health.report_rate_hz,
+            last_heard: health.report_age,
+            reply_latency: health.reply_latency,
+        }
+    }
+
+    fn emergency_stop(&self) {
+        Lite6Arm::emergency_stop(self)
+    }
+
+    fn estop_line(&self) -> EStopLine {
+        Lite6Arm::estop_line(self)
+    }
+
+    fn clear_fault(&self) {
+        Lite6Arm::clear_fault(self)
+    }
+
+    fn stream_stats(&self) -> Option<StreamStats> {
+        Some(Lite6Arm::stream_stats(self))
     }
 }
 

@@ -10,6 +10,7 @@
 //!
 //! Commands reach hardware only as [`SafeCommand`]s, which only the [`SafetyFilter`] makes.
 
+pub mod arm;
 pub mod camera;
 pub mod description;
 pub mod hardware;
@@ -18,6 +19,7 @@ pub mod safety;
 pub mod state;
 pub mod task;
 
+pub use arm::{Arm, ArmPair, StreamStats};
 pub use camera::{CameraFrame, FramePixels};
 pub use description::{
     ArmDescription, CameraDescription, CameraMount, MotionLimits, RigDescription, WorkspaceBox,

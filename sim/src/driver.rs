@@ -6,6 +6,8 @@
 //! any rate; its physics then runs in periods of [`SimOptions::control_rate_hz`] (50 Hz by
 //! default, a real rig's rate), and its cameras deliver at [`crate::CAMERA_RATE_HZ`].
 
+use std::cell::RefCell;
+
 use rig::task::{Demonstrator, ScoredTask, TaskProgress};
 use rig::{
     CameraFrame, Rig, RigCommand, RigDescription, RigError, RigFault, RigState, Robot, SafeCommand,
@@ -24,6 +26,10 @@ pub struct SimDriver {
     pending_s: f64,
     /// A camera the simulator could not render, until the operator clears it.
     render_fault: Option<RigFault>,
+    /// The scripted expert a session asked the rig to carry ([`SimDriver::restart_expert`]).
+    /// The rig owns its plan so that a session holding the rig only as a trait object can
+    /// ask it for commands; only the control thread touches it.
+    carried_expert: RefCell<Option<Expert>>,
 }
 
 impl SimDriver {
@@ -34,7 +40,28 @@ impl SimDriver {
             next_capture_ns: 0,
             pending_s: 0.0,
             render_fault: None,
+            carried_expert: RefCell::new(None),
         }
+    }
+
+    /// Plans a fresh run of the task's scripted expert from the scene as it is now, carried by
+    /// the rig.
+    pub fn restart_expert(&self) {
+        *self.carried_expert.borrow_mut() = Some(Expert::new(self.rig.task(), self.rig.seed()));
+    }
+
+    /// The carried expert's command now; `None` before [`SimDriver::restart_expert`].
+    pub fn expert_command(&self) -> Option<RigCommand> {
+        let mut expert = self.carried_expert.borrow_mut();
+        expert.as_mut().map(|expert| expert.act(&self.rig))
+    }
+
+    /// Whether the carried expert has nothing left to do (or none was started).
+    pub fn expert_done(&self) -> bool {
+        let expert = self.carried_expert.borrow();
+        expert
+            .as_ref()
+            .is_none_or(|expert| expert.is_done(&self.rig))
     }
 
     /// The simulated rig (score, landmarks, cloth).

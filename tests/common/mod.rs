@@ -96,3 +96,50 @@ pub fn spawn_teleop<S: AsRef<OsStr>>(
         .spawn()
         .unwrap()
 }
+
+/// Runs `crease teleop` on rig file `rig` (task trousers/pref_1, recording into `dir`) while
+/// `crease quest-sim` reaches with the right hand; the teleop's JSON summary.
+pub fn reach_right_on_rig_file(rig: &Path, dir: &Path) -> serde_json::Value {
+    let script = reach_right_script(dir);
+    let listen = format!("127.0.0.1:{}", free_port());
+    let rig_args = [
+        rig.as_os_str(),
+        "--task".as_ref(),
+        "trousers/pref_1".as_ref(),
+    ];
+    let teleop = spawn_teleop(rig_args, &listen, &dir.join("dataset"));
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    run_headset(&listen, &script);
+    let teleop = teleop.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&teleop.stderr);
+    assert!(teleop.status.success(), "{stderr}");
+    serde_json::from_slice(&teleop.stdout).unwrap()
+}
+
+/// Runs `crease rig check RIG --jog` and checks that it passed and that each arm went 1 cm out
+/// and came back; the report of each arm.
+pub fn rig_check_and_jog(rig: &Path) -> Vec<serde_json::Value> {
+    let (ok, check) = crease_json(&[
+        "rig".as_ref(),
+        "check".as_ref(),
+        rig.as_os_str(),
+        "--jog".as_ref(),
+        "--json".as_ref(),
+    ]);
+    assert!(ok, "{check}");
+    let arms = check["arms"].as_array().unwrap().clone();
+    for arm in &arms {
+        let out = arm["jog"]["out_m"].as_f64().unwrap();
+        assert!((0.008..0.012).contains(&out), "{arm}");
+        assert!(arm["jog"]["back_m"].as_f64().unwrap() < 0.001, "{arm}");
+    }
+    arms
+}
+
+/// Runs `crease ARGS` and parses its JSON output; the exit status too.
+pub fn crease_json(args: &[&std::ffi::OsStr]) -> (bool, serde_json::Value) {
+    let out = Command::new(CREASE).args(args).output().unwrap();
+    let json = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    (out.status.success(), json)
+}

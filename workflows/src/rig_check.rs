@@ -7,12 +7,12 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use lite6::check::{self, ArmProbe};
-use lite6::{ArmPair, Lite6RigFile};
+use drivers::hardware::open_arms;
+use drivers::{ArmProbe, RigFile};
 
 use crate::png_file;
 use cameras::CameraConfig;
-use rig::{ArmSide, Camera as _, FramePixels, PerArm, RigCommand, Robot};
+use rig::{ArmPair, ArmSide, Camera as _, FramePixels, PerArm, RigCommand, Robot};
 use serde::Serialize;
 use teleop::arbiter::{Operator, OperatorInput, TickContext};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
@@ -50,9 +50,10 @@ pub struct CameraCheck {
 #[derive(Debug, Clone, Serialize)]
 pub struct ArmCheck {
     pub arm: String,
-    /// The command port's address.
+    /// Where the arm is reached (a controller's command port).
     pub controller: String,
-    /// The controller's version answer (axes, arm type, model, box, firmware).
+    /// What the arm says it is (a Lite6 controller's version answer: axes, arm type, model,
+    /// box, firmware).
     pub version: Option<String>,
     /// Why the arm cannot be driven now: unreachable, not a Lite6, an error or warning present.
     pub problem: Option<String>,
@@ -111,7 +112,7 @@ const BENCH_SPEED_M_S: f64 = 0.05;
 /// Reads every controller of `file` without changing anything and saves a frame of every
 /// camera into `frames`; with `jog`, then lifts each healthy arm 1 cm and lowers it again, one
 /// arm at a time.
-pub fn check(file: &Lite6RigFile, frames: &Path, jog: bool) -> Result<RigCheck> {
+pub fn check(file: &RigFile, frames: &Path, jog: bool) -> Result<RigCheck> {
     let cameras = cameras::config::parse(&file.file, &file.cameras)?;
     if !cameras.is_empty() {
         std::fs::create_dir_all(frames)
@@ -176,11 +177,11 @@ fn camera_check(config: &CameraConfig, frames: &Path) -> CameraCheck {
     report
 }
 
-fn arm_check(file: &Lite6RigFile, side: ArmSide) -> ArmCheck {
+fn arm_check(file: &RigFile, side: ArmSide) -> ArmCheck {
     let config = file.arms.get(side);
     let mut report = ArmCheck {
-        arm: format!("{} arm", config.name),
-        controller: config.endpoint.command.to_string(),
+        arm: format!("{side} arm"),
+        controller: config.controller(),
         version: None,
         problem: None,
         position: None,
@@ -189,11 +190,12 @@ fn arm_check(file: &Lite6RigFile, side: ArmSide) -> ArmCheck {
         report_rate_hz: None,
         jog: None,
     };
-    match check::probe(config, PROBE_CALLS) {
+    match config.probe(PROBE_CALLS) {
         Ok(probe) => {
-            describe_probe(&mut report, &probe);
+            describe_probe(&mut report, probe);
             let workspace = &file.description.arms.get(side).workspace;
-            if report.problem.is_none() && !workspace.contains(probe.pose.position) {
+            if report.problem.is_none() && !workspace.contains(report.position.unwrap_or_default())
+            {
                 // The first command would carry the arm into the box: make that a person's move.
                 report.problem = Some(format!(
                     "the arm is outside its workspace box ({:?} .. {:?} m): move it inside by \
@@ -207,22 +209,18 @@ fn arm_check(file: &Lite6RigFile, side: ArmSide) -> ArmCheck {
     report
 }
 
-fn describe_probe(report: &mut ArmCheck, probe: &ArmProbe) {
-    report.version = Some(probe.version.clone());
-    report.position = Some(probe.pose.position);
+fn describe_probe(report: &mut ArmCheck, probe: ArmProbe) {
     report.reply_ms_p50 = Some(percentile_ms(&probe.reply_latencies, 0.5));
     report.reply_ms_p99 = Some(percentile_ms(&probe.reply_latencies, 0.99));
+    report.version = Some(probe.version);
+    report.position = Some(probe.position);
     report.report_rate_hz = probe.report_rate_hz;
-    report.problem = match (probe.error.0, probe.warning.0) {
-        (0, 0) => None,
-        (0, _) => Some(format!("warning {}", probe.warning)),
-        _ => Some(format!("error {}", probe.error)),
-    };
+    report.problem = probe.problem;
 }
 
 /// Brings both arms up and jogs each in turn; how far each got and came back.
-fn jog_both(file: &Lite6RigFile) -> Result<PerArm<Jog>> {
-    let pair = ArmPair::open(file).context("starting the arms for the jog")?;
+fn jog_both(file: &RigFile) -> Result<PerArm<Jog>> {
+    let pair = open_arms(file).context("starting the arms for the jog")?;
     let mut control = ControlLoop::new(pair, loop_config(file));
     let mut jog = |side: ArmSide| -> Result<Jog> {
         let start = control.rig_mut().read_state()?.arms.get(side).pose;
@@ -251,8 +249,8 @@ fn jog_both(file: &Lite6RigFile) -> Result<PerArm<Jog>> {
 }
 
 /// Streams both arms round small circles for `duration` and measures the streaming.
-pub fn bench(file: &Lite6RigFile, duration: Duration) -> Result<RigBench> {
-    let pair = ArmPair::open(file).context("starting the arms for the bench")?;
+pub fn bench(file: &RigFile, duration: Duration) -> Result<RigBench> {
+    let pair = open_arms(file).context("starting the arms for the bench")?;
     let mut control = ControlLoop::new(pair, loop_config(file));
     let omega = BENCH_SPEED_M_S / BENCH_RADIUS_M;
     let circle = move |t: f64| {
@@ -267,28 +265,32 @@ pub fn bench(file: &Lite6RigFile, duration: Duration) -> Result<RigBench> {
         }
     };
     control.set_sources(vec![Box::new(PathOperator::new(circle))], None);
-    let before = ArmSide::BOTH.map(|side| control.rig().arm(side).stream_stats().commands);
+    let stats = |control: &ControlLoop<ArmPair>, side| {
+        let arm = control.rig().arm(side);
+        arm.stream_stats()
+            .with_context(|| format!("{}: its driver keeps no streaming figures", arm.device()))
+    };
+    let before = [
+        stats(&control, ArmSide::Left)?,
+        stats(&control, ArmSide::Right)?,
+    ];
     let ticks = run_for(&mut control, duration.as_secs_f64(), |_| {})?;
     let seconds = duration.as_secs_f64();
-    let arms = ArmSide::BOTH
-        .into_iter()
-        .zip(before)
-        .map(|(side, before)| {
-            let arm = control.rig().arm(side);
-            let stats = arm.stream_stats();
-            let latencies: Vec<Duration> = stats.reply_latencies.iter().copied().collect();
-            let config = file.arms.get(side);
-            ArmBench {
-                arm: format!("{} arm", arm.name()),
-                reply_ms_p50: percentile_ms(&latencies, 0.5),
-                reply_ms_p99: percentile_ms(&latencies, 0.99),
-                report_rate_hz: arm.health().report_rate_hz,
-                commands_per_s: (stats.commands - before) as f64 / seconds,
-                largest_step_m: stats.largest_step_m,
-                step_limit_m: config.max_speed / config.servo_rate_hz,
-            }
-        })
-        .collect();
+    let mut arms = Vec::new();
+    for (side, before) in ArmSide::BOTH.into_iter().zip(before) {
+        let after = stats(&control, side)?;
+        let latencies: Vec<Duration> = after.reply_latencies.iter().copied().collect();
+        let arm = control.rig().arm(side);
+        arms.push(ArmBench {
+            arm: arm.device(),
+            reply_ms_p50: percentile_ms(&latencies, 0.5),
+            reply_ms_p99: percentile_ms(&latencies, 0.99),
+            report_rate_hz: arm.status().rate_hz,
+            commands_per_s: (after.commands - before.commands) as f64 / seconds,
+            largest_step_m: after.largest_step_m,
+            step_limit_m: after.step_limit_m,
+        });
+    }
     Ok(RigBench {
         rig: file.description.name.clone(),
         duration_s: seconds,
@@ -297,7 +299,7 @@ pub fn bench(file: &Lite6RigFile, duration: Duration) -> Result<RigBench> {
     })
 }
 
-fn loop_config(file: &Lite6RigFile) -> LoopConfig {
+fn loop_config(file: &RigFile) -> LoopConfig {
     LoopConfig {
         rate_hz: file.description.control_rate_hz,
         pacing: Pacing::RealTime,
@@ -383,9 +385,9 @@ mod tests {
     use super::*;
     use lite6::fake::{FakeController, loopback_pair};
 
-    fn fakes_and_file() -> (PerArm<FakeController>, Lite6RigFile) {
+    fn fakes_and_file() -> (PerArm<FakeController>, RigFile) {
         let (fakes, text) = loopback_pair(Duration::from_millis(300)).unwrap();
-        let file = Lite6RigFile::parse(std::path::Path::new("loopback.toml"), &text).unwrap();
+        let file = RigFile::parse(std::path::Path::new("loopback.toml"), &text).unwrap();
         (fakes, file)
     }
 
@@ -422,8 +424,8 @@ mod tests {
         // Streamed in steps no longer than the rig file's speed limit allows per servo period.
         for side in ArmSide::BOTH {
             let log = fakes.get(side).servo_log();
-            let config = file.arms.get(side);
-            let limit_mm = 1e3 * config.max_speed / config.servo_rate_hz;
+            let max_speed = file.description.arms.get(side).limits.max_speed;
+            let limit_mm = 1e3 * max_speed / drivers::lite6_arm::SERVO_RATE_HZ;
             let largest = log
                 .windows(2)
                 .map(|w| {

@@ -19,8 +19,8 @@ use super::retrain::RetrainTab;
 use super::service::{Request, RigService, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
-use crate::live_rig::{self, RigChoice};
 use crate::rerun_stream::RigStream;
+use drivers::RigChoice;
 
 /// The e-stop key, shown on the button.
 pub const ESTOP_KEY: Key = Key::Escape;
@@ -74,7 +74,7 @@ impl CreaseApp {
         if let Some(spec) = &args.rig {
             settings.rig = RigChoice::from(spec.clone());
         }
-        let (tasks, tasks_error) = match live_rig::simulated_tasks() {
+        let (tasks, tasks_error) = match drivers::simulated_tasks() {
             Ok(tasks) => (tasks, None),
             Err(error) => (Vec::new(), Some(format!("{error:#}"))),
         };

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 
 use anyhow::anyhow;
 
-use crate::rig_spec::RigSpec;
+use drivers::RigSpec;
 
 pub use app::CreaseApp;
 

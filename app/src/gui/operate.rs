@@ -15,7 +15,7 @@ use recorder::EpisodeSource;
 use super::app::{CreaseApp, control_badge};
 use super::record;
 use super::service::{RecordingPlan, Request};
-use crate::live_rig::RigChoice;
+use drivers::RigChoice;
 use workflows::checkpoints::{IndexEntry, read_indexes_under};
 
 /// How often the checkpoint index is re-read (training adds to it while the window is open).

@@ -14,7 +14,7 @@ use teleop::quest::{EndpointConfig, QuestEndpoint};
 use super::app::{CreaseApp, format_duration};
 use super::service::{ControlMode, RecordingPlan, Request};
 use super::views;
-use crate::live_rig::{self, RigChoice};
+use drivers::RigChoice;
 
 /// Recording keys, shown on the buttons.
 /// Chosen apart from every other key of the window (`keys` tests that none is shared).
@@ -257,7 +257,7 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                         Ok(endpoint) => {
                             app.request(Request::Headset(Some((
                                 endpoint.headset(),
-                                live_rig::calibration(
+                                crate::calibration::for_rig(
                                     &app.settings.rig,
                                     app.settings.quest_calibration,
                                 ),

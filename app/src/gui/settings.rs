@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use crate::live_rig::RigChoice;
+use drivers::RigChoice;
 
 /// The storage key.
 const KEY: &str = "crease.settings";

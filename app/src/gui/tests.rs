@@ -37,7 +37,7 @@ fn window_with(args: GuiArgs, tab: Tab) -> Harness<'static, CreaseApp> {
 /// The window's arguments for a rig file, recording into `dataset`.
 fn on_rig_file(file: std::path::PathBuf, dataset: std::path::PathBuf) -> GuiArgs {
     GuiArgs {
-        rig: Some(crate::rig_spec::RigSpec::File(file)),
+        rig: Some(drivers::RigSpec::File(file)),
         dataset: Some(dataset),
         ..GuiArgs::default()
     }

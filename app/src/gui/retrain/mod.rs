@@ -27,7 +27,7 @@ use rig::task::TaskKey;
 use super::app::{CreaseApp, control_badge};
 use super::operate::{self, Purpose};
 use super::record;
-use crate::live_rig::RigChoice;
+use drivers::RigChoice;
 use workflows::evaluate::{self, EvalPlan};
 use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 

@@ -4,8 +4,6 @@
 //! latest-value slot. The GUI only sends [`Request`]s and reads snapshots, so a slow frame never
 //! slows the rig and a slow rig never freezes the window.
 
-mod sources;
-
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
@@ -33,15 +31,17 @@ use teleop::quest::HeadsetState;
 use teleop::slot::LatestSlot;
 use teleop::supervisor::ScriptedOperator;
 
-use self::sources::{WindowExpert, WindowRig};
-use crate::live_rig::{self, LiveRig, RigChoice, TaskInfo};
 use crate::rerun_stream::RigStream;
+use drivers::{LiveRig, RigChoice, RigDemonstrator, TaskInfo};
 use workflows::episode_sink::{EpisodeSink, close_open_takeover};
 use workflows::live_policy::{RunnerSource, SharedRunner};
 
 /// Ticks per second of the rig service while no rig is open (then it only serves requests);
 /// an open rig's loop ticks at the rig's own control rate.
 const IDLE_RATE_HZ: f64 = 50.0;
+
+/// The rig the window's control loop drives: whichever was opened.
+pub type WindowRig = Box<dyn LiveRig>;
 
 /// The catalog's note on an episode the demonstrator discarded (the catalog's migration 3
 /// re-marks the takes earlier crease marked corrupt by this very text).
@@ -180,11 +180,12 @@ pub struct EpisodeEnd {
 impl EpisodeEnd {
     /// How the simulated rig's episode ended, once it has; `None` while it runs and on hardware.
     fn of(rig: &dyn LiveRig) -> Option<Self> {
-        let report = rig.sim()?.sim().score();
+        let score = rig.episode_score()?;
+        let (reason, detail) = score.end()?;
         Some(EpisodeEnd {
-            reason: report.end?,
-            detail: report.end_detail.clone().unwrap_or_default(),
-            score: report.score,
+            reason,
+            detail,
+            score: score.score(),
         })
     }
 }
@@ -435,7 +436,7 @@ impl Loop {
 
     fn open(&mut self, choice: &RigChoice) {
         self.finish_recording(true);
-        match live_rig::open(choice, None) {
+        match drivers::open(choice, None) {
             Ok(rig) => {
                 *self.estop_line.lock().unwrap_or_else(|e| e.into_inner()) = rig.estop_line();
                 self.camera_times = vec![VecDeque::new(); rig.description().cameras.len()];
@@ -628,7 +629,7 @@ impl Loop {
             match (self.mode, &self.rollout) {
                 (ControlMode::Hold, _) => (Vec::new(), None),
                 (ControlMode::Keyboard, _) => (vec![keyboard()], None),
-                (ControlMode::ScriptedExpert, _) => match WindowExpert::for_rig(rig) {
+                (ControlMode::ScriptedExpert, _) => match RigDemonstrator::start(rig.as_ref()) {
                     Some(expert) => (
                         vec![Box::new(ScriptedOperator::new(expert)) as Box<dyn Operator<_>>],
                         None,
@@ -801,7 +802,11 @@ impl Loop {
         if new_frames > 0
             && let Some(control) = &mut self.control
         {
-            self.scene = control.rig_mut().scene_view().map(Arc::new);
+            let scene = control
+                .rig()
+                .scene_view()
+                .and_then(|view| view.render_scene());
+            self.scene = scene.map(Arc::new);
         }
         if let Some(status) = &mut self.recording {
             status.frames += new_frames as u64;
@@ -1091,7 +1096,7 @@ impl Loop {
             chunk_in_scene: self.chunk_in_scene(rig),
             loop_hz: rate_of(&self.tick_times),
             devices: rig.map(|r| r.devices()).unwrap_or_default(),
-            score: rig.and_then(|r| r.score()),
+            score: rig.and_then(|r| r.episode_score()).map(|s| s.score()),
             episode_end: rig.and_then(EpisodeEnd::of),
             recording: self.recording.clone(),
             last_episode: self.last_episode.clone(),
@@ -1128,7 +1133,7 @@ impl Loop {
 
     /// The policy's predicted targets for the coming ticks, per arm, in the scene view.
     fn chunk_in_scene(&self, rig: Option<&dyn LiveRig>) -> Vec<(ArmSide, Vec<[f32; 2]>)> {
-        let (Some(rollout), Some(rig)) = (&self.rollout, rig) else {
+        let (Some(rollout), Some(view)) = (&self.rollout, rig.and_then(|r| r.scene_view())) else {
             return Vec::new();
         };
         if self.in_control(false) != ControlSource::Policy {
@@ -1140,7 +1145,7 @@ impl Loop {
             .map(|side| {
                 let points = upcoming
                     .iter()
-                    .filter_map(|(_, c)| rig.project_to_scene(c.arms.get(side).target.position))
+                    .filter_map(|(_, c)| view.project_to_scene(c.arms.get(side).target.position))
                     .collect();
                 (side, points)
             })
@@ -1168,12 +1173,12 @@ fn project_arms(
     rig: Option<&dyn LiveRig>,
     point: impl Fn(ArmSide) -> [f64; 3],
 ) -> Vec<(ArmSide, [f32; 2])> {
-    let Some(rig) = rig else {
+    let Some(view) = rig.and_then(|r| r.scene_view()) else {
         return Vec::new();
     };
     ArmSide::BOTH
         .into_iter()
-        .filter_map(|side| rig.project_to_scene(point(side)).map(|p| (side, p)))
+        .filter_map(|side| view.project_to_scene(point(side)).map(|p| (side, p)))
         .collect()
 }
 

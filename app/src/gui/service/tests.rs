@@ -343,7 +343,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     };
     let runner = PolicyRunner::start(policy, options, false);
     let source = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
-    let rig = live_rig::open(&RigChoice::default(), None).unwrap();
+    let rig = drivers::open(&RigChoice::default(), None).unwrap();
     // On a stepped clock, waiting for the first chunk after the first tick (as simulated time
     // stands still) makes the comparison independent of how fast this machine infers.
     let config = LoopConfig {

@@ -1,4 +1,4 @@
-//! Which rig to open, written one way everywhere `--rig` is taken (`crease`, `crease teleop`,
+//! Which rig to open, written one way everywhere a rig is named (`crease`, `crease teleop`,
 //! `crease rollout`): `sim:GARMENT/PREFERENCE` for the simulated rig on one task, or the path
 //! of a rig file (`.toml`) for hardware. Parsed once, with an error that says what was wrong.
 
