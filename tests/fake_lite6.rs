@@ -304,6 +304,16 @@ fn a_checkpoint_rolls_out_on_two_fake_arms_with_replayed_cameras() {
     let reader = recorder::EpisodeReader::open(rollout["episode"].as_str().unwrap()).unwrap();
     assert_eq!(reader.meta().source, recorder::EpisodeSource::Rollout);
     assert_eq!(reader.cameras(), ["birdseye", "right_wrist"]);
+    // The policy's predictions are recorded as on the simulated rig and in the window.
+    let recorded = reader.message_counts()["/policy/action_chunk"];
+    assert!(
+        recorded >= 1 && recorded as u64 <= rollout["chunks"].as_u64().unwrap(),
+        "{recorded} chunks recorded: {rollout}"
+    );
+    // The preference rolled out for is known to the catalog, so the episode can be labelled.
+    let catalog = recorder::Dataset::open(&output).unwrap();
+    let known = catalog.catalog().preferences("trousers").unwrap();
+    assert!(known.iter().any(|p| p.name == "pref_1"), "{known:?}");
     for fake in &mut fakes {
         let _ = (fake.kill(), fake.wait());
     }

@@ -127,7 +127,7 @@ pub struct ExportArgs {
     #[arg(long, num_args = 1..)]
     episodes: Vec<String>,
     /// Frames per second; every episode is resampled to it as `crease train` reads it.
-    #[arg(long, default_value_t = policy::executor::POLICY_RATE_HZ as u32)]
+    #[arg(long, default_value_t = policy::config::DEFAULT_POLICY_RATE_HZ as u32)]
     fps: u32,
     /// Size of the exported images, WxH (even sides). Default: as recorded.
     #[arg(long, value_parser = |s: &str| s.parse::<export::ImageSize>())]

@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use recorder::{Dataset, EpisodeMeta, EpisodeSource};
+use recorder::{Dataset, EpisodeSource};
 use rig::Robot as _;
 use rig::task::TaskKey;
 use teleop::arbiter::Operator;
@@ -19,6 +19,7 @@ use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 use teleop::supervisor::AutoTakeoverConfig;
+use workflows::episode_meta::EpisodeOrigin;
 use workflows::live_policy::{self, LiveRolloutRequest};
 use workflows::rollout::{RolloutRequest, roll_out};
 
@@ -140,6 +141,7 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
     let rig = drivers::open(&choice, args.assets.as_deref())
         .with_context(|| format!("opening the rig {}", args.rig))?;
     let task = rig.task();
+    let calibration = crate::calibration::for_rig(&choice, None);
     let mut operators: Vec<Box<dyn Operator<Box<dyn LiveRig>>>> = Vec::new();
     let endpoint = match args.listen {
         Some(listen) => {
@@ -148,10 +150,7 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
                 ..EndpointConfig::default()
             })?;
             eprintln!("{}", describe_addresses(&endpoint.status()));
-            let clutch = Clutch::new(
-                ClutchConfig::default(),
-                crate::calibration::for_rig(&choice, None),
-            );
+            let clutch = Clutch::new(ClutchConfig::default(), calibration);
             operators.push(Box::new(QuestOperator::new(
                 endpoint.headset(),
                 clutch,
@@ -161,16 +160,16 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
         }
         None => None,
     };
-    let mut meta = EpisodeMeta::new(
-        &task.garment,
-        TaskKey::new(&task.garment, &task.preference).to_string(),
-        "operator",
-        EpisodeSource::Rollout,
-        rig.description().clone(),
-    );
-    meta.preference = Some(task.preference.clone());
     let mut dataset = Dataset::create_or_open(&args.dataset)
         .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
+    let meta = EpisodeOrigin {
+        task: &task,
+        operator: "operator",
+        source: EpisodeSource::Rollout,
+        rig: rig.description().clone(),
+        calibration: endpoint.as_ref().map(|_| &calibration),
+    }
+    .meta(dataset.catalog())?;
     let bar = ProgressBar::new((duration * 10.0).ceil() as u64);
     bar.set_style(
         ProgressStyle::with_template("rollout {bar:30} {elapsed_precise} of the rollout")

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use recorder::{ControlSource, Dataset, EpisodeMeta, EpisodeSource, WriterOptions};
+use recorder::{ControlSource, Dataset, EpisodeSource, WriterOptions};
 use rig::Robot;
 use rig::task::TaskKey;
 use serde::Serialize;
@@ -23,6 +23,7 @@ use drivers::RigSpec;
 use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
+use workflows::episode_meta::EpisodeOrigin;
 use workflows::episode_sink::EpisodeSink;
 
 /// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
@@ -265,17 +266,14 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
     };
     let writer = match &dataset {
         Some(dataset) => {
-            let key = TaskKey::new(&task.garment, &task.preference);
-            let mut meta = EpisodeMeta::new(
-                &task.garment,
-                key.to_string(),
-                "headset",
-                EpisodeSource::Demonstration,
-                description,
-            );
-            meta.preference = Some(task.preference.clone());
-            meta.seed = task.seed;
-            meta.calibration = serde_json::json!({ "teleop": calibration });
+            let meta = EpisodeOrigin {
+                task: &task,
+                operator: "headset",
+                source: EpisodeSource::Demonstration,
+                rig: description,
+                calibration: Some(&calibration),
+            }
+            .meta(dataset.catalog())?;
             Some(dataset.begin_episode(meta, WriterOptions::default())?)
         }
         None => None,

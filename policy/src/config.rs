@@ -17,8 +17,19 @@ pub struct PolicyConfig {
     pub horizon: usize,
     /// Actions executed per chunk Ta, starting at index To - 1 of the prediction.
     pub n_action_steps: usize,
+    /// Actions per second the policy learnt from and runs at. Checkpoints written before it was
+    /// kept ran at the paper's 10.
+    #[serde(default = "default_rate_hz")]
+    pub rate_hz: f64,
     pub unet: UnetConfig,
     pub diffusion: DiffusionConfig,
+}
+
+/// The policy rate of the paper's deployment, and every preset's: one action every 100 ms.
+pub const DEFAULT_POLICY_RATE_HZ: f64 = 10.0;
+
+fn default_rate_hz() -> f64 {
+    DEFAULT_POLICY_RATE_HZ
 }
 
 /// What the policy sees at each observation step.
@@ -189,6 +200,7 @@ impl PolicyConfig {
             n_obs_steps: 2,
             horizon: 16,
             n_action_steps: 8,
+            rate_hz: DEFAULT_POLICY_RATE_HZ,
             unet,
             diffusion,
         })
@@ -246,6 +258,15 @@ impl PolicyConfig {
 
     /// Checks the invariants the model relies on, naming the field that breaks one.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
+            return Err(invalid(
+                "rate_hz",
+                format!(
+                    "{} must be a positive number of actions per second",
+                    self.rate_hz
+                ),
+            ));
+        }
         if !self.horizon.is_multiple_of(4) || self.horizon == 0 {
             return Err(invalid(
                 "horizon",
@@ -323,6 +344,20 @@ impl PolicyConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_configuration_written_before_the_rate_was_kept_runs_at_the_papers_rate() {
+        let mut written = serde_json::to_value(PolicyConfig::preset("lite").unwrap()).unwrap();
+        written.as_object_mut().unwrap().remove("rate_hz");
+        let read: PolicyConfig = serde_json::from_value(written).unwrap();
+        assert_eq!(read.rate_hz, DEFAULT_POLICY_RATE_HZ);
+        let stopped = PolicyConfig {
+            rate_hz: 0.0,
+            ..read
+        };
+        let error = stopped.validate().unwrap_err().to_string();
+        assert!(error.contains("rate_hz"), "{error}");
+    }
 
     #[test]
     fn every_preset_is_valid_and_unknown_names_are_refused() {

@@ -19,9 +19,6 @@ use rig::{ACTION_DIM, CameraFrame, FramePixels, RigCommand, RigDescription, RigS
 use crate::config::{ObservationConfig, PolicyConfig};
 use crate::diffusion_policy::{DiffusionPolicy, Image, ObservationStep};
 
-/// The policy rate of the paper's deployment: one action every 100 ms.
-pub const POLICY_RATE_HZ: f64 = 10.0;
-
 /// Observations kept for windowing: at a 50 Hz loop, over a second, far more than To periods.
 const HISTORY_LEN: usize = 64;
 
@@ -437,12 +434,12 @@ pub struct SteppedExecutor {
 }
 
 impl SteppedExecutor {
-    /// Runs `policy` at [`POLICY_RATE_HZ`].
+    /// Runs `policy` at its configuration's rate.
     pub fn new(policy: DiffusionPolicy) -> Self {
         SteppedExecutor {
             builder: ObservationBuilder::new(&policy.config),
+            schedule: ActionSchedule::new(policy.config.rate_hz),
             policy,
-            schedule: ActionSchedule::new(POLICY_RATE_HZ),
             noise: SamplerNoise::Global,
         }
     }

@@ -13,7 +13,7 @@ use anyhow::{Result, bail};
 use rig::RigCommand;
 
 use crate::diffusion_policy::{DiffusionPolicy, ObservationStep};
-use crate::executor::{ActionSchedule, POLICY_RATE_HZ, SamplerNoise};
+use crate::executor::{ActionSchedule, SamplerNoise};
 
 /// What the control loop needs from an autonomous command source. The teleop crate drives it;
 /// `policy` knows nothing of teleop.
@@ -35,8 +35,6 @@ pub trait ActionSource: Send {
 /// Settings of the runner.
 #[derive(Debug, Clone)]
 pub struct RunnerOptions {
-    /// Policy rate, Hz (10 in the paper).
-    pub rate_hz: f64,
     /// Start the next inference when this few actions remain queued.
     pub refill_at: usize,
     /// Where each chunk's starting noise comes from.
@@ -46,7 +44,6 @@ pub struct RunnerOptions {
 impl Default for RunnerOptions {
     fn default() -> Self {
         RunnerOptions {
-            rate_hz: POLICY_RATE_HZ,
             refill_at: 2,
             noise: SamplerNoise::Global,
         }
@@ -94,7 +91,7 @@ impl PolicyRunner {
         let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
-                schedule: ActionSchedule::new(options.rate_hz),
+                schedule: ActionSchedule::new(policy.config.rate_hz),
                 paused,
                 generation: 0,
                 latest_now: 0,

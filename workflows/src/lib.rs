@@ -6,6 +6,7 @@
 //!   `crease rollout`).
 //! - [`episode_sink`]: a recorder episode as the control loop's tick sink (every loop that
 //!   records).
+//! - [`episode_meta`]: every episode's metadata, built one way, its preference registered.
 //! - [`record`]: expert demonstrations recorded into a dataset, and the one way a stepped
 //!   episode is recorded.
 //! - [`rollout`]: recorded, scored policy rollouts, optionally supervised by the expert.
@@ -22,6 +23,7 @@
 pub mod ab_test;
 pub mod checkpoints;
 pub mod episode;
+pub mod episode_meta;
 pub mod episode_sink;
 pub mod evaluate;
 pub mod experiment;

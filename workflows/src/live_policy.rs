@@ -17,6 +17,7 @@ use teleop::arbiter::{Operator, PolicySource, SourceError, TickContext};
 use teleop::control::{ControlLoop, LoopConfig, Pacing};
 
 use crate::episode_sink::EpisodeSink;
+use crate::record::SharedWriter;
 
 /// The threaded policy runner as the control loop's policy, shared so a window can read its
 /// chunk and counters and swap its checkpoint.
@@ -72,6 +73,42 @@ impl<R> PolicySource<R> for RunnerSource {
     }
 }
 
+/// Writes each chunk the runner predicts into the episode being recorded
+/// (`/policy/action_chunk`), once each: the window's rollouts and [`roll_out`] alike.
+#[derive(Debug, Default)]
+pub struct ChunkRecorder {
+    /// Chunks already written.
+    recorded: u64,
+}
+
+impl ChunkRecorder {
+    /// Records the runner's newest chunk if it is new and an episode is being recorded.
+    pub fn record(
+        &mut self,
+        runner: &SharedRunner,
+        writer: &SharedWriter,
+    ) -> Result<(), recorder::RecorderError> {
+        let source = runner.lock().unwrap_or_else(|e| e.into_inner());
+        let chunks = source.runner.stats().chunks;
+        if chunks <= self.recorded {
+            return Ok(());
+        }
+        self.recorded = chunks;
+        let step_s = source.runner.period_ns() as f64 * 1e-9;
+        let actions = source.runner.upcoming();
+        drop(source);
+        let mut guard = writer.lock().unwrap_or_else(|e| e.into_inner());
+        let (Some(writer), Some((first_ns, _))) = (guard.as_mut(), actions.first()) else {
+            return Ok(());
+        };
+        let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
+            .iter()
+            .map(|(_, a)| a.to_vector().map(|v| v as f32))
+            .collect();
+        writer.record_action_chunk(*first_ns, step_s, &vectors)
+    }
+}
+
 /// A recorded real-time rollout.
 pub struct LiveRolloutRequest {
     pub checkpoint: PathBuf,
@@ -120,9 +157,11 @@ pub fn roll_out<R: Rig + 'static>(
     let source: SharedRunner = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
     let mut meta = request.meta;
     meta.source = recorder::EpisodeSource::Rollout;
-    let writer = Arc::new(Mutex::new(Some(
+    let writer: SharedWriter = Arc::new(Mutex::new(Some(
         dataset.begin_episode(meta, WriterOptions::default())?,
     )));
+    let mut chunks = ChunkRecorder::default();
+    let mut chunk_error = None;
     let config = LoopConfig {
         rate_hz: rig.description().control_rate_hz,
         pacing: Pacing::RealTime,
@@ -137,8 +176,15 @@ pub fn roll_out<R: Rig + 'static>(
     let segments = control.run(|_, _| {
         ticks += 1;
         progress(started.elapsed().as_secs_f64());
+        if let Err(error) = chunks.record(&source, &writer) {
+            chunk_error = Some(error);
+            return false;
+        }
         started.elapsed() < request.duration
     })?;
+    if let Some(error) = chunk_error {
+        bail!("recording the predicted chunk failed: {error}");
+    }
     if let Some(reason) = control.estop_reason() {
         stopped = Some(reason.to_string());
     }

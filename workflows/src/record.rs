@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
+use drivers::TaskInfo;
 use recorder::{
     Dataset, EpisodeMeta, EpisodeSource, EpisodeSummary, EpisodeWriter, LogLevel, Preference,
     WriterOptions,
@@ -12,6 +13,7 @@ use recorder::{
 use sim::{SimOptions, SimRig, Task};
 
 use crate::episode::{EpisodeOutcome, run_expert};
+use crate::episode_meta::EpisodeOrigin;
 use crate::episode_sink::EpisodeSink;
 
 /// The episode being written, shared by the loop's sink and the caller that finishes it.
@@ -75,15 +77,14 @@ pub fn record_expert_episode(
     seed: u64,
     options: SimOptions,
 ) -> Result<RecordedEpisode> {
-    let mut meta = EpisodeMeta::new(
-        task.garment_name(),
-        task.key(),
-        "expert",
-        EpisodeSource::Demonstration,
-        SimRig::describe(task, options),
-    );
-    meta.preference = Some(task.preference_name().to_string());
-    meta.seed = Some(seed);
+    let meta = EpisodeOrigin {
+        task: &TaskInfo::of(task, Some(seed)),
+        operator: "expert",
+        source: EpisodeSource::Demonstration,
+        rig: SimRig::describe(task, options),
+        calibration: None,
+    }
+    .meta(dataset.catalog())?;
     let (outcome, summary) = record_stepped_episode(dataset, meta, |writer| {
         let sink = EpisodeSink::new(writer);
         let outcome = run_expert(task, seed, options, vec![Box::new(sink)])?;

@@ -7,9 +7,10 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
+use drivers::TaskInfo;
 use policy::Precision;
 use policy::executor::SteppedExecutor;
-use recorder::{Dataset, EpisodeMeta, EpisodeSource};
+use recorder::{Dataset, EpisodeSource};
 use rig::Robot;
 use serde::Serialize;
 use sim::driver::SimDriver;
@@ -18,6 +19,7 @@ use teleop::supervisor::{AutoTakeover, AutoTakeoverConfig};
 use teleop::takeover::TakeoverSegment;
 
 use crate::episode::EpisodeOutcome;
+use crate::episode_meta::EpisodeOrigin;
 use crate::episode_sink::EpisodeSink;
 use crate::record::{RunEnd, outcome_fields, record_stepped_episode};
 use crate::stepped_policy::{self, SharedPolicy, SteppedPolicy};
@@ -105,15 +107,14 @@ fn roll_out_once(
         Some(_) => "expert",
         None => "policy",
     };
-    let mut meta = EpisodeMeta::new(
-        task.garment_name(),
-        task.key(),
-        by,
-        EpisodeSource::Rollout,
-        rig.description().clone(),
-    );
-    meta.preference = Some(task.preference_name().to_string());
-    meta.seed = Some(seed);
+    let meta = EpisodeOrigin {
+        task: &TaskInfo::of(task, Some(seed)),
+        operator: by,
+        source: EpisodeSource::Rollout,
+        rig: rig.description().clone(),
+        calibration: None,
+    }
+    .meta(dataset.catalog())?;
     let ((outcome, segments), summary) = record_stepped_episode(dataset, meta, |writer| {
         let sink = EpisodeSink::new(writer.clone());
         let supervisor = (request.auto_takeover)

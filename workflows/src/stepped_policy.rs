@@ -5,7 +5,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use policy::executor::{POLICY_RATE_HZ, SteppedExecutor};
+use policy::executor::SteppedExecutor;
 use recorder::EpisodeWriter;
 use rig::{ACTION_DIM, RigCommand};
 use sim::driver::SimDriver;
@@ -86,7 +86,8 @@ impl SteppedPolicy {
             .iter()
             .map(|a| std::array::from_fn(|k| a.get(k).map_or(f32::NAN, |v| *v as f32)))
             .collect();
-        if let Err(error) = writer.record_action_chunk(time_ns, 1.0 / POLICY_RATE_HZ, &actions) {
+        let step_s = 1.0 / self.executor.policy().config.rate_hz;
+        if let Err(error) = writer.record_action_chunk(time_ns, step_s, &actions) {
             self.error = Some(format!("recording the action chunk: {error}"));
         }
     }

@@ -20,7 +20,6 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use policy::checkpoint::{self, TrainingRecord};
 use policy::data::{DataId, Episode, EpisodeSet, Outcome, Step, fit_normalizers};
-use policy::executor::POLICY_RATE_HZ;
 use policy::loss::{self, Method};
 use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
@@ -546,7 +545,7 @@ fn load_episodes(
                 0
             };
             let steps = reader
-                .training_steps(POLICY_RATE_HZ, segment, context)
+                .training_steps(config.rate_hz, segment, context)
                 .with_context(|| format!("reading episode {}", row.id))?;
             let id = DataId {
                 episode: row.id.clone(),

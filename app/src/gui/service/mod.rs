@@ -15,7 +15,7 @@ use anyhow::Context as _;
 use policy::executor::{ObservationBuilder, check_fits};
 use policy::runner::PolicyRunner;
 use policy::{DiffusionPolicy, PolicyConfig, Precision};
-use recorder::{Dataset, EpisodeMeta, EpisodeSource, EpisodeWriter, WriterOptions};
+use recorder::{Dataset, EpisodeSource, WriterOptions};
 use rig::{
     ArmSide, CameraFrame, ControlSource, DeviceStatus, EStopLine, Rig as _, RigCommand,
     RigDescription, RigState, Robot,
@@ -33,8 +33,10 @@ use teleop::supervisor::ScriptedOperator;
 
 use crate::rerun_stream::RigStream;
 use drivers::{LiveRig, RigChoice, RigDemonstrator, TaskInfo};
+use workflows::episode_meta::EpisodeOrigin;
 use workflows::episode_sink::{EpisodeSink, close_open_takeover};
-use workflows::live_policy::{RunnerSource, SharedRunner};
+use workflows::live_policy::{ChunkRecorder, RunnerSource, SharedRunner};
+use workflows::record::SharedWriter;
 
 /// Ticks per second of the rig service while no rig is open (then it only serves requests);
 /// an open rig's loop ticks at the rig's own control rate.
@@ -206,8 +208,8 @@ struct Rollout {
     runner: SharedRunner,
     checkpoint: String,
     precision: Precision,
-    /// Chunks already written to the recording's `/policy/action_chunk`.
-    chunks_recorded: u64,
+    /// Writes the runner's chunks into the recording.
+    chunks: ChunkRecorder,
 }
 
 /// Everything the GUI shows about the live rig, as of one control tick.
@@ -382,7 +384,7 @@ struct Loop {
     camera_times: Vec<VecDeque<Instant>>,
     tick_times: VecDeque<Instant>,
     /// The episode being written, shared with the control loop's episode sink.
-    writer: Arc<Mutex<Option<EpisodeWriter>>>,
+    writer: SharedWriter,
     recording: Option<RecordingStatus>,
     rollout: Option<Rollout>,
     /// See [`Snapshot::deployed`].
@@ -705,7 +707,7 @@ impl Loop {
             runner: Arc::new(Mutex::new(source)),
             checkpoint,
             precision,
-            chunks_recorded: 0,
+            chunks: ChunkRecorder::default(),
         });
         self.mode = ControlMode::Policy;
         self.apply_mode();
@@ -902,24 +904,7 @@ impl Loop {
         let Some(rollout) = &mut self.rollout else {
             return;
         };
-        let source = lock(&rollout.runner);
-        let chunks = source.runner.stats().chunks;
-        if chunks <= rollout.chunks_recorded {
-            return;
-        }
-        rollout.chunks_recorded = chunks;
-        let step_s = source.runner.period_ns() as f64 * 1e-9;
-        let actions = source.runner.upcoming();
-        drop(source);
-        let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
-        let (Some(writer), Some((first_ns, _))) = (guard.as_mut(), actions.first()) else {
-            return;
-        };
-        let vectors: Vec<[f32; rig::ACTION_DIM]> = actions
-            .iter()
-            .map(|(_, a)| a.to_vector().map(|v| v as f32))
-            .collect();
-        if let Err(error) = writer.record_action_chunk(*first_ns, step_s, &vectors) {
+        if let Err(error) = rollout.chunks.record(&rollout.runner, &self.writer) {
             self.error = Some(format!("recording the predicted chunk failed: {error}"));
         }
     }
@@ -964,20 +949,6 @@ impl Loop {
             .context("no rig is open, so there is nothing to record")?;
         let rig = control.rig();
         let task = rig.task();
-        let mut meta = EpisodeMeta::new(
-            &task.garment,
-            format!("{}/{}", task.garment, task.preference),
-            &plan.operator,
-            plan.source,
-            rig.description().clone(),
-        );
-        meta.preference = Some(task.preference.clone());
-        meta.seed = task.seed;
-        if let Some((_, calibration)) = &self.headset {
-            // The controller-to-robot frame the demonstrator drove with.
-            meta.calibration = serde_json::json!({ "teleop": calibration });
-        }
-        let id = meta.id.to_string();
         if self
             .dataset
             .as_ref()
@@ -988,15 +959,16 @@ impl Loop {
             self.dataset = Some(dataset);
         }
         let dataset = self.dataset.as_ref().expect("opened above");
-        // The catalog learns the preference this episode demonstrates, so it can be labelled.
-        dataset
-            .catalog()
-            .upsert_preference(&recorder::Preference {
-                garment: task.garment.clone(),
-                name: task.preference.clone(),
-                description: task.preference_description.clone(),
-            })
-            .context("cannot register the episode's preference in the catalog")?;
+        let meta = EpisodeOrigin {
+            task: &task,
+            operator: &plan.operator,
+            source: plan.source,
+            rig: rig.description().clone(),
+            // The controller-to-robot frame the demonstrator drove with.
+            calibration: self.headset.as_ref().map(|(_, calibration)| calibration),
+        }
+        .meta(dataset.catalog())?;
+        let id = meta.id.to_string();
         let writer = dataset
             .begin_episode(meta, WriterOptions::default())
             .with_context(|| format!("cannot start recording episode {id}"))?;

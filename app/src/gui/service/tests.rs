@@ -339,7 +339,6 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     let options = policy::runner::RunnerOptions {
         noise: SamplerNoise::seeded(NOISE_SEED),
         refill_at: 0,
-        ..Default::default()
     };
     let runner = PolicyRunner::start(policy, options, false);
     let source = Arc::new(Mutex::new(RunnerSource::new(runner, builder)));
