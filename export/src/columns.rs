@@ -74,7 +74,9 @@ impl Layout {
         if let Some(problem) = problem {
             return Err(ExportError::Invalid {
                 what: "image size".into(),
-                detail: format!("{width}x{height}: H.264 video {problem}; pass --image-size WxH"),
+                detail: format!(
+                    "{width}x{height}: H.264 video {problem}; export at another image size"
+                ),
             });
         }
         Ok(Layout {

@@ -85,7 +85,7 @@ impl Trainer {
         method: Method,
     ) -> Result<Self> {
         if method.is_preference() && reference.is_none() {
-            bail!("{method} needs a reference policy (--reference CHECKPOINT)");
+            bail!("{method} needs a frozen reference policy to stay near");
         }
         if policy.inference_precision() != Precision::F32 {
             bail!(

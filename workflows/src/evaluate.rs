@@ -97,7 +97,7 @@ pub fn evaluate(plan: &EvalPlan, on_run: &mut dyn FnMut(&Run)) -> Result<Report>
         ..
     } = *plan;
     if runs == 0 {
-        bail!("--runs must be at least 1");
+        bail!("an evaluation needs at least 1 run");
     }
     let (policy, task, image_size) = load_for_sim(
         checkpoint_dir,

@@ -63,13 +63,13 @@ pub fn roll_out(
     on_episode: &mut dyn FnMut(&RolloutEpisode),
 ) -> Result<Vec<RolloutEpisode>> {
     if request.episodes == 0 {
-        bail!("--episodes must be at least 1");
+        bail!("a rollout needs at least 1 episode");
     }
     if let Some(config) = &request.auto_takeover
         && !(config.stall_s.is_finite() && config.stall_s > 0.0)
     {
         bail!(
-            "--stall-s {} must be a positive number of seconds",
+            "the auto-takeover's stall time, {} s, must be a positive number of seconds",
             config.stall_s
         );
     }

@@ -128,10 +128,12 @@ pub fn train_dataset(
 
     let last = request.out.join(train::LAST);
     let resume_info = if request.resume {
-        Some(
-            checkpoint::read_info(&last)
-                .with_context(|| format!("--resume needs {}", last.display()))?,
-        )
+        Some(checkpoint::read_info(&last).with_context(|| {
+            format!(
+                "resuming needs the run's last checkpoint {}",
+                last.display()
+            )
+        })?)
     } else {
         None
     };
@@ -143,10 +145,13 @@ pub fn train_dataset(
         (None, None, None) => None,
     };
     if request.method.is_preference() && request.reference.is_none() {
-        bail!("--method {} needs --reference CHECKPOINT", request.method);
+        bail!(
+            "{} is a preference method: it needs a reference checkpoint to stay near",
+            request.method
+        );
     }
     if !request.method.is_preference() && request.ddpm_weight != 0.0 {
-        bail!("--ddpm-weight adds a DDPM term to a preference loss; DDPM has no other");
+        bail!("a DDPM weight adds a DDPM term to a preference loss; DDPM has no other");
     }
     if let Some(norm) = request.clip_grad_norm
         && !(norm.is_finite() && norm > 0.0)
@@ -154,7 +159,7 @@ pub fn train_dataset(
         bail!("a gradient norm of {norm} to clip to is not a positive number");
     }
     if !request.ddpm_weight.is_finite() {
-        bail!("--ddpm-weight {} is not a number", request.ddpm_weight);
+        bail!("a DDPM weight of {} is not a number", request.ddpm_weight);
     }
     let base_config = match &start_from {
         Some(dir) => Some(checkpoint::read_info(dir)?.policy),
