@@ -39,8 +39,7 @@ print(json.dumps(out))
 /// Writes an episode with every kind of message, as a rollout with a takeover would.
 fn write_rollout(path: &Path) {
     let mut meta = EpisodeMeta::new(
-        "tshirt",
-        "tshirt/pref_2",
+        rig::task::TaskKey::new("tshirt", "pref_2"),
         "ann",
         EpisodeSource::Rollout,
         synthetic_rig(3, 64, 48, 10.0, 10.0),

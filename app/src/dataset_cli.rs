@@ -224,7 +224,7 @@ fn ls(dir: PathBuf, status: Option<recorder::EpisodeStatus>, json: bool) -> Resu
             e.id,
             e.garment,
             e.preference.as_deref().unwrap_or("-"),
-            if e.source == "demonstration" {
+            if e.source == recorder::EpisodeSource::Demonstration {
                 "demo"
             } else {
                 "rollout"
@@ -436,7 +436,7 @@ fn stats(dir: PathBuf, json: bool) -> Result<()> {
             .by_status
             .entry(format!("{:?}", e.status).to_lowercase())
             .or_default() += 1;
-        *stats.by_source.entry(e.source.clone()).or_default() += 1;
+        *stats.by_source.entry(e.source.to_string()).or_default() += 1;
         *stats.by_garment.entry(e.garment.clone()).or_default() += 1;
         stats.takeovers += e.takeovers;
     }

@@ -142,8 +142,7 @@ mod tests {
         let path = dir.join("episode.mcap");
         let rig = recorder::bench::synthetic_rig(1, 32, 24, 10.0, 10.0);
         let meta = recorder::EpisodeMeta::new(
-            "shirt",
-            "shirt/pref_1",
+            rig::task::TaskKey::new("shirt", "pref_1"),
             "tester",
             recorder::EpisodeSource::Demonstration,
             rig,

@@ -85,7 +85,7 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
         let known = &descriptions[&row.garment];
         let Some(pref) = selection.pref.as_ref().or(row.preference.as_ref()) else {
             if selection.label.keeps(None) {
-                let task = row.task.clone();
+                let task = row.task.to_string();
                 chosen.push(ChosenEpisode {
                     row,
                     label: None,

@@ -52,7 +52,8 @@ fn record(
     takeover: Option<std::ops::Range<u64>>,
 ) -> String {
     let rig = synthetic_rig(cameras, 32, 24, 10.0, 10.0);
-    let mut meta = EpisodeMeta::new("trousers", "trousers/pref_1", "tester", source, rig);
+    let task = rig::task::TaskKey::new("trousers", "pref_1");
+    let mut meta = EpisodeMeta::new(task, "tester", source, rig);
     meta.preference = Some("pref_1".into());
     let options = WriterOptions {
         block_when_full: true,

@@ -83,8 +83,7 @@ pub fn run_bench(
         options.state_hz,
     );
     let meta = EpisodeMeta::new(
-        "none",
-        "bench",
+        rig::task::TaskKey::new("none", "bench"),
         "bench",
         EpisodeSource::Demonstration,
         rig.clone(),

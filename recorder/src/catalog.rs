@@ -14,7 +14,9 @@ use std::time::Duration;
 use rusqlite::{Connection, params};
 use serde::Serialize;
 
-use crate::episode::{EpisodeMeta, TakeoverSegment};
+use rig::task::TaskKey;
+
+use crate::episode::{EpisodeMeta, EpisodeSource, TakeoverSegment};
 use crate::error::{RecorderError, Result};
 
 /// How long a write waits for another process's write to finish.
@@ -144,6 +146,12 @@ const MIGRATIONS: &[&str] = &[
     // 7: a losing label can say where the episode went wrong: nanoseconds from its start, before
     // which it is neither win nor lose (NULL: the whole episode loses, as before).
     "ALTER TABLE labels ADD COLUMN lose_from_ns INTEGER;",
+    // 8: every episode's task is a task key, GARMENT/PREFERENCE (`recorder::task_key`): a task
+    // that is not (`crease recorder bench`'s `bench`) becomes its garment's, its slashes made
+    // underscores.
+    "UPDATE episodes SET task = garment || '/' || replace(task, '/', '_')
+        WHERE NOT (instr(task, '/') > 1 AND instr(task, '/') < length(task)
+            AND instr(substr(task, instr(task, '/') + 1), '/') = 0);",
 ];
 
 /// The schema version this crease writes.
@@ -277,10 +285,10 @@ pub struct EpisodeRow {
     /// Path of the file relative to the dataset root.
     pub file: String,
     pub garment: String,
-    pub task: String,
+    pub task: TaskKey,
     pub preference: Option<String>,
     pub operator: String,
-    pub source: String,
+    pub source: EpisodeSource,
     pub status: EpisodeStatus,
     pub started_at: String,
     pub duration_s: Option<f64>,
@@ -437,7 +445,7 @@ impl Catalog {
                     meta.id.0,
                     file,
                     meta.garment,
-                    meta.task,
+                    meta.task.to_string(),
                     meta.preference,
                     meta.operator,
                     meta.source.name(),
@@ -743,10 +751,10 @@ impl Catalog {
                     id: r.get("id")?,
                     file: r.get("file")?,
                     garment: r.get("garment")?,
-                    task: r.get("task")?,
+                    task: parsed(r, "task", |text| text.parse::<TaskKey>())?,
                     preference: r.get("preference")?,
                     operator: r.get("operator")?,
-                    source: r.get("source")?,
+                    source: parsed(r, "source", EpisodeSource::parse)?,
                     status: EpisodeStatus::parse(&r.get::<_, String>("status")?),
                     started_at: r.get("started_at")?,
                     duration_s: r.get("duration_s")?,
@@ -795,6 +803,24 @@ impl Catalog {
 fn sql_at(path: &Path) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> {
     let path = path.to_path_buf();
     move |source| RecorderError::Sql { path, source }
+}
+
+/// Column `name` of `row` parsed by `parse`; a value the schema's constraints should have kept
+/// out is a conversion error that names the column.
+fn parsed<T, E: std::error::Error + Send + Sync + 'static>(
+    row: &rusqlite::Row<'_>,
+    name: &str,
+    parse: impl FnOnce(&str) -> std::result::Result<T, E>,
+) -> rusqlite::Result<T> {
+    let text: String = row.get(name)?;
+    let index = row.as_ref().column_index(name)?;
+    parse(&text).map_err(|error| {
+        rusqlite::Error::FromSqlConversionFailure(
+            index,
+            rusqlite::types::Type::Text,
+            Box::new(error),
+        )
+    })
 }
 
 #[cfg(test)]
@@ -951,6 +977,67 @@ mod tests {
             .to_string();
         assert!(error.contains("\"no-such-id\""), "{error}");
         assert!(catalog.label_history(&id).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_version_7_catalog_reads_with_every_task_a_task_key_and_every_source_typed() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("catalog.sqlite");
+        // As crease wrote it before migration 8: `crease recorder bench` recorded task `bench`.
+        let raw = Connection::open(&path).unwrap();
+        for migration in &MIGRATIONS[..7] {
+            raw.execute_batch(migration).unwrap();
+        }
+        raw.pragma_update(None, "user_version", 7).unwrap();
+        let row = |id: &str, garment: &str, task: &str, source: &str| {
+            format!(
+                "INSERT INTO episodes (id, file, garment, task, preference, operator, source,
+                     status, started_at, takeovers)
+                 VALUES ('{id}', 'episodes/{id}.mcap', '{garment}', '{task}', NULL, 'ann',
+                     '{source}', 'complete', '2026-12-01T10:00:00Z', 0);"
+            )
+        };
+        raw.execute_batch(
+            &[
+                row("a", "trousers", "trousers/pref_1", "demonstration"),
+                row("b", "none", "bench", "demonstration"),
+                row("c", "tshirt", "a/b/c", "rollout"),
+            ]
+            .concat(),
+        )
+        .unwrap();
+        drop(raw);
+        let catalog = Catalog::open(&path).unwrap();
+        assert_eq!(catalog.schema_version().unwrap(), SCHEMA_VERSION);
+        let rows: Vec<(String, TaskKey, EpisodeSource)> = catalog
+            .episodes()
+            .unwrap()
+            .into_iter()
+            .map(|row| (row.id, row.task, row.source))
+            .collect();
+        assert_eq!(
+            rows,
+            [
+                (
+                    "a".into(),
+                    TaskKey::new("trousers", "pref_1"),
+                    EpisodeSource::Demonstration
+                ),
+                (
+                    "b".into(),
+                    TaskKey::new("none", "bench"),
+                    EpisodeSource::Demonstration
+                ),
+                (
+                    "c".into(),
+                    TaskKey::new("tshirt", "a_b_c"),
+                    EpisodeSource::Rollout
+                ),
+            ]
+        );
+        // The episode files keep what they were written with; reading one gives the same key.
+        assert_eq!(crate::task_key("none", "bench"), rows[1].1);
+        assert_eq!(crate::task_key("tshirt", "a/b/c"), rows[2].1);
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! # Recording (the control loop and the GUI, every tick)
 //! ```text
 //! let mut dataset = Dataset::create_or_open(dir)?;          // recovers killed recordings first
-//! let mut meta = EpisodeMeta::new(garment, task, operator, EpisodeSource::Rollout, rig_description);
+//! let mut meta = EpisodeMeta::new(task_key, operator, EpisodeSource::Rollout, rig_description);
 //! meta.preference = Some("pref_1".into());                 // + calibration, seed for sim episodes
 //! let mut w = dataset.begin_episode(meta, WriterOptions::default())?;  // catalog: `recording`
 //! w.record_frame(&camera_frame)?;          // raw RGB -> JPEG off-thread; JPEG stored as delivered
@@ -85,7 +85,7 @@ pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,
-    EpisodeWriter, LogLevel, TakeoverSegment, WriterOptions,
+    EpisodeWriter, LogLevel, TakeoverSegment, WriterOptions, task_key,
 };
 pub use error::{RecorderError, Result};
 pub use reader::{

@@ -12,8 +12,7 @@ use crate::episode::{
 /// A two-camera 32x24 rig at 10 Hz.
 pub fn small_meta() -> EpisodeMeta {
     let mut meta = EpisodeMeta::new(
-        "trousers",
-        "trousers/pref_1",
+        rig::task::TaskKey::new("trousers", "pref_1"),
         "tester",
         EpisodeSource::Rollout,
         synthetic_rig(2, 32, 24, 10.0, 10.0),

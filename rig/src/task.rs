@@ -37,6 +37,13 @@ impl std::fmt::Display for TaskKey {
     }
 }
 
+/// A key equals its written form, so `task == "trousers/pref_1"` reads as it is written.
+impl PartialEq<&str> for TaskKey {
+    fn eq(&self, text: &&str) -> bool {
+        text.split_once('/') == Some((self.garment.as_str(), self.preference.as_str()))
+    }
+}
+
 impl From<TaskKey> for String {
     fn from(key: TaskKey) -> String {
         key.to_string()

@@ -33,10 +33,8 @@ impl EpisodeOrigin<'_> {
                 description: task.preference_description.clone(),
             })
             .context("registering the episode's preference in the catalog")?;
-        let key = TaskKey::new(&task.garment, &task.preference);
         let mut meta = EpisodeMeta::new(
-            &task.garment,
-            key.to_string(),
+            TaskKey::new(&task.garment, &task.preference),
             self.operator,
             self.source,
             self.rig.clone(),

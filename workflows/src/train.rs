@@ -472,7 +472,7 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
     let mut counts = DataCounts::default();
     for (row, role) in episodes_for(catalog, garment, pref)? {
         let outcome = role.map(|r| r.outcome);
-        let rollout = row.source == EpisodeSource::Rollout.name();
+        let rollout = row.source == EpisodeSource::Rollout;
         match outcome {
             None => counts.other += 1,
             Some(Outcome::Win) if !rollout => counts.winning_demonstrations += 1,

@@ -517,7 +517,7 @@ impl AnnotateTab {
             })
             .filter(|r| {
                 needle.is_empty()
-                    || [&r.id, &r.garment, &r.operator, &r.source]
+                    || [&r.id, &r.garment, &r.operator, r.source.name()]
                         .iter()
                         .any(|f| f.to_lowercase().contains(&needle))
                     || r.preference
@@ -1176,10 +1176,10 @@ mod tests {
             id: id.into(),
             file: format!("episodes/{id}.mcap"),
             garment: "trousers".into(),
-            task: "trousers/pref_1".into(),
+            task: rig::task::TaskKey::new("trousers", "pref_1"),
             preference: Some("pref_1".into()),
             operator: "ann".into(),
-            source: "rollout".into(),
+            source: recorder::EpisodeSource::Rollout,
             status: EpisodeStatus::Complete,
             started_at: "2026-12-15T10:00:00Z".into(),
             duration_s: Some(10.0),

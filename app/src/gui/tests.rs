@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use eframe::egui;
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
-use recorder::{Catalog, EpisodeReader, EpisodeStatus, LabelChange, LabelOutcome};
+use recorder::{Catalog, EpisodeReader, EpisodeSource, EpisodeStatus, LabelChange, LabelOutcome};
 
 use super::settings::Tab;
 use super::{CreaseApp, GuiArgs};
@@ -555,7 +555,10 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
     let rows = catalog.episodes().unwrap();
     assert_eq!(rows.len(), 1);
-    assert_eq!((rows[0].source.as_str(), rows[0].takeovers), ("rollout", 1));
+    assert_eq!(
+        (rows[0].source, rows[0].takeovers),
+        (EpisodeSource::Rollout, 1)
+    );
     let segments = catalog.segments(&rows[0].id).unwrap();
     assert!(segments[0].end_ns.unwrap() > segments[0].start_ns);
     let reader = EpisodeReader::open(dataset.join(&rows[0].file)).unwrap();
@@ -788,7 +791,10 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     // the checkpoint index lists both runs.
     let rows = catalog.episodes().unwrap();
     assert_eq!(rows.len(), 3);
-    let rollouts: Vec<_> = rows.iter().filter(|r| r.source == "rollout").collect();
+    let rollouts: Vec<_> = rows
+        .iter()
+        .filter(|r| r.source == EpisodeSource::Rollout)
+        .collect();
     assert_eq!(rollouts.len(), 2);
     assert!(rollouts.iter().all(|r| r.status == EpisodeStatus::Complete));
     assert!(rollouts.iter().all(|r| r.takeovers == 1));
@@ -1184,7 +1190,10 @@ fn a_policy_rolls_out_on_real_arms_with_replayed_cameras_and_the_operator_takes_
     });
     let catalog = Catalog::open(dataset.join("catalog.sqlite")).unwrap();
     let rows = catalog.episodes().unwrap();
-    assert_eq!((rows[0].source.as_str(), rows[0].takeovers), ("rollout", 1));
+    assert_eq!(
+        (rows[0].source, rows[0].takeovers),
+        (EpisodeSource::Rollout, 1)
+    );
     assert!(
         fakes.right.servo_log().len() > 50 && fakes.left.servo_log().len() > 50,
         "the policy's commands reached both controllers"

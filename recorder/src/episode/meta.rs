@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::hash::{BuildHasher, Hasher};
 use std::time::SystemTime;
 
+use rig::task::TaskKey;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{RecorderError, Result};
@@ -67,14 +68,20 @@ impl EpisodeSource {
     }
 }
 
+impl std::fmt::Display for EpisodeSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Everything known about an episode when it starts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMeta {
     pub id: EpisodeId,
-    /// Garment name, e.g. `trousers`.
+    /// Garment name, e.g. `trousers`: the task's garment.
     pub garment: String,
-    /// The task, `GARMENT/PREFERENCE` (e.g. `trousers/pref_1`), as the simulator keys it.
-    pub task: String,
+    /// The task, written `GARMENT/PREFERENCE` (e.g. `trousers/pref_1`), as the simulator keys it.
+    pub task: TaskKey,
     /// The preference the episode demonstrates, if known when recording.
     pub preference: Option<String>,
     /// Who operated the rig (or `expert` for the simulated expert).
@@ -93,8 +100,7 @@ pub struct EpisodeMeta {
 impl EpisodeMeta {
     /// A demonstration starting now, with a fresh id and empty calibration.
     pub fn new(
-        garment: impl Into<String>,
-        task: impl Into<String>,
+        task: TaskKey,
         operator: impl Into<String>,
         source: EpisodeSource,
         rig: rig::RigDescription,
@@ -102,8 +108,8 @@ impl EpisodeMeta {
         let started_at = SystemTime::now();
         EpisodeMeta {
             id: EpisodeId::new(started_at),
-            garment: garment.into(),
-            task: task.into(),
+            garment: task.garment.clone(),
+            task,
             preference: None,
             operator: operator.into(),
             source,
@@ -124,7 +130,7 @@ impl EpisodeMeta {
         let mut m = BTreeMap::new();
         m.insert("id".into(), self.id.0.clone());
         m.insert("garment".into(), self.garment.clone());
-        m.insert("task".into(), self.task.clone());
+        m.insert("task".into(), self.task.to_string());
         m.insert(
             "preference".into(),
             self.preference.clone().unwrap_or_default(),
@@ -163,10 +169,12 @@ impl EpisodeMeta {
         };
         let preference = Some(get("preference")?).filter(|p| !p.is_empty());
         let seed = get("seed")?;
+        let garment = get("garment")?;
+        let task = task_key(&garment, &get("task")?);
         Ok(EpisodeMeta {
             id: EpisodeId(get("id")?),
-            garment: get("garment")?,
-            task: get("task")?,
+            garment,
+            task,
             preference,
             operator: get("operator")?,
             source: EpisodeSource::parse(&get("source")?)?,
@@ -183,4 +191,12 @@ impl EpisodeMeta {
                 .map_err(|e| invalid("start_time", &e))?,
         })
     }
+}
+
+/// The task an episode's `task` field names. Episodes written before tasks were always keys
+/// (`crease recorder bench`'s `bench`) name the garment's task `GARMENT/TASK`, as the catalog's
+/// migration 8 does.
+pub fn task_key(garment: &str, task: &str) -> TaskKey {
+    task.parse()
+        .unwrap_or_else(|_| TaskKey::new(garment, task.replace('/', "_")))
 }
