@@ -339,10 +339,12 @@ mod tests {
         let mut dataset = Dataset::create_or_open(dir.path()).unwrap();
         let mut scored = dataset.begin_episode(small_meta(), offline()).unwrap();
         record_ticks(&mut scored, 0..5);
-        let outcome = [("score", "0.775000"), ("end_reason", "completed")];
-        scored
-            .record_outcome(outcome.map(|(k, v)| (k.to_string(), v.to_string())).into())
-            .unwrap();
+        let outcome = crate::Outcome {
+            score: Some(0.775),
+            end_reason: Some("completed".into()),
+            ..Default::default()
+        };
+        scored.record_outcome(&outcome).unwrap();
         let id = scored.meta().id.0.clone();
         dataset.finish_episode(scored).unwrap();
         let mut plain = dataset.begin_episode(small_meta(), offline()).unwrap();

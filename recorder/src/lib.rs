@@ -17,7 +17,7 @@
 //! w.begin_takeover(t_ns, "reason")?; ... w.end_takeover(t_ns, "reason")?;
 //! w.record_teleop_input(t_ns, &controllers)?; w.record_action_chunk(t_ns, step_s, &chunk)?;
 //! w.record_landmarks(t_ns, &landmarks)?;  w.log(t_ns, LogLevel::Warning, "...")?;
-//! w.record_outcome(map)?;                  // `crease.outcome` metadata (score, end reason)
+//! w.record_outcome(&outcome)?;             // `crease.outcome` metadata (score, end reason)
 //! let summary = dataset.finish_episode(w)?;  // catalog: `complete`, duration, takeover segments
 //! ```
 //! No `record_*` call waits for the disk: messages go to bounded queues, a full queue drops the
@@ -85,7 +85,7 @@ pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,
-    EpisodeWriter, LogLevel, TakeoverSegment, WriterOptions, task_key,
+    EpisodeWriter, LogLevel, Outcome, TakeoverSegment, WriterOptions, task_key,
 };
 pub use error::{RecorderError, Result};
 pub use reader::{

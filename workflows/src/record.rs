@@ -7,8 +7,8 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use drivers::TaskInfo;
 use recorder::{
-    Dataset, EpisodeMeta, EpisodeSource, EpisodeSummary, EpisodeWriter, LogLevel, Preference,
-    WriterOptions,
+    Dataset, EpisodeMeta, EpisodeSource, EpisodeSummary, EpisodeWriter, LogLevel, Outcome,
+    Preference, WriterOptions,
 };
 use sim::{SimOptions, SimRig, Task};
 
@@ -32,7 +32,7 @@ pub struct RecordRequest {
 /// the rig time it ended at.
 pub struct RunEnd<T> {
     pub value: T,
-    pub fields: BTreeMap<String, String>,
+    pub outcome: Outcome,
     pub end_ns: u64,
 }
 
@@ -89,7 +89,7 @@ pub fn record_expert_episode(
         let sink = EpisodeSink::new(writer);
         let outcome = run_expert(task, seed, options, vec![Box::new(sink)])?;
         Ok(RunEnd {
-            fields: outcome_fields(&outcome),
+            outcome: recorded_outcome(&outcome),
             end_ns: (outcome.duration_s * 1e9).round() as u64,
             value: outcome,
         })
@@ -135,7 +135,7 @@ pub fn record_stepped_episode<T>(
         .expect("the sinks leave the writer in place");
     let RunEnd {
         value,
-        fields,
+        outcome,
         end_ns,
     } = match result {
         Ok(end) => end,
@@ -145,26 +145,25 @@ pub fn record_stepped_episode<T>(
             return Err(error);
         }
     };
-    let line = (fields.iter())
+    let line = (outcome.to_record().iter())
         .map(|(k, v)| format!("{k} {v}"))
         .collect::<Vec<_>>()
         .join(", ");
-    writer.record_outcome(fields)?;
+    writer.record_outcome(&outcome)?;
     writer.log(end_ns, LogLevel::Info, &format!("episode ended: {line}"))?;
     let summary = dataset.finish_episode(writer)?;
     Ok((value, summary))
 }
 
 /// What the catalog keeps of a simulated episode's outcome.
-pub fn outcome_fields(outcome: &EpisodeOutcome) -> BTreeMap<String, String> {
+pub fn recorded_outcome(outcome: &EpisodeOutcome) -> Outcome {
     let report = &outcome.score;
-    BTreeMap::from([
-        ("score".to_string(), format!("{:.6}", report.score)),
-        (
-            "end_reason".to_string(),
-            report.end.map_or("none".into(), |e| e.to_string()),
-        ),
-        ("ticks".to_string(), outcome.ticks.to_string()),
-        ("duration_s".to_string(), outcome.duration_s.to_string()),
-    ])
+    Outcome {
+        score: Some(report.score),
+        end_reason: Some(report.end.map_or("none".into(), |e| e.to_string())),
+        figures: BTreeMap::from([
+            ("ticks".to_string(), outcome.ticks.to_string()),
+            ("duration_s".to_string(), outcome.duration_s.to_string()),
+        ]),
+    }
 }

@@ -21,7 +21,7 @@ use teleop::takeover::TakeoverSegment;
 use crate::episode::EpisodeOutcome;
 use crate::episode_meta::EpisodeOrigin;
 use crate::episode_sink::EpisodeSink;
-use crate::record::{RunEnd, outcome_fields, record_stepped_episode};
+use crate::record::{RunEnd, record_stepped_episode, recorded_outcome};
 use crate::stepped_policy::{self, SharedPolicy, SteppedPolicy};
 
 /// Rollouts of a checkpoint on one simulated task, seeds `first_seed`, +1, ...
@@ -133,10 +133,12 @@ fn roll_out_once(
             |_| {},
         )?;
         let outcome = EpisodeOutcome::of(control.rig().sim());
-        let mut fields = outcome_fields(&outcome);
-        fields.insert("takeovers".to_string(), segments.len().to_string());
+        let mut recorded = recorded_outcome(&outcome);
+        recorded
+            .figures
+            .insert("takeovers".to_string(), segments.len().to_string());
         Ok(RunEnd {
-            fields,
+            outcome: recorded,
             end_ns: (outcome.duration_s * 1e9).round() as u64,
             value: (outcome, segments),
         })

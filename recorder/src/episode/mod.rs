@@ -122,6 +122,31 @@ impl EpisodeSummary {
     }
 }
 
+/// How an episode ended, as its file's `crease.outcome` record keeps it: the simulator's score,
+/// why it ended, and any further figures by name (ticks, duration, takeovers).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Outcome {
+    /// The step-wise score, 0..1, where the rig scored the episode.
+    pub score: Option<f64>,
+    /// Why the episode ended, in words (`completed`, `time limit`).
+    pub end_reason: Option<String>,
+    pub figures: BTreeMap<String, String>,
+}
+
+impl Outcome {
+    /// The metadata record's keys: `score` (shortest exact form), `end_reason` and the figures.
+    pub fn to_record(&self) -> BTreeMap<String, String> {
+        let mut record = self.figures.clone();
+        if let Some(score) = self.score {
+            record.insert("score".into(), score.to_string());
+        }
+        if let Some(reason) = &self.end_reason {
+            record.insert("end_reason".into(), reason.clone());
+        }
+        record
+    }
+}
+
 /// Writes one episode. Create it when the episode starts, call the `record_*` methods from the
 /// control loop, and [`finish`](EpisodeWriter::finish) it when the episode ends. Every method
 /// returns [`RecorderError::RecordingStopped`] once a write error (e.g. a full disk) stopped the
@@ -444,14 +469,14 @@ impl EpisodeWriter {
         Ok(())
     }
 
-    /// Key/value results of the episode (score, end reason, ...), written as the
-    /// `crease.outcome` metadata record.
-    pub fn record_outcome(&mut self, outcome: BTreeMap<String, String>) -> Result<()> {
+    /// How the episode ended, written as the `crease.outcome` metadata record; its score goes
+    /// into the catalog as the number itself.
+    pub fn record_outcome(&mut self, outcome: &Outcome) -> Result<()> {
         self.check()?;
-        self.score = outcome.get("score").and_then(|s| s.parse().ok());
+        self.score = outcome.score;
         let record = mcap::records::Metadata {
             name: metadata_name::OUTCOME.into(),
-            metadata: outcome,
+            metadata: outcome.to_record(),
         };
         if !self.try_send(Job::Metadata(record)) {
             self.stats.messages_dropped.fetch_add(1, Ordering::Relaxed);

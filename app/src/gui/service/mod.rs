@@ -847,11 +847,12 @@ impl Loop {
             .unwrap_or_else(|e| e.into_inner())
             .as_mut()
         {
-            let outcome = [
-                ("score".to_string(), format!("{:.6}", end.score)),
-                ("end_reason".to_string(), end.reason.to_string()),
-            ];
-            if let Err(error) = writer.record_outcome(outcome.into_iter().collect()) {
+            let outcome = recorder::Outcome {
+                score: Some(end.score),
+                end_reason: Some(end.reason.to_string()),
+                ..Default::default()
+            };
+            if let Err(error) = writer.record_outcome(&outcome) {
                 self.error = Some(format!("recording the episode's outcome failed: {error}"));
             }
         }
