@@ -148,7 +148,9 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
             "pref_1-ddpm-sft-n1",
             "eval-pref_1-pref_1-ddpm-sft-n1",
             after_sft,
-            // Its score curve: the weights kept at steps 2 and 4, one run each.
+            // Its score curve: the weights it started from and those kept at steps 2 and 4, one
+            // run each.
+            &format!("eval-pref_1-{after_sft}-step-0"),
             &format!("eval-pref_1-{after_sft}-step-2"),
             &format!("eval-pref_1-{after_sft}-step-4"),
             &format!("eval-pref_1-{after_sft}"),

@@ -395,7 +395,12 @@ fn run_variant(
                 let trained = stage.run(plan, context, observer)?;
                 let curve = match variant.score_curve {
                     Some(curve) => {
-                        score_curve(plan, &trained, curve, &roles.winners, context, observer)?
+                        let run = CurveRun {
+                            start: reference,
+                            trained: &trained,
+                            method,
+                        };
+                        score_curve(plan, run, curve, &roles.winners, context, observer)?
                     }
                     None => Vec::new(),
                 };
@@ -470,39 +475,58 @@ fn method_stage(
     }
 }
 
-/// Scores the weights a run kept every `curve.every` steps, each on `pref` (a stage each).
+/// A run whose score curve is drawn: the weights it started from, what it trained, and how.
+struct CurveRun<'a> {
+    start: &'a TrainedPolicy,
+    trained: &'a TrainedPolicy,
+    method: Method,
+}
+
+/// Scores the weights a run started from (step 0) and those it kept every `curve.every` steps,
+/// each on `pref` (a stage each).
 fn score_curve(
     plan: &CheckedPlan,
-    trained: &TrainedPolicy,
+    run: CurveRun<'_>,
     curve: ScoreCurve,
     pref: &str,
     context: &Context,
     observer: &mut dyn ExperimentObserver,
 ) -> Result<Vec<CurvePoint>> {
+    let trained = run.trained;
+    let start = {
+        let name = format!("eval-{pref}-{}-step-0", trained.name);
+        let weights = context.out.join(&run.start.checkpoint);
+        let evaluation =
+            evaluate_checkpoint(plan, &name, &weights, pref, curve.runs, context, observer)?;
+        CurvePoint {
+            step: 0,
+            held_out: HeldOut::at_start(run.method),
+            evaluation,
+        }
+    };
     let folder = context.out.join(CHECKPOINTS).join(&trained.name);
     let last = trained.last.step;
-    (1..=last / curve.every)
-        .map(|k| {
-            let step = k * curve.every;
-            let weights = folder.join(policy::train::kept_step(step));
-            let kept = policy::checkpoint::read_info(&weights).with_context(|| {
-                format!(
-                    "{} kept no weights at step {step}: it was trained before its variant set \
+    let kept = (1..=last / curve.every).map(|k| {
+        let step = k * curve.every;
+        let weights = folder.join(policy::train::kept_step(step));
+        let kept = policy::checkpoint::read_info(&weights).with_context(|| {
+            format!(
+                "{} kept no weights at step {step}: it was trained before its variant set \
                      score_every; remove its stage file and checkpoint folder to train it again",
-                    trained.name
-                )
-            })?;
-            let held_out = HeldOut::of(&kept.training);
-            let name = format!("eval-{pref}-{}-step-{step}", trained.name);
-            let evaluation =
-                evaluate_checkpoint(plan, &name, &weights, pref, curve.runs, context, observer)?;
-            Ok(CurvePoint {
-                step,
-                held_out,
-                evaluation,
-            })
+                trained.name
+            )
+        })?;
+        let held_out = HeldOut::of(&kept.training);
+        let name = format!("eval-{pref}-{}-step-{step}", trained.name);
+        let evaluation =
+            evaluate_checkpoint(plan, &name, &weights, pref, curve.runs, context, observer)?;
+        Ok(CurvePoint {
+            step,
+            held_out,
+            evaluation,
         })
-        .collect()
+    });
+    std::iter::once(Ok(start)).chain(kept).collect()
 }
 
 /// Evaluates a policy on `pref` over the plan's held-out seeds (a stage).

@@ -93,6 +93,21 @@ pub struct HeldOut {
 }
 
 impl HeldOut {
+    /// Before the first step: a preference run's policy is its frozen reference, so its
+    /// held-out reward margin is zero by definition; nothing else has been measured.
+    pub(super) fn at_start(method: Method) -> Self {
+        HeldOut {
+            step: 0,
+            validation_loss: None,
+            reward_margin: method.is_preference().then_some(0.0),
+            winner_reward: None,
+            loser_reward: None,
+            action_mse: None,
+            loser_action_mse: None,
+            starting_action_mse: None,
+        }
+    }
+
     pub(super) fn of(record: &TrainingRecord) -> Self {
         let sides = record.validation_preference;
         HeldOut {
