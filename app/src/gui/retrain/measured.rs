@@ -9,8 +9,10 @@ use policy::loss::Method;
 pub const MEASURED_ON: &str = "Measured in the simulator on trousers: winners fold pref_1, \
     losers pref_2, the reference policy was trained on pref_3 (the paper's roles); `cpu` scale \
     (the lite-lowdim preset), one training seed. The first screen: 20 winning demonstrations, \
-    20 evaluation runs per policy; the `cpu` run: 60 winners, 10 runs. Score: the step-wise \
-    fold score, 0 to 1. docs/experiments.md has every setting and the command.";
+    20 evaluation runs per policy; the `cpu` run: 60 winners, 10 runs. The same screen on the \
+    tshirt kept the order (DDPM 0.48, KTO after DDPM 0.40, RKO with a DDPM term 0.34, KTO at \
+    beta 50 0.26). Score: the step-wise fold score, 0 to 1. docs/experiments.md has every \
+    setting and the command.";
 
 /// The method's result in that comparison, in one line.
 pub fn line(method: Method) -> &'static str {
