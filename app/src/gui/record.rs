@@ -408,13 +408,23 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         ControlMode::Hold,
     ] {
         // A policy rollout is started from the Operate tab; choosing another driver ends it.
-        let available = choice != ControlMode::Quest || app.record.quest.is_some();
+        let (available, why_not) = match choice {
+            ControlMode::Quest => (
+                app.record.quest.is_some(),
+                "Start the Quest endpoint above first.",
+            ),
+            ControlMode::ScriptedExpert => (
+                app.snapshot.can_demonstrate,
+                "This rig has no scripted expert: the simulated rig has one.",
+            ),
+            _ => (true, ""),
+        };
         let radio = ui
             .add_enabled(
                 available,
                 egui::RadioButton::new(mode == choice, choice.label()),
             )
-            .on_disabled_hover_text("Start the Quest endpoint above first.");
+            .on_disabled_hover_text(why_not);
         if radio.clicked() && mode != choice {
             app.request(Request::SetMode(choice));
         }

@@ -240,6 +240,8 @@ pub struct Snapshot {
     pub loop_hz: f64,
     /// Each of the rig's devices (a real rig's arms), with its fault, rate and freshness.
     pub devices: Vec<DeviceStatus>,
+    /// Whether the rig carries a scripted demonstrator (the simulator's expert).
+    pub can_demonstrate: bool,
     pub score: Option<f64>,
     /// How the simulated episode on the table ended, once it has.
     pub episode_end: Option<EpisodeEnd>,
@@ -276,6 +278,7 @@ impl Snapshot {
             chunk_in_scene: Vec::new(),
             loop_hz: 0.0,
             devices: Vec::new(),
+            can_demonstrate: false,
             score: None,
             episode_end: None,
             recording: None,
@@ -1069,6 +1072,7 @@ impl Loop {
             chunk_in_scene: self.chunk_in_scene(rig),
             loop_hz: rate_of(&self.tick_times),
             devices: rig.map(|r| r.devices()).unwrap_or_default(),
+            can_demonstrate: rig.is_some_and(|r| r.scripted_demonstrator().is_some()),
             score: rig.and_then(|r| r.episode_score()).map(|s| s.score()),
             episode_end: rig.and_then(EpisodeEnd::of),
             recording: self.recording.clone(),

@@ -260,9 +260,13 @@ fn an_estop_ends_a_rollout_and_stays_latched_after_it() {
 fn after_the_clear_the_scripted_expert_does_not_resume_by_itself() {
     let service = start();
     service.send(Request::SetMode(ControlMode::ScriptedExpert));
-    wait_for(&service, "the expert", |s| {
+    let driven = wait_for(&service, "the expert", |s| {
         s.mode == ControlMode::ScriptedExpert
     });
+    assert!(
+        driven.can_demonstrate,
+        "the simulated rig carries its expert"
+    );
     assert!(moves_within(&service, 5.0), "the expert moves the arms");
     service.send(Request::EStop("test".into()));
     wait_for(&service, "the e-stop", |s| {
@@ -413,7 +417,8 @@ fn the_estop_reaches_real_arms_while_the_service_is_stuck() {
     std::fs::write(&config, text).unwrap();
     let task = rig::task::TaskKey::new("trousers", "pref_1");
     let service = RigService::start(RigChoice::Hardware { config, task }, || {}).unwrap();
-    wait_for(&service, "the rig's first tick", |s| s.rig.is_some());
+    let first = wait_for(&service, "the rig's first tick", |s| s.rig.is_some());
+    assert!(!first.can_demonstrate, "real arms carry no scripted expert");
     service.send(Request::Hang(Duration::from_secs(10)));
     // Stuck: the snapshots stop coming.
     let deadline = Instant::now() + Duration::from_secs(20);
