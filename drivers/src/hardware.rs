@@ -51,11 +51,6 @@ impl HardwareRig {
             task,
         })
     }
-
-    /// The arms, for the figures only a driver keeps (`crease rig bench`).
-    pub fn arms(&self) -> &ArmPair {
-        &self.arms
-    }
 }
 
 /// Starts both arms of `file` by their drivers and waits for each one's first state.
