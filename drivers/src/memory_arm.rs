@@ -8,7 +8,6 @@
 //! ```
 
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Duration;
 
 use rig::{Arm, ArmCommand, ArmState, DeviceStatus, EStopLine, EePose, RigError, RigFault};
 use serde::Deserialize;
@@ -181,7 +180,7 @@ impl Arm for MemoryArm {
             device: self.device.clone(),
             fault: self.fault().map(|fault| fault.detail),
             rate_hz: None,
-            last_heard: Some(Duration::ZERO),
+            last_heard: None,
             reply_latency: None,
         }
     }
@@ -273,8 +272,7 @@ mod tests {
     fn pair() -> (PerArm<MemoryArm>, ControlLoop<ArmPair>) {
         let file = RigFile::load(&memory_arms()).unwrap();
         let arm = |side: ArmSide| {
-            let config = format!("{:?}", file.arms.get(side));
-            assert!(config.contains("MemoryConfigured"), "{config}");
+            assert_eq!(file.description.arms.get(side).model, "memory");
             MemoryArm::new(&MemoryConfigured {
                 device: format!("{side} arm"),
                 start: EePose::new(
@@ -293,7 +291,8 @@ mod tests {
             left: Box::new(arms.left.clone()),
             right: Box::new(arms.right.clone()),
         };
-        let pair = ArmPair::start(file.description.clone(), boxed, Duration::from_secs(1)).unwrap();
+        let first_state = std::time::Duration::from_secs(1);
+        let pair = ArmPair::start(file.description.clone(), boxed, first_state).unwrap();
         (
             arms,
             ControlLoop::new(pair, stepped()).with_operator(nudge_left()),

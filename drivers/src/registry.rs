@@ -55,11 +55,6 @@ pub fn arm_driver(name: &str) -> Option<&'static ArmDriver> {
     ARM_DRIVERS.iter().find(|driver| driver.name == name)
 }
 
-/// Every driver's name, for errors.
-pub fn arm_driver_names() -> Vec<&'static str> {
-    ARM_DRIVERS.iter().map(|driver| driver.name).collect()
-}
-
 /// Every driver, in the registry's order.
 pub fn arm_drivers() -> &'static [ArmDriver] {
     ARM_DRIVERS

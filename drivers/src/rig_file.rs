@@ -34,7 +34,7 @@ pub enum RigFileError {
     },
     #[error("{file}: {detail}")]
     Parse { file: PathBuf, detail: String },
-    #[error("{file}: arms.{arm}.{field}: {detail}")]
+    #[error("{file}: arms.{arm}{dot}{field}: {detail}", dot = if .field.is_empty() { "" } else { "." })]
     Invalid {
         file: PathBuf,
         arm: ArmSide,
@@ -88,6 +88,7 @@ pub struct ArmSetup<'a> {
 impl ArmSetup<'_> {
     /// The driver's own fields as `T`; an unknown or missing one is named in the error.
     pub fn options<T: serde::de::DeserializeOwned>(&self) -> Result<T, FieldError> {
+        // The error names the field itself (`unknown field `reprot_port``), so no field is set.
         toml::Value::Table(self.options.clone())
             .try_into()
             .map_err(|error: toml::de::Error| FieldError::new("", error.message()))
@@ -207,7 +208,10 @@ fn configure(
             format!(
                 "no arm driver is called `{}`; the drivers are {}",
                 raw.driver,
-                registry::arm_driver_names().join(", ")
+                (registry::arm_drivers().iter())
+                    .map(|driver| driver.name)
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
         )
     })?;
@@ -319,7 +323,7 @@ limits = { max_speed = 0.25, max_acceleration = 2.0, max_yaw_rate = 1.5, max_gri
         let typo = FILE.replacen("report_port", "reprot_port", 1);
         let error = parse(&typo).unwrap_err().to_string();
         assert!(
-            error.contains("rigs/lab.toml: arms.right") && error.contains("reprot_port"),
+            error.starts_with("rigs/lab.toml: arms.right: ") && error.contains("reprot_port"),
             "{error}"
         );
         let unknown = FILE.replacen("driver = \"memory\"", "driver = \"kuka\"", 1);

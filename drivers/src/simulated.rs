@@ -3,6 +3,8 @@
 
 use std::sync::OnceLock;
 
+use anyhow::Context as _;
+
 use rig::{CameraFrame, RigCommand};
 use sim::driver::SimDriver;
 
@@ -18,7 +20,6 @@ pub fn open(
     preference: &str,
     seed: u64,
 ) -> anyhow::Result<SimDriver> {
-    use anyhow::Context as _;
     let task = library
         .task(garment, preference)
         .with_context(|| format!("choosing the simulated task {garment}/{preference}"))?;

@@ -57,16 +57,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
         let library = sim::TaskLibrary::load_default().unwrap();
-        let task = TaskInfo::of(&library.task("tshirt", "pref_2").unwrap(), Some(7));
+        let chosen = library.task("tshirt", "pref_2").unwrap();
+        let task = TaskInfo::of(&chosen, Some(7));
         let calibration = Calibration::default();
         let origin = EpisodeOrigin {
             task: &task,
             operator: "headset",
             source: EpisodeSource::Demonstration,
-            rig: sim::SimRig::describe(
-                &library.task("tshirt", "pref_2").unwrap(),
-                Default::default(),
-            ),
+            rig: sim::SimRig::describe(&chosen, Default::default()),
             calibration: Some(&calibration),
         };
         let meta = origin.meta(dataset.catalog()).unwrap();
