@@ -1,7 +1,7 @@
 //! `crease rollout`: on the simulated rig, the arguments of [`workflows::rollout`] (scored
 //! rollouts, optionally supervised by the expert); on a rig file's real arms, one real-time
-//! rollout ([`workflows::live_policy::roll_out`]) that a Quest headset may take over. A
-//! progress bar, then a line (or a JSON object) per rollout.
+//! rollout in the live session ([`workflows::live_session`]) that a Quest headset may take
+//! over. A progress bar, then a line (or a JSON object) per rollout.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -11,20 +11,18 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use recorder::{Dataset, EpisodeSource};
-use rig::Robot as _;
 use rig::task::TaskKey;
-use teleop::arbiter::Operator;
-use teleop::clutch::{Clutch, ClutchConfig};
-use teleop::operator::QuestOperator;
+use serde::Serialize;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 use teleop::supervisor::AutoTakeoverConfig;
-use workflows::episode_meta::EpisodeOrigin;
-use workflows::live_policy::{self, LiveRolloutRequest};
+use workflows::live_session::{
+    Headless, HeadsetLink, LivePolicy, LiveSession, RecordingPlan, run_headless,
+};
 use workflows::rollout::{RolloutRequest, roll_out};
 
+use drivers::RigChoice;
 use drivers::RigSpec;
-use drivers::{LiveRig, RigChoice};
 
 /// Roll a checkpoint out on a rig, recorded and scored.
 #[derive(Args)]
@@ -138,11 +136,8 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
         Some(task) => choice.with_task(task.clone()),
         None => choice,
     };
-    let rig = drivers::open(&choice, args.assets.as_deref())
+    let mut session = LiveSession::open(&choice, args.assets.as_deref())
         .with_context(|| format!("opening the rig {}", args.rig))?;
-    let task = rig.task();
-    let calibration = crate::calibration::for_rig(&choice, None);
-    let mut operators: Vec<Box<dyn Operator<Box<dyn LiveRig>>>> = Vec::new();
     let endpoint = match args.listen {
         Some(listen) => {
             let endpoint = QuestEndpoint::start(EndpointConfig {
@@ -150,42 +145,33 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
                 ..EndpointConfig::default()
             })?;
             eprintln!("{}", describe_addresses(&endpoint.status()));
-            let clutch = Clutch::new(ClutchConfig::default(), calibration);
-            operators.push(Box::new(QuestOperator::new(
-                endpoint.headset(),
-                clutch,
-                Some(endpoint.haptics()),
-            )));
+            session.set_headset(Some(HeadsetLink {
+                state: endpoint.headset(),
+                calibration: crate::calibration::for_rig(&choice, None),
+                haptics: Some(endpoint.haptics()),
+            }));
             Some(endpoint)
         }
         None => None,
     };
-    let mut dataset = Dataset::create_or_open(&args.dataset)
-        .with_context(|| format!("opening dataset {}", args.dataset.display()))?;
-    let meta = EpisodeOrigin {
-        task: &task,
-        operator: "operator",
+    let policy = LivePolicy::load(&args.checkpoint, args.precision)?;
+    let plan = RecordingPlan {
+        dataset: args.dataset.clone(),
+        operator: "operator".into(),
         source: EpisodeSource::Rollout,
-        rig: rig.description().clone(),
-        calibration: endpoint.as_ref().map(|_| &calibration),
-    }
-    .meta(dataset.catalog())?;
+    };
+    session.start_rollout(policy, &plan)?;
     let bar = ProgressBar::new((duration * 10.0).ceil() as u64);
     bar.set_style(
         ProgressStyle::with_template("rollout {bar:30} {elapsed_precise} of the rollout")
             .expect("a valid template"),
     );
-    let request = LiveRolloutRequest {
-        checkpoint: args.checkpoint.clone(),
-        precision: args.precision,
-        duration: Duration::from_secs_f64(duration),
-        meta,
-    };
-    let rollout = live_policy::roll_out(rig, operators, &mut dataset, request, &mut |s| {
+    let (session, counted) = run_headless(session, Duration::from_secs_f64(duration), &mut |s| {
         bar.set_position((s * 10.0) as u64)
     })?;
     bar.finish_and_clear();
     drop(endpoint);
+    let rollout = hardware_rollout(&session, &counted)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rollout)?);
     } else {
@@ -203,4 +189,38 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// What a rollout on real arms did.
+#[derive(Debug, Serialize)]
+struct HardwareRollout {
+    episode: PathBuf,
+    ticks: u64,
+    chunks: u64,
+    /// Takeover segments the operators recorded.
+    takeovers: usize,
+    /// Why the rig stopped early (an e-stop or a fault), if it did.
+    stopped: Option<String>,
+    /// Why the policy did not act at the end, if it did not (an observation it could not build,
+    /// an inference that failed).
+    policy_error: Option<String>,
+}
+
+/// The finished session's rollout, or why it recorded nothing.
+fn hardware_rollout(session: &LiveSession, counted: &Headless) -> Result<HardwareRollout> {
+    let episode = session
+        .last_episode()
+        .with_context(|| match session.error() {
+            Some(error) => format!("the rollout recorded nothing: {error}"),
+            None => "the rollout recorded nothing".to_string(),
+        })?;
+    let rollout = counted.rollout.as_ref();
+    Ok(HardwareRollout {
+        episode: episode.path.clone(),
+        ticks: counted.ticks,
+        chunks: rollout.map_or(0, |r| r.chunks),
+        takeovers: rollout.map_or(0, |r| r.takeovers),
+        stopped: session.estop_reason().map(str::to_string),
+        policy_error: rollout.and_then(|r| r.error.clone()),
+    })
 }

@@ -4,27 +4,24 @@
 
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use recorder::{ControlSource, Dataset, EpisodeSource, WriterOptions};
-use rig::Robot;
+use recorder::EpisodeSource;
 use rig::task::TaskKey;
 use serde::Serialize;
 use teleop::calibration::{Calibration, CalibrationProcedure, CalibrationStep};
-use teleop::clutch::{Clutch, ClutchConfig};
-use teleop::control::{ControlLoop, LoopConfig, Pacing};
+use teleop::clutch::ClutchConfig;
 
 use drivers::RigChoice;
 use drivers::RigSpec;
-use teleop::operator::QuestOperator;
 use teleop::quest::server::describe_addresses;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
-use workflows::episode_meta::EpisodeOrigin;
-use workflows::episode_sink::EpisodeSink;
+use workflows::live_session::{
+    ControlMode, Headless, HeadsetLink, LiveSession, RecordingPlan, run_headless,
+};
 
 /// Headless teleop with a Quest2ROS headset, or the teleop benchmark.
 #[derive(Args)]
@@ -245,10 +242,8 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         Some(path) => Calibration::load(path)?,
         None => crate::calibration::for_rig(&choice, None),
     };
-    let rig = drivers::open(&choice, args.assets.as_deref())
+    let mut session = LiveSession::open(&choice, args.assets.as_deref())
         .with_context(|| format!("opening the rig {}", args.rig))?;
-    let description = rig.description().clone();
-    let task = rig.task();
 
     let endpoint = QuestEndpoint::start(EndpointConfig {
         listen: args.listen,
@@ -256,62 +251,28 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         ..EndpointConfig::default()
     })?;
     eprintln!("{}", describe_addresses(&endpoint.status()));
-
-    let mut dataset = match &args.dataset {
-        Some(dir) => Some(
-            Dataset::create_or_open(dir)
-                .with_context(|| format!("opening dataset {}", dir.display()))?,
-        ),
-        None => None,
-    };
-    let writer = match &dataset {
-        Some(dataset) => {
-            let meta = EpisodeOrigin {
-                task: &task,
-                operator: "headset",
-                source: EpisodeSource::Demonstration,
-                rig: description,
-                calibration: Some(&calibration),
-            }
-            .meta(dataset.catalog())?;
-            Some(dataset.begin_episode(meta, WriterOptions::default())?)
-        }
-        None => None,
-    };
-    let episode = Arc::new(Mutex::new(writer));
-
-    let operator = QuestOperator::new(
-        endpoint.headset(),
-        Clutch::new(ClutchConfig::default(), calibration),
-        Some(endpoint.haptics()),
-    );
-    let rate_hz = rig.description().control_rate_hz;
-    let mut control = ControlLoop::new(rig, LoopConfig::fixed_periods(rate_hz, Pacing::RealTime))
-        .with_operator(Box::new(operator));
-    if dataset.is_some() {
-        let sink = EpisodeSink::new(episode.clone()).with_headset(endpoint.headset());
-        control = control.with_sink(Box::new(sink));
+    session.set_headset(Some(HeadsetLink {
+        state: endpoint.headset(),
+        calibration,
+        haptics: Some(endpoint.haptics()),
+    }));
+    session.set_mode(ControlMode::Quest);
+    if let Some(dataset) = &args.dataset {
+        session.start_recording(&RecordingPlan {
+            dataset: dataset.clone(),
+            operator: "headset".into(),
+            source: EpisodeSource::Demonstration,
+        })?;
     }
-    let start = control.rig_mut().read_state()?;
-    let operator_ticks = Arc::new(Mutex::new(0u64));
-    let counted = operator_ticks.clone();
-    let thread = control.spawn(move |tick, _| {
-        if tick.controller == ControlSource::Operator && tick.operator_engaged {
-            *counted.lock().unwrap_or_else(|e| e.into_inner()) += 1;
-        }
-        true
-    })?;
 
     let bar = ProgressBar::new((duration * 10.0).ceil() as u64);
     bar.set_style(
         ProgressStyle::with_template("teleop {bar:30} {elapsed_precise} {msg}")
             .expect("a valid template"),
     );
-    let started = Instant::now();
     let mut last_event = None;
-    while started.elapsed().as_secs_f64() < duration {
-        std::thread::sleep(Duration::from_millis(100));
-        bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
+    let (session, counted) = run_headless(session, Duration::from_secs_f64(duration), &mut |s| {
+        bar.set_position((s * 10.0) as u64);
         let status = endpoint.status();
         // Connects, disconnects and dropped frames, with their reasons (the latest of each
         // 100 ms; the endpoint counts every drop in `frames_dropped`).
@@ -328,43 +289,12 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
             (Some(client), None) => format!("{client} connected, no pose yet"),
             (None, _) => "waiting for the headset".into(),
         });
-    }
-    let (mut control, result) = thread.stop();
+    })?;
     bar.finish_and_clear();
-    result?;
-    let end = control.rig_mut().read_state()?;
-    let episode_score = control.rig().episode_score();
-    let score = episode_score.map(|s| s.score());
-    let end_reason =
-        episode_score
-            .and_then(|s| s.end())
-            .map(|(reason, detail)| match detail.is_empty() {
-                true => reason.to_string(),
-                false => detail,
-            });
-    let status = endpoint.status();
-    let writer = episode.lock().unwrap_or_else(|e| e.into_inner()).take();
-    let episode_path = match (dataset.as_mut(), writer) {
-        (Some(dataset), Some(writer)) => {
-            Some(dataset.finish_episode(writer)?.path.display().to_string())
-        }
-        _ => None,
-    };
-    let travel = |side: rig::ArmSide| end.arms.get(side).pose.distance(&start.arms.get(side).pose);
-    let summary = TeleopSummary {
-        listen: status.listen.to_string(),
-        app_addresses: status.app_addresses.iter().map(|a| a.to_string()).collect(),
-        ticks: control.controls().status().tick + 1,
-        operator_ticks: *operator_ticks.lock().unwrap_or_else(|e| e.into_inner()),
-        connections: status.connections,
-        frames_received: status.frames_received,
-        frames_dropped: status.frames_dropped,
-        right_arm_travel_m: travel(rig::ArmSide::Right),
-        left_arm_travel_m: travel(rig::ArmSide::Left),
-        score,
-        end_reason,
-        episode: episode_path,
-    };
+    if let Some(error) = session.error() {
+        bail!("{error}");
+    }
+    let summary = teleop_summary(&session, &counted, &endpoint)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -383,6 +313,43 @@ fn run_teleop(args: TeleopRunArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// What the headless session did, for the summary line.
+fn teleop_summary(
+    session: &LiveSession,
+    counted: &Headless,
+    endpoint: &QuestEndpoint,
+) -> Result<TeleopSummary> {
+    let (Some(start), Some(end)) = (counted.first_state, session.last_tick().map(|t| t.state))
+    else {
+        bail!("the rig never ticked");
+    };
+    let end_reason = session
+        .episode_end()
+        .map(|end| match end.detail.is_empty() {
+            true => end.reason.to_string(),
+            false => end.detail,
+        });
+    let status = endpoint.status();
+    let travel = |side: rig::ArmSide| end.arms.get(side).pose.distance(&start.arms.get(side).pose);
+    Ok(TeleopSummary {
+        listen: status.listen.to_string(),
+        app_addresses: status.app_addresses.iter().map(|a| a.to_string()).collect(),
+        ticks: counted.ticks,
+        operator_ticks: counted.operator_ticks,
+        connections: status.connections,
+        frames_received: status.frames_received,
+        frames_dropped: status.frames_dropped,
+        right_arm_travel_m: travel(rig::ArmSide::Right),
+        left_arm_travel_m: travel(rig::ArmSide::Left),
+        score: session
+            .rig()
+            .and_then(|r| r.episode_score())
+            .map(|s| s.score()),
+        end_reason,
+        episode: (session.last_episode()).map(|e| e.path.display().to_string()),
+    })
 }
 
 /// The rig `--rig` names, on the task `--task` names for a real rig.

@@ -29,6 +29,12 @@ pub trait LiveRig: Rig {
     fn scripted_demonstrator(&self) -> Option<&dyn ScriptedDemonstrator> {
         None
     }
+
+    /// Whether every command advances the rig's own clock by one fixed control period (a
+    /// simulator's), so that a loop must tick on schedule, never early on operator input.
+    fn advances_fixed_periods(&self) -> bool {
+        false
+    }
 }
 
 /// What is on the table.

@@ -53,6 +53,10 @@ impl LiveRig for SimDriver {
     fn scripted_demonstrator(&self) -> Option<&dyn ScriptedDemonstrator> {
         Some(self)
     }
+
+    fn advances_fixed_periods(&self) -> bool {
+        true
+    }
 }
 
 impl SceneView for SimDriver {

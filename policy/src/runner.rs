@@ -66,6 +66,8 @@ pub struct PolicyRunner {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
     shape: (Vec<String>, usize),
+    /// The rate the schedule runs at: a swapped-in policy must act at it too.
+    rate_hz: f64,
 }
 
 struct Shared {
@@ -89,6 +91,7 @@ impl PolicyRunner {
     /// Starts the runner thread with `policy`. It starts paused only if `paused` is set.
     pub fn start(policy: DiffusionPolicy, options: RunnerOptions, paused: bool) -> Self {
         let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
+        let rate_hz = policy.config.rate_hz;
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
                 schedule: ActionSchedule::new(policy.config.rate_hz),
@@ -111,13 +114,22 @@ impl PolicyRunner {
             shared,
             thread: Some(thread),
             shape,
+            rate_hz,
         }
     }
 
     /// Replaces the policy before the next inference; queued actions of the old one stay until
     /// the new one's first chunk replaces them. The new policy must read the same cameras and
-    /// state.
+    /// state, at the same rate.
     pub fn swap(&self, policy: DiffusionPolicy) -> Result<()> {
+        if policy.config.rate_hz != self.rate_hz {
+            bail!(
+                "the new checkpoint acts at {} Hz, the running one at {} Hz; stop the rollout and \
+                 start one with the new checkpoint",
+                policy.config.rate_hz,
+                self.rate_hz
+            );
+        }
         let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
         if shape != self.shape {
             bail!(
@@ -364,5 +376,17 @@ mod tests {
         let policy = DiffusionPolicy::new(other, normalizers, tch::Device::Cpu).unwrap();
         let error = runner.swap(policy).unwrap_err().to_string();
         assert!(error.contains("left_wrist"), "{error}");
+    }
+
+    #[test]
+    fn a_checkpoint_at_another_rate_is_not_swapped_in() {
+        let runner = PolicyRunner::start(tiny_policy(), RunnerOptions::default(), true);
+        let mut other = crate::diffusion_policy::tests::tiny_config();
+        other.rate_hz *= 2.0;
+        let normalizers = crate::diffusion_policy::tests::unit_normalizers(&other);
+        let policy = DiffusionPolicy::new(other, normalizers, tch::Device::Cpu).unwrap();
+        let error = runner.swap(policy).unwrap_err().to_string();
+        assert!(error.contains("Hz"), "{error}");
+        assert_eq!(runner.stats().swaps, 0);
     }
 }

@@ -18,9 +18,15 @@ use teleop::takeover::{TakeoverEvent, TakeoverSegment};
 pub struct EpisodeSink {
     writer: Arc<Mutex<Option<EpisodeWriter>>>,
     last_ns: u64,
-    /// The endpoint's headset slot and the last version written to `/teleop/input`.
-    headset: Option<(Arc<LatestSlot<HeadsetState>>, u64)>,
+    /// The headset whose raw input is recorded, if one drives.
+    headset: HeadsetTap,
+    /// The headset slot and the version last written to `/teleop/input`.
+    seen: Option<(Arc<LatestSlot<HeadsetState>>, u64)>,
 }
+
+/// The headset an episode sink records raw input from, shared so that whoever links a headset
+/// (a session, when its endpoint starts) points the sink at it.
+pub type HeadsetTap = Arc<Mutex<Option<Arc<LatestSlot<HeadsetState>>>>>;
 
 impl EpisodeSink {
     /// Records into the writer in `writer` (left in place for the caller to finish).
@@ -28,25 +34,33 @@ impl EpisodeSink {
         EpisodeSink {
             writer,
             last_ns: 0,
-            headset: None,
+            headset: HeadsetTap::default(),
+            seen: None,
         }
     }
 
-    /// Also records the raw controller input of `headset` on every tick it changed, so an
-    /// episode keeps what the demonstrator's hands did, not only the filtered commands.
-    pub fn with_headset(mut self, headset: Arc<LatestSlot<HeadsetState>>) -> Self {
-        self.headset = Some((headset, u64::MAX));
+    /// Also records the raw controller input of the headset in `headset` on every tick it
+    /// changed, so an episode keeps what the demonstrator's hands did, not only the filtered
+    /// commands.
+    pub fn with_headset(mut self, headset: HeadsetTap) -> Self {
+        self.headset = headset;
         self
     }
 
     /// The headset's controllers as recorded, if the slot changed since the last tick.
     fn new_teleop_input(&mut self) -> Option<Vec<ControllerInput>> {
-        let (slot, seen) = self.headset.as_mut()?;
+        let slot = self
+            .headset
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()?;
         let (headset, version) = slot.get();
-        if version == *seen {
+        let unchanged = (self.seen.as_ref())
+            .is_some_and(|(seen, at)| Arc::ptr_eq(seen, &slot) && *at == version);
+        if unchanged {
             return None;
         }
-        *seen = version;
+        self.seen = Some((slot, version));
         headset.client?;
         Some(
             rig::ArmSide::BOTH

@@ -10,14 +10,17 @@
 //! - [`record`]: expert demonstrations recorded into a dataset, and the one way a stepped
 //!   episode is recorded.
 //! - [`rollout`]: recorded, scored policy rollouts, optionally supervised by the expert.
-//! - [`live_policy`]: the live policy runner on a real-time loop (the window's rollouts), and a
-//!   recorded real-time rollout on any rig (`crease rollout --rig FILE.toml`).
+//! - [`live_policy`]: the threaded policy runner as a real-time loop's policy, and its chunks
+//!   recorded.
+//! - [`live_session`]: the one live session: a rig in real time, whoever drives it, recording,
+//!   takeover and the episode's end (the window, `crease teleop`, `crease rollout` on real arms).
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
 //! - [`ab_test`]: the paper's Bayesian A/B test of two policies' success rates.
 //! - [`experiment`]: the paper's protocol end to end, resumably (`crease experiment`).
 //! - [`checkpoints`]: the catalog as the one checkpoint index, exported to `checkpoints.json`.
 //! - [`png_file`]: RGB frames as PNG files.
+//! - [`panics`]: what a caught panic said.
 //! - [`rig_check`]: a real rig's controllers read, jogged and benchmarked (`crease rig`).
 
 pub mod ab_test;
@@ -28,6 +31,8 @@ pub mod episode_sink;
 pub mod evaluate;
 pub mod experiment;
 pub mod live_policy;
+pub mod live_session;
+pub mod panics;
 pub mod png_file;
 pub mod record;
 pub mod rig_check;

@@ -16,7 +16,7 @@ use super::keys;
 use super::operate::OperateTab;
 use super::record::RecordTab;
 use super::retrain::RetrainTab;
-use super::service::{Request, RigService, Snapshot};
+use super::service::{Request, RigService, ServiceRequest, Snapshot};
 use super::settings::{Settings, Tab};
 use super::views::CameraTextures;
 use crate::rerun_stream::RigStream;
@@ -129,7 +129,7 @@ impl CreaseApp {
     }
 
     /// Sends a request to the rig service, if it runs.
-    pub(super) fn request(&self, request: Request) {
+    pub(super) fn request(&self, request: impl Into<ServiceRequest>) {
         if let Some(service) = &self.service {
             service.send(request);
         }
@@ -264,7 +264,7 @@ impl CreaseApp {
             match result {
                 Ok(stream) => {
                     self.rerun_error = None;
-                    self.request(Request::Rerun(Some(Box::new(stream))));
+                    self.request(ServiceRequest::Rerun(Some(Box::new(stream))));
                 }
                 Err(error) => self.rerun_error = Some(format!("{error:#}")),
             }
@@ -274,7 +274,7 @@ impl CreaseApp {
             ui.label("connecting to Rerun…");
         } else if self.snapshot.rerun {
             if ui.button("Stop streaming to Rerun").clicked() {
-                self.request(Request::Rerun(None));
+                self.request(ServiceRequest::Rerun(None));
             }
         } else if ui
             .button("Stream to Rerun")

@@ -26,18 +26,6 @@ use drivers::RigSpec;
 
 pub use app::CreaseApp;
 
-/// A panic's message, as `panic!` was given it, for the window to show.
-pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> &str {
-    match (
-        payload.downcast_ref::<&str>(),
-        payload.downcast_ref::<String>(),
-    ) {
-        (Some(text), _) => text,
-        (None, Some(text)) => text,
-        (None, None) => "(no message)",
-    }
-}
-
 /// `crease gui`: how to open the window.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct GuiArgs {

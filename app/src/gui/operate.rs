@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, RichText};
 use policy::DiffusionPolicy;
-use policy::runner::{PolicyRunner, RunnerOptions};
 use recorder::EpisodeSource;
 
 use super::app::{CreaseApp, control_badge};
@@ -17,6 +16,7 @@ use super::record;
 use super::service::{RecordingPlan, Request};
 use drivers::RigChoice;
 use workflows::checkpoints::{IndexEntry, read_indexes_under};
+use workflows::live_session::LivePolicy;
 
 /// How often the checkpoint index is re-read (training adds to it while the window is open).
 const INDEX_REFRESH: Duration = Duration::from_secs(1);
@@ -306,14 +306,8 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
             if matches!(app.settings.rig, RigChoice::Simulated { .. }) {
                 record::next_scene(app);
             }
-            let config = Box::new(policy.config.clone());
-            let precision = policy.inference_precision();
-            let runner = PolicyRunner::start(policy, RunnerOptions::default(), false);
             app.request(Request::StartRollout {
-                runner: Box::new(runner),
-                checkpoint: name,
-                precision,
-                config,
+                policy: Box::new(LivePolicy::start(policy, name)),
                 plan: RecordingPlan {
                     dataset: app.settings.dataset.clone(),
                     operator: app.settings.operator.clone(),

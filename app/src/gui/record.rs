@@ -7,12 +7,12 @@ use std::time::Instant;
 use eframe::egui::{self, Color32, Key, RichText, Vec2};
 use recorder::EpisodeSource;
 use rig::task::TaskKey;
-use teleop::calibration::CalibrationProcedure;
+use teleop::calibration::{Calibration, CalibrationProcedure};
 use teleop::clutch::ClutchConfig;
 use teleop::quest::{EndpointConfig, QuestEndpoint};
 
 use super::app::{CreaseApp, format_duration};
-use super::service::{ControlMode, RecordingPlan, Request};
+use super::service::{ControlMode, HeadsetLink, RecordingPlan, Request};
 use super::views;
 use drivers::RigChoice;
 
@@ -255,12 +255,13 @@ fn quest_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                         ..EndpointConfig::default()
                     }) {
                         Ok(endpoint) => {
-                            app.request(Request::Headset(Some((
-                                endpoint.headset(),
-                                crate::calibration::for_rig(
-                                    &app.settings.rig,
-                                    app.settings.quest_calibration,
-                                ),
+                            let calibration = crate::calibration::for_rig(
+                                &app.settings.rig,
+                                app.settings.quest_calibration,
+                            );
+                            app.request(Request::Headset(Some(headset_link(
+                                &endpoint,
+                                calibration,
                             ))));
                             app.record.quest = Some(endpoint);
                             app.record.quest_error = None;
@@ -365,12 +366,21 @@ fn calibration_step(app: &mut CreaseApp, ui: &mut egui::Ui) {
         });
     if let Some(calibration) = procedure.result() {
         app.settings.quest_calibration = Some(calibration);
-        app.request(Request::Headset(Some((endpoint.headset(), calibration))));
+        app.request(Request::Headset(Some(headset_link(endpoint, calibration))));
         app.record.calibrating = None;
     } else if ui.button("Cancel calibration").clicked() {
         app.record.calibrating = None;
     }
     ui.ctx().request_repaint();
+}
+
+/// The endpoint's headset as the rig drives with it, the takeover pulse included.
+fn headset_link(endpoint: &QuestEndpoint, calibration: Calibration) -> HeadsetLink {
+    HeadsetLink {
+        state: endpoint.headset(),
+        calibration,
+        haptics: Some(endpoint.haptics()),
+    }
 }
 
 fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {

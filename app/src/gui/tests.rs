@@ -403,7 +403,7 @@ fn discard_deletes_the_take_and_records_it_again() {
     assert_eq!(discarded.status, EpisodeStatus::Discarded, "not corrupt");
     assert_eq!(
         discarded.problem.as_deref(),
-        Some(super::service::DISCARDED)
+        Some(workflows::live_session::DISCARDED)
     );
     // The annotator's browser leaves it out, unless asked for discarded takes.
     harness.get_by_label("Annotate  (annotator)").click();
@@ -842,7 +842,7 @@ fn right_hand(port: u16, keys: &[(f64, [f64; 3], f64)]) -> teleop::quest::StandI
 }
 
 #[test]
-fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
+fn a_stand_in_quest_headset_drives_the_arm_from_the_window_and_its_input_is_recorded() {
     let dir = tempfile::tempdir().unwrap();
     let mut harness = window(dir.path(), Tab::Record);
     let port = start_quest_endpoint(&mut harness);
@@ -852,6 +852,7 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
     step_until(&mut harness, "the headset mode is on", |app| {
         app.snapshot().mode == super::service::ControlMode::Quest
     });
+    let take = start_take(&mut harness);
     let start = harness.state().snapshot().state.arms.right.pose.position;
     let left_start = harness.state().snapshot().state.arms.left.pose.position;
 
@@ -885,6 +886,20 @@ fn a_stand_in_quest_headset_drives_the_arm_from_the_window() {
     assert_eq!(
         harness.state().snapshot().in_control,
         rig::ControlSource::Hold
+    );
+    // The take keeps the raw controller input beside the filtered commands.
+    harness.key_press(super::record::STOP_KEY);
+    step_until(&mut harness, "the take is kept", |app| {
+        app.snapshot()
+            .last_episode
+            .as_ref()
+            .is_some_and(|e| e.id == take.id)
+    });
+    let reader = recorder::EpisodeReader::open(&take.path).unwrap();
+    let inputs = reader.message_counts().get("/teleop/input").copied();
+    assert!(
+        inputs.is_some_and(|n| n >= 10),
+        "{inputs:?} /teleop/input messages"
     );
 }
 

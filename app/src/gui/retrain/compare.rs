@@ -82,7 +82,7 @@ impl SideBySide {
             if let Err(payload) = ran {
                 lock(&shared).error = Some(format!(
                     "the side-by-side evaluation stopped on an internal error: {}",
-                    crate::gui::panic_message(payload.as_ref())
+                    workflows::panics::message(payload.as_ref())
                 ));
             }
         });

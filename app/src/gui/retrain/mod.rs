@@ -231,7 +231,7 @@ impl Job {
                 let mut state = thread_shared.lock().unwrap_or_else(|e| e.into_inner());
                 state.outcome = Some(Err(format!(
                     "the worker stopped on an internal error: {}",
-                    crate::gui::panic_message(payload.as_ref())
+                    workflows::panics::message(payload.as_ref())
                 )));
             }
         });

@@ -6,9 +6,17 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use std::sync::Mutex;
+
+use policy::executor::ObservationBuilder;
+use policy::runner::PolicyRunner;
+use policy::{DiffusionPolicy, PolicyConfig, Precision};
 use recorder::EpisodeSource;
 use rig::ArmSide;
+use teleop::control::{ControlLoop, LoopConfig, Pacing};
 use teleop::keyboard::Key;
+use workflows::live_policy::RunnerSource;
+use workflows::live_session::LivePolicy;
 
 use super::*;
 
@@ -219,24 +227,20 @@ pub(crate) fn untrained_policy(cameras: &[&str]) -> DiffusionPolicy {
     DiffusionPolicy::new(config, normalizers, policy::tch::Device::Cpu).unwrap()
 }
 
-/// That policy, running.
-fn untrained_runner(cameras: &[&str]) -> (PolicyRunner, PolicyConfig) {
-    let policy = untrained_policy(cameras);
-    let config = policy.config.clone();
-    let runner = PolicyRunner::start(policy, policy::runner::RunnerOptions::default(), false);
-    (runner, config)
+/// That policy, running, named `checkpoint`.
+fn untrained_runner(cameras: &[&str], checkpoint: &str) -> Box<LivePolicy> {
+    Box::new(LivePolicy::start(
+        untrained_policy(cameras),
+        checkpoint.into(),
+    ))
 }
 
 #[test]
 fn an_estop_ends_a_rollout_and_stays_latched_after_it() {
     let dir = tempfile::tempdir().unwrap();
     let service = start();
-    let (runner, config) = untrained_runner(&["birdseye", "right_wrist"]);
     service.send(Request::StartRollout {
-        runner: Box::new(runner),
-        checkpoint: "untrained".into(),
-        precision: Precision::F32,
-        config: Box::new(config),
+        policy: untrained_runner(&["birdseye", "right_wrist"], "untrained"),
         plan: plan(dir.path(), EpisodeSource::Rollout),
     });
     wait_for(&service, "the policy in control", |s| {
@@ -284,12 +288,8 @@ fn after_the_clear_the_scripted_expert_does_not_resume_by_itself() {
 fn a_policy_for_other_cameras_is_refused_with_the_camera_named() {
     let dir = tempfile::tempdir().unwrap();
     let service = start();
-    let (runner, config) = untrained_runner(&["birdseye", "ceiling"]);
     service.send(Request::StartRollout {
-        runner: Box::new(runner),
-        checkpoint: "ceiling-policy".into(),
-        precision: Precision::F32,
-        config: Box::new(config),
+        policy: untrained_runner(&["birdseye", "ceiling"], "ceiling-policy"),
         plan: plan(dir.path(), EpisodeSource::Rollout),
     });
     let refused = wait_for(&service, "the refusal", |s| s.error.is_some());
@@ -350,8 +350,10 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     // On a stepped clock, waiting for the first chunk after the first tick (as simulated time
     // stands still) makes the comparison independent of how fast this machine infers.
     let config = LoopConfig {
+        rate_hz: rig.description().control_rate_hz,
         pacing: Pacing::Stepped,
-        ..loop_config(rig.description().control_rate_hz)
+        wake_on_input: false,
+        ..LoopConfig::default()
     };
     let mut control = ControlLoop::new(rig, config);
     control.set_sources(Vec::new(), Some(Box::new(source.clone())));
@@ -359,7 +361,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     control
         .run(|tick, _| {
             let deadline = Instant::now() + Duration::from_secs(30);
-            while lock(&source).runner.stats().chunks == 0 {
+            while source.lock().unwrap().runner.stats().chunks == 0 {
                 assert!(Instant::now() < deadline, "no chunk from the runner");
                 std::thread::sleep(Duration::from_millis(2));
             }
@@ -394,7 +396,7 @@ fn a_panic_of_the_service_e_stops_the_rig_and_its_last_snapshot_says_why() {
     let service = start();
     service.send(Request::SetMode(ControlMode::Keyboard));
     key(&service, Key::Char('d'), true);
-    service.send(Request::Panic("index out of bounds in a test"));
+    service.send(ServiceRequest::Panic("index out of bounds in a test"));
     let last = wait_for(&service, "the service's last snapshot", |s| {
         s.error
             .as_ref()
@@ -419,7 +421,7 @@ fn the_estop_reaches_real_arms_while_the_service_is_stuck() {
     let service = RigService::start(RigChoice::Hardware { config, task }, || {}).unwrap();
     let first = wait_for(&service, "the rig's first tick", |s| s.rig.is_some());
     assert!(!first.can_demonstrate, "real arms carry no scripted expert");
-    service.send(Request::Hang(Duration::from_secs(10)));
+    service.send(ServiceRequest::Hang(Duration::from_secs(10)));
     // Stuck: the snapshots stop coming.
     let deadline = Instant::now() + Duration::from_secs(20);
     let stuck = loop {
