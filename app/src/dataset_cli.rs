@@ -375,7 +375,10 @@ fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
     );
     println!(
         "  {} by {}, started {}, status {:?}",
-        row.source, row.operator, row.started_at, row.status
+        row.source,
+        row.operator,
+        recorder::rfc3339(row.started_at),
+        row.status
     );
     println!(
         "  duration {:.1} s, {} takeovers",

@@ -9,14 +9,14 @@
 //! their evaluations are recorded too (`crate::checkpoints`).
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, SystemTime};
 
 use rusqlite::{Connection, params};
 use serde::Serialize;
 
 use rig::task::TaskKey;
 
-use crate::episode::{EpisodeMeta, EpisodeSource, TakeoverSegment};
+use crate::episode::{EpisodeMeta, EpisodeSource, TakeoverSegment, rfc3339};
 use crate::error::{RecorderError, Result};
 
 /// How long a write waits for another process's write to finish.
@@ -290,7 +290,9 @@ pub struct EpisodeRow {
     pub operator: String,
     pub source: EpisodeSource,
     pub status: EpisodeStatus,
-    pub started_at: String,
+    /// When recording began (written as RFC 3339, UTC).
+    #[serde(serialize_with = "as_rfc3339")]
+    pub started_at: SystemTime,
     pub duration_s: Option<f64>,
     pub takeovers: i64,
     pub seed: Option<i64>,
@@ -756,7 +758,7 @@ impl Catalog {
                     operator: r.get("operator")?,
                     source: parsed(r, "source", EpisodeSource::parse)?,
                     status: EpisodeStatus::parse(&r.get::<_, String>("status")?),
-                    started_at: r.get("started_at")?,
+                    started_at: parsed(r, "started_at", humantime::parse_rfc3339)?,
                     duration_s: r.get("duration_s")?,
                     takeovers: r.get("takeovers")?,
                     seed: r.get("seed")?,
@@ -807,6 +809,14 @@ fn sql_at(path: &Path) -> impl FnOnce(rusqlite::Error) -> RecorderError + use<> 
 
 /// Column `name` of `row` parsed by `parse`; a value the schema's constraints should have kept
 /// out is a conversion error that names the column.
+/// Serializes a time as the catalog stores it.
+fn as_rfc3339<S: serde::Serializer>(
+    time: &SystemTime,
+    serializer: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    serializer.serialize_str(&rfc3339(*time))
+}
+
 fn parsed<T, E: std::error::Error + Send + Sync + 'static>(
     row: &rusqlite::Row<'_>,
     name: &str,
@@ -1009,9 +1019,10 @@ mod tests {
         drop(raw);
         let catalog = Catalog::open(&path).unwrap();
         assert_eq!(catalog.schema_version().unwrap(), SCHEMA_VERSION);
-        let rows: Vec<(String, TaskKey, EpisodeSource)> = catalog
-            .episodes()
-            .unwrap()
+        let episodes = catalog.episodes().unwrap();
+        let written = humantime::parse_rfc3339("2026-12-01T10:00:00Z").unwrap();
+        assert!(episodes.iter().all(|row| row.started_at == written));
+        let rows: Vec<(String, TaskKey, EpisodeSource)> = episodes
             .into_iter()
             .map(|row| (row.id, row.task, row.source))
             .collect();

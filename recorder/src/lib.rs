@@ -85,7 +85,7 @@ pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,
-    EpisodeWriter, LogLevel, Outcome, TakeoverSegment, WriterOptions, task_key,
+    EpisodeWriter, LogLevel, Outcome, TakeoverSegment, WriterOptions, rfc3339, task_key,
 };
 pub use error::{RecorderError, Result};
 pub use reader::{

@@ -1181,7 +1181,7 @@ mod tests {
             operator: "ann".into(),
             source: recorder::EpisodeSource::Rollout,
             status: EpisodeStatus::Complete,
-            started_at: "2026-12-15T10:00:00Z".into(),
+            started_at: std::time::SystemTime::UNIX_EPOCH,
             duration_s: Some(10.0),
             takeovers,
             seed: None,

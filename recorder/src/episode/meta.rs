@@ -122,7 +122,7 @@ impl EpisodeMeta {
 
     /// The started-at time in RFC 3339, UTC.
     pub fn started_at_rfc3339(&self) -> String {
-        humantime::format_rfc3339_millis(self.started_at).to_string()
+        rfc3339(self.started_at)
     }
 
     /// The metadata record's key/value map.
@@ -199,4 +199,9 @@ impl EpisodeMeta {
 pub fn task_key(garment: &str, task: &str) -> TaskKey {
     task.parse()
         .unwrap_or_else(|_| TaskKey::new(garment, task.replace('/', "_")))
+}
+
+/// A time as the catalog and the episode files write it: RFC 3339, UTC, to the millisecond.
+pub fn rfc3339(time: SystemTime) -> String {
+    humantime::format_rfc3339_millis(time).to_string()
 }

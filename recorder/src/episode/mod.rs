@@ -25,7 +25,7 @@ use foxglove::schemas::{
 use prost::Message as _;
 use rig::{ArmSide, CameraMount, FramePixels, RigCommand, RigState};
 
-pub use meta::{EpisodeId, EpisodeMeta, EpisodeSource, task_key};
+pub use meta::{EpisodeId, EpisodeMeta, EpisodeSource, rfc3339, task_key};
 pub use sink::Compression;
 
 use crate::error::{RecorderError, Result, io_at};
