@@ -288,7 +288,7 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
         .find(|e| e["path"].as_str().unwrap().ends_with("best"))
         .unwrap();
     assert_eq!(indexed["evaluation"]["score_mean"].as_f64(), Some(score));
-    assert_eq!(indexed["episodes"], evaluated["training_items"]);
+    assert_eq!(indexed["training_items"], evaluated["training_items"]);
     // bfloat16 and int8 inference run the same episode and say so.
     for precision in ["bf16", "int8"] {
         let text = ok(&eval_args(

@@ -15,7 +15,7 @@ use super::app::{CreaseApp, control_badge};
 use super::record;
 use super::service::{RecordingPlan, Request};
 use drivers::RigChoice;
-use workflows::checkpoints::{IndexEntry, read_indexes_under};
+use recorder::{Catalog, CheckpointRow};
 use workflows::live_session::LivePolicy;
 
 /// How often the checkpoint index is re-read (training adds to it while the window is open).
@@ -37,8 +37,16 @@ pub struct OperateTab {
     selected: Option<PathBuf>,
     loading: Option<Loading>,
     pub error: Option<String>,
-    /// The folder's index as last read, and when.
-    index: Option<(String, Instant, Result<Vec<IndexEntry>, String>)>,
+    /// The checkpoints as last read from the dataset's catalog.
+    index: Option<CheckpointIndex>,
+}
+
+/// What the dataset's catalog listed under the folder, and when it was read.
+struct CheckpointIndex {
+    dataset: PathBuf,
+    folder: String,
+    read_at: Instant,
+    rows: Result<Vec<CheckpointRow>, String>,
 }
 
 impl OperateTab {
@@ -47,23 +55,39 @@ impl OperateTab {
         self.loading.is_some()
     }
 
-    /// The checkpoints of the folder and its run folders, re-read once a second.
-    fn entries(&mut self) -> Result<Vec<IndexEntry>, String> {
-        let stale = self
-            .index
-            .as_ref()
-            .is_none_or(|(folder, at, _)| *folder != self.folder || at.elapsed() >= INDEX_REFRESH);
+    /// The checkpoints `dataset`'s catalog lists under the folder, re-read once a second.
+    fn entries(&mut self, dataset: &Path) -> Result<Vec<CheckpointRow>, String> {
+        let stale = self.index.as_ref().is_none_or(|index| {
+            index.dataset != dataset
+                || index.folder != self.folder
+                || index.read_at.elapsed() >= INDEX_REFRESH
+        });
         if stale {
-            let entries = read_indexes_under(Path::new(&self.folder)).map_err(|e| format!("{e:#}"));
-            self.index = Some((self.folder.clone(), Instant::now(), entries));
+            let rows = list_checkpoints(dataset, Path::new(&self.folder));
+            self.index = Some(CheckpointIndex {
+                dataset: dataset.to_path_buf(),
+                folder: self.folder.clone(),
+                read_at: Instant::now(),
+                rows: rows.map_err(|e| format!("{e:#}")),
+            });
         }
-        self.index.as_ref().expect("just filled").2.clone()
+        self.index.as_ref().expect("just filled").rows.clone()
     }
 
     /// Forgets the cached index, so the next frame shows a change at once.
     pub(super) fn refresh(&mut self) {
         self.index = None;
     }
+}
+
+/// The checkpoints `dataset`'s catalog lists under `folder`; none while it has no catalog.
+fn list_checkpoints(dataset: &Path, folder: &Path) -> anyhow::Result<Vec<CheckpointRow>> {
+    let file = dataset.join(recorder::dataset::CATALOG_FILE);
+    if !file.is_file() {
+        return Ok(Vec::new());
+    }
+    let catalog = Catalog::open(&file)?;
+    workflows::checkpoints::listed_under(&catalog, folder)
 }
 
 /// The checkpoint folder of a dataset: `DATASET/checkpoints`.
@@ -144,7 +168,8 @@ fn control_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
 pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     ui.heading("Checkpoints");
     super::views::text_field(ui, "Folder", &mut app.operate.folder);
-    let entries = match app.operate.entries() {
+    let dataset = app.settings.dataset.clone();
+    let entries = match app.operate.entries(&dataset) {
         Ok(entries) if entries.is_empty() => {
             ui.label(format!(
                 "No checkpoints in {} yet: train one in the Retrain tab, or with \
@@ -164,16 +189,17 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
             ui.label(RichText::new(heading).strong());
         }
         ui.end_row();
-        for entry in &entries {
-            let name = short_name(&entry.path);
-            let selected = app.operate.selected.as_ref() == Some(&entry.path);
-            if ui.selectable_label(selected, name).clicked() {
-                app.operate.selected = Some(entry.path.clone());
+        for row in &entries {
+            let path = PathBuf::from(&row.checkpoint.path);
+            let entry = &row.checkpoint;
+            let selected = app.operate.selected.as_ref() == Some(&path);
+            if ui.selectable_label(selected, short_name(&path)).clicked() {
+                app.operate.selected = Some(path);
             }
             ui.label(format!("{} · step {}", entry.method, entry.step));
             ui.label(format!(
                 "{} episodes{}",
-                entry.episodes,
+                row.training_items,
                 entry
                     .preference
                     .as_ref()
@@ -187,14 +213,9 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
                     (None, None) => "not measured".into(),
                 },
             );
-            ui.label(
-                entry
-                    .evaluation
-                    .as_ref()
-                    .map_or("not evaluated".into(), |e| {
-                        format!("{:.2} ± {:.2} ({} runs)", e.score_mean, e.score_std, e.runs)
-                    }),
-            );
+            ui.label(row.evaluation.as_ref().map_or("not evaluated".into(), |e| {
+                format!("{:.2} ± {:.2} ({} runs)", e.score_mean, e.score_std, e.runs)
+            }));
             ui.end_row();
         }
     });

@@ -457,9 +457,9 @@ fn the_estop_key_latches_through_discard_and_next_episode_until_cleared() {
     });
 }
 
-/// An untrained `lite` policy for the cameras of trousers/pref_1, saved as `DIR/best` with the
-/// index `crease train` writes, so the Operate tab lists it.
-pub(crate) fn untrained_checkpoint(dir: &Path) {
+/// An untrained `lite` policy for the cameras of trousers/pref_1, saved as `DIR/best` and
+/// registered in `dataset`'s catalog as `crease train` registers it, so the Operate tab lists it.
+pub(crate) fn untrained_checkpoint(dir: &Path, dataset: &Path) {
     use policy::checkpoint::TrainingRecord;
     let policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
     let record = TrainingRecord {
@@ -481,11 +481,14 @@ pub(crate) fn untrained_checkpoint(dir: &Path) {
     };
     let best = dir.join("best");
     policy::checkpoint::save(&best, &policy, &record, None).unwrap();
-    let index = serde_json::json!([{
-        "path": best, "method": "ddpm", "preference": "pref_1", "step": 0,
-        "validation_loss": null, "validation_reward_margin": null, "episodes": 0
-    }]);
-    std::fs::write(dir.join("checkpoints.json"), index.to_string()).unwrap();
+    let dataset = recorder::Dataset::create_or_open(dataset).unwrap();
+    workflows::checkpoints::register(dataset.catalog(), &best, None, &[]).unwrap();
+}
+
+/// The checkpoints `dataset`'s catalog lists under `folder`.
+fn listed(dataset: &Path, folder: &Path) -> Vec<recorder::CheckpointRow> {
+    let catalog = recorder::Catalog::open(dataset.join(recorder::dataset::CATALOG_FILE)).unwrap();
+    workflows::checkpoints::listed_under(&catalog, folder).unwrap()
 }
 
 #[test]
@@ -493,8 +496,8 @@ fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoints = dir.path().join("checkpoints");
     std::fs::create_dir_all(&checkpoints).unwrap();
-    untrained_checkpoint(&checkpoints);
     let dataset = dir.path().join("dataset");
+    untrained_checkpoint(&checkpoints, &dataset);
     let mut harness = window_with(
         GuiArgs {
             dataset: Some(dataset.clone()),
@@ -798,9 +801,11 @@ fn record_label_train_roll_out_take_over_retrain_and_deploy() {
     assert_eq!(rollouts.len(), 2);
     assert!(rollouts.iter().all(|r| r.status == EpisodeStatus::Complete));
     assert!(rollouts.iter().all(|r| r.takeovers == 1));
-    let listed = workflows::checkpoints::read_indexes_under(&checkpoints).unwrap();
+    let listed = listed(&dataset, &checkpoints);
     for best in [&first, &second] {
-        let entry = listed.iter().find(|e| &e.path == best);
+        let entry = listed
+            .iter()
+            .find(|e| Path::new(&e.checkpoint.path) == best);
         let entry = entry.unwrap_or_else(|| panic!("{best:?} not listed"));
         let runs = entry.evaluation.as_ref().map(|e| e.runs);
         assert_eq!(runs, Some(1), "the side-by-side evaluations are kept");
@@ -993,9 +998,11 @@ fn closing_the_window_while_training_stops_the_run_and_keeps_its_last_checkpoint
     let last = best.with_file_name(policy::train::LAST);
     let steps = policy::checkpoint::read_info(&last).unwrap().training.step;
     assert!(steps < 100_000, "the run stopped early, at step {steps}");
-    let listed = workflows::checkpoints::read_indexes_under(&dataset.join("checkpoints")).unwrap();
+    let listed = listed(&dataset, &dataset.join("checkpoints"));
     assert!(
-        listed.iter().any(|entry| entry.path == last),
+        listed
+            .iter()
+            .any(|row| Path::new(&row.checkpoint.path) == last),
         "the stopped run's last checkpoint is listed: {listed:?}"
     );
 }
@@ -1176,8 +1183,8 @@ fn a_policy_rolls_out_on_real_arms_with_replayed_cameras_and_the_operator_takes_
     let (fakes, file) = fake_arms_with_replayed_cameras(dir.path(), 96);
     let checkpoints = dir.path().join("checkpoints");
     std::fs::create_dir_all(&checkpoints).unwrap();
-    untrained_checkpoint(&checkpoints);
     let dataset = dir.path().join("dataset");
+    untrained_checkpoint(&checkpoints, &dataset);
     let args = GuiArgs {
         checkpoints: Some(checkpoints),
         ..on_rig_file(file, dataset.clone())

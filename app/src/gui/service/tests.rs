@@ -310,7 +310,7 @@ fn a_rollout_in_the_window_acts_as_crease_eval_does_from_the_same_checkpoint_and
     // queue is empty, as the stepped executor does.
     const FIRST_CHUNK_NS: u64 = 800_000_000;
     let dir = tempfile::tempdir().unwrap();
-    super::super::tests::untrained_checkpoint(dir.path());
+    super::super::tests::untrained_checkpoint(dir.path(), &dir.path().join("dataset"));
     let best = dir.path().join("best");
 
     // crease eval's first run: the stepped executor on trousers/pref_1, seed 0.
