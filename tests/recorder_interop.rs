@@ -77,12 +77,18 @@ fn write_rollout(path: &Path) {
             writer.record_frame(&frame).unwrap();
         }
         if tick == 10 {
-            writer
-                .begin_takeover(t, "about to drop the sleeve")
-                .unwrap();
+            let start = rig::TakeoverStart::Took {
+                reason: rig::TakeoverReason::WentWrong,
+                by: "expert".into(),
+                detail: "about to drop the sleeve".into(),
+            };
+            writer.begin_takeover(t, &start).unwrap();
         }
         if tick == 20 {
-            writer.end_takeover(t, "handed back").unwrap();
+            let end = rig::TakeoverEnd::HandedBack {
+                by: "expert".into(),
+            };
+            writer.end_takeover(t, &end).unwrap();
         }
         if operator {
             let hand = ControllerInput {

@@ -85,9 +85,11 @@ fn auto_takeover_rollouts_are_recorded_with_their_segments() {
     let shown: serde_json::Value =
         serde_json::from_str(&crease(&["dataset", "show", &rollouts, id, "--json"])).unwrap();
     let text = shown.to_string();
+    let stored = &shown["takeovers"][0]["start"]["took"];
     assert!(
-        text.contains("stalled by expert"),
-        "takeover reasons stored: {text}"
+        ["stalled", "went_wrong"].contains(&stored["reason"].as_str().unwrap_or_default())
+            && stored["by"] == "expert",
+        "takeover reasons stored, typed: {text}"
     );
     assert!(text.contains("/control/takeover"), "{text}");
     // Every inference's predicted chunk is kept.

@@ -348,7 +348,7 @@ fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
     if json {
         let takeovers: Vec<_> = segments
             .iter()
-            .map(|s| serde_json::json!({"start_ns": s.start_ns, "end_ns": s.end_ns, "start_reason": s.start_reason, "end_reason": s.end_reason}))
+            .map(|s| serde_json::json!({"start_ns": s.start_ns, "end_ns": s.end_ns, "start": s.start, "end": s.end}))
             .collect();
         let out = serde_json::json!({
             "episode": row,
@@ -390,8 +390,13 @@ fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
     }
     for (i, s) in segments.iter().enumerate() {
         println!(
-            "  takeover {i}: {} ns .. {:?} ns ({} / {:?})",
-            s.start_ns, s.end_ns, s.start_reason, s.end_reason
+            "  takeover {i}: {} ns .. {:?} ns ({} / {})",
+            s.start_ns,
+            s.end_ns,
+            s.start,
+            s.end
+                .as_ref()
+                .map_or("open".to_string(), ToString::to_string)
         );
     }
     for label in &labels {

@@ -200,10 +200,13 @@ pub fn log_episode(
         stream.log_text(
             segment.start_ns,
             "takeover",
-            &format!("takeover starts: {}", segment.start_reason),
+            &format!("takeover starts: {}", segment.start),
         )?;
         if let Some(end) = segment.end_ns {
-            let reason = segment.end_reason.as_deref().unwrap_or("ended");
+            let reason = segment
+                .end
+                .as_ref()
+                .map_or("ended".into(), ToString::to_string);
             stream.log_text(end, "takeover", &format!("takeover ends: {reason}"))?;
         }
     }

@@ -15,6 +15,7 @@ use rusqlite::{Connection, params};
 use serde::Serialize;
 
 use rig::task::TaskKey;
+use rig::{TakeoverEnd, TakeoverStart};
 
 use crate::episode::{EpisodeMeta, EpisodeSource, TakeoverSegment, rfc3339};
 use crate::error::{RecorderError, Result};
@@ -503,8 +504,8 @@ impl Catalog {
                     idx as i64,
                     segment.start_ns as i64,
                     segment.end_ns.map(|t| t as i64),
-                    segment.start_reason,
-                    segment.end_reason,
+                    segment.start.to_string(),
+                    segment.end.as_ref().map(ToString::to_string),
                 ],
             )
             .map_err(sql_at(&path))?;
@@ -566,8 +567,10 @@ impl Catalog {
                 Ok(TakeoverSegment {
                     start_ns: r.get::<_, i64>(0)? as u64,
                     end_ns: r.get::<_, Option<i64>>(1)?.map(|t| t as u64),
-                    start_reason: r.get(2)?,
-                    end_reason: r.get(3)?,
+                    start: TakeoverStart::parse(&r.get::<_, String>(2)?),
+                    end: r
+                        .get::<_, Option<String>>(3)?
+                        .map(|t| TakeoverEnd::parse(&t)),
                 })
             })
             .map_err(self.sql())?;

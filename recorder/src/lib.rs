@@ -14,7 +14,7 @@
 //! w.record_frame(&camera_frame)?;          // raw RGB -> JPEG off-thread; JPEG stored as delivered
 //! w.record_state(&rig_state)?;             // per arm state + foxglove.FrameTransforms
 //! w.record_command(t_ns, &safe.command())?; w.record_control(t_ns, ControlSource::Policy)?;
-//! w.begin_takeover(t_ns, "reason")?; ... w.end_takeover(t_ns, "reason")?;
+//! w.begin_takeover(t_ns, &takeover_start)?; ... w.end_takeover(t_ns, &takeover_end)?;
 //! w.record_teleop_input(t_ns, &controllers)?; w.record_action_chunk(t_ns, step_s, &chunk)?;
 //! w.record_landmarks(t_ns, &landmarks)?;  w.log(t_ns, LogLevel::Warning, "...")?;
 //! w.record_outcome(&outcome)?;             // `crease.outcome` metadata (score, end reason)

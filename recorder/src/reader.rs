@@ -10,7 +10,10 @@ use std::path::{Path, PathBuf};
 
 use foxglove::schemas::CompressedImage;
 use prost::Message as _;
-use rig::{ACTION_DIM, ArmCommand, ArmState, EePose, PerArm, RigCommand, RigState};
+use rig::{
+    ACTION_DIM, ArmCommand, ArmState, EePose, PerArm, RigCommand, RigState, TakeoverEnd,
+    TakeoverStart,
+};
 
 use crate::episode::{ControlSource, EpisodeMeta, TakeoverSegment};
 use crate::error::{RecorderError, Result, io_at};
@@ -216,8 +219,8 @@ impl EpisodeReader {
                     TakeoverSegment {
                         start_ns: t,
                         end_ns: None,
-                        start_reason: String::new(),
-                        end_reason: None,
+                        start: TakeoverStart::Described(String::new()),
+                        end: None,
                     },
                 );
             }
@@ -225,11 +228,11 @@ impl EpisodeReader {
             match m.kind() {
                 proto::takeover_boundary::Kind::End => {
                     segment.end_ns = Some(t);
-                    segment.end_reason = Some(m.reason);
+                    segment.end = Some(TakeoverEnd::parse(&m.reason));
                 }
                 _ => {
                     segment.start_ns = t;
-                    segment.start_reason = m.reason;
+                    segment.start = TakeoverStart::parse(&m.reason);
                 }
             }
         } else if topic == topic::LANDMARKS {

@@ -57,10 +57,14 @@ pub fn record_ticks(writer: &mut EpisodeWriter, range: std::ops::Range<u64>) {
         };
         writer.record_control(t, source).unwrap();
         if tick == 3 {
-            writer.begin_takeover(t, "policy drifted").unwrap();
+            writer
+                .begin_takeover(t, &rig::TakeoverStart::Described("policy drifted".into()))
+                .unwrap();
         }
         if tick == 6 {
-            writer.end_takeover(t, "operator done").unwrap();
+            writer
+                .end_takeover(t, &rig::TakeoverEnd::Described("operator done".into()))
+                .unwrap();
         }
         writer
             .record_frame(&flat_frame("cam0", t, (tick * 10 % 250) as u8))

@@ -17,6 +17,7 @@ pub mod hardware;
 pub mod pose;
 pub mod safety;
 pub mod state;
+pub mod takeover;
 pub mod task;
 
 pub use arm::{Arm, ArmPair, StreamStats};
@@ -31,3 +32,4 @@ pub use state::{
     ACTION_DIM, ArmCommand, ArmState, ControlSource, EpisodePart, RigCommand, RigState,
     VECTOR_NAMES,
 };
+pub use takeover::{TakeoverEnd, TakeoverReason, TakeoverStart};

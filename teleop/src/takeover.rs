@@ -5,22 +5,10 @@
 //! resumes from a fresh inference on the current observations. Each stretch of operator control
 //! is a [`TakeoverSegment`] (start, end, reason) that the recorder stores.
 
-use rig::ControlSource;
+use rig::{ControlSource, TakeoverStart};
 use serde::{Deserialize, Serialize};
 
-/// Why the operator took over.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TakeoverReason {
-    /// A controller grip was pressed.
-    Grip,
-    /// A key (or a foot pedal mapped to one) was pressed.
-    Key,
-    /// The auto-takeover supervisor saw the policy's progress stall.
-    Stalled,
-    /// The auto-takeover supervisor saw the policy undo progress or fail a step.
-    WentWrong,
-}
+pub use rig::TakeoverReason;
 
 /// One stretch of operator control during a policy rollout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,6 +24,17 @@ pub struct TakeoverSegment {
     pub by: String,
     /// Free text from the source, e.g. what the supervisor saw.
     pub detail: String,
+}
+
+impl TakeoverSegment {
+    /// How the segment began, as an episode records it.
+    pub fn start(&self) -> TakeoverStart {
+        TakeoverStart::Took {
+            reason: self.reason,
+            by: self.by.clone(),
+            detail: self.detail.clone(),
+        }
+    }
 }
 
 /// A change of control, for the loop to act on and the recorder to store.

@@ -5,6 +5,7 @@ use std::sync::{Arc, Mutex};
 
 use recorder::EpisodeWriter;
 use recorder::schema::proto::ControllerInput;
+use rig::TakeoverEnd;
 use teleop::arbiter::SourceError;
 use teleop::control::{TickRecord, TickSink};
 use teleop::quest::{HandState, HeadsetState};
@@ -103,19 +104,6 @@ fn controller_input(hand: rig::ArmSide, state: &HandState) -> ControllerInput {
     }
 }
 
-/// How a takeover segment's boundaries are labelled in the episode.
-fn takeover_label(segment: &TakeoverSegment) -> String {
-    let reason = serde_json::to_value(segment.reason)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default();
-    if segment.detail.is_empty() {
-        format!("{} by {}", reason, segment.by)
-    } else {
-        format!("{} by {}: {}", reason, segment.by, segment.detail)
-    }
-}
-
 impl TickSink for EpisodeSink {
     fn record(&mut self, tick: &TickRecord<'_>) -> Result<(), SourceError> {
         let teleop_input = self.new_teleop_input();
@@ -129,10 +117,11 @@ impl TickSink for EpisodeSink {
         let result = (|| -> recorder::Result<()> {
             match tick.event {
                 Some(TakeoverEvent::Started(segment)) => {
-                    writer.begin_takeover(time, &takeover_label(segment))?;
+                    writer.begin_takeover(time, &segment.start())?;
                 }
                 Some(TakeoverEvent::Ended(segment)) => {
-                    writer.end_takeover(time, &format!("handed back by {}", segment.by))?
+                    let by = segment.by.clone();
+                    writer.end_takeover(time, &TakeoverEnd::HandedBack { by })?
                 }
                 None => {}
             }
@@ -160,9 +149,8 @@ impl TickSink for EpisodeSink {
     fn finish(&mut self, _segments: &[TakeoverSegment]) -> Result<(), SourceError> {
         let mut guard = self.writer.lock().unwrap_or_else(|e| e.into_inner());
         match guard.as_mut() {
-            Some(writer) => {
-                close_open_takeover(writer, self.last_ns, "episode ended").map_err(Into::into)
-            }
+            Some(writer) => close_open_takeover(writer, self.last_ns, TakeoverEnd::EpisodeEnded)
+                .map_err(Into::into),
             None => Ok(()),
         }
     }
@@ -172,14 +160,14 @@ impl TickSink for EpisodeSink {
 pub fn close_open_takeover(
     writer: &mut EpisodeWriter,
     time_ns: u64,
-    why: &str,
+    why: TakeoverEnd,
 ) -> recorder::Result<()> {
     if writer
         .takeovers()
         .last()
         .is_some_and(|s| s.end_ns.is_none())
     {
-        writer.end_takeover(time_ns, why)?;
+        writer.end_takeover(time_ns, &why)?;
     }
     Ok(())
 }

@@ -23,7 +23,7 @@ use foxglove::schemas::{
     CompressedImage, FrameTransform, FrameTransforms, Log, Quaternion, Vector3,
 };
 use prost::Message as _;
-use rig::{ArmSide, CameraMount, FramePixels, RigCommand, RigState};
+use rig::{ArmSide, CameraMount, FramePixels, RigCommand, RigState, TakeoverEnd, TakeoverStart};
 
 pub use meta::{EpisodeId, EpisodeMeta, EpisodeSource, rfc3339, task_key};
 pub use sink::Compression;
@@ -88,8 +88,10 @@ pub struct TakeoverSegment {
     pub start_ns: u64,
     /// `None` while the takeover lasts (or when the recording ended during it).
     pub end_ns: Option<u64>,
-    pub start_reason: String,
-    pub end_reason: Option<String>,
+    /// Why and by whom it began.
+    pub start: TakeoverStart,
+    /// How it ended, once it has.
+    pub end: Option<TakeoverEnd>,
 }
 
 /// What was written, returned by [`EpisodeWriter::finish`].
@@ -342,7 +344,7 @@ impl EpisodeWriter {
     }
 
     /// The operator takes over from the policy. Returns the segment's index.
-    pub fn begin_takeover(&mut self, time_ns: u64, reason: &str) -> Result<usize> {
+    pub fn begin_takeover(&mut self, time_ns: u64, start: &TakeoverStart) -> Result<usize> {
         self.check()?;
         if let Some(open) = self.takeovers.last().filter(|s| s.end_ns.is_none()) {
             return Err(RecorderError::Invalid {
@@ -354,20 +356,20 @@ impl EpisodeWriter {
         self.takeovers.push(TakeoverSegment {
             start_ns: time_ns,
             end_ns: None,
-            start_reason: reason.into(),
-            end_reason: None,
+            start: start.clone(),
+            end: None,
         });
         self.send_takeover(
             time_ns,
             proto::takeover_boundary::Kind::Start,
             segment,
-            reason,
+            &start.to_string(),
         );
         Ok(segment)
     }
 
     /// The operator hands control back.
-    pub fn end_takeover(&mut self, time_ns: u64, reason: &str) -> Result<()> {
+    pub fn end_takeover(&mut self, time_ns: u64, end: &TakeoverEnd) -> Result<()> {
         self.check()?;
         let segment = self.takeovers.len().checked_sub(1);
         let open = segment
@@ -380,13 +382,13 @@ impl EpisodeWriter {
             });
         };
         open.end_ns = Some(time_ns);
-        open.end_reason = Some(reason.into());
+        open.end = Some(end.clone());
         let segment = segment.expect("an open segment exists");
         self.send_takeover(
             time_ns,
             proto::takeover_boundary::Kind::End,
             segment,
-            reason,
+            &end.to_string(),
         );
         Ok(())
     }
@@ -768,7 +770,10 @@ mod tests {
             (takeovers[0].start_ns, takeovers[0].end_ns),
             (300_000_000, Some(600_000_000))
         );
-        assert_eq!(takeovers[0].end_reason.as_deref(), Some("operator done"));
+        assert_eq!(
+            takeovers[0].end,
+            Some(TakeoverEnd::Described("operator done".into()))
+        );
         let frame = reader.frame_at("cam0", 550_000_000).unwrap();
         assert_eq!(frame.capture_ns, 500_000_000);
         let image = frame.decode(&path).unwrap();

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow};
 use recorder::{Dataset, EpisodeSource, Outcome, WriterOptions};
+use rig::TakeoverEnd;
 
 use super::{EpisodeEnd, LiveSession};
 use crate::episode_meta::EpisodeOrigin;
@@ -171,7 +172,7 @@ impl Recording {
         else {
             return Ok(());
         };
-        let closed = close_open_takeover(&mut writer, now_ns, "recording stopped")
+        let closed = close_open_takeover(&mut writer, now_ns, TakeoverEnd::RecordingStopped)
             .context("closing the takeover segment failed");
         let summary = dataset.finish_episode(writer).map_err(|error| {
             anyhow!(
