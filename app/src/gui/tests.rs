@@ -955,6 +955,34 @@ fn the_checkpoint_folder_defaults_to_one_inside_the_dataset() {
 }
 
 #[test]
+fn a_preference_run_holds_the_checkpoint_it_starts_from_unless_told_otherwise() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window(&dir.path().join("dataset"), Tab::Retrain);
+    harness.state_mut().retrain.method = policy::loss::Method::Kto;
+    harness.step();
+    // By default the start checkpoint is the reference, and a new policy has none.
+    harness.get_by_label("the checkpoint it starts from");
+    harness.get_by_label("Start training").click();
+    harness.step();
+    let error = harness.state().retrain.error.clone().unwrap_or_default();
+    assert!(error.contains("starts from"), "{error}");
+    assert!(
+        !harness
+            .state()
+            .retrain
+            .busy_with()
+            .contains(&"training stops after its current step")
+    );
+    // Naming another reference asks for its folder.
+    harness.get_by_label("another:").click();
+    harness.step();
+    harness.get_by_label("Start training").click();
+    harness.step();
+    let error = harness.state().retrain.error.clone().unwrap_or_default();
+    assert!(error.contains("enter its checkpoint folder"), "{error}");
+}
+
+#[test]
 fn closing_the_window_while_training_stops_the_run_and_keeps_its_last_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = dir.path().join("dataset");

@@ -43,6 +43,16 @@ const COUNTS_REFRESH: Duration = Duration::from_secs(2);
 /// Simulator runs per evaluation from the tab.
 const EVAL_RUNS: u64 = 5;
 
+/// Which frozen reference a preference method holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceFrom {
+    /// The checkpoint the run starts from: what came closest to DDPM in the measured comparison
+    /// (KTO after a DDPM run, anchored to it).
+    Start,
+    /// The checkpoint folder typed in [`RetrainTab::reference`].
+    Folder,
+}
+
 /// Where the weights of a new run come from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum StartFrom {
@@ -63,7 +73,9 @@ pub struct RetrainTab {
     /// Number format of training (f32 or bf16).
     pub precision: Precision,
     pub start_from: StartFrom,
-    /// Frozen reference of a preference method (a checkpoint folder).
+    /// Which frozen reference a preference method holds.
+    pub reference_from: ReferenceFrom,
+    /// The frozen reference's checkpoint folder, when it is not the start checkpoint.
     pub reference: String,
     counts: Option<(CountsKey, Instant, Result<DataCounts, String>)>,
     /// The dataset's catalog, kept open between refreshes of the counts.
@@ -90,6 +102,7 @@ impl Default for RetrainTab {
             batch: policy::loss::BATCH_SIZE,
             precision: Precision::F32,
             start_from: StartFrom::Scratch,
+            reference_from: ReferenceFrom::Start,
             reference: String::new(),
             counts: None,
             catalog: None,
@@ -353,10 +366,7 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             }
             if app.retrain.method.is_preference() {
                 ui.label("Reference");
-                ui.add(
-                    egui::TextEdit::singleline(&mut app.retrain.reference)
-                        .hint_text("checkpoint folder of the frozen reference"),
-                );
+                reference_choice(&mut app.retrain, ui);
                 ui.end_row();
             }
             ui.label("Steps");
@@ -475,17 +485,12 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         }
     };
     let tab = &app.retrain;
-    let reference = if tab.method.is_preference() {
-        if tab.reference.trim().is_empty() {
-            app.retrain.error = Some(format!(
-                "{} needs a frozen reference: enter its checkpoint folder.",
-                tab.method.name()
-            ));
+    let reference = match frozen_reference(tab, init.as_deref()) {
+        Ok(reference) => reference,
+        Err(error) => {
+            app.retrain.error = Some(error);
             return;
         }
-        Some(PathBuf::from(tab.reference.trim()))
-    } else {
-        None
     };
     let out = next_run_folder(Path::new(&app.operate.folder), tab.method, &preference);
     let request = TrainRequest {
@@ -615,6 +620,50 @@ fn start_checkpoint(app: &CreaseApp) -> Result<Option<PathBuf>, String> {
             Some(dir) => Ok(Some(dir.to_path_buf())),
             None => Err("Pick a checkpoint in the list below first.".into()),
         },
+    }
+}
+
+/// The frozen reference a preference method holds: the start checkpoint, or a typed folder.
+fn reference_choice(tab: &mut RetrainTab, ui: &mut egui::Ui) {
+    ui.vertical(|ui| {
+        ui.radio_value(
+            &mut tab.reference_from,
+            ReferenceFrom::Start,
+            "the checkpoint it starts from",
+        )
+        .on_hover_text(
+            "Anchored to where it starts: in the measured comparison, KTO started from and \
+             anchored to a DDPM run came closest to DDPM.",
+        );
+        ui.horizontal(|ui| {
+            ui.radio_value(&mut tab.reference_from, ReferenceFrom::Folder, "another:");
+            ui.add_enabled(
+                tab.reference_from == ReferenceFrom::Folder,
+                egui::TextEdit::singleline(&mut tab.reference)
+                    .hint_text("checkpoint folder of the frozen reference"),
+            );
+        });
+    });
+}
+
+/// The frozen reference of a run of `tab`'s method that starts from `init` (none for DDPM),
+/// or what to choose first.
+fn frozen_reference(tab: &RetrainTab, init: Option<&Path>) -> Result<Option<PathBuf>, String> {
+    let method = tab.method.name();
+    if !tab.method.is_preference() {
+        return Ok(None);
+    }
+    match (tab.reference_from, init) {
+        (ReferenceFrom::Start, Some(init)) => Ok(Some(init.to_path_buf())),
+        (ReferenceFrom::Start, None) => Err(format!(
+            "{method} holds the checkpoint it starts from as its frozen reference, and a new \
+             policy has none: start from the deployed policy or a picked checkpoint, or name \
+             another reference."
+        )),
+        (ReferenceFrom::Folder, _) if tab.reference.trim().is_empty() => Err(format!(
+            "{method} needs a frozen reference: enter its checkpoint folder."
+        )),
+        (ReferenceFrom::Folder, _) => Ok(Some(PathBuf::from(tab.reference.trim()))),
     }
 }
 
@@ -868,7 +917,32 @@ fn format_duration(seconds: f64) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::{Job, format_duration};
+    use std::path::{Path, PathBuf};
+
+    use super::{Job, ReferenceFrom, RetrainTab, format_duration, frozen_reference};
+    use policy::loss::Method;
+
+    #[test]
+    fn a_preference_run_holds_its_start_checkpoint_or_the_named_folder_as_reference() {
+        let start = Path::new("/runs/ddpm-pref_1-1/best");
+        let mut tab = RetrainTab {
+            method: Method::Kto,
+            ..RetrainTab::default()
+        };
+        assert_eq!(frozen_reference(&tab, Some(start)), Ok(Some(start.into())));
+        let error = frozen_reference(&tab, None).unwrap_err();
+        assert!(error.contains("starts from"), "{error}");
+        tab.reference_from = ReferenceFrom::Folder;
+        assert!(
+            frozen_reference(&tab, Some(start)).is_err(),
+            "no folder typed yet"
+        );
+        tab.reference = " /runs/reference/best ".into();
+        let named = frozen_reference(&tab, Some(start));
+        assert_eq!(named, Ok(Some(PathBuf::from("/runs/reference/best"))));
+        tab.method = Method::Ddpm;
+        assert_eq!(frozen_reference(&tab, Some(start)), Ok(None));
+    }
 
     #[test]
     fn a_worker_that_panics_finishes_with_its_message() {
