@@ -641,7 +641,8 @@ impl LiveSession {
         }
     }
 
-    /// See [`LiveSession::deployed`]: what "retrain from this loop" starts from.
+    /// The checkpoint the newest rollout on this rig ran, kept after the rollout ends: what
+    /// "retrain from this loop" starts from and what deploying a new result replaces.
     pub fn deployed(&self) -> Option<&str> {
         self.deployed.as_deref()
     }
