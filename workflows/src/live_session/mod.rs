@@ -161,6 +161,8 @@ pub struct LiveSession {
     /// session: reopening swaps the rig inside it, so its safety filter, the one place the e-stop
     /// latches, carries over.
     control: Option<ControlLoop<SessionRig>>,
+    /// An e-stop pressed before the first rig opened: the loop latches it when it is made.
+    estop_before_open: Option<String>,
     /// Whether the loop's rig is open; a failed reopen leaves it closed and unticked.
     rig_open: bool,
     /// Garment assets the simulated rig loads (`None`: the built-in ones).
@@ -203,6 +205,7 @@ impl LiveSession {
     pub fn closed(assets: Option<&Path>) -> LiveSession {
         LiveSession {
             control: None,
+            estop_before_open: None,
             rig_open: false,
             assets: assets.map(Path::to_path_buf),
             estop_line: Arc::new(Mutex::new(None)),
@@ -256,16 +259,18 @@ impl LiveSession {
     /// Latches the e-stop and ends the runs that drive by themselves (the scripted expert, a
     /// rollout), so that after the clear the rig holds until someone chooses who drives.
     pub fn engage_estop(&mut self, reason: String) {
-        if let Some(control) = &mut self.control {
-            control.engage_estop(reason);
+        match &mut self.control {
+            Some(control) => control.engage_estop(reason),
+            None => self.estop_before_open = Some(reason),
         }
         self.end_autonomous_runs();
     }
 
     /// Releases the e-stop latch (what a person presses, never a side effect of anything else).
     pub fn clear_estop(&mut self) {
-        if let Some(control) = &mut self.control {
-            control.clear_estop();
+        match &mut self.control {
+            Some(control) => control.clear_estop(),
+            None => self.estop_before_open = None,
         }
     }
 
@@ -338,8 +343,11 @@ impl LiveSession {
                         let sink = EpisodeSink::new(self.recording.writer())
                             .with_headset(self.headset_tap.clone());
                         let config = loop_config(rig.description().control_rate_hz);
-                        self.control =
-                            Some(ControlLoop::new(rig, config).with_sink(Box::new(sink)));
+                        let mut control = ControlLoop::new(rig, config).with_sink(Box::new(sink));
+                        if let Some(reason) = self.estop_before_open.take() {
+                            control.engage_estop(reason);
+                        }
+                        self.control = Some(control);
                     }
                 }
                 self.rig_open = true;
@@ -574,7 +582,10 @@ impl LiveSession {
 
     /// Why the e-stop is latched, if it is.
     pub fn estop_reason(&self) -> Option<&str> {
-        self.control.as_ref().and_then(|c| c.estop_reason())
+        match &self.control {
+            Some(control) => control.estop_reason(),
+            None => self.estop_before_open.as_deref(),
+        }
     }
 
     /// What the newest tick did.

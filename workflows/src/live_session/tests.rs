@@ -169,3 +169,28 @@ fn a_panic_in_a_session_e_stops_the_rig_and_keeps_the_recording() {
     let episode = session.last_episode().expect("the recording was finished");
     assert!(episode.kept && episode.path.exists());
 }
+
+#[test]
+fn an_estop_pressed_before_any_rig_opened_latches_the_rig_that_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut session = LiveSession::closed(None);
+    session.engage_estop("pressed while connecting".into());
+    // A rig that fails to open leaves the stop latched for the next.
+    session.reopen(&RigChoice::Hardware {
+        config: dir.path().join("no-such-rig.toml"),
+        task: rig::task::TaskKey::new("trousers", "pref_1"),
+    });
+    assert!(session.rig().is_none());
+    session.reopen(&RigChoice::default());
+    assert!(session.rig().is_some());
+    assert_eq!(session.estop_reason(), Some("pressed while connecting"));
+    session.set_mode(ControlMode::ScriptedExpert);
+    let before = session.tick().map(|_| session.last_tick().unwrap().command);
+    for _ in 0..20 {
+        session.tick();
+    }
+    let after = session.last_tick().map(|t| t.command);
+    assert_eq!(before, after, "a command changed while e-stopped");
+    session.clear_estop();
+    assert_eq!(session.estop_reason(), None);
+}
