@@ -90,8 +90,9 @@ fn next_tick(ticks: &Receiver<u64>, seen: u64) -> u64 {
 fn headset_input_ticks_a_wall_clock_rig_before_its_schedule() {
     const ROUNDS: u32 = 5;
     let dir = tempfile::tempdir().unwrap();
-    // One tick every 2 s on schedule: five rounds on schedule alone would take 10 s.
-    let session = LiveSession::open(&memory_arms(dir.path(), 0.5), None).unwrap();
+    // One tick every 5 s on schedule: five rounds on schedule alone would take 25 s, and the
+    // early wake takes milliseconds a round, so a loaded machine has seconds to spare.
+    let session = LiveSession::open(&memory_arms(dir.path(), 0.2), None).unwrap();
     let link = headset();
     let slot = link.state.clone();
     let (mailbox, ticks, thread) = spawn(session, None);
@@ -106,7 +107,7 @@ fn headset_input_ticks_a_wall_clock_rig_before_its_schedule() {
     drop(mailbox);
     thread.join().unwrap();
     assert!(
-        took < Duration::from_secs(5),
+        took < Duration::from_secs(12),
         "{ROUNDS} headset updates took {took:?} to tick: the loop waited for its schedule"
     );
 }
