@@ -39,6 +39,8 @@ pub struct OperateTab {
     pub error: Option<String>,
     /// The checkpoints as last read from the dataset's catalog.
     index: Option<CheckpointIndex>,
+    /// The dataset's catalog, kept open between refreshes of the list.
+    catalog: Option<(PathBuf, Catalog)>,
 }
 
 /// What the dataset's catalog listed under the folder, and when it was read.
@@ -63,7 +65,7 @@ impl OperateTab {
                 || index.read_at.elapsed() >= INDEX_REFRESH
         });
         if stale {
-            let rows = list_checkpoints(dataset, Path::new(&self.folder));
+            let rows = self.list_checkpoints(dataset);
             self.index = Some(CheckpointIndex {
                 dataset: dataset.to_path_buf(),
                 folder: self.folder.clone(),
@@ -74,20 +76,24 @@ impl OperateTab {
         self.index.as_ref().expect("just filled").rows.clone()
     }
 
+    /// The checkpoints `dataset`'s catalog lists under the folder; none while it has no
+    /// catalog. The catalog is opened once per dataset.
+    fn list_checkpoints(&mut self, dataset: &Path) -> anyhow::Result<Vec<CheckpointRow>> {
+        if self.catalog.as_ref().is_none_or(|(dir, _)| dir != dataset) {
+            let file = dataset.join(recorder::dataset::CATALOG_FILE);
+            if !file.is_file() {
+                return Ok(Vec::new());
+            }
+            self.catalog = Some((dataset.to_path_buf(), Catalog::open(&file)?));
+        }
+        let (_, catalog) = self.catalog.as_ref().expect("opened above");
+        workflows::checkpoints::listed_under(catalog, Path::new(&self.folder))
+    }
+
     /// Forgets the cached index, so the next frame shows a change at once.
     pub(super) fn refresh(&mut self) {
         self.index = None;
     }
-}
-
-/// The checkpoints `dataset`'s catalog lists under `folder`; none while it has no catalog.
-fn list_checkpoints(dataset: &Path, folder: &Path) -> anyhow::Result<Vec<CheckpointRow>> {
-    let file = dataset.join(recorder::dataset::CATALOG_FILE);
-    if !file.is_file() {
-        return Ok(Vec::new());
-    }
-    let catalog = Catalog::open(&file)?;
-    workflows::checkpoints::listed_under(&catalog, folder)
 }
 
 /// The checkpoint folder of a dataset: `DATASET/checkpoints`.
