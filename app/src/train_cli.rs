@@ -213,6 +213,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     let summary = train_dataset(&args.request(), None, &mut observer)?;
     observer.bar.finish();
+    let selected_by = match args.method.is_preference() {
+        true => "held-out reward margin",
+        false => "held-out action error",
+    };
     eprintln!(
         "trained {} steps in {:.0} s; best {} ({}), last {}",
         summary.steps,
@@ -220,7 +224,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         summary.best.display(),
         summary
             .best_metric
-            .map_or("no validation data".into(), |m| format!("{m:.4}")),
+            .map_or("no validation data".into(), |m| {
+                format!("{selected_by} {m:.4}")
+            }),
         summary.last.display()
     );
     Ok(())

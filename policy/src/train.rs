@@ -1,6 +1,7 @@
 //! The training loop shared by every method: batches, learning-rate schedule, held-out
-//! validation, checkpoint selection (validation loss for DDPM, the win-lose implicit reward
-//! margin for preference methods) and `last`/`best` checkpoints that `--resume` continues from.
+//! validation, checkpoint selection (for DDPM the held-out action error of sampled chunks, for
+//! preference methods the win-lose implicit reward margin) and `last`/`best` checkpoints that
+//! `--resume` continues from.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -91,6 +92,7 @@ pub struct TrainSummary {
     pub stopped: bool,
     pub last: PathBuf,
     pub best: PathBuf,
+    /// `best`'s selection metric: DDPM's held-out action error, or the reward margin.
     pub best_metric: Option<f64>,
     pub final_loss: f64,
     /// A preference run none of whose checkpoints sampled the held-out winners as well as the
@@ -166,7 +168,7 @@ pub fn train(
                     record.starting_action_mse = Some(start.action_mse);
                     start.write_into(&mut record, method);
                     checkpoint::save(&best, &trainer.policy, &record, None)?;
-                    best_metric = Some(start.metric);
+                    best_metric = Some(start.selection(method));
                     Some(start.action_mse)
                 }
             }
@@ -220,6 +222,7 @@ pub fn train(
                 None => None,
             };
             let metric = held_out.as_ref().map(|h| h.metric);
+            let selected = held_out.as_ref().map(|h| h.selection(method));
             latest_validation = metric.or(latest_validation);
             latest_action_mse = held_out
                 .as_ref()
@@ -247,14 +250,14 @@ pub fn train(
                 .zip(latest_action_mse)
                 .is_none_or(|(start, now)| now <= start);
             let improved = guarded
-                && match (metric, best_metric) {
+                && match (selected, best_metric) {
                     (Some(m), Some(b)) => is_better(method, m, b),
                     (Some(_), None) => true,
                     (None, _) => true,
                 };
             if improved {
                 checkpoint::save(&best, &trainer.policy, &record, None)?;
-                best_metric = metric;
+                best_metric = selected;
             }
         }
         let elapsed = started.elapsed().as_secs_f64();
@@ -294,7 +297,7 @@ fn sets(data: &TrainData) -> Vec<&EpisodeSet> {
     }
 }
 
-/// Lower validation loss is better for DDPM; a larger reward margin for preference methods.
+/// A lower action error is better for DDPM; a larger reward margin for preference methods.
 fn is_better(method: Method, candidate: f64, best: f64) -> bool {
     if method.is_preference() {
         candidate > best
@@ -306,7 +309,7 @@ fn is_better(method: Method, candidate: f64, best: f64) -> bool {
 fn read_best_metric(best: &Path, method: Method) -> Option<f64> {
     let info = checkpoint::read_info(best).ok()?;
     match method {
-        Method::Ddpm => info.training.validation_loss,
+        Method::Ddpm => info.training.validation_action_mse,
         _ => info.training.validation_reward_margin,
     }
 }
@@ -349,7 +352,7 @@ fn validation_batch(
 
 /// What one held-out evaluation measured, with the EMA weights.
 struct HeldOut {
-    /// The selection metric: validation loss (DDPM) or win-lose reward margin.
+    /// Validation loss (DDPM) or win-lose reward margin.
     metric: f64,
     /// Action error of DDIM chunks against the demonstrations (the winners).
     action_mse: f64,
@@ -357,6 +360,17 @@ struct HeldOut {
 }
 
 impl HeldOut {
+    /// What checkpoint selection compares. DDPM: the action error of sampled chunks, since its
+    /// held-out loss kept early checkpoints that folded worse than later ones of lower action
+    /// error (docs/experiments.md, the sleeves screen). Preference methods: the reward margin,
+    /// the paper's rule, under the guard on the winners' action error.
+    fn selection(&self, method: Method) -> f64 {
+        match method {
+            Method::Ddpm => self.action_mse,
+            _ => self.metric,
+        }
+    }
+
     /// Fills a checkpoint record's held-out fields.
     fn write_into(&self, record: &mut TrainingRecord, method: Method) {
         record.validation_action_mse = Some(self.action_mse);
@@ -550,6 +564,35 @@ mod tests {
         assert!(!dir.path().join(kept_step(10)).exists());
     }
 
+    /// The column of `metrics.jsonl` at every held-out evaluation of a run in `dir`.
+    fn logged(dir: &Path, column: &str) -> Vec<f64> {
+        let metrics = std::fs::read_to_string(dir.join(METRICS)).unwrap();
+        (metrics.lines())
+            .map(|line| serde_json::from_str::<serde_json::Value>(line).unwrap()[column].clone())
+            .map(|value| value.as_f64().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn ddpm_selects_the_checkpoint_of_the_lowest_held_out_action_error() {
+        let (mut trainer, data) = ddpm_run(3, 1);
+        let dir = tempfile::tempdir().unwrap();
+        let summary = train(
+            &mut trainer,
+            &data,
+            &options(dir.path(), 20),
+            record(Method::Ddpm),
+            &mut |_| {},
+        )
+        .unwrap();
+        let best = checkpoint::read_info(&summary.best).unwrap().training;
+        let errors = logged(dir.path(), "validation_action_mse");
+        let lowest = errors.iter().copied().fold(f64::INFINITY, f64::min);
+        assert_eq!(errors.len(), 4, "a validation every 5 of 20 steps");
+        assert_eq!(best.validation_action_mse, Some(lowest), "{errors:?}");
+        assert_eq!(summary.best_metric, Some(lowest));
+    }
+
     #[test]
     fn ddpm_training_writes_last_and_best_and_resumes_to_the_target_step() {
         let (mut trainer, data) = ddpm_run(3, 1);
@@ -674,12 +717,10 @@ mod tests {
             .expect("measured at the start");
         // `best` has the highest margin of the validations that the guard let through (those
         // that sample the held-out winners no worse than the start).
-        let metrics = std::fs::read_to_string(dir.path().join(METRICS)).unwrap();
-        let guarded_margins = metrics.lines().filter_map(|line| {
-            let row: serde_json::Value = serde_json::from_str(line).unwrap();
-            let action_mse = row["validation_action_mse"].as_f64().unwrap();
-            (action_mse <= start).then(|| row["validation_reward_margin"].as_f64().unwrap())
-        });
+        let action_errors = logged(dir.path(), "validation_action_mse");
+        let margins = logged(dir.path(), "validation_reward_margin");
+        let guarded_margins = (action_errors.iter().zip(margins))
+            .filter_map(|(&action_mse, margin)| (action_mse <= start).then_some(margin));
         for margin in guarded_margins {
             assert!(
                 stored >= margin,

@@ -64,10 +64,11 @@ pub struct VariantPlan {
     /// DPO and RPO: pair each winner with the loser nearest in state; default: random pairs.
     #[serde(default)]
     pub nearest_pairs: bool,
-    /// Preference methods: start from, and hold as the frozen reference, the DDPM run of this
-    /// earlier variant at the same winners and seed, instead of the reference policy. DPO's
-    /// authors do this when the reference did not produce the data ("Preferred-FT"): here the
-    /// reference folds another preference, and a loss anchored to it cannot move far from it.
+    /// Start from, and for preference methods hold as the frozen reference, the DDPM run of
+    /// this earlier variant at the same winners and seed, instead of the reference policy.
+    /// DPO's authors do this when the reference did not produce the data ("Preferred-FT"):
+    /// here the reference folds another preference, and a loss anchored to it cannot move far
+    /// from it. DDPM after it is the control: as many more steps on the winners alone.
     pub after: Option<String>,
     /// Also score the weights every this many steps in the simulator (a score-against-steps
     /// curve beside the held-out margin); default: only the selected checkpoint.
@@ -443,8 +444,8 @@ impl VariantPlan {
     }
 }
 
-/// Checks that `variant` can start from `earlier`'s DDPM runs: a preference method at winners
-/// counts and seeds that `earlier` trained DDPM at.
+/// Checks that `variant` can start from `earlier`'s DDPM runs: at winners counts and seeds that
+/// `earlier` trained DDPM at.
 fn check_after(variant: &Variant, earlier: Option<&Variant>) -> Result<()> {
     let at = format!("variants.{}.after", variant.name);
     let after = variant.after.as_deref().unwrap_or_default();
@@ -453,9 +454,6 @@ fn check_after(variant: &Variant, earlier: Option<&Variant>) -> Result<()> {
     };
     if !earlier.methods.contains(&Method::Ddpm) {
         bail!("{at}: {after} trains no ddpm run to start from");
-    }
-    if variant.methods.contains(&Method::Ddpm) {
-        bail!("{at}: starts preference methods from a DDPM run; ddpm would only go on with it");
     }
     let covered = |w: &Option<usize>| earlier.winners.contains(w);
     if !variant.winners.iter().all(covered)
@@ -634,10 +632,36 @@ mod tests {
             include_str!("../../../assets/experiments/trousers-pref_1-diagnosis.toml"),
             include_str!("../../../assets/experiments/trousers-pref_1-screen.toml"),
             include_str!("../../../assets/experiments/tshirt-pref_1-screen.toml"),
+            include_str!("../../../assets/experiments/sleeves-pref_1-screen.toml"),
+            include_str!("../../../assets/experiments/trousers-pref_1-seeds.toml"),
         ] {
             let checked = plan(text).unwrap();
             assert_eq!(checked.targets[0].winners, "pref_1");
         }
+    }
+
+    #[test]
+    fn ddpm_and_preference_methods_can_go_on_from_an_earlier_ddpm_variant() {
+        let checked = plan(
+            r#"garment = "trousers"
+               preferences = ["pref_1"]
+               scale = "cpu"
+               [[variants]]
+               name = "base"
+               methods = ["ddpm"]
+               winners = [20]
+               seeds = [0, 1]
+               [[variants]]
+               name = "after-base"
+               methods = ["ddpm", "kto"]
+               after = "base"
+               winners = [20]
+               seeds = [1]"#,
+        )
+        .unwrap();
+        let after = &checked.variants[1];
+        assert_eq!(after.methods, [Method::Ddpm, Method::Kto]);
+        assert_eq!(after.after.as_deref(), Some("base"));
     }
 
     #[test]
@@ -730,10 +754,6 @@ mod tests {
         assert!(
             after("methods = [\"kto\"]\nwinners = [40]\nafter = \"base\"")
                 .contains("base trains other winners counts or seeds")
-        );
-        assert!(
-            after("methods = [\"ddpm\"]\nwinners = [20]\nafter = \"base\"")
-                .contains("ddpm would only")
         );
         assert!(
             variant("name = \"x\"\nmethods = [\"kto\"]\nscore_every = 5000")
