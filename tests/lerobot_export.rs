@@ -1,6 +1,7 @@
-//! `crease dataset export --format lerobot` end to end on recorded simulator episodes, and the
-//! export loaded with LeRobot's own `LeRobotDataset` (in its own environment, `.venv-lerobot`,
-//! which `scripts/check-lerobot-export` creates and runs the ignored test with).
+//! `crease dataset export --format lerobot` end to end on recorded simulator episodes, the
+//! export imported back with `crease dataset import`, and the export loaded with LeRobot's own
+//! `LeRobotDataset` (in its own environment, `.venv-lerobot`, which
+//! `scripts/check-lerobot-export` creates and runs the ignored test with).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -129,6 +130,84 @@ fn recorded_episodes_export_with_their_labels_tasks_and_videos() {
         "32",
     ]);
     assert!(String::from_utf8_lossy(&output.stderr).contains("WxH"));
+}
+
+#[test]
+fn an_export_imports_back_as_the_same_labelled_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (dataset, ids) = labelled_dataset(dir.path());
+    let out = dir.path().join("lerobot");
+    let (data, lerobot) = (dataset.to_str().unwrap(), out.to_str().unwrap());
+    ok(&[
+        "dataset", "export", data, "--out", lerobot, "--pref", "pref_1",
+    ]);
+    let imported = dir.path().join("imported");
+    let into = imported.to_str().unwrap();
+    let printed = ok(&["dataset", "import", lerobot, "--dataset", into]);
+    assert!(printed.contains("imported 2 episodes"), "{printed}");
+    assert!(printed.contains("and 2 labels"), "{printed}");
+    let listed = |dir: &str| -> Value {
+        serde_json::from_str(&ok(&["dataset", "ls", dir, "--json"])).unwrap()
+    };
+    let (before, after) = (listed(data), listed(into));
+    for key in ["id", "task", "source", "operator", "seed"] {
+        let column = |v: &Value| {
+            (v.as_array().unwrap().iter())
+                .map(|e| e[key].clone())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(column(&before), column(&after), "{key}");
+    }
+    let again = ok(&["dataset", "import", lerobot, "--dataset", into]);
+    assert!(again.contains("imported 0 episodes"), "{again}");
+    assert!(
+        again.contains(&format!(
+            "skipped 2 episodes already in the dataset: {}",
+            ids.join(", ")
+        )),
+        "{again}"
+    );
+
+    // The imported episodes train as recorded ones do.
+    let checkpoint = dir.path().join("run");
+    let trained = crease(&[
+        "train",
+        "--dataset",
+        into,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--garment",
+        "trousers",
+        "--preset",
+        "lite-lowdim",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        checkpoint.to_str().unwrap(),
+    ]);
+    assert!(
+        trained.status.success(),
+        "{}",
+        String::from_utf8_lossy(&trained.stderr)
+    );
+    assert!(checkpoint.join("last/config.json").is_file());
+
+    let refused = crease(&[
+        "dataset",
+        "import",
+        dir.path().to_str().unwrap(),
+        "--dataset",
+        into,
+    ]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(stderr.contains("meta/info.json"), "{stderr}");
 }
 
 /// What crease's own reader gives for each episode at 10 Hz: states, actions and, for the

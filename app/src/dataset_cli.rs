@@ -69,6 +69,10 @@ pub enum DatasetCommand {
     /// Export episodes for other trainers: LeRobotDataset v3 (parquet tables, one H.264 MP4
     /// per camera and file), which LeRobot's `LeRobotDataset(repo_id, root=OUT)` loads.
     Export(ExportArgs),
+    /// Import a LeRobotDataset v3 folder: one episode per LeRobot episode (frames decoded from
+    /// its H.264 videos), with the labels of a crease export. Episodes already in the dataset
+    /// are skipped, so an interrupted import run again finishes the rest.
+    Import(ImportArgs),
     /// Check every episode file; salvage unfinished ones and report what was kept.
     Recover {
         /// Dataset directory.
@@ -112,7 +116,7 @@ pub struct ExportArgs {
     dir: PathBuf,
     /// The format to write.
     #[arg(long, value_enum, default_value = "lerobot")]
-    format: ExportFormat,
+    format: DatasetFormat,
     /// The folder to create (it must not exist; it appears only once the export is complete).
     #[arg(long)]
     out: PathBuf,
@@ -134,9 +138,28 @@ pub struct ExportArgs {
     image_size: Option<export::ImageSize>,
 }
 
-/// Formats `crease dataset export` writes.
+#[derive(Args)]
+pub struct ImportArgs {
+    /// The LeRobot dataset folder (the one holding meta/info.json).
+    source: PathBuf,
+    /// The format to read.
+    #[arg(long, value_enum, default_value = "lerobot")]
+    format: DatasetFormat,
+    /// The crease dataset to import into; created when missing.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// A TOML file naming which LeRobot features are the cameras, state, action, landmarks and
+    /// intervention flag (README, "Importing LeRobot datasets"). Default: crease's names.
+    #[arg(long)]
+    mapping: Option<PathBuf>,
+    /// GARMENT/PREFERENCE of the episodes, for a dataset that crease did not export.
+    #[arg(long)]
+    task: Option<rig::task::TaskKey>,
+}
+
+/// Formats `crease dataset export` writes and `crease dataset import` reads.
 #[derive(Clone, Copy, clap::ValueEnum)]
-pub enum ExportFormat {
+pub enum DatasetFormat {
     /// LeRobotDataset v3.0.
     Lerobot,
 }
@@ -155,12 +178,13 @@ pub fn run(command: DatasetCommand) -> Result<()> {
         DatasetCommand::Label(args) => label(args),
         DatasetCommand::Checkpoints { dir, json } => checkpoints(dir, json),
         DatasetCommand::Export(args) => export(args),
+        DatasetCommand::Import(args) => import(args),
         DatasetCommand::Recover { dir, json } => recover(dir, json),
     }
 }
 
 fn export(args: ExportArgs) -> Result<()> {
-    let ExportFormat::Lerobot = args.format;
+    let DatasetFormat::Lerobot = args.format;
     let request = export::ExportRequest {
         dataset: args.dir,
         out: args.out,
@@ -194,6 +218,44 @@ fn export(args: ExportArgs) -> Result<()> {
     );
     for task in &summary.tasks {
         println!("task: {task}");
+    }
+    Ok(())
+}
+
+fn import(args: ImportArgs) -> Result<()> {
+    let DatasetFormat::Lerobot = args.format;
+    let request = import::ImportRequest {
+        source: args.source,
+        dataset: args.dataset,
+        mapping: args.mapping,
+        task: args.task,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "importing {bar:30} {pos}/{len} episodes [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("a valid template"),
+    );
+    let summary = import::import_lerobot(&request, &mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "imported {} episodes ({} frames, cameras {}) and {} labels into {}",
+        summary.imported.len(),
+        summary.frames,
+        summary.cameras.join(", "),
+        summary.labels,
+        request.dataset.display()
+    );
+    if !summary.skipped.is_empty() {
+        println!(
+            "skipped {} episodes already in the dataset: {}",
+            summary.skipped.len(),
+            summary.skipped.join(", ")
+        );
     }
     Ok(())
 }

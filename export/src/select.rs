@@ -31,6 +31,8 @@ pub enum LabelFilter {
 #[derive(Debug, Clone)]
 pub struct ChosenEpisode {
     pub row: EpisodeRow,
+    /// The exported preference: the one its label is for.
+    pub preference: Option<String>,
     /// Its label for the exported preference.
     pub label: Option<LabelOutcome>,
     /// A loss's lose-from mark, nanoseconds from the episode's start.
@@ -88,6 +90,7 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
                 let task = row.task.to_string();
                 chosen.push(ChosenEpisode {
                     row,
+                    preference: None,
                     label: None,
                     lose_from_ns: None,
                     task,
@@ -110,6 +113,7 @@ pub fn choose(dataset: &Dataset, selection: &Selection) -> Result<Vec<ChosenEpis
         if selection.label.keeps(label) {
             chosen.push(ChosenEpisode {
                 task: preference.description.clone(),
+                preference: Some(pref.clone()),
                 row,
                 label,
                 lose_from_ns: labelled.and_then(|(_, from)| from),

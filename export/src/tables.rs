@@ -57,11 +57,14 @@ struct DataFile {
 
 /// What the episodes table records of one episode.
 struct EpisodeEntry {
-    id: String,
+    /// The catalog's row, whose metadata the `crease/` columns carry for an import.
+    row: recorder::EpisodeRow,
     task_index: usize,
     length: usize,
     first_index: usize,
+    preference: Option<String>,
     label: Option<LabelOutcome>,
+    lose_from_ns: Option<u64>,
     data: FileIndex,
     videos: Vec<VideoSpan>,
 }
@@ -134,11 +137,13 @@ impl LeRobotWriter {
             videos.push(self.videos[camera].append(images)?);
         }
         self.episodes.push(EpisodeEntry {
-            id: episode.row.id.clone(),
+            row: episode.row.clone(),
             task_index,
             length: frames.len(),
             first_index: self.frames,
+            preference: episode.preference.clone(),
             label: episode.label,
+            lose_from_ns: episode.lose_from_ns,
             data: self.data_index,
             videos,
         });
@@ -295,14 +300,50 @@ impl LeRobotWriter {
         }
         columns.push(("meta/episodes/chunk_index".into(), ints(&|_| 0)));
         columns.push(("meta/episodes/file_index".into(), ints(&|_| 0)));
-        let ids = StringArray::from_iter_values(self.episodes.iter().map(|e| e.id.as_str()));
-        columns.push(("crease/episode_id".into(), Arc::new(ids)));
-        let labels = (self.episodes.iter()).map(|e| e.label.map(|l| l.name()));
-        columns.push((
-            "crease/label".into(),
-            Arc::new(StringArray::from_iter(labels)),
-        ));
+        columns.extend(self.crease_columns());
         write_table(path, columns, HashMap::new())
+    }
+
+    /// What `crease dataset import` needs to give back the same episodes and labels.
+    fn crease_columns(&self) -> Vec<(String, ArrayRef)> {
+        let texts = |f: &dyn Fn(&EpisodeEntry) -> Option<String>| -> ArrayRef {
+            Arc::new(StringArray::from_iter(self.episodes.iter().map(f)))
+        };
+        let numbers = |f: &dyn Fn(&EpisodeEntry) -> Option<i64>| -> ArrayRef {
+            Arc::new(Int64Array::from_iter(self.episodes.iter().map(f)))
+        };
+        vec![
+            (
+                "crease/episode_id".into(),
+                texts(&|e| Some(e.row.id.clone())),
+            ),
+            (
+                "crease/task".into(),
+                texts(&|e| Some(e.row.task.to_string())),
+            ),
+            (
+                "crease/source".into(),
+                texts(&|e| Some(e.row.source.name().into())),
+            ),
+            (
+                "crease/operator".into(),
+                texts(&|e| Some(e.row.operator.clone())),
+            ),
+            (
+                "crease/started_at".into(),
+                texts(&|e| Some(recorder::rfc3339(e.row.started_at))),
+            ),
+            ("crease/seed".into(), numbers(&|e| e.row.seed)),
+            ("crease/preference".into(), texts(&|e| e.preference.clone())),
+            (
+                "crease/label".into(),
+                texts(&|e| e.label.map(|l| l.name().into())),
+            ),
+            (
+                "crease/lose_from_ns".into(),
+                numbers(&|e| e.lose_from_ns.map(|ns| ns as i64)),
+            ),
+        ]
     }
 
     fn write_tasks(&self, path: &Path) -> Result<()> {

@@ -1,0 +1,367 @@
+//! One LeRobot episode as a crease episode: its metadata (from the `crease/` columns, else the
+//! request's task), its frames written through crease's recorder, and its label in the catalog.
+
+use std::path::Path;
+use std::time::SystemTime;
+
+use recorder::{
+    ControlSource, Dataset, EpisodeId, EpisodeMeta, EpisodeSource, LabelOutcome, Preference,
+    RgbImage, WriterOptions,
+};
+use rig::task::TaskKey;
+use rig::{
+    ArmDescription, ArmSide, CameraDescription, CameraFrame, CameraMount, MotionLimits, PerArm,
+    RigCommand, RigDescription, RigState, TakeoverEnd, TakeoverStart, WorkspaceBox,
+};
+
+use crate::info::DatasetInfo;
+use crate::mapping::Layout;
+use crate::tables::{EpisodeEntry, EpisodeRows};
+use crate::{Result, invalid};
+
+/// Who the catalog says labelled and recorded what an import brought in.
+const IMPORTER: &str = "lerobot-import";
+
+/// What is known of a source episode before its frames are read.
+#[derive(Debug, Clone)]
+pub struct SourceEpisode {
+    pub index: i64,
+    /// Its crease id, when a crease export carried one.
+    pub id: Option<String>,
+    pub task: TaskKey,
+    /// The LeRobot task string: the description of the label's preference in a crease export.
+    pub description: Option<String>,
+    pub source: Option<EpisodeSource>,
+    pub operator: Option<String>,
+    pub started_at: Option<SystemTime>,
+    pub seed: Option<u64>,
+    pub label: Option<SourceLabel>,
+}
+
+/// A label a crease export carried.
+#[derive(Debug, Clone)]
+pub struct SourceLabel {
+    pub preference: String,
+    pub outcome: LabelOutcome,
+    pub lose_from_ns: Option<u64>,
+}
+
+/// What writing an episode did.
+pub struct Written {
+    pub id: String,
+    pub labels: usize,
+}
+
+impl SourceEpisode {
+    /// The episode's metadata; `task` stands in where the dataset names none of crease's.
+    pub fn of(entry: &EpisodeEntry, task: Option<&TaskKey>, root: &Path) -> Result<SourceEpisode> {
+        let at = |detail: String| invalid(&root.join("meta").join("episodes"), detail);
+        let crease = &entry.crease;
+        let task = match (&crease.task, task) {
+            (Some(text), _) => text.parse::<TaskKey>().map_err(|_| {
+                at(format!(
+                    "episode {}: crease/task {text:?} is not GARMENT/PREFERENCE",
+                    entry.index
+                ))
+            })?,
+            (None, Some(task)) => task.clone(),
+            (None, None) => {
+                return Err(at(format!(
+                    "episode {} names no crease task (the dataset is not a crease export): \
+                     give the task of its episodes with --task GARMENT/PREFERENCE",
+                    entry.index
+                )));
+            }
+        };
+        let source = (crease.source.as_deref())
+            .map(|name| EpisodeSource::parse(name).map_err(|e| at(e.to_string())))
+            .transpose()?;
+        let started_at = (crease.started_at.as_deref())
+            .map(|text| {
+                humantime::parse_rfc3339(text).map_err(|e| {
+                    at(format!(
+                        "episode {}: crease/started_at {text:?}: {e}",
+                        entry.index
+                    ))
+                })
+            })
+            .transpose()?;
+        let outcome = match crease.label.as_deref() {
+            None => None,
+            Some("win") => Some(LabelOutcome::Win),
+            Some("lose") => Some(LabelOutcome::Lose),
+            Some(other) => {
+                return Err(at(format!(
+                    "episode {}: crease/label {other:?} is neither win nor lose",
+                    entry.index
+                )));
+            }
+        };
+        let label = outcome.map(|outcome| SourceLabel {
+            preference: (crease.preference.clone()).unwrap_or_else(|| task.preference.clone()),
+            outcome,
+            lose_from_ns: crease.lose_from_ns.map(|ns| ns.max(0) as u64),
+        });
+        Ok(SourceEpisode {
+            index: entry.index,
+            id: crease.id.clone(),
+            task,
+            description: entry.task.clone(),
+            source,
+            operator: crease.operator.clone(),
+            started_at,
+            seed: crease.seed.map(|s| s as u64),
+            label,
+        })
+    }
+}
+
+/// Records the episode into `dataset` (frame k at k / fps) and labels it.
+pub fn write(
+    dataset: &mut Dataset,
+    episode: &SourceEpisode,
+    layout: &Layout,
+    rows: &EpisodeRows,
+    images: Vec<Vec<RgbImage>>,
+    info: &DatasetInfo,
+) -> Result<Written> {
+    let meta = meta(episode, layout, rows, info);
+    let is_rollout = meta.source == EpisodeSource::Rollout;
+    let options = WriterOptions {
+        block_when_full: true,
+        ..WriterOptions::default()
+    };
+    let mut writer = dataset.begin_episode(meta, options)?;
+    let period_ns = 1_000_000_000 / info.fps as u64;
+    let mut taken_over = false;
+    for k in 0..rows.len() {
+        let t = k as u64 * period_ns;
+        writer.record_state(&state(t, &rows.states[k]))?;
+        writer.record_command(t, &RigCommand::from_vector(&rows.actions[k]))?;
+        let person = rows.intervention.as_ref().is_none_or(|flags| flags[k]);
+        if is_rollout {
+            match (taken_over, person) {
+                (false, true) => {
+                    writer
+                        .begin_takeover(t, &TakeoverStart::Described(IMPORTED_TAKEOVER.into()))?;
+                }
+                (true, false) => {
+                    writer.end_takeover(t, &TakeoverEnd::Described(HANDED_BACK.into()))?
+                }
+                _ => {}
+            }
+            taken_over = person;
+            let control = if person {
+                ControlSource::Operator
+            } else {
+                ControlSource::Policy
+            };
+            writer.record_control(t, control)?;
+        }
+        for (camera, frames) in layout.cameras.iter().zip(&images) {
+            let image = &frames[k];
+            let frame = CameraFrame::rgb(
+                &camera.name,
+                t,
+                image.width,
+                image.height,
+                image.data.clone(),
+            );
+            writer.record_frame(&frame)?;
+        }
+        if let (Some(all), Some(environment)) = (&rows.landmarks, &layout.environment) {
+            let named: Vec<(String, [f64; 3])> = (environment.landmarks.iter().cloned())
+                .zip(all[k].iter().copied())
+                .collect();
+            writer.record_landmarks(t, &named)?;
+        }
+    }
+    if taken_over {
+        writer.end_takeover(rows.len() as u64 * period_ns, &TakeoverEnd::EpisodeEnded)?;
+    }
+    let id = dataset.finish_episode(writer)?.id.0;
+    let labels = label(dataset, episode, &id)?;
+    Ok(Written { id, labels })
+}
+
+/// How an imported takeover's start and end read in the episode and the catalog.
+const IMPORTED_TAKEOVER: &str = "intervention in the imported LeRobot dataset";
+const HANDED_BACK: &str = "intervention ended in the imported LeRobot dataset";
+
+fn meta(
+    episode: &SourceEpisode,
+    layout: &Layout,
+    rows: &EpisodeRows,
+    info: &DatasetInfo,
+) -> EpisodeMeta {
+    // Without a recorded source: a person throughout is a demonstration.
+    let source = episode.source.unwrap_or_else(|| {
+        match rows
+            .intervention
+            .as_ref()
+            .is_none_or(|flags| flags.iter().all(|&f| f))
+        {
+            true => EpisodeSource::Demonstration,
+            false => EpisodeSource::Rollout,
+        }
+    });
+    let operator = episode.operator.clone().unwrap_or_else(|| IMPORTER.into());
+    let mut meta = EpisodeMeta::new(
+        episode.task.clone(),
+        operator,
+        source,
+        rig(layout, rows, info),
+    );
+    if let Some(started_at) = episode.started_at {
+        meta.started_at = started_at;
+    }
+    if let Some(id) = &episode.id {
+        meta.id = EpisodeId(id.clone());
+    }
+    meta.preference = Some(episode.task.preference.clone());
+    meta.seed = episode.seed;
+    meta.calibration = serde_json::json!({
+        "imported_from": {"format": "lerobot", "episode_index": episode.index,
+                          "robot_type": info.robot_type},
+    });
+    meta
+}
+
+/// The rig as far as the data shows it: its cameras, and arms whose workspace and limits are
+/// the range and the fastest motion the recording covers (LeRobot records neither).
+fn rig(layout: &Layout, rows: &EpisodeRows, info: &DatasetInfo) -> RigDescription {
+    let arm = |side: ArmSide| ArmDescription {
+        model: info.robot_type.clone().unwrap_or_else(|| "imported".into()),
+        base: [0.0; 3],
+        workspace: covered(rows, side),
+        limits: fastest(rows, side, info.fps as f64),
+    };
+    let cameras = (layout.cameras.iter())
+        .map(|camera| CameraDescription {
+            name: camera.name.clone(),
+            width: camera.width,
+            height: camera.height,
+            fps: info.fps as f64,
+            mount: mount(&camera.name),
+        })
+        .collect();
+    RigDescription {
+        name: format!(
+            "imported from LeRobot ({})",
+            info.robot_type.as_deref().unwrap_or("robot type not given")
+        ),
+        arms: PerArm {
+            left: arm(ArmSide::Left),
+            right: arm(ArmSide::Right),
+        },
+        cameras,
+        control_rate_hz: info.fps as f64,
+    }
+}
+
+/// The box around every state and action position of one arm.
+fn covered(rows: &EpisodeRows, side: ArmSide) -> WorkspaceBox {
+    let o = side.index() * 5;
+    let mut workspace = WorkspaceBox {
+        min: [f64::MAX; 3],
+        max: [f64::MIN; 3],
+    };
+    for vector in rows.states.iter().chain(&rows.actions) {
+        for axis in 0..3 {
+            workspace.min[axis] = workspace.min[axis].min(vector[o + axis]);
+            workspace.max[axis] = workspace.max[axis].max(vector[o + axis]);
+        }
+    }
+    workspace
+}
+
+/// The largest speed, yaw rate and gripper rate between the states of consecutive frames; the
+/// acceleration from consecutive speeds.
+fn fastest(rows: &EpisodeRows, side: ArmSide, fps: f64) -> MotionLimits {
+    let o = side.index() * 5;
+    let mut limits = MotionLimits {
+        max_speed: 0.0,
+        max_acceleration: 0.0,
+        max_yaw_rate: 0.0,
+        max_gripper_rate: 0.0,
+    };
+    let mut last_speed = None;
+    for pair in rows.states.windows(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        let distance = (0..3)
+            .map(|i| (b[o + i] - a[o + i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let speed = distance * fps;
+        limits.max_speed = limits.max_speed.max(speed);
+        if let Some(last) = last_speed {
+            let acceleration: f64 = (speed - last) * fps;
+            limits.max_acceleration = limits.max_acceleration.max(acceleration.abs());
+        }
+        last_speed = Some(speed);
+        limits.max_yaw_rate = limits.max_yaw_rate.max((b[o + 3] - a[o + 3]).abs() * fps);
+        limits.max_gripper_rate = limits
+            .max_gripper_rate
+            .max((b[o + 4] - a[o + 4]).abs() * fps);
+    }
+    limits
+}
+
+/// `left_wrist` and `right_wrist` are on the arms, as on crease's rig; anything else above.
+fn mount(camera: &str) -> CameraMount {
+    match camera {
+        name if name.contains("wrist") && name.contains("left") => {
+            CameraMount::Wrist(ArmSide::Left)
+        }
+        name if name.contains("wrist") && name.contains("right") => {
+            CameraMount::Wrist(ArmSide::Right)
+        }
+        _ => CameraMount::BirdsEye,
+    }
+}
+
+fn state(time_ns: u64, vector: &[f64; rig::ACTION_DIM]) -> RigState {
+    let command = RigCommand::from_vector(vector);
+    RigState {
+        time_ns,
+        arms: command.arms.map(|_, arm| rig::ArmState {
+            pose: arm.target,
+            gripper: arm.gripper,
+        }),
+    }
+}
+
+/// Writes the episode's label, registering its preference (described by the LeRobot task)
+/// when the garment lacks it. Returns the labels written.
+fn label(dataset: &Dataset, episode: &SourceEpisode, id: &str) -> Result<usize> {
+    let catalog = dataset.catalog();
+    let garment = &episode.task.garment;
+    let known = catalog.preferences(garment)?;
+    // A crease export's task string describes the label's preference, else the episode's own.
+    let named = episode
+        .label
+        .as_ref()
+        .map_or(&episode.task.preference, |l| &l.preference);
+    for name in [&episode.task.preference, named] {
+        if !known.iter().any(|p| &p.name == name) {
+            catalog.upsert_preference(&Preference {
+                garment: garment.clone(),
+                name: name.clone(),
+                description: match name == named {
+                    true => episode.description.clone().unwrap_or_else(|| name.clone()),
+                    false => name.clone(),
+                },
+            })?;
+        }
+    }
+    let Some(label) = &episode.label else {
+        return Ok(0);
+    };
+    match (label.outcome, label.lose_from_ns) {
+        (LabelOutcome::Lose, Some(from_ns)) => {
+            catalog.label_lose_from(id, &label.preference, from_ns, IMPORTER)?
+        }
+        (outcome, _) => catalog.label(id, &label.preference, outcome, IMPORTER)?,
+    };
+    Ok(1)
+}

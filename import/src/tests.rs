@@ -1,0 +1,331 @@
+//! Imports of real exports: a crease dataset (SQLite catalog, MCAP episodes) exported with
+//! crease's LeRobot writer, imported back, and read with crease's own reader.
+
+use std::path::{Path, PathBuf};
+
+use export::{ExportRequest, Selection, export_lerobot};
+use recorder::bench::{synthetic_rig, synthetic_state};
+use recorder::{
+    ControlSource, Dataset, EpisodeMeta, EpisodeSource, LabelOutcome, Preference, WriterOptions,
+};
+use rig::{CameraFrame, RigCommand};
+
+use super::*;
+
+const DESCRIPTION: &str = "legs first, then in half";
+
+/// Two 2-camera 32x24 episodes at 10 Hz: a 12-tick demonstration labelled win and a 20-tick
+/// rollout taken over at ticks 5 to 9, lost from 1.2 s on, both for pref_1.
+fn recorded_dataset(dir: &Path) -> PathBuf {
+    let root = dir.join("recorded");
+    let mut dataset = Dataset::create_or_open(&root).unwrap();
+    dataset
+        .catalog()
+        .upsert_preference(&Preference {
+            garment: "trousers".into(),
+            name: "pref_1".into(),
+            description: DESCRIPTION.into(),
+        })
+        .unwrap();
+    let demo = record(&mut dataset, EpisodeSource::Demonstration, 12, None);
+    let rollout = record(&mut dataset, EpisodeSource::Rollout, 20, Some(5..10));
+    let catalog = dataset.catalog();
+    catalog
+        .label(&demo, "pref_1", LabelOutcome::Win, "tester")
+        .unwrap();
+    catalog
+        .label_lose_from(&rollout, "pref_1", 1_200_000_000, "tester")
+        .unwrap();
+    root
+}
+
+fn record(
+    dataset: &mut Dataset,
+    source: EpisodeSource,
+    ticks: u64,
+    takeover: Option<std::ops::Range<u64>>,
+) -> String {
+    let rig = synthetic_rig(2, 32, 24, 10.0, 10.0);
+    let task = rig::task::TaskKey::new("trousers", "pref_1");
+    let mut meta = EpisodeMeta::new(task, "tester", source, rig);
+    meta.preference = Some("pref_1".into());
+    meta.seed = Some(7);
+    let options = WriterOptions {
+        block_when_full: true,
+        ..WriterOptions::default()
+    };
+    let mut writer = dataset.begin_episode(meta, options).unwrap();
+    for tick in 0..ticks {
+        let t = tick * 100_000_000;
+        let state = synthetic_state(t);
+        writer.record_state(&state).unwrap();
+        writer.record_command(t, &RigCommand::hold(&state)).unwrap();
+        if source == EpisodeSource::Rollout {
+            let control = match takeover.as_ref().is_some_and(|r| r.contains(&tick)) {
+                true => ControlSource::Operator,
+                false => ControlSource::Policy,
+            };
+            writer.record_control(t, control).unwrap();
+        }
+        for camera in 0..2u64 {
+            let value = ((tick * 12 + camera * 100) % 250) as u8;
+            let frame =
+                CameraFrame::rgb(format!("cam{camera}"), t, 32, 24, vec![value; 32 * 24 * 3]);
+            writer.record_frame(&frame).unwrap();
+        }
+        writer
+            .record_landmarks(t, &[("waist".into(), [0.1, 0.2, tick as f64 * 0.01])])
+            .unwrap();
+    }
+    dataset.finish_episode(writer).unwrap().id.0
+}
+
+fn export(dataset: &Path, out: &Path) {
+    let request = ExportRequest {
+        dataset: dataset.to_path_buf(),
+        out: out.to_path_buf(),
+        selection: Selection::default(),
+        fps: 10,
+        image_size: None,
+    };
+    export_lerobot(&request, &mut |_, _| {}).unwrap();
+}
+
+fn import(source: &Path, dataset: &Path) -> Result<ImportSummary> {
+    let request = ImportRequest {
+        source: source.to_path_buf(),
+        dataset: dataset.to_path_buf(),
+        mapping: None,
+        task: None,
+    };
+    import_lerobot(&request, &mut |_, _| {})
+}
+
+/// Every batch of every parquet file under `folder`, in path order.
+fn tables(folder: &Path) -> Vec<arrow_array::RecordBatch> {
+    let files = tables::files_under(folder, "parquet").unwrap();
+    (files.iter())
+        .flat_map(|path| tables::read_batches(path).unwrap())
+        .collect()
+}
+
+#[test]
+fn an_export_imported_gives_back_the_same_episodes_and_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = recorded_dataset(dir.path());
+    export(&recorded, &dir.path().join("lerobot"));
+    let imported = dir.path().join("imported");
+    let summary = import(&dir.path().join("lerobot"), &imported).unwrap();
+    assert_eq!((summary.imported.len(), summary.labels), (2, 2));
+    assert_eq!(summary.cameras, ["cam0", "cam1"]);
+
+    let (before, after) = (
+        Dataset::open(&recorded).unwrap(),
+        Dataset::open(&imported).unwrap(),
+    );
+    let rows = |d: &Dataset| d.catalog().episodes().unwrap();
+    for (a, b) in rows(&before).iter().zip(rows(&after)) {
+        assert_eq!((&a.id, &a.task, a.source), (&b.id, &b.task, b.source));
+        assert_eq!((&a.operator, a.seed), (&b.operator, b.seed));
+        assert_eq!(
+            recorder::rfc3339(a.started_at),
+            recorder::rfc3339(b.started_at)
+        );
+    }
+    assert_eq!(
+        summary.imported,
+        rows(&before)
+            .iter()
+            .map(|r| r.id.clone())
+            .collect::<Vec<_>>()
+    );
+    let labels = |d: &Dataset| {
+        (d.catalog().current_labels().unwrap().into_iter())
+            .map(|l| (l.episode_id, l.preference, l.outcome, l.lose_from_ns))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(labels(&before), labels(&after));
+    let described = after.catalog().preferences("trousers").unwrap();
+    assert_eq!(described[0].description, DESCRIPTION);
+    // The rollout's takeover (ticks 5 to 9) is a takeover segment again.
+    let rollout = after.open_episode(&summary.imported[1]).unwrap();
+    let segments: Vec<_> = rollout
+        .takeovers()
+        .iter()
+        .map(|s| (s.start_ns, s.end_ns))
+        .collect();
+    assert_eq!(segments, [(500_000_000, Some(1_000_000_000))]);
+
+    // Exported again, the import holds what the first export held, frame by frame.
+    export(&imported, &dir.path().join("again"));
+    let (first, second) = (dir.path().join("lerobot"), dir.path().join("again"));
+    assert_eq!(tables(&first.join("data")), tables(&second.join("data")));
+    let episodes = |root: &Path| {
+        let batch = tables(&root.join("meta/episodes")).remove(0);
+        let crease: Vec<_> = (batch.schema().fields().iter())
+            .map(|f| f.name().clone())
+            .filter(|name| name.starts_with("crease/") || name == "length")
+            .collect();
+        batch
+            .project(
+                &(crease
+                    .iter()
+                    .map(|n| batch.schema().index_of(n).unwrap())
+                    .collect::<Vec<_>>()),
+            )
+            .unwrap()
+    };
+    assert_eq!(episodes(&first), episodes(&second));
+
+    // Images come back through H.264 and JPEG within a few levels of the recording.
+    let original = before.open_episode(&summary.imported[1]).unwrap();
+    let (a, b) = (
+        original.training_steps(10.0, None, 0).unwrap(),
+        rollout.training_steps(10.0, None, 0).unwrap(),
+    );
+    assert_eq!(a.steps.len(), b.steps.len());
+    for (x, y) in a.steps.iter().zip(&b.steps) {
+        for (p, q) in x.images.iter().zip(&y.images) {
+            let error = (p.data.iter().zip(&q.data))
+                .map(|(&u, &v)| (u as i32 - v as i32).abs())
+                .sum::<i32>() as f64
+                / p.data.len() as f64;
+            assert!(error < 4.0, "an image differs by {error} on average");
+        }
+        assert_eq!(x.landmarks, y.landmarks);
+    }
+}
+
+#[test]
+fn an_import_run_again_skips_the_episodes_it_has() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = recorded_dataset(dir.path());
+    export(&recorded, &dir.path().join("lerobot"));
+    let imported = dir.path().join("imported");
+    let first = import(&dir.path().join("lerobot"), &imported).unwrap();
+    let second = import(&dir.path().join("lerobot"), &imported).unwrap();
+    assert!(second.imported.is_empty());
+    assert_eq!(second.skipped, first.imported);
+    assert_eq!(
+        Dataset::open(&imported)
+            .unwrap()
+            .catalog()
+            .episodes()
+            .unwrap()
+            .len(),
+        2
+    );
+}
+
+/// Rewrites `info.json` of the export at `root` with `change`.
+fn edit_info(root: &Path, change: impl FnOnce(&mut serde_json::Value)) {
+    let path = root.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    change(&mut info);
+    std::fs::write(&path, info.to_string()).unwrap();
+}
+
+#[test]
+fn what_crease_cannot_import_is_refused_saying_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = recorded_dataset(dir.path());
+    let source = dir.path().join("lerobot");
+    export(&recorded, &source);
+    let error = |root: &Path, mapping: Option<&str>| {
+        let mapping_path = dir.path().join("mapping.toml");
+        if let Some(text) = mapping {
+            std::fs::write(&mapping_path, text).unwrap();
+        }
+        let request = ImportRequest {
+            source: root.to_path_buf(),
+            dataset: dir.path().join("refused"),
+            mapping: mapping.map(|_| mapping_path),
+            task: None,
+        };
+        import_lerobot(&request, &mut |_, _| {})
+            .unwrap_err()
+            .to_string()
+    };
+
+    let missing = error(&source, Some("state = \"observation.joints\""));
+    assert!(
+        missing.contains("the state is `observation.joints`"),
+        "{missing}"
+    );
+    assert!(
+        missing.contains("its features are action, crease.label"),
+        "{missing}"
+    );
+    let unknown = error(&source, Some("stat = \"observation.state\""));
+    assert!(unknown.contains("unknown field `stat`"), "{unknown}");
+
+    edit_info(&source, |info| {
+        info["features"]["observation.images.cam0"]["info"]["video.codec"] = "av1".into();
+    });
+    let av1 = error(&source, None);
+    assert!(
+        av1.contains("camera cam0 (`observation.images.cam0`) is av1 video"),
+        "{av1}"
+    );
+    edit_info(&source, |info| {
+        info["features"]["observation.state"]["shape"] = serde_json::json!([14])
+    });
+    let arms = error(&source, None);
+    assert!(arms.contains("has 14 values"), "{arms}");
+    edit_info(&source, |info| info["codebase_version"] = "v2.1".into());
+    let old = error(&source, None);
+    assert!(old.contains("is a LeRobotDataset v2.1"), "{old}");
+    assert!(!dir.path().join("refused").exists(), "nothing was created");
+}
+
+#[test]
+fn a_dataset_without_crease_columns_takes_the_task_it_is_given() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = recorded_dataset(dir.path());
+    let source = dir.path().join("lerobot");
+    export(&recorded, &source);
+    strip_crease_columns(&source.join("meta/episodes/chunk-000/file-000.parquet"));
+    let imported = dir.path().join("imported");
+    let untold = import(&source, &imported).unwrap_err().to_string();
+    assert!(
+        untold.contains("give the task of its episodes with --task"),
+        "{untold}"
+    );
+
+    let request = ImportRequest {
+        source: source.clone(),
+        dataset: imported.clone(),
+        mapping: None,
+        task: Some("towel/corners".parse().unwrap()),
+    };
+    let summary = import_lerobot(&request, &mut |_, _| {}).unwrap();
+    assert_eq!(summary.labels, 0);
+    let dataset = Dataset::open(&imported).unwrap();
+    let rows = dataset.catalog().episodes().unwrap();
+    // Who had control says which episode was a rollout.
+    let sources: Vec<_> = rows.iter().map(|r| r.source).collect();
+    assert_eq!(
+        sources,
+        [EpisodeSource::Demonstration, EpisodeSource::Rollout]
+    );
+    assert_eq!(rows[0].task.to_string(), "towel/corners");
+    let preferences = dataset.catalog().preferences("towel").unwrap();
+    assert_eq!(
+        preferences[0].description, DESCRIPTION,
+        "the LeRobot task describes it"
+    );
+}
+
+/// Writes the episodes table back without its `crease/` columns, as another program's.
+fn strip_crease_columns(path: &Path) {
+    let batch = tables::read_batches(path).unwrap().remove(0);
+    let keep: Vec<usize> = (0..batch.num_columns())
+        .filter(|&i| !batch.schema().field(i).name().starts_with("crease/"))
+        .collect();
+    let batch = batch.project(&keep).unwrap();
+    let file = std::fs::File::create(path).unwrap();
+    let mut writer = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).unwrap();
+    writer.write(&batch).unwrap();
+    writer.close().unwrap();
+}
