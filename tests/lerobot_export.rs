@@ -24,11 +24,13 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8(output.stdout).unwrap()
 }
 
-/// Two scripted pref_1 episodes of trousers at 32x32, the first labelled win, the second lose.
-fn labelled_dataset(dir: &Path) -> (PathBuf, Vec<String>) {
+/// Two scripted pref_1 episodes of trousers at `size`x`size`, the first labelled win, the second
+/// lose.
+fn labelled_dataset(dir: &Path, size: u32) -> (PathBuf, Vec<String>) {
     let dataset = dir.join("dataset");
     let data = dataset.to_str().unwrap();
-    let more = ["--seed", "3", "--image-size", "32"];
+    let size = size.to_string();
+    let more = ["--seed", "3", "--image-size", &size];
     crate::common::record_sim(&dataset, "trousers", "pref_1", 2, &more);
     let listed: Value = serde_json::from_str(&ok(&["dataset", "ls", data, "--json"])).unwrap();
     let ids: Vec<String> = (listed.as_array().unwrap().iter())
@@ -47,7 +49,7 @@ fn info(out: &Path) -> Value {
 #[test]
 fn recorded_episodes_export_with_their_labels_tasks_and_videos() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, _) = labelled_dataset(dir.path());
+    let (dataset, _) = labelled_dataset(dir.path(), 32);
     let (data, out) = (dataset.to_str().unwrap(), dir.path().join("lerobot"));
     let printed = ok(&[
         "dataset",
@@ -94,9 +96,19 @@ fn recorded_episodes_export_with_their_labels_tasks_and_videos() {
         "win",
         "--fps",
         "5",
+        "--no-landmarks",
     ]);
     assert!(printed.contains("exported 1 episodes"), "{printed}");
     assert_eq!(info(&wins)["fps"], 5);
+    let landmarks = |out: &Path| {
+        info(out)["features"]
+            .get("observation.environment_state")
+            .is_some()
+    };
+    assert!(
+        landmarks(&out) && !landmarks(&wins),
+        "--no-landmarks leaves them out"
+    );
 
     // Bad input: an existing folder, a label filter that matches nothing, a wrong size.
     let again = crease(&["dataset", "export", data, "--out", out.to_str().unwrap()]);
@@ -135,7 +147,7 @@ fn recorded_episodes_export_with_their_labels_tasks_and_videos() {
 #[test]
 fn an_export_imports_back_as_the_same_labelled_episodes() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, ids) = labelled_dataset(dir.path());
+    let (dataset, ids) = labelled_dataset(dir.path(), 32);
     let out = dir.path().join("lerobot");
     let (data, lerobot) = (dataset.to_str().unwrap(), out.to_str().unwrap());
     ok(&[
@@ -210,6 +222,155 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
     assert!(stderr.contains("meta/info.json"), "{stderr}");
 }
 
+/// A policy `lerobot-train` trained a few steps on crease's export acts in crease as it does in
+/// LeRobot: the same chunk from the same observation and starting noise, and it runs a
+/// simulated rollout. Needs `.venv-lerobot`: `bash scripts/check-lerobot-export` runs this too.
+#[test]
+#[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
+fn lerobot_policy_acts_in_crease_as_in_lerobot() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let venv = root.join(".venv-lerobot/bin");
+    assert!(
+        venv.join("python").is_file(),
+        "run bash scripts/check-lerobot-export"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    // 96x96 with LeRobot's default 84x84 crop: the trunk's feature map is 3x3, so the keypoints
+    // depend on the images (at 32x32 it is one pixel, and they do not).
+    let (dataset, ids) = labelled_dataset(dir.path(), 96);
+    let export = dir.path().join("lerobot");
+    ok(&[
+        "dataset",
+        "export",
+        dataset.to_str().unwrap(),
+        "--out",
+        export.to_str().unwrap(),
+        "--no-landmarks",
+    ]);
+    let run = dir.path().join("run");
+    let trained = Command::new(venv.join("lerobot-train"))
+        .args([
+            "--policy.type=diffusion",
+            "--dataset.repo_id=local/crease",
+            "--dataset.video_backend=pyav",
+        ])
+        .arg(format!("--dataset.root={}", export.display()))
+        .arg(format!("--output_dir={}", run.display()))
+        .args([
+            "--steps=3",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--policy.device=cpu",
+        ])
+        .args([
+            "--policy.push_to_hub=false",
+            "--wandb.enable=false",
+            "--save_freq=3",
+            "--eval_freq=0",
+        ])
+        .args([
+            "--policy.noise_scheduler_type=DDIM",
+            "--policy.num_inference_steps=10",
+        ])
+        .arg("--policy.down_dims=[32,64]")
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_LEROBOT_HOME", dir.path().join("home"))
+        .output()
+        .unwrap();
+    assert!(
+        trained.status.success(),
+        "{}",
+        String::from_utf8_lossy(&trained.stderr)
+    );
+    let checkpoint = run.join("checkpoints/000003/pretrained_model");
+
+    // One recorded observation, and starting noise, for both programs.
+    let (policy, info) = policy::checkpoint::load(&checkpoint, policy::tch::Device::Cpu).unwrap();
+    let reader = recorder::Dataset::open(&dataset)
+        .unwrap()
+        .open_episode(&ids[0])
+        .unwrap();
+    let steps = reader.training_steps(10.0, None, 0).unwrap();
+    let step = &steps.steps[5];
+    let images: Vec<policy::diffusion_policy::Image> = (info.policy.cameras().iter())
+        .map(|camera| {
+            let index = steps.cameras.iter().position(|c| c == camera).unwrap();
+            let image = &step.images[index];
+            policy::diffusion_policy::Image {
+                width: image.width as usize,
+                height: image.height as usize,
+                rgb: image.data.clone(),
+            }
+        })
+        .collect();
+    let observation = policy::diffusion_policy::ObservationStep {
+        state: step.state.iter().map(|&v| v as f64).collect(),
+        images: images.clone(),
+    };
+    policy::tch::manual_seed(7);
+    let noise = policy::tch::Tensor::randn(
+        [1, 16, 10],
+        (policy::tch::Kind::Float, policy::tch::Device::Cpu),
+    );
+    let crease_actions = policy
+        .act_from_noise(&[observation.clone(), observation.clone()], noise.copy())
+        .unwrap();
+    let noise_values: Vec<f32> = Vec::try_from(noise.flatten(0, -1)).unwrap();
+    let cameras: serde_json::Map<String, Value> = (info.policy.cameras().iter().zip(&images))
+        .map(|(camera, image)| {
+            let value = json!({"width": image.width, "height": image.height, "rgb": image.rgb});
+            (format!("observation.images.{camera}"), value)
+        })
+        .collect();
+    let observation_file = dir.path().join("observation.json");
+    let shaped: Vec<Vec<f32>> = noise_values.chunks(10).map(<[f32]>::to_vec).collect();
+    let written = json!({"state": observation.state, "images": cameras, "noise": [shaped]});
+    std::fs::write(&observation_file, written.to_string()).unwrap();
+    let output = Command::new(venv.join("python"))
+        .arg(root.join("scripts/lerobot_check_policy.py"))
+        .args([&checkpoint, &observation_file])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let lerobot: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let lerobot_actions = lerobot["actions"].as_array().unwrap();
+    assert_eq!(lerobot_actions.len(), crease_actions.len());
+    let mut largest = 0.0f64;
+    for (theirs, ours) in lerobot_actions.iter().zip(&crease_actions) {
+        for (a, b) in theirs.as_array().unwrap().iter().zip(ours) {
+            largest = largest.max((a.as_f64().unwrap() - b).abs());
+        }
+    }
+    println!(
+        "LeRobot {}: largest difference of {} actions x 10: {largest:e}",
+        lerobot["lerobot"],
+        crease_actions.len()
+    );
+    assert!(
+        largest < 1e-4,
+        "crease's actions differ from LeRobot's by up to {largest}"
+    );
+
+    // It drives the simulated rig.
+    let evaluated = ok(&[
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+        "--runs",
+        "1",
+    ]);
+    assert!(evaluated.contains("over 1 runs"), "{evaluated}");
+}
+
 /// What crease's own reader gives for each episode at 10 Hz: states, actions and, for the
 /// first, middle and last frame, every camera's image.
 fn crease_reading(dataset: &Path, ids: &[String]) -> Value {
@@ -249,7 +410,7 @@ fn lerobot_loads_every_frame_as_crease_reads_it() {
         python.display()
     );
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, ids) = labelled_dataset(dir.path());
+    let (dataset, ids) = labelled_dataset(dir.path(), 32);
     let out = dir.path().join("lerobot");
     ok(&[
         "dataset",

@@ -136,6 +136,10 @@ pub struct ExportArgs {
     /// Size of the exported images, WxH (even sides). Default: as recorded.
     #[arg(long, value_parser = |s: &str| s.parse::<export::ImageSize>())]
     image_size: Option<export::ImageSize>,
+    /// Leave out the simulator's cloth landmarks (`observation.environment_state`), so that a
+    /// LeRobot policy trains on what a real rig sees: cameras and arm state.
+    #[arg(long)]
+    no_landmarks: bool,
 }
 
 #[derive(Args)]
@@ -195,6 +199,7 @@ fn export(args: ExportArgs) -> Result<()> {
         },
         fps: args.fps,
         image_size: args.image_size,
+        landmarks: !args.no_landmarks,
     };
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(

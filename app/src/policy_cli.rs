@@ -64,6 +64,7 @@ fn presets(json: bool) -> Result<()> {
         let normalizers = Normalizers {
             state: unit(config.state_dim())?,
             action: unit(config.action_dim)?,
+            images: Vec::new(),
         };
         let counts = DiffusionPolicy::new(config.clone(), normalizers, Device::Cpu)?.param_counts();
         all.push(serde_json::json!({ "config": config, "params": counts }));

@@ -58,6 +58,9 @@ pub struct ExportRequest {
     pub fps: u32,
     /// Size of every exported image; `None` keeps the recorded size.
     pub image_size: Option<ImageSize>,
+    /// Export the simulator's cloth landmarks (`observation.environment_state`) where every
+    /// episode has them. Without them a LeRobot policy trains on what a real rig sees.
+    pub landmarks: bool,
 }
 
 /// An image size, written `WxH`.
@@ -140,7 +143,7 @@ pub fn export_lerobot(
         // Only an export names a folder so: what is there is a killed export's, never data.
         std::fs::remove_dir_all(&partial).map_err(io_at(&partial))?;
     }
-    let mut writer = tables::LeRobotWriter::new(&partial, request.fps);
+    let mut writer = tables::LeRobotWriter::new(&partial, request.fps, request.landmarks);
     for (done, episode) in chosen.iter().enumerate() {
         let reader = dataset.open_episode(&episode.row.id)?;
         let frames = frames::read(&reader, episode, request.fps, request.image_size)?;

@@ -37,6 +37,7 @@ pub struct FileIndex(usize);
 pub struct LeRobotWriter {
     root: PathBuf,
     fps: u32,
+    landmarks: bool,
     /// Fixed by the first episode.
     layout: Option<Layout>,
     data: Option<DataFile>,
@@ -90,10 +91,11 @@ impl FileIndex {
 }
 
 impl LeRobotWriter {
-    pub fn new(root: &Path, fps: u32) -> LeRobotWriter {
+    pub fn new(root: &Path, fps: u32, landmarks: bool) -> LeRobotWriter {
         LeRobotWriter {
             root: root.to_path_buf(),
             fps,
+            landmarks,
             layout: None,
             data: None,
             data_index: FileIndex::default(),
@@ -197,7 +199,8 @@ impl LeRobotWriter {
 
     /// The first episode fixes the layout; every later one must share it.
     fn layout_for(&mut self, id: &str, frames: &EpisodeFrames) -> Result<Layout> {
-        let layout = Layout::of(frames, frames.environment_names())?;
+        let environment = frames.environment_names().filter(|_| self.landmarks);
+        let layout = Layout::of(frames, environment)?;
         match &self.layout {
             Some(first) if *first != layout => Err(ExportError::Episode {
                 id: id.to_string(),

@@ -98,6 +98,7 @@ fn request(dataset: &Path, out: &Path) -> ExportRequest {
         selection: Selection::default(),
         fps: 10,
         image_size: None,
+        landmarks: true,
     }
 }
 

@@ -87,6 +87,7 @@ fn export(dataset: &Path, out: &Path) {
         selection: Selection::default(),
         fps: 10,
         image_size: None,
+        landmarks: true,
     };
     export_lerobot(&request, &mut |_, _| {}).unwrap();
 }

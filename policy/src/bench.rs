@@ -223,6 +223,7 @@ fn synthetic_normalizers(config: &PolicyConfig) -> Normalizers {
     Normalizers {
         state: fit(config.state_dim()),
         action: fit(config.action_dim),
+        images: Vec::new(),
     }
 }
 

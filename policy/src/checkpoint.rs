@@ -153,8 +153,11 @@ pub fn save(
     Ok(())
 }
 
-/// Reads `config.json` only.
+/// Reads `config.json` only (and a LeRobot checkpoint's normaliser statistics).
 pub fn read_info(dir: &Path) -> Result<CheckpointInfo> {
+    if crate::lerobot::is_lerobot_checkpoint(dir) {
+        return crate::lerobot::read_info(dir);
+    }
     let path = dir.join(CONFIG);
     let text = std::fs::read_to_string(&path).with_context(|| {
         format!(
@@ -175,8 +178,12 @@ pub fn read_info(dir: &Path) -> Result<CheckpointInfo> {
     Ok(info)
 }
 
-/// Loads a checkpoint onto `device`: its configuration, normalisers, weights and EMA.
+/// Loads a checkpoint onto `device`: its configuration, normalisers, weights and EMA. A
+/// LeRobot DiffusionPolicy checkpoint loads too ([`crate::lerobot`]).
 pub fn load(dir: &Path, device: Device) -> Result<(DiffusionPolicy, CheckpointInfo)> {
+    if crate::lerobot::is_lerobot_checkpoint(dir) {
+        return crate::lerobot::load(dir, device);
+    }
     let info = read_info(dir)?;
     let mut policy = DiffusionPolicy::new(info.policy.clone(), info.normalizers.clone(), device)
         .with_context(|| format!("{}", dir.join(CONFIG).display()))?;
@@ -231,7 +238,16 @@ pub fn load_weights(vs: &mut VarStore, path: &Path) -> Result<()> {
             path.display()
         )
     })?;
-    let mut saved: HashMap<String, Tensor> = tensors.into_iter().collect();
+    load_named(vs, tensors.into_iter().collect(), path)
+}
+
+/// Copies named tensors into a var store, checking that the names and shapes are exactly the
+/// store's; `path` is where they came from, for errors.
+pub(crate) fn load_named(
+    vs: &mut VarStore,
+    mut saved: HashMap<String, Tensor>,
+    path: &Path,
+) -> Result<()> {
     let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     variables.sort_by(|a, b| a.0.cmp(&b.0));
     for (name, variable) in &mut variables {

@@ -143,7 +143,11 @@ pub fn fit_normalizers(episodes: &[&Episode]) -> Result<Normalizers> {
         .map_err(|e| anyhow::anyhow!("fitting the state normaliser: {e}"))?;
     let action = MinMaxNormalizer::fit(steps().map(|s| s.action.as_slice()))
         .map_err(|e| anyhow::anyhow!("fitting the action normaliser: {e}"))?;
-    Ok(Normalizers { state, action })
+    Ok(Normalizers {
+        state,
+        action,
+        images: Vec::new(),
+    })
 }
 
 impl EpisodeSet {

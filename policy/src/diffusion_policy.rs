@@ -62,7 +62,15 @@ impl DiffusionPolicy {
                 config.action_dim
             );
         }
-        let network = Network::new(&config, device);
+        if !normalizers.images.is_empty() && normalizers.images.len() != config.cameras().len() {
+            bail!(
+                "{} pixel normalisers for {} cameras",
+                normalizers.images.len(),
+                config.cameras().len()
+            );
+        }
+        let mut network = Network::new(&config, device);
+        network.model.encoder.normalize_pixels(&normalizers.images);
         let ema = Network::copy_of(&config, &network)?;
         Ok(DiffusionPolicy {
             schedule: NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps),
@@ -235,7 +243,7 @@ impl DiffusionPolicy {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::normalizer::MinMaxNormalizer;
+    use crate::normalizer::{MinMaxNormalizer, PixelNormalizer};
 
     /// A tiny image configuration (one camera, 16x16 images) for fast tests.
     pub(crate) fn tiny_config() -> PolicyConfig {
@@ -272,6 +280,7 @@ pub(crate) mod tests {
         Normalizers {
             state: unit(config.state_dim()),
             action: unit(config.action_dim),
+            images: Vec::new(),
         }
     }
 
@@ -300,6 +309,42 @@ pub(crate) mod tests {
                     .collect(),
             })
             .collect()
+    }
+
+    #[test]
+    fn pixels_enter_the_encoder_as_the_normalisers_say() {
+        let policy = tiny_policy();
+        let with_pixels = |images: Vec<PixelNormalizer>| {
+            let normalizers = Normalizers {
+                images,
+                ..policy.normalizers.clone()
+            };
+            let mut other =
+                DiffusionPolicy::new(policy.config.clone(), normalizers, Device::Cpu).unwrap();
+            other.ema.vs.copy(&policy.ema.vs).unwrap();
+            other
+        };
+        let window = tiny_window(&policy.config);
+        let noise = action_noise(&policy.config, 1, Device::Cpu);
+        let act = |p: &DiffusionPolicy| p.act_from_noise(&window, noise.copy()).unwrap();
+        let unit = with_pixels(vec![PixelNormalizer::UNIT_RANGE]);
+        assert_eq!(
+            act(&unit),
+            act(&policy),
+            "the unit range is crease's default"
+        );
+        let dataset_stats = with_pixels(vec![PixelNormalizer::mean_std([0.4; 3], [0.2; 3])]);
+        assert_ne!(act(&dataset_stats), act(&policy));
+        let two = Normalizers {
+            images: vec![PixelNormalizer::UNIT_RANGE; 2],
+            ..policy.normalizers.clone()
+        };
+        let error = DiffusionPolicy::new(policy.config.clone(), two, Device::Cpu).unwrap_err();
+        assert!(
+            error
+                .to_string()
+                .contains("2 pixel normalisers for 1 cameras")
+        );
     }
 
     #[test]

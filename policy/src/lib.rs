@@ -9,6 +9,7 @@ pub mod data;
 pub mod device;
 pub mod diffusion_policy;
 pub mod executor;
+pub mod lerobot;
 pub mod loss;
 pub mod model;
 pub mod normalizer;

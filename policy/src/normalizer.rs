@@ -122,11 +122,38 @@ impl MinMaxNormalizer {
 }
 
 /// The normalisers of a policy: one for the state (or low-dimensional observation), one for
-/// actions.
+/// actions, and how each camera's pixels enter the encoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalizers {
     pub state: MinMaxNormalizer,
     pub action: MinMaxNormalizer,
+    /// One per camera; empty: every camera [`PixelNormalizer::UNIT_RANGE`], as crease trains.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub images: Vec<PixelNormalizer>,
+}
+
+/// A per-channel affine map of one camera's pixels, from [0, 1] to the encoder's input:
+/// y = scale * x + offset.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PixelNormalizer {
+    pub scale: [f64; 3],
+    pub offset: [f64; 3],
+}
+
+impl PixelNormalizer {
+    /// To [-1, 1], as Chi et al. and crease's own policies take images.
+    pub const UNIT_RANGE: PixelNormalizer = PixelNormalizer {
+        scale: [2.0; 3],
+        offset: [-1.0; 3],
+    };
+
+    /// (x - mean) / std per channel, as LeRobot's `MEAN_STD` normalises images.
+    pub fn mean_std(mean: [f64; 3], std: [f64; 3]) -> PixelNormalizer {
+        PixelNormalizer {
+            scale: std.map(|s| 1.0 / s),
+            offset: [0, 1, 2].map(|c| -mean[c] / std[c]),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -8,12 +8,16 @@ use tch::{Device, Kind, Tensor};
 
 use super::layers::{Conv2d, GroupNorm, Linear, torch_default_init};
 use crate::config::{EncoderConfig, ObservationConfig};
+use crate::normalizer::PixelNormalizer;
 
 /// Encodes an observation window into the U-Net's global condition.
 #[derive(Debug)]
 pub struct ObservationEncoder {
     cameras: Vec<RgbEncoder>,
     crop_size: [i64; 2],
+    /// Per camera and channel (1, 1, N, 3, 1, 1), the scale and offset from byte pixels to
+    /// the trunk's input; `None`: [`PixelNormalizer::UNIT_RANGE`] for every camera.
+    pixels: Option<(Tensor, Tensor)>,
 }
 
 /// A batch of observation windows, already normalised where the policy normalises.
@@ -74,22 +78,53 @@ impl ObservationEncoder {
                     .map(|i| RgbEncoder::new(&path / i, encoder, *crop_size))
                     .collect(),
                 crop_size: crop_size.map(|c| c as i64),
+                pixels: None,
             },
             ObservationConfig::LowDim { .. } => ObservationEncoder {
                 cameras: Vec::new(),
                 crop_size: [0, 0],
+                pixels: None,
             },
         }
     }
 
-    /// Crops (randomly when `train` is set, centrally otherwise) and scales the images to
-    /// [-1, 1], once, so that a policy and its frozen reference can encode the same crops.
+    /// How each camera's pixels enter its trunk (one per camera; empty: all to [-1, 1]).
+    pub fn normalize_pixels(&mut self, per_camera: &[PixelNormalizer]) {
+        if per_camera.is_empty() {
+            self.pixels = None;
+            return;
+        }
+        let table = |values: Vec<f64>| {
+            let values: Vec<f32> = values.into_iter().map(|v| v as f32).collect();
+            Tensor::from_slice(&values).view([1, 1, per_camera.len() as i64, 3, 1, 1])
+        };
+        // The batch holds bytes; the normalisers map [0, 1].
+        let scale = per_camera.iter().flat_map(|p| p.scale.map(|s| s / 255.0));
+        let offset = per_camera.iter().flat_map(|p| p.offset);
+        self.pixels = Some((table(scale.collect()), table(offset.collect())));
+    }
+
+    /// The pixel normalisation of `other`, which has the same cameras.
+    pub fn copy_pixels_of(&mut self, other: &ObservationEncoder) {
+        self.pixels = (other.pixels.as_ref()).map(|(s, o)| (s.copy(), o.copy()));
+    }
+
+    /// Crops (randomly when `train` is set, centrally otherwise) and normalises the images
+    /// (to [-1, 1] unless [`ObservationEncoder::normalize_pixels`] said otherwise), once, so
+    /// that a policy and its frozen reference can encode the same crops.
     pub fn prepare(&self, batch: &ObservationBatch, train: bool) -> PreparedObservation {
         let images = batch.images.as_ref().map(|images| {
             let size = images.size();
             let (b, to, n, h, w) = (size[0], size[1], size[2], size[4], size[5]);
-            let flat =
-                images.reshape([b * to * n, 3, h, w]).to_kind(Kind::Float) * (2.0 / 255.0) - 1.0;
+            let pixels = images.to_kind(Kind::Float);
+            let scaled = match &self.pixels {
+                None => pixels * (2.0 / 255.0) - 1.0,
+                Some((scale, offset)) => {
+                    let device = pixels.device();
+                    pixels * scale.to_device(device) + offset.to_device(device)
+                }
+            };
+            let flat = scaled.reshape([b * to * n, 3, h, w]);
             let cropped = if train {
                 random_crop(&flat, self.crop_size)
             } else {

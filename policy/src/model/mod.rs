@@ -150,6 +150,7 @@ impl Network {
     pub fn copy_of(config: &PolicyConfig, source: &Network) -> Result<Self, tch::TchError> {
         let mut network = Network::new(config, source.vs.device());
         network.vs.copy(&source.vs)?;
+        network.model.encoder.copy_pixels_of(&source.model.encoder);
         Ok(network)
     }
 

@@ -223,6 +223,7 @@ pub(crate) fn untrained_policy(cameras: &[&str]) -> DiffusionPolicy {
     let normalizers = Normalizers {
         state: fit(),
         action: fit(),
+        images: Vec::new(),
     };
     DiffusionPolicy::new(config, normalizers, policy::tch::Device::Cpu).unwrap()
 }
