@@ -356,6 +356,22 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
         "crease's actions differ from LeRobot's by up to {largest}"
     );
 
+    // Recorded in the dataset's catalog, it is listed as the window lists checkpoints.
+    let data = dataset.to_str().unwrap();
+    let listed = ok(&[
+        "dataset",
+        "checkpoints",
+        data,
+        "--add",
+        checkpoint.to_str().unwrap(),
+        "--garment",
+        "trousers",
+        "--json",
+    ]);
+    let rows: Value = serde_json::from_str(&listed).unwrap();
+    assert_eq!(rows[0]["preset"], "lerobot-diffusion", "{listed}");
+    assert_eq!(rows[0]["step"], 3, "{listed}");
+
     // It drives the simulated rig.
     let evaluated = ok(&[
         "eval",

@@ -51,6 +51,13 @@ pub enum DatasetCommand {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// First record this checkpoint (one trained elsewhere, e.g. a LeRobot
+        /// `pretrained_model/`) in the dataset's catalog, so that the window lists it.
+        #[arg(long)]
+        add: Option<PathBuf>,
+        /// With --add: the garment it folds.
+        #[arg(long, requires = "add")]
+        garment: Option<String>,
     },
     /// Open an episode in a Rerun viewer (cameras, arms, control, takeovers on one timeline), or
     /// write it as an .rrd file.
@@ -180,7 +187,24 @@ pub fn run(command: DatasetCommand) -> Result<()> {
         DatasetCommand::Show { dir, id, json } => show(dir, &id, json),
         DatasetCommand::Stats { dir, json } => stats(dir, json),
         DatasetCommand::Label(args) => label(args),
-        DatasetCommand::Checkpoints { dir, json } => checkpoints(dir, json),
+        DatasetCommand::Checkpoints {
+            dir,
+            json,
+            add,
+            garment,
+        } => {
+            if let Some(checkpoint) = add {
+                let dataset = open(&dir)?;
+                workflows::checkpoints::register(
+                    dataset.catalog(),
+                    &checkpoint,
+                    garment.as_deref(),
+                    &[],
+                )?;
+                eprintln!("added {}", checkpoint.display());
+            }
+            checkpoints(dir, json)
+        }
         DatasetCommand::Export(args) => export(args),
         DatasetCommand::Import(args) => import(args),
         DatasetCommand::Recover { dir, json } => recover(dir, json),
