@@ -222,6 +222,20 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
     assert!(stderr.contains("meta/info.json"), "{stderr}");
 }
 
+/// LeRobot's environment: `$CREASE_LEROBOT_VENV` (which `scripts/lerobot-env` sets for the
+/// version it checks), else `.venv-lerobot`.
+fn lerobot_venv() -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let venv = std::env::var_os("CREASE_LEROBOT_VENV")
+        .map_or_else(|| root.join(".venv-lerobot"), PathBuf::from);
+    assert!(
+        venv.join("bin/python").is_file(),
+        "{} is missing: run bash scripts/check-lerobot-export",
+        venv.display()
+    );
+    venv
+}
+
 /// A policy `lerobot-train` trained a few steps on crease's export acts in crease as it does in
 /// LeRobot: the same chunk from the same observation and starting noise, and it runs a
 /// simulated rollout. Needs `.venv-lerobot`: `bash scripts/check-lerobot-export` runs this too.
@@ -229,11 +243,7 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
 #[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
 fn lerobot_policy_acts_in_crease_as_in_lerobot() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let venv = root.join(".venv-lerobot/bin");
-    assert!(
-        venv.join("python").is_file(),
-        "run bash scripts/check-lerobot-export"
-    );
+    let venv = lerobot_venv().join("bin");
     let dir = tempfile::tempdir().unwrap();
     // 96x96 with LeRobot's default 84x84 crop: the trunk's feature map is 3x3, so the keypoints
     // depend on the images (at 32x32 it is one pixel, and they do not).
@@ -419,12 +429,7 @@ fn crease_reading(dataset: &Path, ids: &[String]) -> Value {
 #[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
 fn lerobot_loads_every_frame_as_crease_reads_it() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join(".venv-lerobot/bin/python");
-    assert!(
-        python.is_file(),
-        "{} is missing: run bash scripts/check-lerobot-export",
-        python.display()
-    );
+    let python = lerobot_venv().join("bin/python");
     let dir = tempfile::tempdir().unwrap();
     let (dataset, ids) = labelled_dataset(dir.path(), 32);
     let out = dir.path().join("lerobot");
