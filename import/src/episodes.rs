@@ -1,8 +1,8 @@
 //! One LeRobot episode as a crease episode: its metadata (from the `crease/` columns, else the
 //! request's task), its frames written through crease's recorder, and its label in the catalog.
 
-use std::path::Path;
-use std::time::SystemTime;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
 
 use recorder::{
     ControlSource, Dataset, EpisodeId, EpisodeMeta, EpisodeSource, LabelOutcome, Preference,
@@ -22,18 +22,52 @@ use crate::{Result, invalid};
 /// Who the catalog says labelled and recorded what an import brought in.
 const IMPORTER: &str = "lerobot-import";
 
+/// Where the source episodes come from: an episode without a crease id gets the same id, and
+/// so is skipped, each time the same folder is imported.
+pub struct Provenance {
+    root: PathBuf,
+    /// When `meta/info.json` was written: the imported episodes' start times count from it.
+    written_at: SystemTime,
+    /// FNV-1a of `meta/info.json`.
+    fingerprint: u64,
+}
+
+impl Provenance {
+    pub fn of(root: &Path, info: &DatasetInfo) -> Result<Provenance> {
+        let bytes = std::fs::read(&info.path).map_err(crate::io_at(&info.path))?;
+        let written_at = (std::fs::metadata(&info.path).and_then(|m| m.modified()))
+            .map_err(crate::io_at(&info.path))?;
+        let fingerprint = bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |hash, &byte| {
+            (hash ^ byte as u64).wrapping_mul(0x0100_0000_01b3)
+        });
+        Ok(Provenance {
+            root: root.to_path_buf(),
+            written_at,
+            fingerprint,
+        })
+    }
+
+    /// Episode `index`'s start (a millisecond per index after the folder was written, so ids
+    /// sort in episode order) and id.
+    fn episode(&self, index: i64) -> (SystemTime, String) {
+        let at = self.written_at + Duration::from_millis(index.max(0) as u64);
+        let suffix = (self.fingerprint ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)) as u16;
+        (at, EpisodeId::with_suffix(at, suffix).0)
+    }
+}
+
 /// What is known of a source episode before its frames are read.
 #[derive(Debug, Clone)]
 pub struct SourceEpisode {
     pub index: i64,
-    /// Its crease id, when a crease export carried one.
-    pub id: Option<String>,
+    /// Its crease id when a crease export carried one, else one made from where it comes from.
+    pub id: String,
     pub task: TaskKey,
     /// The LeRobot task string: the description of the label's preference in a crease export.
     pub description: Option<String>,
     pub source: Option<EpisodeSource>,
     pub operator: Option<String>,
-    pub started_at: Option<SystemTime>,
+    pub started_at: SystemTime,
     pub seed: Option<u64>,
     pub label: Option<SourceLabel>,
 }
@@ -54,8 +88,13 @@ pub struct Written {
 
 impl SourceEpisode {
     /// The episode's metadata; `task` stands in where the dataset names none of crease's.
-    pub fn of(entry: &EpisodeEntry, task: Option<&TaskKey>, root: &Path) -> Result<SourceEpisode> {
-        let at = |detail: String| invalid(&root.join("meta").join("episodes"), detail);
+    pub fn of(
+        entry: &EpisodeEntry,
+        task: Option<&TaskKey>,
+        provenance: &Provenance,
+    ) -> Result<SourceEpisode> {
+        let episodes = provenance.root.join("meta").join("episodes");
+        let at = |detail: String| invalid(&episodes, detail);
         let crease = &entry.crease;
         let task = match (&crease.task, task) {
             (Some(text), _) => text.parse::<TaskKey>().map_err(|_| {
@@ -86,6 +125,7 @@ impl SourceEpisode {
                 })
             })
             .transpose()?;
+        let (imported_at, imported_id) = provenance.episode(entry.index);
         let outcome = match crease.label.as_deref() {
             None => None,
             Some("win") => Some(LabelOutcome::Win),
@@ -104,12 +144,12 @@ impl SourceEpisode {
         });
         Ok(SourceEpisode {
             index: entry.index,
-            id: crease.id.clone(),
+            id: crease.id.clone().unwrap_or(imported_id),
             task,
             description: entry.task.clone(),
             source,
             operator: crease.operator.clone(),
-            started_at,
+            started_at: started_at.unwrap_or(imported_at),
             seed: crease.seed.map(|s| s as u64),
             label,
         })
@@ -212,12 +252,8 @@ fn meta(
         source,
         rig(layout, rows, info),
     );
-    if let Some(started_at) = episode.started_at {
-        meta.started_at = started_at;
-    }
-    if let Some(id) = &episode.id {
-        meta.id = EpisodeId(id.clone());
-    }
+    meta.started_at = episode.started_at;
+    meta.id = EpisodeId(episode.id.clone());
     meta.preference = Some(episode.task.preference.clone());
     meta.seed = episode.seed;
     meta.calibration = serde_json::json!({

@@ -16,7 +16,8 @@
 //! at k / fps with each camera's image, the state, the action as the command and, where the
 //! dataset says who had control, the control source, whose runs of operator control in a rollout
 //! become takeover segments. Labels go into the catalog. An episode whose id is already in the
-//! dataset is skipped, so an interrupted import run again finishes the rest.
+//! dataset is skipped (an episode without a crease id gets one from the folder it comes from and
+//! its index), so an interrupted import run again finishes the rest.
 //!
 //! # A dataset whose keys are not crease's
 //! A [`Mapping`] (a small TOML file) names which features are the cameras, the state, the action,
@@ -108,6 +109,7 @@ pub fn import_lerobot(
     let mut dataset = Dataset::create_or_open(&request.dataset)?;
     let mut data = tables::DataFiles::new(&request.source, &layout);
     let mut videos = video::VideoFiles::new(&request.source, info.fps);
+    let provenance = episodes::Provenance::of(&request.source, &info)?;
     let mut summary = ImportSummary {
         imported: Vec::new(),
         skipped: Vec::new(),
@@ -116,11 +118,9 @@ pub fn import_lerobot(
         cameras: layout.cameras.iter().map(|c| c.name.clone()).collect(),
     };
     for (done, entry) in entries.iter().enumerate() {
-        let source = episodes::SourceEpisode::of(entry, request.task.as_ref(), &request.source)?;
-        if let Some(id) = &source.id
-            && dataset.catalog().episode(id).is_ok()
-        {
-            summary.skipped.push(id.clone());
+        let source = episodes::SourceEpisode::of(entry, request.task.as_ref(), &provenance)?;
+        if dataset.catalog().episode(&source.id).is_ok() {
+            summary.skipped.push(source.id.clone());
         } else {
             let rows = data.episode(entry)?;
             let images = (layout.cameras.iter())

@@ -316,6 +316,10 @@ fn a_dataset_without_crease_columns_takes_the_task_it_is_given() {
         preferences[0].description, DESCRIPTION,
         "the LeRobot task describes it"
     );
+    // Run again, the same folder's episodes have the same ids: nothing is imported twice.
+    let again = import_lerobot(&request, &mut |_, _| {}).unwrap();
+    assert_eq!(again.skipped, summary.imported);
+    assert!(again.imported.is_empty());
 }
 
 /// Writes the episodes table back without its `crease/` columns, as another program's.

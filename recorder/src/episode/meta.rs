@@ -18,15 +18,21 @@ pub struct EpisodeId(pub String);
 impl EpisodeId {
     /// A fresh id for an episode starting at `at`.
     pub fn new(at: SystemTime) -> Self {
+        let random = std::collections::hash_map::RandomState::new()
+            .build_hasher()
+            .finish();
+        EpisodeId::with_suffix(at, random as u16)
+    }
+
+    /// The id of an episode starting at `at` with a chosen suffix: the same episode brought in
+    /// twice (an import run again) gets the same id.
+    pub fn with_suffix(at: SystemTime, suffix: u16) -> Self {
         let stamp: String = humantime::format_rfc3339_millis(at)
             .to_string()
             .chars()
             .filter(|c| !matches!(c, '-' | ':' | '.'))
             .collect();
-        let random = std::collections::hash_map::RandomState::new()
-            .build_hasher()
-            .finish();
-        EpisodeId(format!("{stamp}-{:04x}", random & 0xffff))
+        EpisodeId(format!("{stamp}-{suffix:04x}"))
     }
 }
 
