@@ -42,6 +42,17 @@ fn labelled_dataset(dir: &Path, size: u32) -> (PathBuf, Vec<String>) {
     (dataset, ids)
 }
 
+/// [`labelled_dataset`] exported with `crease dataset export` and `options` into `DIR/lerobot`.
+fn exported(dir: &Path, size: u32, options: &[&str]) -> (PathBuf, Vec<String>, PathBuf) {
+    let (dataset, ids) = labelled_dataset(dir, size);
+    let out = dir.join("lerobot");
+    let mut args = vec!["dataset", "export", dataset.to_str().unwrap()];
+    args.extend(["--out", out.to_str().unwrap()]);
+    args.extend(options);
+    ok(&args);
+    (dataset, ids, out)
+}
+
 fn info(out: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap()).unwrap()
 }
@@ -147,12 +158,8 @@ fn recorded_episodes_export_with_their_labels_tasks_and_videos() {
 #[test]
 fn an_export_imports_back_as_the_same_labelled_episodes() {
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, ids) = labelled_dataset(dir.path(), 32);
-    let out = dir.path().join("lerobot");
+    let (dataset, ids, out) = exported(dir.path(), 32, &["--pref", "pref_1"]);
     let (data, lerobot) = (dataset.to_str().unwrap(), out.to_str().unwrap());
-    ok(&[
-        "dataset", "export", data, "--out", lerobot, "--pref", "pref_1",
-    ]);
     let imported = dir.path().join("imported");
     let into = imported.to_str().unwrap();
     let printed = ok(&["dataset", "import", lerobot, "--dataset", into]);
@@ -222,10 +229,15 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
     assert!(stderr.contains("meta/info.json"), "{stderr}");
 }
 
+/// The repository's folder.
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
 /// LeRobot's environment: `$CREASE_LEROBOT_VENV` (which `scripts/lerobot-env` sets for the
 /// version it checks), else `.venv-lerobot`.
 fn lerobot_venv() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = repo_root();
     let venv = std::env::var_os("CREASE_LEROBOT_VENV")
         .map_or_else(|| root.join(".venv-lerobot"), PathBuf::from);
     assert!(
@@ -236,27 +248,33 @@ fn lerobot_venv() -> PathBuf {
     venv
 }
 
+/// Runs `scripts/SCRIPT` with LeRobot's Python and `args`; its last line of output, as JSON.
+fn lerobot_script(script: &str, args: &[&Path]) -> Value {
+    let root = repo_root();
+    let output = Command::new(lerobot_venv().join("bin/python"))
+        .arg(root.join("scripts").join(script))
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stdout}\n{stderr}");
+    // The script says what it compared; the test's output keeps it for the record.
+    println!("{stdout}");
+    serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
+}
+
 /// A policy `lerobot-train` trained a few steps on crease's export acts in crease as it does in
 /// LeRobot: the same chunk from the same observation and starting noise, and it runs a
 /// simulated rollout. Needs `.venv-lerobot`: `bash scripts/check-lerobot-export` runs this too.
 #[test]
 #[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
 fn lerobot_policy_acts_in_crease_as_in_lerobot() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let venv = lerobot_venv().join("bin");
     let dir = tempfile::tempdir().unwrap();
     // 96x96 with LeRobot's default 84x84 crop: the trunk's feature map is 3x3, so the keypoints
     // depend on the images (at 32x32 it is one pixel, and they do not).
-    let (dataset, ids) = labelled_dataset(dir.path(), 96);
-    let export = dir.path().join("lerobot");
-    ok(&[
-        "dataset",
-        "export",
-        dataset.to_str().unwrap(),
-        "--out",
-        export.to_str().unwrap(),
-        "--no-landmarks",
-    ]);
+    let (dataset, ids, export) = exported(dir.path(), 96, &["--no-landmarks"]);
     let run = dir.path().join("run");
     let trained = Command::new(venv.join("lerobot-train"))
         .args([
@@ -336,18 +354,7 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
     let shaped: Vec<Vec<f32>> = noise_values.chunks(10).map(<[f32]>::to_vec).collect();
     let written = json!({"state": observation.state, "images": cameras, "noise": [shaped]});
     std::fs::write(&observation_file, written.to_string()).unwrap();
-    let output = Command::new(venv.join("python"))
-        .arg(root.join("scripts/lerobot_check_policy.py"))
-        .args([&checkpoint, &observation_file])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let lerobot: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let lerobot = lerobot_script("lerobot_check_policy.py", &[&checkpoint, &observation_file]);
     let lerobot_actions = lerobot["actions"].as_array().unwrap();
     assert_eq!(lerobot_actions.len(), crease_actions.len());
     let mut largest = 0.0f64;
@@ -428,36 +435,11 @@ fn crease_reading(dataset: &Path, ids: &[String]) -> Value {
 #[test]
 #[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
 fn lerobot_loads_every_frame_as_crease_reads_it() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = lerobot_venv().join("bin/python");
     let dir = tempfile::tempdir().unwrap();
-    let (dataset, ids) = labelled_dataset(dir.path(), 32);
-    let out = dir.path().join("lerobot");
-    ok(&[
-        "dataset",
-        "export",
-        dataset.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--pref",
-        "pref_1",
-    ]);
+    let (dataset, ids, out) = exported(dir.path(), 32, &["--pref", "pref_1"]);
     let expected = dir.path().join("crease.json");
     std::fs::write(&expected, crease_reading(&dataset, &ids).to_string()).unwrap();
-    let output = Command::new(&python)
-        .arg(root.join("scripts/lerobot_check_export.py"))
-        .args([&out, &expected])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    // The script prints what it compared; the test's output keeps it for the record.
-    println!("{stdout}");
-    let report: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let report = lerobot_script("lerobot_check_export.py", &[&out, &expected]);
     assert_eq!(report["frames"], report["expected_frames"]);
     assert_eq!(report["max_state_error"], 0.0);
     assert_eq!(report["max_action_error"], 0.0);

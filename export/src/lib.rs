@@ -63,6 +63,21 @@ pub struct ExportRequest {
     pub landmarks: bool,
 }
 
+impl ExportRequest {
+    /// Every episode of `dataset` into `out` at the policy's 10 fps, images and landmarks as
+    /// recorded.
+    pub fn new(dataset: &Path, out: &Path) -> ExportRequest {
+        ExportRequest {
+            dataset: dataset.to_path_buf(),
+            out: out.to_path_buf(),
+            selection: Selection::default(),
+            fps: 10,
+            image_size: None,
+            landmarks: true,
+        }
+    }
+}
+
 /// An image size, written `WxH`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ImageSize {

@@ -6,41 +6,20 @@ use std::path::{Path, PathBuf};
 
 use arrow_array::{Array, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use recorder::bench::{synthetic_rig, synthetic_state};
-use recorder::{
-    ControlSource, Dataset, EpisodeMeta, EpisodeSource, LabelOutcome, Preference, WriterOptions,
-};
-use rig::{CameraFrame, RigCommand};
+use recorder::bench::{labelled_synthetic_dataset, record_synthetic_episode};
+use recorder::{Dataset, EpisodeSource};
 use serde_json::Value;
 
 use super::*;
 
 const DESCRIPTION: &str = "legs first, then in half";
 
-/// A dataset of two 2-camera 32x24 episodes at 10 Hz: a 12-tick demonstration and a 20-tick
-/// rollout taken over at ticks 5 to 9, labelled win and lose for pref_1.
+/// [`labelled_synthetic_dataset`] in `DIR/dataset`: a demonstration labelled win and a
+/// rollout taken over at ticks 5 to 9, lost from 1.2 s on.
 fn two_episode_dataset(dir: &Path) -> (PathBuf, Vec<String>) {
     let root = dir.join("dataset");
-    let mut dataset = Dataset::create_or_open(&root).unwrap();
-    dataset
-        .catalog()
-        .upsert_preference(&Preference {
-            garment: "trousers".into(),
-            name: "pref_1".into(),
-            description: DESCRIPTION.into(),
-        })
-        .unwrap();
-    let demo = record(&mut dataset, EpisodeSource::Demonstration, 12, 2, None);
-    let rollout = record(&mut dataset, EpisodeSource::Rollout, 20, 2, Some(5..10));
-    let catalog = dataset.catalog();
-    catalog
-        .label(&demo, "pref_1", LabelOutcome::Win, "tester")
-        .unwrap();
-    // It went wrong 1.2 s in.
-    catalog
-        .label_lose_from(&rollout, "pref_1", 1_200_000_000, "tester")
-        .unwrap();
-    (root, vec![demo, rollout])
+    let ids = labelled_synthetic_dataset(&root, DESCRIPTION).unwrap();
+    (root, ids)
 }
 
 /// Records an episode of `ticks` ticks; `takeover` ticks are the operator's.
@@ -51,55 +30,11 @@ fn record(
     cameras: usize,
     takeover: Option<std::ops::Range<u64>>,
 ) -> String {
-    let rig = synthetic_rig(cameras, 32, 24, 10.0, 10.0);
-    let task = rig::task::TaskKey::new("trousers", "pref_1");
-    let mut meta = EpisodeMeta::new(task, "tester", source, rig);
-    meta.preference = Some("pref_1".into());
-    let options = WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    };
-    let mut writer = dataset.begin_episode(meta, options).unwrap();
-    for tick in 0..ticks {
-        let t = tick * 100_000_000;
-        let state = synthetic_state(t);
-        writer.record_state(&state).unwrap();
-        writer.record_command(t, &RigCommand::hold(&state)).unwrap();
-        let taken_over = takeover.as_ref().is_some_and(|r| r.contains(&tick));
-        if source == EpisodeSource::Rollout {
-            let control = match taken_over {
-                true => ControlSource::Operator,
-                false => ControlSource::Policy,
-            };
-            writer.record_control(t, control).unwrap();
-        }
-        for camera in 0..cameras {
-            let value = (tick * 12 + camera as u64 * 100) % 250;
-            let frame = CameraFrame::rgb(
-                format!("cam{camera}"),
-                t,
-                32,
-                24,
-                vec![value as u8; 32 * 24 * 3],
-            );
-            writer.record_frame(&frame).unwrap();
-        }
-        writer
-            .record_landmarks(t, &[("waist".into(), [0.1, 0.2, tick as f64 * 0.01])])
-            .unwrap();
-    }
-    dataset.finish_episode(writer).unwrap().id.0
+    record_synthetic_episode(dataset, source, ticks, cameras, takeover).unwrap()
 }
 
 fn request(dataset: &Path, out: &Path) -> ExportRequest {
-    ExportRequest {
-        dataset: dataset.to_path_buf(),
-        out: out.to_path_buf(),
-        selection: Selection::default(),
-        fps: 10,
-        image_size: None,
-        landmarks: true,
-    }
+    ExportRequest::new(dataset, out)
 }
 
 fn read_table(path: &Path) -> RecordBatch {

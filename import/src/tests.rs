@@ -3,12 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use export::{ExportRequest, Selection, export_lerobot};
-use recorder::bench::{synthetic_rig, synthetic_state};
-use recorder::{
-    ControlSource, Dataset, EpisodeMeta, EpisodeSource, LabelOutcome, Preference, WriterOptions,
-};
-use rig::{CameraFrame, RigCommand};
+use export::{ExportRequest, export_lerobot};
+use recorder::bench::labelled_synthetic_dataset;
+use recorder::{Dataset, EpisodeSource};
 
 use super::*;
 
@@ -18,78 +15,12 @@ const DESCRIPTION: &str = "legs first, then in half";
 /// rollout taken over at ticks 5 to 9, lost from 1.2 s on, both for pref_1.
 fn recorded_dataset(dir: &Path) -> PathBuf {
     let root = dir.join("recorded");
-    let mut dataset = Dataset::create_or_open(&root).unwrap();
-    dataset
-        .catalog()
-        .upsert_preference(&Preference {
-            garment: "trousers".into(),
-            name: "pref_1".into(),
-            description: DESCRIPTION.into(),
-        })
-        .unwrap();
-    let demo = record(&mut dataset, EpisodeSource::Demonstration, 12, None);
-    let rollout = record(&mut dataset, EpisodeSource::Rollout, 20, Some(5..10));
-    let catalog = dataset.catalog();
-    catalog
-        .label(&demo, "pref_1", LabelOutcome::Win, "tester")
-        .unwrap();
-    catalog
-        .label_lose_from(&rollout, "pref_1", 1_200_000_000, "tester")
-        .unwrap();
+    labelled_synthetic_dataset(&root, DESCRIPTION).unwrap();
     root
 }
 
-fn record(
-    dataset: &mut Dataset,
-    source: EpisodeSource,
-    ticks: u64,
-    takeover: Option<std::ops::Range<u64>>,
-) -> String {
-    let rig = synthetic_rig(2, 32, 24, 10.0, 10.0);
-    let task = rig::task::TaskKey::new("trousers", "pref_1");
-    let mut meta = EpisodeMeta::new(task, "tester", source, rig);
-    meta.preference = Some("pref_1".into());
-    meta.seed = Some(7);
-    let options = WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    };
-    let mut writer = dataset.begin_episode(meta, options).unwrap();
-    for tick in 0..ticks {
-        let t = tick * 100_000_000;
-        let state = synthetic_state(t);
-        writer.record_state(&state).unwrap();
-        writer.record_command(t, &RigCommand::hold(&state)).unwrap();
-        if source == EpisodeSource::Rollout {
-            let control = match takeover.as_ref().is_some_and(|r| r.contains(&tick)) {
-                true => ControlSource::Operator,
-                false => ControlSource::Policy,
-            };
-            writer.record_control(t, control).unwrap();
-        }
-        for camera in 0..2u64 {
-            let value = ((tick * 12 + camera * 100) % 250) as u8;
-            let frame =
-                CameraFrame::rgb(format!("cam{camera}"), t, 32, 24, vec![value; 32 * 24 * 3]);
-            writer.record_frame(&frame).unwrap();
-        }
-        writer
-            .record_landmarks(t, &[("waist".into(), [0.1, 0.2, tick as f64 * 0.01])])
-            .unwrap();
-    }
-    dataset.finish_episode(writer).unwrap().id.0
-}
-
 fn export(dataset: &Path, out: &Path) {
-    let request = ExportRequest {
-        dataset: dataset.to_path_buf(),
-        out: out.to_path_buf(),
-        selection: Selection::default(),
-        fps: 10,
-        image_size: None,
-        landmarks: true,
-    };
-    export_lerobot(&request, &mut |_, _| {}).unwrap();
+    export_lerobot(&ExportRequest::new(dataset, out), &mut |_, _| {}).unwrap();
 }
 
 fn import(source: &Path, dataset: &Path) -> Result<ImportSummary> {

@@ -79,6 +79,29 @@ pub struct TrainingRecord {
     pub precision: Precision,
 }
 
+impl TrainingRecord {
+    /// A run of `method` before its first step: nothing learnt from, nothing measured.
+    pub fn before_training(method: Method) -> TrainingRecord {
+        TrainingRecord {
+            method,
+            step: 0,
+            loss: f64::NAN,
+            preference: None,
+            dataset: None,
+            training_episodes: Vec::new(),
+            validation_episodes: Vec::new(),
+            reference: None,
+            init: None,
+            validation_loss: None,
+            validation_reward_margin: None,
+            validation_action_mse: None,
+            validation_preference: None,
+            starting_action_mse: None,
+            precision: Precision::F32,
+        }
+    }
+}
+
 /// A number that JSON wrote as `null` because it was NaN.
 fn nan_when_null<'de, D: serde::Deserializer<'de>>(numbers: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(numbers)?.unwrap_or(f64::NAN))
@@ -284,21 +307,12 @@ mod tests {
 
     fn record() -> TrainingRecord {
         TrainingRecord {
-            method: Method::Ddpm,
             step: 12,
             loss: 0.5,
             preference: Some("pref_1".into()),
-            dataset: None,
             training_episodes: vec![crate::data::DataId::episode("ep-1")],
-            validation_episodes: vec![],
-            reference: None,
-            init: None,
             validation_loss: Some(0.4),
-            validation_reward_margin: None,
-            validation_action_mse: None,
-            validation_preference: None,
-            starting_action_mse: None,
-            precision: Precision::F32,
+            ..TrainingRecord::before_training(Method::Ddpm)
         }
     }
 

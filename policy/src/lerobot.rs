@@ -443,21 +443,9 @@ fn training_record(dir: &Path, dataset: Option<PathBuf>) -> TrainingRecord {
         .and_then(|v| v["step"].as_u64())
         .unwrap_or(0) as usize;
     TrainingRecord {
-        method: Method::Ddpm,
         step,
-        loss: f64::NAN,
-        preference: None,
         dataset: dataset.map(|d| d.display().to_string()),
-        training_episodes: Vec::new(),
-        validation_episodes: Vec::new(),
-        reference: None,
-        init: None,
-        validation_loss: None,
-        validation_reward_margin: None,
-        validation_action_mse: None,
-        validation_preference: None,
-        starting_action_mse: None,
-        precision: crate::Precision::F32,
+        ..TrainingRecord::before_training(Method::Ddpm)
     }
 }
 

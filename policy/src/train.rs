@@ -485,23 +485,7 @@ mod tests {
     use tch::Device;
 
     fn record(method: Method) -> TrainingRecord {
-        TrainingRecord {
-            method,
-            step: 0,
-            loss: f64::NAN,
-            preference: None,
-            dataset: None,
-            training_episodes: vec![],
-            validation_episodes: vec![],
-            reference: None,
-            init: None,
-            validation_loss: None,
-            validation_reward_margin: None,
-            validation_action_mse: None,
-            validation_preference: None,
-            starting_action_mse: None,
-            precision: crate::Precision::F32,
-        }
+        TrainingRecord::before_training(method)
     }
 
     fn options(out: &Path, steps: usize) -> TrainOptions {

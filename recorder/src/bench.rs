@@ -212,6 +212,68 @@ pub fn synthetic_state(time_ns: u64) -> RigState {
     }
 }
 
+/// Records a synthetic trousers/pref_1 episode of `ticks` 10 Hz ticks into `dataset`: each tick
+/// the state of [`synthetic_state`], a hold command, a flat 32x24 image per camera (a level
+/// that changes every tick) and one landmark; `takeover` ticks are the operator's (a rollout
+/// records who had control). What the exporters' tests read back. Returns the episode's id.
+pub fn record_synthetic_episode(
+    dataset: &mut Dataset,
+    source: EpisodeSource,
+    ticks: u64,
+    cameras: usize,
+    takeover: Option<std::ops::Range<u64>>,
+) -> Result<String> {
+    let rig = synthetic_rig(cameras, 32, 24, 10.0, 10.0);
+    let task = rig::task::TaskKey::new("trousers", "pref_1");
+    let mut meta = EpisodeMeta::new(task, "tester", source, rig);
+    meta.preference = Some("pref_1".into());
+    meta.seed = Some(7);
+    let options = WriterOptions {
+        block_when_full: true,
+        ..WriterOptions::default()
+    };
+    let mut writer = dataset.begin_episode(meta, options)?;
+    for tick in 0..ticks {
+        let t = tick * 100_000_000;
+        let state = synthetic_state(t);
+        writer.record_state(&state)?;
+        writer.record_command(t, &RigCommand::hold(&state))?;
+        if source == EpisodeSource::Rollout {
+            let control = match takeover.as_ref().is_some_and(|r| r.contains(&tick)) {
+                true => ControlSource::Operator,
+                false => ControlSource::Policy,
+            };
+            writer.record_control(t, control)?;
+        }
+        for camera in 0..cameras as u64 {
+            let level = ((tick * 12 + camera * 100) % 250) as u8;
+            let pixels = vec![level; 32 * 24 * 3];
+            writer.record_frame(&CameraFrame::rgb(format!("cam{camera}"), t, 32, 24, pixels))?;
+        }
+        writer.record_landmarks(t, &[("waist".into(), [0.1, 0.2, tick as f64 * 0.01])])?;
+    }
+    Ok(dataset.finish_episode(writer)?.id.0)
+}
+
+/// A dataset at `root` of two [`record_synthetic_episode`]s for trousers/pref_1 (described as
+/// `description`): a 12-tick demonstration labelled win and a 20-tick rollout taken over at
+/// ticks 5 to 9, labelled lose from 1.2 s on. Returns their ids, in that order.
+pub fn labelled_synthetic_dataset(root: &Path, description: &str) -> Result<Vec<String>> {
+    let mut dataset = Dataset::create_or_open(root)?;
+    dataset.catalog().upsert_preference(&crate::Preference {
+        garment: "trousers".into(),
+        name: "pref_1".into(),
+        description: description.into(),
+    })?;
+    let demo = record_synthetic_episode(&mut dataset, EpisodeSource::Demonstration, 12, 2, None)?;
+    let rollout =
+        record_synthetic_episode(&mut dataset, EpisodeSource::Rollout, 20, 2, Some(5..10))?;
+    let catalog = dataset.catalog();
+    catalog.label(&demo, "pref_1", crate::LabelOutcome::Win, "tester")?;
+    catalog.label_lose_from(&rollout, "pref_1", 1_200_000_000, "tester")?;
+    Ok(vec![demo, rollout])
+}
+
 /// A camera that renders a smooth gradient with a moving bar: cheap to make, JPEG-like content.
 struct SyntheticCamera {
     name: String,

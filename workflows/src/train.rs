@@ -330,9 +330,6 @@ pub fn train_dataset(
             .collect::<Vec<_>>()
     };
     let record = TrainingRecord {
-        method: request.method,
-        step: 0,
-        loss: f64::NAN,
         preference: Some(request.pref.clone()),
         dataset: Some(
             std::fs::canonicalize(&request.dataset)
@@ -344,12 +341,8 @@ pub fn train_dataset(
         validation_episodes: ids(&validation_eps),
         reference: request.reference.as_ref().map(|p| p.display().to_string()),
         init: request.init.as_ref().map(|p| p.display().to_string()),
-        validation_loss: None,
-        validation_reward_margin: None,
-        validation_action_mse: None,
-        validation_preference: None,
-        starting_action_mse: None,
         precision: request.precision,
+        ..TrainingRecord::before_training(request.method)
     };
 
     let summary = train::train(&mut trainer, &data, &options, record, &mut |p| {

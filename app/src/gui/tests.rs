@@ -463,21 +463,9 @@ pub(crate) fn untrained_checkpoint(dir: &Path, dataset: &Path) {
     use policy::checkpoint::TrainingRecord;
     let policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
     let record = TrainingRecord {
-        method: policy::loss::Method::Ddpm,
-        step: 0,
         loss: 0.0,
         preference: Some("pref_1".into()),
-        dataset: None,
-        training_episodes: Vec::new(),
-        validation_episodes: Vec::new(),
-        reference: None,
-        init: None,
-        validation_loss: None,
-        validation_reward_margin: None,
-        validation_action_mse: None,
-        validation_preference: None,
-        starting_action_mse: None,
-        precision: policy::Precision::F32,
+        ..TrainingRecord::before_training(policy::loss::Method::Ddpm)
     };
     let best = dir.join("best");
     policy::checkpoint::save(&best, &policy, &record, None).unwrap();
