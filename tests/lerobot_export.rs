@@ -291,16 +291,23 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
             "--policy.device=cpu",
         ])
         .args([
+            // Flags both 0.4 and 0.7 take (0.7 renamed the logging and evaluation ones, whose
+            // defaults log nowhere and evaluate past 3 steps).
             "--policy.push_to_hub=false",
-            "--wandb.enable=false",
             "--save_freq=3",
-            "--eval_freq=0",
         ])
         .args([
             "--policy.noise_scheduler_type=DDIM",
             "--policy.num_inference_steps=10",
         ])
         .arg("--policy.down_dims=[32,64]")
+        // What crease's trunk computes (0.4's defaults; 0.7 defaults to BatchNorm and ImageNet
+        // weights, which crease refuses).
+        .args([
+            "--policy.use_group_norm=true",
+            "--policy.pretrained_backbone_weights=null",
+        ])
+        .arg("--policy.crop_shape=[84,84]")
         .env("HF_HUB_OFFLINE", "1")
         .env("HF_LEROBOT_HOME", dir.path().join("home"))
         .output()
@@ -337,7 +344,7 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
     };
     policy::tch::manual_seed(7);
     let noise = policy::tch::Tensor::randn(
-        [1, 16, 10],
+        [1, info.policy.horizon as i64, info.policy.action_dim as i64],
         (policy::tch::Kind::Float, policy::tch::Device::Cpu),
     );
     let crease_actions = policy
@@ -351,7 +358,10 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
         })
         .collect();
     let observation_file = dir.path().join("observation.json");
-    let shaped: Vec<Vec<f32>> = noise_values.chunks(10).map(<[f32]>::to_vec).collect();
+    let shaped: Vec<Vec<f32>> = noise_values
+        .chunks(info.policy.action_dim)
+        .map(<[f32]>::to_vec)
+        .collect();
     let written = json!({"state": observation.state, "images": cameras, "noise": [shaped]});
     std::fs::write(&observation_file, written.to_string()).unwrap();
     let lerobot = lerobot_script("lerobot_check_policy.py", &[&checkpoint, &observation_file]);
