@@ -301,13 +301,9 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
             "--policy.num_inference_steps=10",
         ])
         .arg("--policy.down_dims=[32,64]")
-        // What crease's trunk computes (0.4's defaults; 0.7 defaults to BatchNorm and ImageNet
-        // weights, which crease refuses).
-        .args([
-            "--policy.use_group_norm=true",
-            "--policy.pretrained_backbone_weights=null",
-        ])
-        .arg("--policy.crop_shape=[84,84]")
+        // Each version's defaults (0.4: GroupNorm, 84x84 crops; 0.7: BatchNorm, no crops), bar
+        // the ImageNet weights 0.7 starts from, which need the network.
+        .arg("--policy.pretrained_backbone_weights=null")
         .env("HF_HUB_OFFLINE", "1")
         .env("HF_LEROBOT_HOME", dir.path().join("home"))
         .output()

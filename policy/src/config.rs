@@ -60,7 +60,13 @@ pub enum ObservationConfig {
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum EncoderConfig {
     /// ResNet18 without pooling and fc, GroupNorm (channels / 16 groups) instead of BatchNorm.
-    ResNet18 { num_keypoints: usize },
+    ResNet18 {
+        num_keypoints: usize,
+        /// BatchNorm with the running statistics of a loaded trunk, never updated, instead of
+        /// GroupNorm: a LeRobot policy trained with `use_group_norm` false.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        frozen_batch_norm: bool,
+    },
     /// A few 3x3 stride-2 convolutions with GroupNorm and ReLU, one per entry of `channels`.
     SmallCnn {
         channels: Vec<usize>,
@@ -72,7 +78,7 @@ impl EncoderConfig {
     /// Keypoints of the spatial softmax; the encoder's feature is twice this long.
     pub fn num_keypoints(&self) -> usize {
         match self {
-            EncoderConfig::ResNet18 { num_keypoints } => *num_keypoints,
+            EncoderConfig::ResNet18 { num_keypoints, .. } => *num_keypoints,
             EncoderConfig::SmallCnn { num_keypoints, .. } => *num_keypoints,
         }
     }
@@ -147,7 +153,10 @@ impl PolicyConfig {
                     image_size: [96, 96],
                     crop_size: [84, 84],
                     state_dim: rig::ACTION_DIM,
-                    encoder: EncoderConfig::ResNet18 { num_keypoints: 32 },
+                    encoder: EncoderConfig::ResNet18 {
+                        num_keypoints: 32,
+                        frozen_batch_norm: false,
+                    },
                 },
                 UnetConfig {
                     down_dims: vec![256, 512, 1024],

@@ -48,7 +48,6 @@ struct LeRobotConfig {
     vision_backbone: String,
     resize_shape: Option<Vec<usize>>,
     crop_shape: Option<[usize; 2]>,
-    pretrained_backbone_weights: Option<String>,
     use_group_norm: bool,
     spatial_softmax_num_keypoints: usize,
     down_dims: Vec<usize>,
@@ -218,15 +217,15 @@ fn image_observation(
     cameras: &[(&String, &Feature)],
     state_dim: usize,
 ) -> Result<ObservationConfig> {
-    if config.vision_backbone != "resnet18" || !config.use_group_norm {
+    if config.vision_backbone != "resnet18" {
         bail!(
-            "vision_backbone {} with use_group_norm {}: crease's trunk is resnet18 with GroupNorm",
-            config.vision_backbone,
-            config.use_group_norm
+            "vision_backbone {}: crease's trunk is resnet18",
+            config.vision_backbone
         );
     }
-    if config.pretrained_backbone_weights.is_some() || config.resize_shape.is_some() {
-        bail!("pretrained_backbone_weights and resize_shape must be unset: crease has neither");
+    // Pretrained backbone weights only started the training: model.safetensors holds them.
+    if config.resize_shape.is_some() {
+        bail!("resize_shape must be unset: crease crops, it does not resize");
     }
     let shapes: Vec<&Vec<usize>> = cameras.iter().map(|(_, f)| &f.shape).collect();
     let [3, h, w] = shapes[0][..] else {
@@ -242,6 +241,7 @@ fn image_observation(
         state_dim,
         encoder: EncoderConfig::ResNet18 {
             num_keypoints: config.spatial_softmax_num_keypoints,
+            frozen_batch_norm: !config.use_group_norm,
         },
     })
 }
@@ -370,7 +370,8 @@ fn crease_names(saved: Vec<(String, Tensor)>, cameras: usize) -> HashMap<String,
     let mut named = HashMap::new();
     for (name, tensor) in saved {
         let name = name.replace("_orig_mod.", "");
-        if name.ends_with(".pool.pos_grid") {
+        // Computed, not loaded; and BatchNorm's step counter, which eval mode does not read.
+        if name.ends_with(".pool.pos_grid") || name.ends_with(".num_batches_tracked") {
             continue;
         }
         if let Some(rest) = name.strip_prefix("diffusion.unet.") {

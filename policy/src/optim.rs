@@ -59,14 +59,9 @@ impl AdamW {
     /// 102 M weights (both threads of the development machine) the update took 82 to 97 ms
     /// and a separate EMA pass 43 to 49 ms; the two in one pass take 103 to 110 ms.
     pub fn averaging_into(mut self, ema: &VarStore) -> Result<Self> {
+        // Every trained weight has its average; the EMA's buffers (a frozen BatchNorm's running
+        // statistics) are not trained, so not averaged.
         let ema = ema.variables();
-        if ema.len() != self.params.len() {
-            bail!(
-                "the EMA has {} variables, the trained weights {}",
-                ema.len(),
-                self.params.len()
-            );
-        }
         let averages = self
             .params
             .iter()

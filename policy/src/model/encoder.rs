@@ -6,7 +6,7 @@
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::layers::{Conv2d, GroupNorm, Linear, torch_default_init};
+use super::layers::{Conv2d, FrozenBatchNorm, GroupNorm, Linear, torch_default_init};
 use crate::config::{EncoderConfig, ObservationConfig};
 use crate::normalizer::PixelNormalizer;
 
@@ -275,7 +275,7 @@ struct Backbone {
 #[derive(Debug)]
 enum Layer {
     Conv(Conv2d),
-    Norm(GroupNorm),
+    Norm(Norm),
     Relu,
     MaxPool,
     Block(Box<BasicBlock>),
@@ -284,12 +284,15 @@ enum Layer {
 impl Backbone {
     fn new(path: nn::Path, config: &EncoderConfig) -> Self {
         match config {
-            EncoderConfig::ResNet18 { .. } => {
+            &EncoderConfig::ResNet18 {
+                frozen_batch_norm, ..
+            } => {
+                let norm = NormKind::of(frozen_batch_norm);
                 // torchvision's resnet18 children without avgpool and fc:
                 // conv1, bn1, relu, maxpool, layer1..layer4.
                 let mut layers = vec![
                     Layer::Conv(resnet_conv(&path / 0, 3, 64, 7, 2, 3)),
-                    Layer::Norm(group_norm(&path / 1, 64)),
+                    Layer::Norm(norm.layer(&path / 1, 64)),
                     Layer::Relu,
                     Layer::MaxPool,
                 ];
@@ -299,15 +302,13 @@ impl Backbone {
                     let stride = if index == 0 { 1 } else { 2 };
                     layers.push(Layer::Block(Box::new(BasicBlock::new(
                         &stage / 0,
-                        channels,
-                        out,
-                        stride,
+                        [channels, out, stride],
+                        norm,
                     ))));
                     layers.push(Layer::Block(Box::new(BasicBlock::new(
                         &stage / 1,
-                        out,
-                        out,
-                        1,
+                        [out, out, 1],
+                        norm,
                     ))));
                     channels = out;
                 }
@@ -329,7 +330,9 @@ impl Backbone {
                         2,
                         1,
                     )));
-                    layers.push(Layer::Norm(group_norm(&path / (3 * index + 1), out)));
+                    layers.push(Layer::Norm(
+                        NormKind::Group.layer(&path / (3 * index + 1), out),
+                    ));
                     layers.push(Layer::Relu);
                     previous = out;
                 }
@@ -356,30 +359,70 @@ impl Backbone {
     }
 }
 
-/// torchvision's `BasicBlock` with GroupNorm.
+/// torchvision's `BasicBlock` with GroupNorm (or a loaded trunk's frozen BatchNorm).
 #[derive(Debug)]
 struct BasicBlock {
     conv1: Conv2d,
-    bn1: GroupNorm,
+    bn1: Norm,
     conv2: Conv2d,
-    bn2: GroupNorm,
-    downsample: Option<(Conv2d, GroupNorm)>,
+    bn2: Norm,
+    downsample: Option<(Conv2d, Norm)>,
+}
+
+/// A trunk's normalisation layer.
+#[derive(Debug)]
+enum Norm {
+    Group(GroupNorm),
+    FrozenBatch(FrozenBatchNorm),
+}
+
+/// Which normalisation a trunk's layers get.
+#[derive(Debug, Clone, Copy)]
+enum NormKind {
+    Group,
+    FrozenBatch,
+}
+
+impl NormKind {
+    fn of(frozen_batch_norm: bool) -> NormKind {
+        match frozen_batch_norm {
+            true => NormKind::FrozenBatch,
+            false => NormKind::Group,
+        }
+    }
+
+    /// GroupNorm with channels / 16 groups (at least one), as Chi et al. replace BatchNorm.
+    fn layer(self, path: nn::Path, channels: i64) -> Norm {
+        match self {
+            NormKind::Group => Norm::Group(GroupNorm::new(path, (channels / 16).max(1), channels)),
+            NormKind::FrozenBatch => Norm::FrozenBatch(FrozenBatchNorm::new(path, channels)),
+        }
+    }
+}
+
+impl Norm {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        match self {
+            Norm::Group(norm) => norm.forward(x),
+            Norm::FrozenBatch(norm) => norm.forward(x),
+        }
+    }
 }
 
 impl BasicBlock {
-    fn new(path: nn::Path, input: i64, output: i64, stride: i64) -> Self {
+    fn new(path: nn::Path, [input, output, stride]: [i64; 3], norm: NormKind) -> Self {
         let downsample = (stride != 1 || input != output).then(|| {
             let down = &path / "downsample";
             (
                 resnet_conv(&down / 0, input, output, 1, stride, 0),
-                group_norm(&down / 1, output),
+                norm.layer(&down / 1, output),
             )
         });
         BasicBlock {
             conv1: resnet_conv(&path / "conv1", input, output, 3, stride, 1),
-            bn1: group_norm(&path / "bn1", output),
+            bn1: norm.layer(&path / "bn1", output),
             conv2: resnet_conv(&path / "conv2", output, output, 3, 1, 1),
-            bn2: group_norm(&path / "bn2", output),
+            bn2: norm.layer(&path / "bn2", output),
             downsample,
         }
     }
@@ -400,11 +443,6 @@ fn resnet_conv(path: nn::Path, i: i64, o: i64, k: i64, stride: i64, padding: i64
     let stdev = (2.0 / (o * k * k) as f64).sqrt();
     let init = nn::Init::Randn { mean: 0.0, stdev };
     Conv2d::new(path, [i, o, k], [stride, padding], init, None)
-}
-
-/// GroupNorm with channels / 16 groups (at least one), as Chi et al. replace BatchNorm.
-fn group_norm(path: nn::Path, channels: i64) -> GroupNorm {
-    GroupNorm::new(path, (channels / 16).max(1), channels)
 }
 
 #[cfg(test)]

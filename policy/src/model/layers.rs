@@ -118,6 +118,43 @@ impl Module for GroupNorm {
     }
 }
 
+/// `nn.BatchNorm2d` in eval mode (eps 1e-5): the running statistics of the trunk it came with
+/// (a LeRobot policy's), never updated; weight and bias train. Used where a loaded policy's
+/// trunk has BatchNorm, which crease's own trunks replace with GroupNorm.
+#[derive(Debug)]
+pub(crate) struct FrozenBatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Tensor,
+    running_var: Tensor,
+}
+
+impl FrozenBatchNorm {
+    pub(crate) fn new(path: nn::Path, channels: i64) -> Self {
+        FrozenBatchNorm {
+            weight: path.var("weight", &[channels], nn::Init::Const(1.0)),
+            bias: path.var("bias", &[channels], nn::Init::Const(0.0)),
+            running_mean: path.zeros_no_train("running_mean", &[channels]),
+            running_var: path.ones_no_train("running_var", &[channels]),
+        }
+    }
+}
+
+impl Module for FrozenBatchNorm {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.batch_norm(
+            Some(cast_like(&self.weight, x)),
+            Some(cast_like(&self.bias, x)),
+            Some(cast_like(&self.running_mean, x)),
+            Some(cast_like(&self.running_var, x)),
+            false,
+            0.1,
+            1e-5,
+            true,
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,6 +177,28 @@ mod tests {
             assert_eq!(gradient.kind(), Kind::Float);
             assert!(f64::try_from(gradient.abs().sum(Kind::Float)).unwrap() > 0.0);
         }
+    }
+
+    #[test]
+    fn frozen_batch_norm_normalises_by_its_running_statistics_and_trains_only_its_affine() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut norm = FrozenBatchNorm::new(vs.root() / "bn", 2);
+        tch::no_grad(|| {
+            norm.running_mean
+                .copy_(&Tensor::from_slice(&[1.0f32, -2.0]));
+            norm.running_var.copy_(&Tensor::from_slice(&[4.0f32, 0.25]));
+            norm.weight.copy_(&Tensor::from_slice(&[2.0f32, 1.0]));
+            norm.bias.copy_(&Tensor::from_slice(&[0.5f32, 0.0]));
+        });
+        let x = Tensor::from_slice(&[3.0f32, -1.5]).view([1, 2, 1, 1]);
+        let y: Vec<f32> = Vec::try_from(norm.forward(&x).flatten(0, -1)).unwrap();
+        // (3 - 1) / sqrt(4) * 2 + 0.5 and (-1.5 + 2) / sqrt(0.25): eps 1e-5 aside.
+        assert!(
+            (y[0] - 2.5).abs() < 1e-4 && (y[1] - 1.0).abs() < 1e-4,
+            "{y:?}"
+        );
+        assert_eq!(vs.trainable_variables().len(), 2, "weight and bias");
+        assert_eq!(vs.variables().len(), 4);
     }
 
     #[test]
