@@ -265,3 +265,46 @@ fn strip_crease_columns(path: &Path) {
     writer.write(&batch).unwrap();
     writer.close().unwrap();
 }
+
+/// `cam1` of [`recorded_dataset`]'s export re-encoded by FFmpeg's libx264 as LeRobot's `h264`
+/// encoder writes it, Main profile with B-frames in the order I B B P B B P P (`ffmpeg -c:v
+/// libx264 -profile:v main -bf 2 -x264-params keyint=8:min-keyint=8:b-adapt=0:scenecut=0`),
+/// 32 frames.
+const X264_WITH_B_FRAMES: &[u8] = include_bytes!("../tests/fixtures/cam1-x264-bframes.mp4");
+
+#[test]
+fn h264_with_b_frames_imports_each_frame_in_its_place() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("lerobot");
+    export(&recorded_dataset(dir.path()), &source);
+    let video = source.join("videos/observation.images.cam1/chunk-000/file-000.mp4");
+    std::fs::write(&video, X264_WITH_B_FRAMES).unwrap();
+    let mp4 = re_mp4::Mp4::read_bytes(X264_WITH_B_FRAMES).unwrap();
+    let samples = &mp4.tracks().values().next().unwrap().samples;
+    let reordered = samples
+        .iter()
+        .any(|s| s.composition_timestamp != s.decode_timestamp);
+    assert!(reordered, "the fixture shows frames out of decode order");
+
+    let imported = dir.path().join("imported");
+    let summary = import(&source, &imported).unwrap();
+    let dataset = Dataset::open(&imported).unwrap();
+    for id in &summary.imported {
+        let steps = dataset
+            .open_episode(id)
+            .unwrap()
+            .training_steps(10.0, None, 0)
+            .unwrap();
+        let camera = steps.cameras.iter().position(|c| c == "cam1").unwrap();
+        for (tick, step) in steps.steps.iter().enumerate() {
+            // The recording's flat level at that tick (record_synthetic_episode's).
+            let level = ((tick as i32 * 12 + 100) % 250) as f64;
+            let pixels = &step.images[camera].data;
+            let mean = pixels.iter().map(|&p| p as f64).sum::<f64>() / pixels.len() as f64;
+            assert!(
+                (mean - level).abs() < 4.0,
+                "episode {id} tick {tick}: {mean} for {level}"
+            );
+        }
+    }
+}

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use openh264::decoder::Decoder;
+use openh264::decoder::{DecodeOptions, Decoder, Flush};
 use openh264::formats::YUVSource;
 use re_mp4::{Mp4, Sample, StsdBoxContent, TrackKind};
 use recorder::RgbImage;
@@ -159,9 +159,13 @@ impl VideoFile {
             headers.extend(set);
         }
         decoder.decode(&headers).map_err(decode_error)?;
+        // No flush between samples: with B-frames the decoder holds pictures back to reorder
+        // them, and a flush there breaks the stream. What it holds comes out at the end.
+        let hold = DecodeOptions::new().flush_after_decode(Flush::NoFlush);
         for i in range.clone() {
             let packet = self.annex_b(&self.samples[i])?;
-            if let Some(yuv) = decoder.decode(&packet).map_err(decode_error)? {
+            let decoded = decoder.decode_with_options(&packet, hold.clone());
+            if let Some(yuv) = decoded.map_err(decode_error)? {
                 pictures.push(rgb(&yuv));
             }
         }
