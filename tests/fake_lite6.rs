@@ -314,6 +314,47 @@ fn a_checkpoint_rolls_out_on_two_fake_arms_with_replayed_cameras() {
     let catalog = recorder::Dataset::open(&output).unwrap();
     let known = catalog.catalog().preferences("trousers").unwrap();
     assert!(known.iter().any(|p| p.name == "pref_1"), "{known:?}");
+
+    // The same checkpoint served from "another machine": the rollout asks it for each chunk.
+    let mut server = Command::new(CREASE)
+        .args(["policy", "serve", "--listen", "127.0.0.1:0", "--checkpoint"])
+        .arg(checkpoints.join("best"))
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut greeting = String::new();
+    let mut stderr = std::io::BufReader::new(server.stderr.take().unwrap());
+    std::io::BufRead::read_line(&mut stderr, &mut greeting).unwrap();
+    let address = greeting.trim().rsplit(' ').next().unwrap().to_string();
+    let served = |deadline_ms: &str| {
+        crease_json(&[
+            &os("rollout"),
+            &os("--rig"),
+            rig.as_os_str(),
+            &os("--task"),
+            &os("trousers/pref_1"),
+            &os("--policy"),
+            &os(&address),
+            // Generous: the server shares this loaded host's two cores.
+            &os("--policy-deadline-ms"),
+            &os(deadline_ms),
+            &os("--duration"),
+            &os("4"),
+            &os("--dataset"),
+            output.as_os_str(),
+            &os("--json"),
+        ])
+    };
+    let (ok, remote) = served("60000");
+    assert!(ok, "{greeting}{remote}");
+    assert_eq!(remote["policy_error"], serde_json::Value::Null, "{remote}");
+    assert!(remote["chunks"].as_u64().unwrap() >= 1, "{remote}");
+    // A server slower than the deadline stops the policy; the arms hold and the run says why.
+    let (_, late) = served("1");
+    let error = late["policy_error"].as_str().unwrap_or_default();
+    assert!(error.contains("no answer within the deadline"), "{late}");
+    assert_eq!(late["chunks"], 0, "{late}");
+    let _ = (server.kill(), server.wait());
     for fake in &mut fakes {
         let _ = (fake.kill(), fake.wait());
     }

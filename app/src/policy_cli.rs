@@ -1,4 +1,5 @@
-//! `crease policy ...`: the policy presets with their parameter counts, and the benchmark.
+//! `crease policy ...`: the policy presets with their parameter counts, the benchmark, and a
+//! policy served to a rig on another machine.
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
@@ -19,6 +20,19 @@ pub enum PolicyCommand {
     /// Measure inference latency (one chunk, batch 1, observation encoding included) and
     /// training throughput (DDPM, and RKO with its frozen reference).
     Bench(BenchArgs),
+    /// Serve a checkpoint over TCP to `crease rollout --policy HOST:PORT` on the machine at the
+    /// rig (this one, e.g., has the GPU). Runs until stopped.
+    Serve {
+        /// Checkpoint directory (crease's, or a LeRobot `pretrained_model/`).
+        #[arg(long)]
+        checkpoint: std::path::PathBuf,
+        /// Where to listen.
+        #[arg(long, default_value = "0.0.0.0:15040")]
+        listen: std::net::SocketAddr,
+        /// Number format of inference: f32, bf16 or int8 (see `crease eval --help`).
+        #[arg(long, default_value = "f32", value_parser = policy::Precision::parse)]
+        precision: policy::Precision,
+    },
 }
 
 #[derive(Args)]
@@ -50,7 +64,32 @@ pub fn run(command: PolicyCommand) -> Result<()> {
     match command {
         PolicyCommand::Presets { json } => presets(json),
         PolicyCommand::Bench(args) => run_bench(args),
+        PolicyCommand::Serve {
+            checkpoint,
+            listen,
+            precision,
+        } => serve(&checkpoint, listen, precision),
     }
+}
+
+fn serve(
+    checkpoint: &std::path::Path,
+    listen: std::net::SocketAddr,
+    precision: policy::Precision,
+) -> Result<()> {
+    use anyhow::Context;
+    let device = policy::device::select_device();
+    let (mut loaded, _) = policy::checkpoint::load(checkpoint, device)
+        .with_context(|| format!("loading {}", checkpoint.display()))?;
+    loaded.prepare_for_inference(precision);
+    let listener =
+        std::net::TcpListener::bind(listen).with_context(|| format!("listening on {listen}"))?;
+    eprintln!(
+        "serving {} ({precision}, {device:?}) on {}",
+        checkpoint.display(),
+        listener.local_addr()?
+    );
+    policy::remote::serve(listener, loaded, checkpoint.display().to_string())
 }
 
 fn presets(json: bool) -> Result<()> {

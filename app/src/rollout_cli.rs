@@ -31,9 +31,16 @@ pub struct RolloutArgs {
     /// arms (one rollout of --duration, unscored).
     #[arg(long)]
     rig: RigSpec,
-    /// Checkpoint directory (as written by `crease train`).
-    #[arg(long)]
-    checkpoint: PathBuf,
+    /// Checkpoint directory (as written by `crease train`, or a LeRobot `pretrained_model/`).
+    #[arg(long, required_unless_present = "policy")]
+    checkpoint: Option<PathBuf>,
+    /// On a rig file's arms: instead of a checkpoint, the HOST:PORT of `crease policy serve`
+    /// on another machine.
+    #[arg(long, conflicts_with = "checkpoint")]
+    policy: Option<String>,
+    /// With --policy: milliseconds a chunk may take to come back before the arms hold.
+    #[arg(long, default_value_t = 1000, requires = "policy")]
+    policy_deadline_ms: u64,
     #[arg(long, default_value_t = 1)]
     episodes: u64,
     /// Dataset directory the episodes are recorded into.
@@ -72,8 +79,11 @@ pub fn run(args: RolloutArgs) -> Result<()> {
         RigSpec::Simulated(task) => task.clone(),
         RigSpec::File(_) => return run_on_hardware(args),
     };
+    let Some(checkpoint) = args.checkpoint.clone() else {
+        bail!("--policy serves a rig file's arms; a simulated rollout takes a --checkpoint");
+    };
     let request = RolloutRequest {
-        checkpoint: args.checkpoint.clone(),
+        checkpoint,
         assets: args.assets.clone(),
         garment: task.garment.clone(),
         preference: task.preference.clone(),
@@ -154,7 +164,14 @@ fn run_on_hardware(args: RolloutArgs) -> Result<()> {
         }
         None => None,
     };
-    let policy = LivePolicy::load(&args.checkpoint, args.precision)?;
+    let policy = match (&args.policy, &args.checkpoint) {
+        (Some(address), _) => {
+            let deadline = std::time::Duration::from_millis(args.policy_deadline_ms);
+            LivePolicy::remote(address, deadline)?
+        }
+        (None, Some(checkpoint)) => LivePolicy::load(checkpoint, args.precision)?,
+        (None, None) => unreachable!("clap requires one of --checkpoint and --policy"),
+    };
     let plan = RecordingPlan {
         dataset: args.dataset.clone(),
         operator: "operator".into(),

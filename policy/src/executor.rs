@@ -371,16 +371,17 @@ impl SamplerNoise {
     /// The next chunk's actions for `window`.
     pub fn act(
         &mut self,
-        policy: &DiffusionPolicy,
+        policy: &dyn crate::runner::ChunkPolicy,
         window: &[ObservationStep],
     ) -> anyhow::Result<Vec<Vec<f64>>> {
-        match self {
-            SamplerNoise::Global => policy.act(window),
+        let config = policy.config();
+        let noise = match self {
+            SamplerNoise::Global => crate::model::action_noise(config, 1, tch::Device::Cpu),
             SamplerNoise::Seeded(stream) => {
-                let shape = [1, policy.config.horizon, policy.config.action_dim];
-                policy.act_from_noise(window, stream.normal_tensor(shape))
+                stream.normal_tensor([1, config.horizon, config.action_dim])
             }
-        }
+        };
+        policy.act_from_noise(window, noise)
     }
 }
 

@@ -14,6 +14,7 @@ pub mod loss;
 pub mod model;
 pub mod normalizer;
 pub mod optim;
+pub mod remote;
 pub mod runner;
 pub mod train;
 pub mod trainer;

@@ -12,8 +12,36 @@ use std::thread::JoinHandle;
 use anyhow::{Result, bail};
 use rig::RigCommand;
 
+use crate::PolicyConfig;
 use crate::diffusion_policy::{DiffusionPolicy, ObservationStep};
 use crate::executor::{ActionSchedule, SamplerNoise};
+
+/// What the runner asks for chunks: a policy here ([`DiffusionPolicy`]) or on another machine
+/// ([`crate::remote::RemotePolicy`]).
+pub trait ChunkPolicy: Send {
+    /// What the policy reads and acts.
+    fn config(&self) -> &PolicyConfig;
+    /// The `n_action_steps` unnormalised actions for `window`, from starting noise (1, H, Da).
+    fn act_from_noise(
+        &self,
+        window: &[ObservationStep],
+        noise: tch::Tensor,
+    ) -> Result<Vec<Vec<f64>>>;
+}
+
+impl ChunkPolicy for DiffusionPolicy {
+    fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    fn act_from_noise(
+        &self,
+        window: &[ObservationStep],
+        noise: tch::Tensor,
+    ) -> Result<Vec<Vec<f64>>> {
+        DiffusionPolicy::act_from_noise(self, window, noise)
+    }
+}
 
 /// What the control loop needs from an autonomous command source. The teleop crate drives it;
 /// `policy` knows nothing of teleop.
@@ -81,7 +109,7 @@ struct State {
     /// Bumped by flush and pause so a chunk computed before them is discarded.
     generation: u64,
     latest_now: u64,
-    pending: Option<DiffusionPolicy>,
+    pending: Option<Box<dyn ChunkPolicy>>,
     swaps: u64,
     stop: bool,
     error: Option<String>,
@@ -89,12 +117,14 @@ struct State {
 
 impl PolicyRunner {
     /// Starts the runner thread with `policy`. It starts paused only if `paused` is set.
-    pub fn start(policy: DiffusionPolicy, options: RunnerOptions, paused: bool) -> Self {
-        let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
-        let rate_hz = policy.config.rate_hz;
+    pub fn start(policy: impl ChunkPolicy + 'static, options: RunnerOptions, paused: bool) -> Self {
+        let policy: Box<dyn ChunkPolicy> = Box::new(policy);
+        let config = policy.config();
+        let shape = (config.cameras().to_vec(), config.state_dim());
+        let rate_hz = config.rate_hz;
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
-                schedule: ActionSchedule::new(policy.config.rate_hz),
+                schedule: ActionSchedule::new(rate_hz),
                 paused,
                 generation: 0,
                 latest_now: 0,
@@ -121,16 +151,17 @@ impl PolicyRunner {
     /// Replaces the policy before the next inference; queued actions of the old one stay until
     /// the new one's first chunk replaces them. The new policy must read the same cameras and
     /// state, at the same rate.
-    pub fn swap(&self, policy: DiffusionPolicy) -> Result<()> {
-        if policy.config.rate_hz != self.rate_hz {
+    pub fn swap(&self, policy: impl ChunkPolicy + 'static) -> Result<()> {
+        let config = policy.config();
+        if config.rate_hz != self.rate_hz {
             bail!(
                 "the new checkpoint acts at {} Hz, the running one at {} Hz; stop the rollout and \
                  start one with the new checkpoint",
-                policy.config.rate_hz,
+                config.rate_hz,
                 self.rate_hz
             );
         }
-        let shape = (policy.config.cameras().to_vec(), policy.config.state_dim());
+        let shape = (config.cameras().to_vec(), config.state_dim());
         if shape != self.shape {
             bail!(
                 "the new checkpoint reads cameras {:?} and a {}-D state; the running one {:?} and {}",
@@ -140,7 +171,7 @@ impl PolicyRunner {
                 self.shape.1
             );
         }
-        self.lock().pending = Some(policy);
+        self.lock().pending = Some(Box::new(policy));
         self.shared.wake.notify_all();
         Ok(())
     }
@@ -235,7 +266,7 @@ fn clear(state: &mut State) {
     state.generation += 1;
 }
 
-fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions) {
+fn run(shared: Arc<Shared>, mut policy: Box<dyn ChunkPolicy>, options: RunnerOptions) {
     let mut noise = options.noise.clone();
     let mut state = shared.state.lock().unwrap_or_else(|e| e.into_inner());
     loop {
@@ -251,7 +282,7 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
         let wanted =
             !state.paused && state.error.is_none() && state.schedule.queued() <= options.refill_at;
         let observed = if wanted {
-            state.schedule.window(policy.config.n_obs_steps)
+            state.schedule.window(policy.config().n_obs_steps)
         } else {
             None
         };
@@ -261,7 +292,7 @@ fn run(shared: Arc<Shared>, mut policy: DiffusionPolicy, options: RunnerOptions)
         };
         let generation = state.generation;
         drop(state);
-        let result = tch::no_grad(|| noise.act(&policy, &steps));
+        let result = tch::no_grad(|| noise.act(policy.as_ref(), &steps));
         state = shared.state.lock().unwrap_or_else(|e| e.into_inner());
         match result {
             Err(error) => state.error = Some(format!("{error:#}")),

@@ -6,7 +6,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use anyhow::{Context, Result, anyhow, bail};
 use policy::executor::{ObservationBuilder, check_fits};
-use policy::runner::{PolicyRunner, RunnerOptions};
+use policy::remote::RemotePolicy;
+use policy::runner::{ChunkPolicy, PolicyRunner, RunnerOptions};
 use policy::{DiffusionPolicy, PolicyConfig, Precision};
 use rig::RigCommand;
 
@@ -49,13 +50,30 @@ pub(super) struct Rollout {
 impl LivePolicy {
     /// Starts `policy`'s runner, prepared for inference as it is, named `checkpoint`.
     pub fn start(policy: DiffusionPolicy, checkpoint: String) -> LivePolicy {
-        let config = policy.config.clone();
         let precision = policy.inference_precision();
+        LivePolicy::running(policy, checkpoint, precision)
+    }
+
+    /// Connects to a policy served at `address` (`crease policy serve`). A chunk that does not
+    /// come within `deadline` stops the runner: the loop holds the arms and the rollout's status
+    /// names the server, until the rollout is started again.
+    pub fn remote(address: &str, deadline: std::time::Duration) -> Result<LivePolicy> {
+        let remote = RemotePolicy::connect(address, deadline)?;
+        let hello = remote.hello().clone();
+        let checkpoint = format!("{} at {address}", hello.checkpoint);
+        Ok(LivePolicy::running(remote, checkpoint, hello.precision))
+    }
+
+    fn running(
+        policy: impl ChunkPolicy + 'static,
+        checkpoint: String,
+        precision: Precision,
+    ) -> LivePolicy {
         LivePolicy {
+            config: policy.config().clone(),
             runner: PolicyRunner::start(policy, RunnerOptions::default(), false),
             checkpoint,
             precision,
-            config,
         }
     }
 
