@@ -1,7 +1,8 @@
 //! The operator's tab: pick a checkpoint, start and stop a recorded rollout, see at a glance who
 //! is in control, take over by holding a teleop key (Space, or a foot pedal mapped to it), and
-//! deploy another checkpoint into the running policy without stopping the rig. Checkpoints are
-//! loaded on a worker thread; inference runs on the policy runner's thread.
+//! deploy another checkpoint into the running policy without stopping the rig, or roll out a
+//! policy served from another machine (`crease policy serve`). Checkpoints are loaded, and
+//! servers connected to, on a worker thread; inference runs on the policy runner's thread.
 
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, channel};
@@ -27,13 +28,30 @@ pub(super) enum Purpose {
     Deploy,
 }
 
-/// A checkpoint being loaded on a worker thread, by name.
-type Loading = (String, Receiver<Result<(DiffusionPolicy, Purpose), String>>);
+/// What a worker thread readied: a checkpoint loaded here, or a connected policy server.
+pub(super) enum Loaded {
+    Checkpoint(DiffusionPolicy, Purpose),
+    Server(Box<LivePolicy>),
+}
+
+/// A checkpoint being loaded (or a server connected to) on a worker thread, by name.
+type Loading = (String, Receiver<Result<Loaded, String>>);
+
+/// How a policy server is named while it is connected to, and in errors.
+const SERVER: &str = "the policy server at";
+
+/// How long a served policy's chunk may take, by default, before the policy stops and the arms
+/// hold: a chunk's actions last 0.8 s at the presets' rate.
+const SERVER_DEADLINE_MS: u64 = 1000;
 
 /// The Operate tab's own state.
 #[derive(Default)]
 pub struct OperateTab {
     pub folder: String,
+    /// `HOST:PORT` of a policy server (`crease policy serve`).
+    pub server: String,
+    /// How long its chunks may take, milliseconds; 0 until the tab is first drawn.
+    pub server_deadline_ms: u64,
     selected: Option<PathBuf>,
     loading: Option<Loading>,
     pub error: Option<String>,
@@ -266,6 +284,33 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
             );
         }
     });
+    ui.horizontal(|ui| {
+        super::views::text_field(ui, "Policy server", &mut app.operate.server);
+        if app.operate.server_deadline_ms == 0 {
+            app.operate.server_deadline_ms = SERVER_DEADLINE_MS;
+        }
+        ui.add(
+            egui::DragValue::new(&mut app.operate.server_deadline_ms)
+                .range(10..=60_000)
+                .suffix(" ms"),
+        )
+        .on_hover_text("How long a chunk may take before the policy stops and the arms hold");
+        let address = app.operate.server.trim().to_string();
+        if ui
+            .add_enabled(
+                !address.is_empty() && !running && app.operate.loading.is_none(),
+                egui::Button::new("Start rollout from the server"),
+            )
+            .on_hover_text(
+                "A policy served by `crease policy serve` on another machine; a chunk that \
+                 takes longer than the deadline stops it and the arms hold.",
+            )
+            .clicked()
+        {
+            let deadline = Duration::from_millis(app.operate.server_deadline_ms);
+            connect(app, address, deadline);
+        }
+    });
     if let Some((name, _)) = &app.operate.loading {
         ui.horizontal(|ui| {
             ui.spinner();
@@ -275,6 +320,23 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
     if let Some(error) = &app.operate.error {
         ui.label(RichText::new(error).color(Color32::LIGHT_RED));
     }
+}
+
+fn start_rollout(app: &mut CreaseApp, policy: Box<LivePolicy>) {
+    // Each simulated rollout starts on the next garment, as each evaluation run does: on the
+    // scene left from before (its time limit spent while the operator trained, its cloth moved
+    // by an earlier run) it would end within ticks or score that run.
+    if matches!(app.settings.rig, RigChoice::Simulated { .. }) {
+        record::next_scene(app);
+    }
+    app.request(Request::StartRollout {
+        policy,
+        plan: RecordingPlan {
+            dataset: app.settings.dataset.clone(),
+            operator: app.settings.operator.clone(),
+            source: EpisodeSource::Rollout,
+        },
+    });
 }
 
 /// A checkpoint's run folder and name (`ddpm-pref_1-2/best`): what tells checkpoints apart.
@@ -302,10 +364,24 @@ pub(super) fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
         let loaded = policy::checkpoint::load(&dir, device)
             .map(|(mut policy, _)| {
                 policy.prepare_for_inference(precision);
-                (policy, purpose)
+                Loaded::Checkpoint(policy, purpose)
             })
             .map_err(|e| format!("{e:#}"));
         let _ = done.send(loaded);
+    });
+    app.operate.loading = Some((name, result));
+    app.operate.error = None;
+}
+
+/// Connects to a policy server on a worker thread, then starts a rollout with it.
+fn connect(app: &mut CreaseApp, address: String, deadline: Duration) {
+    let (done, result) = channel();
+    let name = format!("{SERVER} {address}");
+    std::thread::spawn(move || {
+        let connected = LivePolicy::remote(&address, deadline)
+            .map(|policy| Loaded::Server(Box::new(policy)))
+            .map_err(|e| format!("{e:#}"));
+        let _ = done.send(connected);
     });
     app.operate.loading = Some((name, result));
     app.operate.error = None;
@@ -326,26 +402,19 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
         return;
     }
     match loaded {
-        Ok((policy, Purpose::Rollout)) => {
-            // Each simulated rollout starts on the next garment, as each evaluation run does:
-            // on the scene left from before (its time limit spent while the operator trained,
-            // its cloth moved by an earlier run) it would end within ticks or score that run.
-            if matches!(app.settings.rig, RigChoice::Simulated { .. }) {
-                record::next_scene(app);
-            }
-            app.request(Request::StartRollout {
-                policy: Box::new(LivePolicy::start(policy, name)),
-                plan: RecordingPlan {
-                    dataset: app.settings.dataset.clone(),
-                    operator: app.settings.operator.clone(),
-                    source: EpisodeSource::Rollout,
-                },
-            });
+        Ok(Loaded::Checkpoint(policy, Purpose::Rollout)) => {
+            start_rollout(app, Box::new(LivePolicy::start(policy, name)))
         }
-        Ok((policy, Purpose::Deploy)) => app.request(Request::Deploy {
+        Ok(Loaded::Server(policy)) => start_rollout(app, policy),
+        Ok(Loaded::Checkpoint(policy, Purpose::Deploy)) => app.request(Request::Deploy {
             policy: Box::new(policy),
             checkpoint: name,
         }),
+        Err(error) if name.starts_with(SERVER) => {
+            app.operate.error = Some(format!(
+                "cannot reach {name}: {error}. Is `crease policy serve` running there?"
+            ))
+        }
         Err(error) => {
             app.operate.error = Some(format!(
                 "cannot load {name}: {error}. Pick another checkpoint or retrain."

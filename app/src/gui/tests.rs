@@ -480,6 +480,41 @@ fn listed(dataset: &Path, folder: &Path) -> Vec<recorder::CheckpointRow> {
 }
 
 #[test]
+fn a_policy_served_from_another_machine_rolls_out_from_the_operate_tab() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    let served = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
+    std::thread::spawn(move || policy::remote::serve(listener, served, "untrained".into()));
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = window_with(
+        GuiArgs {
+            dataset: Some(dir.path().join("dataset")),
+            ..GuiArgs::default()
+        },
+        Tab::Operate,
+    );
+    harness.state_mut().operate.server = address.clone();
+    // Generous: this loaded host runs the server too.
+    harness.state_mut().operate.server_deadline_ms = 60_000;
+    harness.step();
+    harness
+        .get_by_label("Start rollout from the server")
+        .click();
+    step_until(&mut harness, "the served policy commands", |app| {
+        app.snapshot().in_control == rig::ControlSource::Policy
+    });
+    step_until(&mut harness, "a chunk comes back", |app| {
+        app.snapshot()
+            .rollout
+            .as_ref()
+            .is_some_and(|r| r.chunks > 0)
+    });
+    let running = harness.state().snapshot().rollout.clone().unwrap();
+    assert_eq!(running.checkpoint, format!("untrained at {address}"));
+    assert_eq!(running.error, None);
+}
+
+#[test]
 fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoints = dir.path().join("checkpoints");
