@@ -30,7 +30,7 @@ pub(super) enum Purpose {
 
 /// What a worker thread readied: a checkpoint loaded here, or a connected policy server.
 pub(super) enum Loaded {
-    Checkpoint(DiffusionPolicy, Purpose),
+    Checkpoint(Box<DiffusionPolicy>, Purpose),
     Server(Box<LivePolicy>),
 }
 
@@ -364,7 +364,7 @@ pub(super) fn load(app: &mut CreaseApp, dir: PathBuf, purpose: Purpose) {
         let loaded = policy::checkpoint::load(&dir, device)
             .map(|(mut policy, _)| {
                 policy.prepare_for_inference(precision);
-                Loaded::Checkpoint(policy, purpose)
+                Loaded::Checkpoint(Box::new(policy), purpose)
             })
             .map_err(|e| format!("{e:#}"));
         let _ = done.send(loaded);
@@ -403,11 +403,11 @@ pub(super) fn poll_loading(app: &mut CreaseApp) {
     }
     match loaded {
         Ok(Loaded::Checkpoint(policy, Purpose::Rollout)) => {
-            start_rollout(app, Box::new(LivePolicy::start(policy, name)))
+            start_rollout(app, Box::new(LivePolicy::start(*policy, name)))
         }
         Ok(Loaded::Server(policy)) => start_rollout(app, policy),
         Ok(Loaded::Checkpoint(policy, Purpose::Deploy)) => app.request(Request::Deploy {
-            policy: Box::new(policy),
+            policy,
             checkpoint: name,
         }),
         Err(error) if name.starts_with(SERVER) => {
