@@ -225,18 +225,9 @@ fn export(args: ExportArgs) -> Result<()> {
         image_size: args.image_size,
         landmarks: !args.no_landmarks,
     };
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "exporting {bar:30} {pos}/{len} episodes [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("a valid template"),
-    );
-    let summary = export::export_lerobot(&request, &mut |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
+    let summary = with_episode_bar("exporting", |progress| {
+        export::export_lerobot(&request, progress).map_err(anyhow::Error::from)
     })?;
-    bar.finish_and_clear();
     println!(
         "exported {} episodes, {} frames at {} fps, cameras {}, to {}",
         summary.episodes,
@@ -259,18 +250,9 @@ fn import(args: ImportArgs) -> Result<()> {
         mapping: args.mapping,
         task: args.task,
     };
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "importing {bar:30} {pos}/{len} episodes [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("a valid template"),
-    );
-    let summary = import::import_lerobot(&request, &mut |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
+    let summary = with_episode_bar("importing", |progress| {
+        import::import_lerobot(&request, progress).map_err(anyhow::Error::from)
     })?;
-    bar.finish_and_clear();
     println!(
         "imported {} episodes ({} frames, cameras {}) and {} labels into {}",
         summary.imported.len(),
@@ -287,6 +269,27 @@ fn import(args: ImportArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Runs `work` with a bar of its episodes (`VERB ... 3/10 episodes [elapsed < eta]`), which
+/// `work` moves with (episodes done, episodes in all).
+fn with_episode_bar<T>(
+    verb: &str,
+    work: impl FnOnce(&mut dyn FnMut(usize, usize)) -> Result<T>,
+) -> Result<T> {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{verb} {{bar:30}} {{pos}}/{{len}} episodes [{{elapsed_precise}} < {{eta_precise}}]"
+        ))
+        .expect("a valid template"),
+    );
+    let result = work(&mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    result
 }
 
 fn open(dir: &PathBuf) -> Result<Dataset> {
