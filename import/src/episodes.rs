@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use recorder::{
-    ControlSource, Dataset, EpisodeId, EpisodeMeta, EpisodeSource, LabelOutcome, Preference,
-    RgbImage, WriterOptions,
+    ControlSource, Dataset, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeWriter, LabelOutcome,
+    Preference, RgbImage, WriterOptions,
 };
 use rig::task::TaskKey;
 use rig::{
@@ -176,45 +176,12 @@ pub fn write(
     let mut taken_over = false;
     for k in 0..rows.len() {
         let t = k as u64 * period_ns;
-        writer.record_state(&state(t, &rows.states[k]))?;
-        writer.record_command(t, &RigCommand::from_vector(&rows.actions[k]))?;
         let person = rows.intervention.as_ref().is_none_or(|flags| flags[k]);
         if is_rollout {
-            match (taken_over, person) {
-                (false, true) => {
-                    writer
-                        .begin_takeover(t, &TakeoverStart::Described(IMPORTED_TAKEOVER.into()))?;
-                }
-                (true, false) => {
-                    writer.end_takeover(t, &TakeoverEnd::Described(HANDED_BACK.into()))?
-                }
-                _ => {}
-            }
+            control(&mut writer, t, taken_over, person)?;
             taken_over = person;
-            let control = if person {
-                ControlSource::Operator
-            } else {
-                ControlSource::Policy
-            };
-            writer.record_control(t, control)?;
         }
-        for (camera, frames) in layout.cameras.iter().zip(&images) {
-            let image = &frames[k];
-            let frame = CameraFrame::rgb(
-                &camera.name,
-                t,
-                image.width,
-                image.height,
-                image.data.clone(),
-            );
-            writer.record_frame(&frame)?;
-        }
-        if let (Some(all), Some(environment)) = (&rows.landmarks, &layout.environment) {
-            let named: Vec<(String, [f64; 3])> = (environment.landmarks.iter().cloned())
-                .zip(all[k].iter().copied())
-                .collect();
-            writer.record_landmarks(t, &named)?;
-        }
+        record_frame(&mut writer, t, k, (layout, rows, &images))?;
     }
     if taken_over {
         writer.end_takeover(rows.len() as u64 * period_ns, &TakeoverEnd::EpisodeEnded)?;
@@ -222,6 +189,51 @@ pub fn write(
     let id = dataset.finish_episode(writer)?.id.0;
     let labels = label(dataset, episode, &id)?;
     Ok(Written { id, labels })
+}
+
+/// Who had control at `t`, and a takeover segment's start or end where that changed.
+fn control(writer: &mut EpisodeWriter, t: u64, taken_over: bool, person: bool) -> Result<()> {
+    match (taken_over, person) {
+        (false, true) => {
+            writer.begin_takeover(t, &TakeoverStart::Described(IMPORTED_TAKEOVER.into()))?;
+        }
+        (true, false) => writer.end_takeover(t, &TakeoverEnd::Described(HANDED_BACK.into()))?,
+        _ => {}
+    }
+    let source = match person {
+        true => ControlSource::Operator,
+        false => ControlSource::Policy,
+    };
+    Ok(writer.record_control(t, source)?)
+}
+
+/// Frame `k` at `t`: the state, the action as the command, each camera's image, the landmarks.
+fn record_frame(
+    writer: &mut EpisodeWriter,
+    t: u64,
+    k: usize,
+    (layout, rows, images): (&Layout, &EpisodeRows, &[Vec<RgbImage>]),
+) -> Result<()> {
+    writer.record_state(&state(t, &rows.states[k]))?;
+    writer.record_command(t, &RigCommand::from_vector(&rows.actions[k]))?;
+    for (camera, frames) in layout.cameras.iter().zip(images) {
+        let image = &frames[k];
+        let pixels = image.data.clone();
+        writer.record_frame(&CameraFrame::rgb(
+            &camera.name,
+            t,
+            image.width,
+            image.height,
+            pixels,
+        ))?;
+    }
+    if let (Some(all), Some(environment)) = (&rows.landmarks, &layout.environment) {
+        let named: Vec<(String, [f64; 3])> = (environment.landmarks.iter().cloned())
+            .zip(all[k].iter().copied())
+            .collect();
+        writer.record_landmarks(t, &named)?;
+    }
+    Ok(())
 }
 
 /// How an imported takeover's start and end read in the episode and the catalog.

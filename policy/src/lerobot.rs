@@ -133,25 +133,25 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             config.kind
         );
     }
-    let refuse = |what: &str| -> Result<PolicyConfig> { bail!("{what}") };
     if !config.use_film_scale_modulation {
-        return refuse("use_film_scale_modulation false: crease's U-Net modulates scale and bias");
+        bail!("use_film_scale_modulation false: crease's U-Net modulates scale and bias");
     }
     if (
         config.beta_schedule.as_str(),
         config.prediction_type.as_str(),
     ) != ("squaredcos_cap_v2", "epsilon")
     {
-        return refuse(&format!(
+        bail!(
             "beta_schedule {} with prediction_type {}: crease trains squaredcos_cap_v2 and epsilon",
-            config.beta_schedule, config.prediction_type
-        ));
+            config.beta_schedule,
+            config.prediction_type
+        );
     }
     if config.clip_sample && config.clip_sample_range != 1.0 {
-        return refuse(&format!(
+        bail!(
             "clip_sample_range {}: crease clips into [-1, 1]",
             config.clip_sample_range
-        ));
+        );
     }
     let action = config
         .output_features
@@ -168,13 +168,13 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             obs_dim: width(state.1) + width(env),
         },
         (true, None) => {
-            return refuse("neither cameras nor an environment state among input_features");
+            bail!("neither cameras nor an environment state among input_features");
         }
         (false, Some((key, _))) => {
-            return refuse(&format!(
+            bail!(
                 "cameras with `{key}`: crease's image policies read the robot state only \
                  (train without the environment state: `crease dataset export --no-landmarks`)"
-            ));
+            );
         }
         (false, None) => image_observation(config, &cameras, width(state.1))?,
     };
@@ -184,7 +184,7 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             .num_inference_steps
             .unwrap_or(config.num_train_timesteps),
         "DDPM" => config.num_inference_steps.unwrap_or(10),
-        other => return refuse(&format!("noise_scheduler_type {other}")),
+        other => bail!("noise_scheduler_type {other}"),
     };
     let policy = PolicyConfig {
         preset: format!("lerobot-{}", config.kind),
