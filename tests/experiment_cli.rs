@@ -185,6 +185,26 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     assert!(report.contains("![score-steps-pref_1.png]"), "{report}");
     assert!(out.join("score-steps-pref_1.png").exists());
 
+    // A second loop seed runs its own round 0 and rounds; seed 0's loop is kept.
+    let seeded = dir.path().join("seeded-loop.toml");
+    let looped = "method = \"rko\" }";
+    assert_eq!(
+        plan.matches(looped).count(),
+        1,
+        "the plan's loop line: {plan}"
+    );
+    let plan = plan.replace(looped, "method = \"rko\", seeds = [0, 1] }");
+    std::fs::write(&seeded, format!("{plan}\n{variants}")).unwrap();
+    let fifth = stdout_of(experiment_of(&seeded, &out, "smoke"));
+    let redone: Vec<&str> = fifth.lines().filter(|l| l.contains("done in")).collect();
+    assert!(
+        redone.iter().any(|l| l.starts_with("loop-pref_1-r0-s1:")),
+        "{fifth}"
+    );
+    assert!(redone.iter().all(|l| l.contains("-s1")), "{fifth}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("Pooled over the 2 seeds"), "{report}");
+
     // The folder's stages mean the smoke settings: another scale is refused, not mixed in.
     let other = experiment(&out, "cpu");
     assert!(!other.status.success());
@@ -199,7 +219,7 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
 /// labelled by whether the policy folded alone and learnt from by the next policy (a losing
 /// rollout through its policy segments, as losers).
 fn check_loop(out: &Path, improvement_loop: &serde_json::Value) {
-    let rounds = improvement_loop["rounds"].as_array().unwrap();
+    let rounds = improvement_loop["runs"][0]["rounds"].as_array().unwrap();
     assert_eq!(rounds.len(), 3, "{improvement_loop}");
     assert!(rounds[0]["rollouts"].as_array().unwrap().is_empty());
     for round in &rounds[1..] {

@@ -189,15 +189,17 @@ impl Estimate {
                 evaluations += runs * s.eval_runs as usize;
             }
         }
-        // The loop: round 0 as an early policy, then per round its rollouts and retraining.
+        // The loop, per seed: round 0 as an early policy, then per round its rollouts and
+        // retraining.
         if let Some(l) = &plan.improvement_loop {
-            ddpm_steps += s.early_steps;
+            let seeds = l.seeds.len();
+            ddpm_steps += seeds * s.early_steps;
             match l.method.is_preference() {
-                true => preference_steps += l.rounds * l.steps,
-                false => ddpm_steps += l.rounds * l.steps,
+                true => preference_steps += seeds * l.rounds * l.steps,
+                false => ddpm_steps += seeds * l.rounds * l.steps,
             }
-            takeovers += l.rounds * l.rollouts;
-            evaluations += (l.rounds + 1) * s.eval_runs as usize;
+            takeovers += seeds * l.rounds * l.rollouts;
+            evaluations += seeds * (l.rounds + 1) * s.eval_runs as usize;
         }
         let recording_s = demos as f64 * c.expert_episode_s;
         let rollouts_s = takeovers as f64 * c.policy_episode_s;

@@ -188,7 +188,8 @@ pub fn write_loop(out: &Path, results: &LoopResults) -> Result<String> {
 }
 
 /// Two panels: the held-out score of each round's policy against the round, and against the
-/// interventions made so far.
+/// interventions made so far; a line per seed (with its std as error bars) and, with several
+/// seeds, their mean.
 fn draw_loop(root: &Canvas<'_>, results: &LoopResults) -> Result<()> {
     let plot_error = |e: DrawingAreaErrorKind<_>| anyhow!("drawing the figure: {e}");
     let l = &results.settings;
@@ -203,29 +204,18 @@ fn draw_loop(root: &Canvas<'_>, results: &LoopResults) -> Result<()> {
         )
         .map_err(plot_error)?;
     let (left, right) = titled.split_horizontally(SIZE.0 / 2);
-    let mut interventions = 0;
-    let points: Vec<(f64, f64, f64, f64)> = (results.rounds.iter())
-        .map(|round| {
-            interventions += round.interventions();
-            let r = &round.evaluated.evaluation;
-            let round = round.round as f64;
-            (round, interventions as f64, r.score_mean, r.score_std)
-        })
-        .collect();
-    let panels = [
-        (
-            left,
-            "round",
-            points.iter().map(|p| (p.0, p.2, p.3)).collect::<Vec<_>>(),
-        ),
-        (
-            right,
-            "interventions so far",
-            points.iter().map(|p| (p.1, p.2, p.3)).collect(),
-        ),
-    ];
-    for (area, label, series) in panels {
-        let max_x = series.iter().map(|p| p.0).fold(1.0, f64::max);
+    let pooled = results.pooled();
+    for (area, label, by_interventions) in [
+        (left, "round", false),
+        (right, "interventions so far", true),
+    ] {
+        let x = |round: usize, so_far: f64| match by_interventions {
+            true => so_far,
+            false => round as f64,
+        };
+        let max_x = (results.runs.iter())
+            .flat_map(|run| (0..run.rounds.len()).map(|k| x(k, run.interventions_to(k) as f64)))
+            .fold(1.0, f64::max);
         let mut chart = ChartBuilder::on(&area)
             .margin(16)
             .x_label_area_size(40)
@@ -234,24 +224,49 @@ fn draw_loop(root: &Canvas<'_>, results: &LoopResults) -> Result<()> {
             .map_err(plot_error)?;
         chart
             .configure_mesh()
-            .x_labels(series.len().max(2))
+            .x_labels(pooled.len().max(2))
             .x_desc(label)
             .y_desc("step-wise score")
             .draw()
             .map_err(plot_error)?;
-        let color = Palette99::pick(0).to_rgba();
-        chart
-            .draw_series(LineSeries::new(
-                series.iter().map(|&(x, y, _)| (x, y)),
-                color.stroke_width(2),
-            ))
-            .map_err(plot_error)?;
-        chart
-            .draw_series(series.iter().map(|&(x, y, std)| {
-                let (low, high) = ((y - std).max(0.0), (y + std).min(1.0));
-                ErrorBar::new_vertical(x, low, y, high, color.filled(), 8)
-            }))
-            .map_err(plot_error)?;
+        for (k, run) in results.runs.iter().enumerate() {
+            let series: Vec<(f64, f64, f64)> = (run.rounds.iter().enumerate())
+                .map(|(n, round)| {
+                    let r = &round.evaluated.evaluation;
+                    (
+                        x(n, run.interventions_to(n) as f64),
+                        r.score_mean,
+                        r.score_std,
+                    )
+                })
+                .collect();
+            let color = Palette99::pick(k).to_rgba();
+            chart
+                .draw_series(LineSeries::new(
+                    series.iter().map(|&(x, y, _)| (x, y)),
+                    color.stroke_width(2),
+                ))
+                .map_err(plot_error)?
+                .label(format!("seed {}", run.seed))
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color));
+            chart
+                .draw_series(series.iter().map(|&(x, y, std)| {
+                    let (low, high) = ((y - std).max(0.0), (y + std).min(1.0));
+                    ErrorBar::new_vertical(x, low, y, high, color.filled(), 8)
+                }))
+                .map_err(plot_error)?;
+        }
+        if results.runs.len() > 1 {
+            let mean = pooled
+                .iter()
+                .map(|p| (x(p.round, p.interventions_so_far), p.score));
+            chart
+                .draw_series(LineSeries::new(mean, BLACK.stroke_width(4)))
+                .map_err(plot_error)?
+                .label("mean")
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK));
+            draw_legend(&mut chart)?;
+        }
     }
     Ok(())
 }

@@ -5,7 +5,8 @@
 //! evaluates the result on the held-out seeds. Training reads the rollouts as `crease train`
 //! does: the expert's takeover segments are winners, a losing rollout's policy segments losers;
 //! a preference method also gets the plan's losers (the other preference's data, labelled
-//! `lose`), as a lab has them.
+//! `lose`), as a lab has them. With several training seeds, each seed runs the whole loop
+//! from its own round 0 on the same data and rollout seeds.
 
 use anyhow::Result;
 use policy::loss::Method;
@@ -18,13 +19,61 @@ use super::stages::ExperimentObserver;
 use super::training::{TrainStage, TrainedPolicy, Tuning};
 use super::{Context, Evaluated, evaluate_stage};
 use crate::evaluate::SUCCESS_SCORE;
+use crate::train::LoserParts;
 
 /// What the loop measured.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct LoopResults {
     pub settings: LoopSettings,
+    /// A loop per training seed, in the settings' order.
+    pub runs: Vec<LoopRun>,
+}
+
+/// The loop of one training seed.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LoopRun {
+    pub seed: u64,
     /// Round 0 first.
     pub rounds: Vec<LoopRound>,
+}
+
+/// One round pooled over the seeds' loops.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PooledRound {
+    pub round: usize,
+    /// Mean over seeds of the held-out score's mean.
+    pub score: f64,
+    /// Mean over seeds of the interventions made up to and including this round.
+    pub interventions_so_far: f64,
+}
+
+impl LoopResults {
+    /// Each round's held-out score and interventions so far, averaged over the seeds.
+    pub fn pooled(&self) -> Vec<PooledRound> {
+        let seeds = self.runs.len().max(1) as f64;
+        let rounds = self.runs.iter().map(|r| r.rounds.len()).min().unwrap_or(0);
+        (0..rounds)
+            .map(|k| {
+                let mean =
+                    |f: &dyn Fn(&LoopRun) -> f64| self.runs.iter().map(f).sum::<f64>() / seeds;
+                PooledRound {
+                    round: k,
+                    score: mean(&|run| run.rounds[k].evaluated.evaluation.score_mean),
+                    interventions_so_far: mean(&|run| run.interventions_to(k) as f64),
+                }
+            })
+            .collect()
+    }
+}
+
+impl LoopRun {
+    /// Interventions in rounds up to and including `round`.
+    pub fn interventions_to(&self, round: usize) -> usize {
+        self.rounds[..=round]
+            .iter()
+            .map(LoopRound::interventions)
+            .sum()
+    }
 }
 
 /// One round: the rollouts of the policy deployed when it began, and the policy it trained.
@@ -53,7 +102,7 @@ pub struct LoopData<'a> {
     pub losers: &'a [String],
 }
 
-/// Runs (or continues) the loop's rounds.
+/// Runs (or continues) the loop's rounds, once per seed.
 pub fn run(
     plan: &CheckedPlan,
     settings: &LoopSettings,
@@ -61,12 +110,41 @@ pub fn run(
     context: &Context,
     observer: &mut dyn ExperimentObserver,
 ) -> Result<LoopResults> {
+    let runs = (settings.seeds.iter())
+        .map(|&seed| run_seed(plan, settings, seed, &data, context, observer))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(LoopResults {
+        settings: settings.clone(),
+        runs,
+    })
+}
+
+/// One seed's loop. Its stages are named as a single-seed loop's, with `-sS` after seed 0's
+/// (so a folder run before seeds existed continues), and `-markedWs` after a loop whose losers
+/// are only the policy steps before each takeover.
+fn run_seed(
+    plan: &CheckedPlan,
+    settings: &LoopSettings,
+    seed: u64,
+    data: &LoopData<'_>,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<LoopRun> {
     let pref = settings.preference.as_str();
-    let name = |round: usize| format!("loop-{pref}-{}-r{round}", settings.method.name());
+    let seeded = |name: String| match seed {
+        0 => name,
+        s => format!("{name}-s{s}"),
+    };
+    let losers = match settings.losers {
+        LoserParts::Whole => String::new(),
+        LoserParts::Marked { window_s } => format!("-marked{window_s}s"),
+    };
+    let method = settings.method.name();
+    let name = |round: usize| seeded(format!("loop-{pref}-{method}{losers}-r{round}"));
     let mut episodes: Vec<String> = data.demos.iter().take(settings.demos).cloned().collect();
     let mut deployed = TrainStage {
         // Round 0 is DDPM whatever the method: loops of every method share it.
-        name: format!("loop-{pref}-r0"),
+        name: seeded(format!("loop-{pref}-r0")),
         method: Method::Ddpm,
         pref: pref.to_string(),
         episodes: episodes.clone(),
@@ -76,6 +154,7 @@ pub fn run(
         reference: None,
         tuning: Tuning::default(),
     }
+    .with_seed(seed)
     .run(plan, context, observer)?;
     let mut rounds = vec![LoopRound {
         round: 0,
@@ -100,7 +179,8 @@ pub fn run(
             observer,
         )?;
         episodes.extend(rollouts.iter().map(|r| r.id.clone()));
-        deployed = retrain(plan, settings, &name(round), &episodes, &data, &deployed)
+        deployed = retrain(plan, settings, &name(round), &episodes, data, &deployed)
+            .with_seed(seed)
             .run(plan, context, observer)?;
         rounds.push(LoopRound {
             round,
@@ -109,10 +189,7 @@ pub fn run(
             evaluated: evaluate_stage(plan, deployed.clone(), pref, context, observer)?,
         });
     }
-    Ok(LoopResults {
-        settings: settings.clone(),
-        rounds,
-    })
+    Ok(LoopRun { seed, rounds })
 }
 
 /// Whether a rollout wins: the policy reached [`SUCCESS_SCORE`] on its own. A takeover means
@@ -144,7 +221,7 @@ fn label(
 }
 
 /// A round's retraining from the deployed policy: DDPM from its weights, or a preference
-/// method against it, frozen.
+/// method against it, frozen; seed 0 (see [`TrainStage::with_seed`]).
 fn retrain(
     plan: &CheckedPlan,
     settings: &LoopSettings,
@@ -166,6 +243,9 @@ fn retrain(
         lr: plan.settings.method_lr,
         init: None,
         reference: Some(deployed.checkpoint.clone()),
-        tuning: Tuning::default(),
+        tuning: Tuning {
+            losers: settings.losers,
+            ..Tuning::default()
+        },
     }
 }

@@ -135,6 +135,11 @@ pub struct LoopPlan {
     pub demos: Option<usize>,
     pub rollouts: Option<usize>,
     pub steps: Option<usize>,
+    /// Training seeds, one loop each from its own round 0; default `[0]`.
+    pub seeds: Option<Vec<u64>>,
+    /// Which parts of a losing rollout a preference method trains on; default `{ mode =
+    /// "whole" }`, every policy segment.
+    pub losers: Option<LoserParts>,
 }
 
 /// The improvement loop of a checked plan, with its sizes.
@@ -150,6 +155,19 @@ pub struct LoopSettings {
     pub rollouts: usize,
     /// Training steps of each round's retraining.
     pub steps: usize,
+    /// Training seeds, one loop each.
+    #[serde(default = "first_seed")]
+    pub seeds: Vec<u64>,
+    #[serde(default = "whole_losers")]
+    pub losers: LoserParts,
+}
+
+fn first_seed() -> Vec<u64> {
+    vec![0]
+}
+
+fn whole_losers() -> LoserParts {
+    LoserParts::Whole
 }
 
 /// How big an experiment is.
@@ -391,11 +409,7 @@ impl VariantPlan {
         if self.ddpm_weight != 0.0 && methods.contains(&Method::Ddpm) {
             bail!("{at}.ddpm_weight: adds a DDPM term to a preference loss; ddpm has no other");
         }
-        if let Some(LoserParts::Marked { window_s }) = self.losers
-            && !(window_s.is_finite() && window_s >= 0.0)
-        {
-            bail!("{at}.losers.window_s: {window_s} is not a number of seconds");
-        }
+        check_window(self.losers.unwrap_or_default(), &at)?;
         let seeds = self.seeds.clone().unwrap_or_else(|| vec![0]);
         let winners = match &self.winners {
             None => vec![None],
@@ -489,6 +503,12 @@ impl LoopPlan {
         if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
             bail!("loop.{name} must be at least 1");
         }
+        let seeds = self.seeds.clone().unwrap_or_else(first_seed);
+        if seeds.is_empty() {
+            bail!("loop.seeds: name at least one seed");
+        }
+        let losers = self.losers.unwrap_or(LoserParts::Whole);
+        check_window(losers, "loop")?;
         Ok(LoopSettings {
             preference: self.preference.clone(),
             method,
@@ -496,8 +516,20 @@ impl LoopPlan {
             demos: sizes[1].1,
             rollouts: sizes[2].1,
             steps: sizes[3].1,
+            seeds,
+            losers,
         })
     }
+}
+
+/// A marked losers' window must be a number of seconds; `at` names the table it is in.
+fn check_window(losers: LoserParts, at: &str) -> Result<()> {
+    if let LoserParts::Marked { window_s } = losers
+        && !(window_s.is_finite() && window_s >= 0.0)
+    {
+        bail!("{at}.losers.window_s: {window_s} is not a number of seconds");
+    }
+    Ok(())
 }
 
 fn all_methods() -> Vec<String> {
@@ -623,6 +655,10 @@ mod tests {
         let settings = looped.improvement_loop.unwrap();
         assert_eq!((settings.method, settings.rounds), (Method::Kto, 5));
         assert_eq!((settings.demos, settings.rollouts), (10, 10), "the scale's");
+        assert_eq!(
+            (settings.seeds, settings.losers),
+            (vec![0], LoserParts::Whole)
+        );
     }
 
     #[test]
@@ -634,6 +670,8 @@ mod tests {
             include_str!("../../../assets/experiments/tshirt-pref_1-screen.toml"),
             include_str!("../../../assets/experiments/sleeves-pref_1-screen.toml"),
             include_str!("../../../assets/experiments/trousers-pref_1-seeds.toml"),
+            include_str!("../../../assets/experiments/trousers-pref_1-loop.toml"),
+            include_str!("../../../assets/experiments/trousers-pref_1-loop-kto.toml"),
         ] {
             let checked = plan(text).unwrap();
             assert_eq!(checked.targets[0].winners, "pref_1");
@@ -731,6 +769,17 @@ mod tests {
         assert!(
             looped("preference = \"pref_1\", method = \"rko\", rounds = 0")
                 .contains("loop.rounds must be at least 1")
+        );
+        assert!(
+            looped("preference = \"pref_1\", method = \"kto\", seeds = []")
+                .contains("loop.seeds: name at least one seed")
+        );
+        let window = "losers = { mode = \"marked\", window_s = -1.0 }";
+        assert!(
+            looped(&format!(
+                "preference = \"pref_1\", method = \"kto\", {window}"
+            ))
+            .contains("loop.losers.window_s: -1 is not a number of seconds")
         );
         let variant = |fields: &str| of_pref_1(&format!("[[variants]]\n{fields}"));
         assert!(

@@ -9,10 +9,12 @@ use anyhow::{Context, Result};
 use policy::loss::Method;
 
 use super::calibrate::duration;
+use super::improvement_loop::LoopRun;
 use super::stages::write_json;
 use super::{Evaluated, LoopResults, Results, TargetResults};
 use crate::ab_test::{SuccessCount, probability_better};
 use crate::evaluate::{SUCCESS_SCORE, mean_std};
+use crate::train::LoserParts;
 
 /// Writes `results.json` and `report.md` into `out`.
 pub fn write(out: &Path, results: &Results) -> Result<()> {
@@ -336,19 +338,23 @@ fn ddpm_scores(t: &TargetResults, winners: Option<usize>) -> Option<Vec<f64>> {
     .map(scores)
 }
 
-/// The improvement loop: a row per round.
+/// The improvement loop: a table per seed, a row per round, then the rounds pooled over seeds.
 fn loop_table(md: &mut String, results: &LoopResults) {
     let l = &results.settings;
+    let losers = match l.losers {
+        LoserParts::Whole => "every policy segment of a losing rollout".to_string(),
+        LoserParts::Marked { window_s } => {
+            format!("a losing rollout's policy steps in the {window_s} s before each takeover")
+        }
+    };
     let _ = writeln!(
         md,
         "## The improvement loop ({}, {})\n\n\
          Round 0: DDPM on {} demonstrations; each round: {} rollouts of the deployed policy \
          with the expert taking over when it stalls, a rollout labelled win when the policy \
          reached a score of at least {SUCCESS_SCORE} with no takeover, then {} steps of {} \
-         from the deployed policy on everything so far. A rollout's score includes what the \
-         expert did after taking over.\n\n\
-         | round | rollouts: mean score (wins) | interventions | held-out score | success |\n\
-         |---|---|---|---|---|",
+         from the deployed policy on everything so far (a preference method's losers: \
+         {losers}). A rollout's score includes what the expert did after taking over.\n",
         l.preference,
         l.method.name(),
         l.demos,
@@ -356,7 +362,24 @@ fn loop_table(md: &mut String, results: &LoopResults) {
         l.steps,
         l.method.name(),
     );
-    for round in &results.rounds {
+    for run in &results.runs {
+        loop_run_table(md, run, results.runs.len() > 1);
+    }
+    if results.runs.len() > 1 {
+        pooled_loop_table(md, results);
+    }
+}
+
+/// One seed's loop, a row per round.
+fn loop_run_table(md: &mut String, run: &LoopRun, name_seed: bool) {
+    if name_seed {
+        let _ = writeln!(md, "Seed {}:\n", run.seed);
+    }
+    md.push_str(
+        "| round | rollouts: mean score (wins) | interventions | held-out score | success |\n\
+         |---|---|---|---|---|\n",
+    );
+    for round in &run.rounds {
         let rollouts = match round.rollouts.len() {
             0 => "-".to_string(),
             n => format!(
@@ -375,6 +398,44 @@ fn loop_table(md: &mut String, results: &LoopResults) {
             r.score_std,
             r.success_rate
         );
+    }
+    md.push('\n');
+}
+
+/// The rounds pooled over the seeds: does the loop raise the held-out score every round?
+fn pooled_loop_table(md: &mut String, results: &LoopResults) {
+    let seeds: Vec<String> = results
+        .runs
+        .iter()
+        .map(|r| format!("s{}", r.seed))
+        .collect();
+    let _ = writeln!(
+        md,
+        "Pooled over the {} seeds:\n\n\
+         | round | held-out score ({}) | mean | change | interventions so far (mean) | success |\n\
+         |---|---|---|---|---|---|",
+        seeds.len(),
+        seeds.join(" / ")
+    );
+    let mut previous: Option<f64> = None;
+    for pooled in results.pooled() {
+        let k = pooled.round;
+        let of_seeds: Vec<String> = (results.runs.iter())
+            .map(|run| format!("{:.2}", run.rounds[k].evaluated.evaluation.score_mean))
+            .collect();
+        let success = (results.runs.iter())
+            .map(|run| run.rounds[k].evaluated.evaluation.success_rate)
+            .sum::<f64>()
+            / results.runs.len() as f64;
+        let change = previous.map_or("-".into(), |p| format!("{:+.2}", pooled.score - p));
+        let _ = writeln!(
+            md,
+            "| {k} | {} | {:.2} | {change} | {:.1} | {success:.2} |",
+            of_seeds.join(" / "),
+            pooled.score,
+            pooled.interventions_so_far
+        );
+        previous = Some(pooled.score);
     }
     md.push('\n');
 }

@@ -124,6 +124,12 @@ impl HeldOut {
 }
 
 impl TrainStage {
+    /// The same run with another training seed.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.tuning.seed = seed;
+        self
+    }
+
     /// Trains unless the stage finished before; a run killed part-way continues from `last`.
     pub fn run(
         &self,
