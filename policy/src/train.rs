@@ -573,8 +573,14 @@ mod tests {
         let errors = logged(dir.path(), "validation_action_mse");
         let lowest = errors.iter().copied().fold(f64::INFINITY, f64::min);
         assert_eq!(errors.len(), 4, "a validation every 5 of 20 steps");
-        assert_eq!(best.validation_action_mse, Some(lowest), "{errors:?}");
-        assert_eq!(summary.best_metric, Some(lowest));
+        // Read back from two JSON files: serde_json's parse may differ in the last bit.
+        let near = |value: Option<f64>| value.is_some_and(|v| (v - lowest).abs() <= 1e-12 * lowest);
+        assert!(near(best.validation_action_mse), "{best:?} of {errors:?}");
+        assert!(
+            near(summary.best_metric),
+            "{:?} of {errors:?}",
+            summary.best_metric
+        );
     }
 
     #[test]
