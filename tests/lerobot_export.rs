@@ -458,3 +458,128 @@ fn lerobot_loads_every_frame_as_crease_reads_it() {
     );
     assert_eq!(report["task"], "legs first, then in half");
 }
+
+/// A dataset LeRobot's own `LeRobotDataset.create` wrote for a 14-joint robot, with its own key
+/// names, imports with a mapping file as that robot's numbers, is labelled and trains a crease
+/// policy of its shapes, which refuses to drive crease's arms. Needs LeRobot's environment:
+/// `bash scripts/check-lerobot-export` runs this too.
+#[test]
+#[ignore = "needs LeRobot's environment (.venv-lerobot): run bash scripts/check-lerobot-export"]
+fn a_lerobot_dataset_of_another_robot_imports_with_a_mapping_and_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("aloha");
+    let written = lerobot_script("lerobot_make_dataset.py", &[&source]);
+    let (lerobot, imported) = (source.to_str().unwrap(), dir.path().join("imported"));
+    let into = imported.to_str().unwrap();
+    let import = |extra: &[&str]| {
+        let base = [
+            "dataset",
+            "import",
+            lerobot,
+            "--dataset",
+            into,
+            "--task",
+            "towel/half",
+        ];
+        crease(&[&base[..], extra].concat())
+    };
+    // Its own key names: without a mapping, crease says which it looked for and what there is.
+    let unmapped = import(&[]);
+    let stderr = String::from_utf8_lossy(&unmapped.stderr);
+    assert!(
+        stderr.contains("the state is `observation.state`"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("observation.qpos"), "{stderr}");
+
+    let mapping = dir.path().join("mapping.toml");
+    let text = "state = \"observation.qpos\"\n[cameras]\ntop = \"observation.images.cam_high\"\n";
+    std::fs::write(&mapping, text).unwrap();
+    let mapped = import(&["--mapping", mapping.to_str().unwrap()]);
+    let printed = String::from_utf8_lossy(&mapped.stdout);
+    assert!(
+        mapped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&mapped.stderr)
+    );
+    assert!(
+        printed.contains("imported 2 episodes (30 frames, cameras top)"),
+        "{printed}"
+    );
+    let ids: Vec<String> = (serde_json::from_str::<Value>(&ok(&["dataset", "ls", into, "--json"]))
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .iter())
+    .map(|e| e["id"].as_str().unwrap().to_string())
+    .collect();
+    let reading = crease_reading(&imported, &ids);
+    for (ours, theirs) in reading["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(written["episodes"].as_array().unwrap())
+    {
+        for key in ["states", "actions"] {
+            assert_eq!(
+                float32s(&ours[key]),
+                float32s(&theirs[key]),
+                "{key}, exactly"
+            );
+        }
+    }
+    let shown = ok(&["dataset", "show", into, &ids[0]]);
+    assert!(shown.contains("aloha"), "{shown}");
+
+    ok(&["dataset", "label", into, &ids[0], "--pref", "half", "--win"]);
+    let run = dir.path().join("run");
+    let train = [
+        "train",
+        "--dataset",
+        into,
+        "--method",
+        "ddpm",
+        "--pref",
+        "half",
+        "--garment",
+        "towel",
+        "--preset",
+        "lite",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+    ];
+    ok(&[&train[..], &[run.to_str().unwrap()]].concat());
+    let config: Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("last/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["policy"]["action_dim"], 14);
+    assert_eq!(config["policy"]["robot"], "aloha");
+    let best = run.join("best");
+    let eval = [
+        "eval",
+        "--checkpoint",
+        best.to_str().unwrap(),
+        "--garment",
+        "trousers",
+    ];
+    let refused = crease(&[&eval[..], &["--pref", "pref_1", "--runs", "1"]].concat());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        stderr.contains("learnt robot aloha's state and action"),
+        "{stderr}"
+    );
+}
+
+/// Every number of nested JSON arrays, as the f32 it was written from.
+fn float32s(value: &Value) -> Vec<f32> {
+    match value {
+        Value::Array(items) => items.iter().flat_map(float32s).collect(),
+        number => vec![number.as_f64().unwrap() as f32],
+    }
+}

@@ -482,6 +482,18 @@ fn show(dir: PathBuf, id: &str, json: bool) -> Result<()> {
     if let Some(problem) = &row.problem {
         println!("  problem: {problem}");
     }
+    if let Some(robot) = reader
+        .as_ref()
+        .ok()
+        .and_then(|r| r.meta().foreign_robot.as_ref())
+    {
+        println!(
+            "  robot {} (not crease's arms): state {}; action {}",
+            robot.robot_type,
+            robot.state_names.join(", "),
+            robot.action_names.join(", ")
+        );
+    }
     for (i, s) in segments.iter().enumerate() {
         println!(
             "  takeover {i}: {} ns .. {:?} ns ({} / {})",

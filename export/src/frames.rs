@@ -44,6 +44,17 @@ pub fn read(
     fps: u32,
     size: Option<ImageSize>,
 ) -> Result<EpisodeFrames> {
+    if let Some(robot) = &reader.meta().foreign_robot {
+        return Err(ExportError::Episode {
+            id: episode.row.id.clone(),
+            detail: format!(
+                "is of a robot crease does not drive ({}, {} state values); the export writes \
+                 crease's arm layout only: leave it out with --episodes",
+                robot.robot_type,
+                robot.state_names.len()
+            ),
+        });
+    }
     let mut steps = reader.training_steps(fps as f64, None, 0)?;
     if steps.steps.is_empty() {
         return Err(ExportError::Episode {
@@ -72,8 +83,8 @@ pub fn read(
         }
     }
     Ok(EpisodeFrames {
-        states: steps.steps.iter().map(|s| s.state).collect(),
-        actions: steps.steps.iter().map(|s| s.action).collect(),
+        states: steps.steps.iter().map(|s| arm_vector(&s.state)).collect(),
+        actions: steps.steps.iter().map(|s| arm_vector(&s.action)).collect(),
         environment,
         landmark_names: steps.landmark_names,
         intervention: (steps.steps.iter())
@@ -83,6 +94,13 @@ pub fn read(
         cameras: steps.cameras,
         images,
     })
+}
+
+/// The numbers of crease's arms (the only layout read above) as a fixed-width vector.
+fn arm_vector(values: &[f32]) -> [f32; ACTION_DIM] {
+    values
+        .try_into()
+        .expect("an episode of crease's rig has per arm x, y, z, yaw, gripper")
 }
 
 /// Bilinear resampling, pixel centres aligned (as OpenCV's `INTER_LINEAR`).

@@ -207,15 +207,21 @@ fn control(writer: &mut EpisodeWriter, t: u64, taken_over: bool, person: bool) -
     Ok(writer.record_control(t, source)?)
 }
 
-/// Frame `k` at `t`: the state, the action as the command, each camera's image, the landmarks.
+/// Frame `k` at `t`: the state, the action as the command (another robot's: both as its own
+/// numbers), each camera's image, the landmarks.
 fn record_frame(
     writer: &mut EpisodeWriter,
     t: u64,
     k: usize,
     (layout, rows, images): (&Layout, &EpisodeRows, &[Vec<RgbImage>]),
 ) -> Result<()> {
-    writer.record_state(&state(t, &rows.states[k]))?;
-    writer.record_command(t, &RigCommand::from_vector(&rows.actions[k]))?;
+    match layout.foreign_robot {
+        Some(_) => writer.record_robot_vectors(t, &rows.states[k], &rows.actions[k])?,
+        None => {
+            writer.record_state(&state(t, &arm_vector(&rows.states[k])))?;
+            writer.record_command(t, &RigCommand::from_vector(&arm_vector(&rows.actions[k])))?;
+        }
+    }
     for (camera, frames) in layout.cameras.iter().zip(images) {
         let image = &frames[k];
         let pixels = image.data.clone();
@@ -265,6 +271,7 @@ fn meta(
         rig(layout, rows, info),
     );
     meta.started_at = episode.started_at;
+    meta.foreign_robot = layout.foreign_robot.clone();
     meta.id = EpisodeId(episode.id.clone());
     meta.preference = Some(episode.task.preference.clone());
     meta.seed = episode.seed;
@@ -276,13 +283,23 @@ fn meta(
 }
 
 /// The rig as far as the data shows it: its cameras, and arms whose workspace and limits are
-/// the range and the fastest motion the recording covers (LeRobot records neither).
+/// the range and the fastest motion the recording covers (LeRobot records neither); another
+/// robot's arms, which crease cannot know, as empty boxes that allow no motion.
 fn rig(layout: &Layout, rows: &EpisodeRows, info: &DatasetInfo) -> RigDescription {
     let arm = |side: ArmSide| ArmDescription {
         model: info.robot_type.clone().unwrap_or_else(|| "imported".into()),
         base: [0.0; 3],
-        workspace: covered(rows, side),
-        limits: fastest(rows, side, info.fps as f64),
+        workspace: match layout.foreign_robot {
+            Some(_) => WorkspaceBox {
+                min: [0.0; 3],
+                max: [0.0; 3],
+            },
+            None => covered(rows, side),
+        },
+        limits: match layout.foreign_robot {
+            Some(_) => still(),
+            None => fastest(rows, side, info.fps as f64),
+        },
     };
     let cameras = (layout.cameras.iter())
         .map(|camera| CameraDescription {
@@ -327,12 +344,7 @@ fn covered(rows: &EpisodeRows, side: ArmSide) -> WorkspaceBox {
 /// acceleration from consecutive speeds.
 fn fastest(rows: &EpisodeRows, side: ArmSide, fps: f64) -> MotionLimits {
     let o = side.index() * 5;
-    let mut limits = MotionLimits {
-        max_speed: 0.0,
-        max_acceleration: 0.0,
-        max_yaw_rate: 0.0,
-        max_gripper_rate: 0.0,
-    };
+    let mut limits = still();
     let mut last_speed = None;
     for pair in rows.states.windows(2) {
         let (a, b) = (&pair[0], &pair[1]);
@@ -355,6 +367,16 @@ fn fastest(rows: &EpisodeRows, side: ArmSide, fps: f64) -> MotionLimits {
     limits
 }
 
+/// Limits that allow no motion at all.
+fn still() -> MotionLimits {
+    MotionLimits {
+        max_speed: 0.0,
+        max_acceleration: 0.0,
+        max_yaw_rate: 0.0,
+        max_gripper_rate: 0.0,
+    }
+}
+
 /// `left_wrist` and `right_wrist` are on the arms, as on crease's rig; anything else above.
 fn mount(camera: &str) -> CameraMount {
     match camera {
@@ -366,6 +388,13 @@ fn mount(camera: &str) -> CameraMount {
         }
         _ => CameraMount::BirdsEye,
     }
+}
+
+/// A row of crease's arms (the layout's check made it `rig::ACTION_DIM` wide).
+fn arm_vector(values: &[f64]) -> [f64; rig::ACTION_DIM] {
+    values
+        .try_into()
+        .expect("crease's arms' rows are checked for width")
 }
 
 fn state(time_ns: u64, vector: &[f64; rig::ACTION_DIM]) -> RigState {

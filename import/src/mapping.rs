@@ -1,8 +1,12 @@
 //! Which LeRobot features are crease's cameras, state, action, landmarks and intervention flag:
 //! crease's own names by default, or a TOML file's.
 //!
+//! State and action named as crease's (per arm x, y, z, yaw, gripper, left first: `left_x`,
+//! ...) are crease's arms; any other are a robot crease does not drive, imported as its own
+//! numbers for labelling and training.
+//!
 //! ```toml
-//! state = "observation.state"        # 10 values: per arm x, y, z, yaw, gripper, left first
+//! state = "observation.state"        # crease's arms, or another robot's own numbers
 //! action = "action"
 //! environment = "observation.environment_state"   # landmarks, named NAME_x, NAME_y, NAME_z
 //! intervention = "intervention"      # bool, or a float 0/1 (HIL-SERL's is_intervention)
@@ -14,6 +18,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::Deserialize;
+
+use recorder::ForeignRobot;
 
 use crate::info::{DatasetInfo, Feature};
 use crate::{ImportError, Result};
@@ -39,6 +45,8 @@ pub struct Layout {
     pub environment: Option<Environment>,
     pub intervention: Option<Intervention>,
     pub cameras: Vec<CameraFeature>,
+    /// `None`: the state and action are crease's arms; else another robot's numbers.
+    pub foreign_robot: Option<ForeignRobot>,
 }
 
 /// The landmarks' feature and the landmark names its x, y, z triples belong to.
@@ -77,17 +85,28 @@ impl Mapping {
 
     /// Checks every named feature against the dataset: present, of the right kind and width.
     pub fn resolve(&self, info: &DatasetInfo) -> Result<Layout> {
-        let vector = |key: &Option<String>, default: &str, role: &str| -> Result<String> {
-            let key = key.clone().unwrap_or_else(|| default.to_string());
-            check_arm_vector(info.feature(&key, role)?, &key, role)?;
-            Ok(key)
-        };
+        let vector =
+            |key: &Option<String>, default: &str, role: &str| -> Result<(String, Vec<String>)> {
+                let key = key.clone().unwrap_or_else(|| default.to_string());
+                let names = value_names(info.feature(&key, role)?, &key, role)?;
+                Ok((key, names))
+            };
+        let (state, state_names) = vector(&self.state, "observation.state", "the state")?;
+        let (action, action_names) = vector(&self.action, "action", "the action")?;
+        let arms = [&state_names, &action_names]
+            .iter()
+            .all(|names| is_crease_arms(names));
         Ok(Layout {
-            state: vector(&self.state, "observation.state", "the state")?,
-            action: vector(&self.action, "action", "the action")?,
+            state,
+            action,
             environment: self.environment(info)?,
             intervention: self.intervention(info)?,
             cameras: self.cameras(info)?,
+            foreign_robot: (!arms).then(|| ForeignRobot {
+                robot_type: info.robot_type.clone().unwrap_or_else(|| "unnamed".into()),
+                state_names,
+                action_names,
+            }),
         })
     }
 
@@ -191,25 +210,30 @@ fn camera_name(key: &str) -> String {
         .replace('.', "_")
 }
 
-/// crease's arms take per arm x, y, z, yaw and gripper: ten numbers.
-fn check_arm_vector(feature: &Feature, key: &str, role: &str) -> Result<()> {
+/// The name of each value of a float vector feature; `v0, v1, ...` where the dataset names none.
+fn value_names(feature: &Feature, key: &str, role: &str) -> Result<Vec<String>> {
     if !matches!(feature.dtype.as_str(), "float32" | "float64") {
         return Err(ImportError::Mapping(format!(
             "{role} `{key}` is {}, not a float vector",
             feature.dtype
         )));
     }
-    if feature.width() != rig::ACTION_DIM {
-        return Err(ImportError::Mapping(format!(
-            "{role} `{key}` has {} values ({}); crease's rig takes {} ({}), so episodes of \
-             another arm layout cannot be imported yet",
-            feature.width(),
-            feature.names,
-            rig::ACTION_DIM,
-            rig::VECTOR_NAMES.join(", ")
-        )));
+    let width = feature.width();
+    match feature.names() {
+        Some(names) if names.len() == width => Ok(names),
+        Some(names) => Err(ImportError::Mapping(format!(
+            "{role} `{key}` has {width} values but {} names ({})",
+            names.len(),
+            feature.names
+        ))),
+        None => Ok((0..width).map(|i| format!("v{i}")).collect()),
     }
-    Ok(())
+}
+
+/// Whether values so named are crease's arms: per arm x, y, z, yaw and gripper, left first.
+/// Only names say so: ten joint angles of another robot must never be read as two arm poses.
+fn is_crease_arms(names: &[String]) -> bool {
+    names.iter().map(String::as_str).eq(rig::VECTOR_NAMES)
 }
 
 /// `waist_x, waist_y, waist_z, ...` as `waist, ...`; `None` unless every triple is so named.

@@ -62,8 +62,10 @@ pub struct CreaseColumns {
 /// One episode's frames from the data table, in frame order.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeRows {
-    pub states: Vec<[f64; ACTION_DIM]>,
-    pub actions: Vec<[f64; ACTION_DIM]>,
+    /// Per frame, crease's arms' state (`rig::ACTION_DIM` numbers) or another robot's.
+    pub states: Vec<Vec<f64>>,
+    /// Per frame, the action, in the state's layout.
+    pub actions: Vec<Vec<f64>>,
     /// Per frame, each landmark's x, y, z.
     pub landmarks: Option<Vec<Vec<[f64; 3]>>>,
     /// Per frame, whether a person had control.
@@ -244,18 +246,19 @@ impl DataFiles {
     }
 
     fn rows(&self, table: &Table, rows: &[usize]) -> Result<EpisodeRows> {
-        let arm = |key: &str| -> Result<Vec<[f64; ACTION_DIM]>> {
+        let robot = self.layout.foreign_robot.as_ref();
+        let widths = robot.map_or((ACTION_DIM, ACTION_DIM), |r| {
+            (r.state_names.len(), r.action_names.len())
+        });
+        let vectors = |key: &str, width: usize| -> Result<Vec<Vec<f64>>> {
             let vectors = table.vectors(key, rows)?;
-            (vectors.into_iter())
-                .map(|v| {
-                    <[f64; ACTION_DIM]>::try_from(v.as_slice()).map_err(|_| {
-                        table.error(format!(
-                            "`{key}` has {} values in a row, not {ACTION_DIM}",
-                            v.len()
-                        ))
-                    })
-                })
-                .collect()
+            match vectors.iter().find(|v| v.len() != width) {
+                Some(v) => Err(table.error(format!(
+                    "`{key}` has {} values in a row, not {width}",
+                    v.len()
+                ))),
+                None => Ok(vectors),
+            }
         };
         let landmarks = match &self.layout.environment {
             Some(environment) => Some(
@@ -270,8 +273,8 @@ impl DataFiles {
             None => None,
         };
         Ok(EpisodeRows {
-            states: arm(&self.layout.state)?,
-            actions: arm(&self.layout.action)?,
+            states: vectors(&self.layout.state, widths.0)?,
+            actions: vectors(&self.layout.action, widths.1)?,
             landmarks,
             intervention,
         })

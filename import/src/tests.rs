@@ -2,6 +2,7 @@
 //! crease's LeRobot writer, imported back, and read with crease's own reader.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use export::{ExportRequest, export_lerobot};
 use recorder::bench::labelled_synthetic_dataset;
@@ -307,4 +308,124 @@ fn h264_with_b_frames_imports_each_frame_in_its_place() {
             );
         }
     }
+}
+
+/// Joint names of [`as_fourteen_joints`]' robot.
+fn joint_names() -> Vec<String> {
+    (0..14).map(|i| format!("joint_{i}")).collect()
+}
+
+/// Rewrites the export at `root` as a 14-joint robot's (`aloha`): state and action become 14
+/// numbers named `joint_0` ... `joint_13`, value j of a row being crease's value j mod 10 plus j.
+fn as_fourteen_joints(root: &Path) {
+    use arrow_array::types::Float32Type;
+    use arrow_array::{Array, FixedSizeListArray, RecordBatch};
+    let path = root.join("data/chunk-000/file-000.parquet");
+    let batch = tables::read_batches(&path).unwrap().remove(0);
+    let widen = |name: &str| -> Arc<dyn Array> {
+        let column = batch.column_by_name(name).unwrap();
+        let list = column
+            .as_any()
+            .downcast_ref::<FixedSizeListArray>()
+            .unwrap();
+        let rows = (0..list.len()).map(|row| {
+            let values = list.value(row);
+            let values = values
+                .as_any()
+                .downcast_ref::<arrow_array::Float32Array>()
+                .unwrap();
+            Some(
+                (0..14)
+                    .map(|j| Some(values.value(j % 10) + j as f32))
+                    .collect::<Vec<_>>(),
+            )
+        });
+        Arc::new(FixedSizeListArray::from_iter_primitive::<Float32Type, _, _>(rows, 14))
+    };
+    let mut columns = batch.columns().to_vec();
+    let mut fields: Vec<arrow_schema::Field> = batch
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.as_ref().clone())
+        .collect();
+    for name in ["observation.state", "action"] {
+        let index = batch.schema().index_of(name).unwrap();
+        columns[index] = widen(name);
+        fields[index] = arrow_schema::Field::new(name, columns[index].data_type().clone(), true);
+    }
+    let schema = Arc::new(arrow_schema::Schema::new(fields));
+    let batch = RecordBatch::try_new(schema, columns).unwrap();
+    let file = std::fs::File::create(&path).unwrap();
+    let mut writer = parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).unwrap();
+    writer.write(&batch).unwrap();
+    writer.close().unwrap();
+    edit_info(root, |info| {
+        info["robot_type"] = "aloha".into();
+        for name in ["observation.state", "action"] {
+            info["features"][name]["shape"] = serde_json::json!([14]);
+            info["features"][name]["names"] = serde_json::json!(joint_names());
+        }
+    });
+}
+
+#[test]
+fn another_robots_episodes_import_as_its_own_numbers_for_labelling_and_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = recorded_dataset(dir.path());
+    let source = dir.path().join("lerobot");
+    export(&recorded, &source);
+    as_fourteen_joints(&source);
+    let imported = dir.path().join("imported");
+    let summary = import(&source, &imported).unwrap();
+    assert_eq!((summary.imported.len(), summary.labels), (2, 2));
+
+    let (before, after) = (
+        Dataset::open(&recorded).unwrap(),
+        Dataset::open(&imported).unwrap(),
+    );
+    for id in &summary.imported {
+        let episode = after.open_episode(id).unwrap();
+        let robot = episode.meta().foreign_robot.clone().unwrap();
+        assert_eq!(robot.robot_type, "aloha");
+        assert_eq!(
+            (robot.state_names.clone(), robot.action_names),
+            (joint_names(), joint_names())
+        );
+        assert!(episode.states().is_empty(), "no arm poses are made up");
+        let (a, b) = (
+            before
+                .open_episode(id)
+                .unwrap()
+                .training_steps(10.0, None, 0)
+                .unwrap(),
+            episode.training_steps(10.0, None, 0).unwrap(),
+        );
+        assert_eq!(a.steps.len(), b.steps.len());
+        for (x, y) in a.steps.iter().zip(&b.steps) {
+            let widened = |v: &[f32]| (0..14).map(|j| v[j % 10] + j as f32).collect::<Vec<_>>();
+            assert_eq!(y.state, widened(&x.state));
+            assert_eq!(y.action, widened(&x.action));
+        }
+    }
+    // Labels and takeovers come across as for crease's own arms.
+    let outcomes: Vec<_> = (after.catalog().current_labels().unwrap().into_iter())
+        .map(|l| (l.outcome, l.lose_from_ns))
+        .collect();
+    let wanted: Vec<_> = (before.catalog().current_labels().unwrap().into_iter())
+        .map(|l| (l.outcome, l.lose_from_ns))
+        .collect();
+    assert_eq!(outcomes, wanted);
+    let rollout = after.open_episode(&summary.imported[1]).unwrap();
+    assert_eq!(rollout.takeovers().len(), 1);
+
+    // The export writes crease's arms only, and says so.
+    let request = ExportRequest::new(&imported, &dir.path().join("again"));
+    let refused = export_lerobot(&request, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        refused.contains("is of a robot crease does not drive (aloha, 14 state values)"),
+        "{refused}"
+    );
 }

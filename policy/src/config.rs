@@ -23,6 +23,10 @@ pub struct PolicyConfig {
     pub rate_hz: f64,
     pub unet: UnetConfig,
     pub diffusion: DiffusionConfig,
+    /// The robot crease does not drive whose state and action the policy learnt, by its
+    /// dataset's robot type (an imported dataset's own arm layout); `None`: crease's arms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot: Option<String>,
 }
 
 /// The policy rate of the paper's deployment, and every preset's: one action every 100 ms.
@@ -139,7 +143,7 @@ impl PolicyConfig {
     /// A named preset. `paper` is Chi et al.'s real-robot configuration with three cameras;
     /// `lite` is small enough to train on two CPU cores; `lite-lowdim` replaces images with the
     /// state and garment landmarks (its `obs_dim` is set from the data with
-    /// [`PolicyConfig::with_obs_dim`]).
+    /// [`PolicyConfig::with_vectors`]).
     pub fn preset(name: &str) -> Result<PolicyConfig, ConfigError> {
         let diffusion = DiffusionConfig {
             train_steps: 100,
@@ -212,6 +216,7 @@ impl PolicyConfig {
             rate_hz: DEFAULT_POLICY_RATE_HZ,
             unet,
             diffusion,
+            robot: None,
         })
     }
 
@@ -223,11 +228,15 @@ impl PolicyConfig {
         self
     }
 
-    /// The same configuration with another low-dimensional observation length.
-    pub fn with_obs_dim(mut self, dim: usize) -> Self {
-        if let ObservationConfig::LowDim { obs_dim } = &mut self.observation {
-            *obs_dim = dim;
+    /// The same configuration for vectors of other lengths: `state` is the robot state of an
+    /// image preset, the state plus landmarks of a low-dimensional one; `action` is another
+    /// robot's action (crease's arms': `rig::ACTION_DIM`).
+    pub fn with_vectors(mut self, state: usize, action: usize) -> Self {
+        match &mut self.observation {
+            ObservationConfig::Images { state_dim, .. } => *state_dim = state,
+            ObservationConfig::LowDim { obs_dim } => *obs_dim = state,
         }
+        self.action_dim = action;
         self
     }
 

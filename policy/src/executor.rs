@@ -30,6 +30,11 @@ pub enum Mismatch {
          gripper per arm)"
     )]
     ActionDim { policy: usize, rig: usize },
+    #[error(
+        "the policy learnt robot {0}'s state and action, not crease's arms: label and train \
+         its episodes here, deploy it on that robot"
+    )]
+    ForeignRobot(String),
     #[error("the policy reads camera `{camera}`, which the rig does not have (it has {available})")]
     MissingCamera { camera: String, available: String },
     #[error("the policy reads a {policy}-number state, the rig gives {rig}")]
@@ -56,6 +61,9 @@ pub fn check_fits(
     rig: &RigDescription,
     landmarks: usize,
 ) -> Result<(), Mismatch> {
+    if let Some(robot) = &config.robot {
+        return Err(Mismatch::ForeignRobot(robot.clone()));
+    }
     if config.action_dim != ACTION_DIM {
         return Err(Mismatch::ActionDim {
             policy: config.action_dim,
@@ -592,6 +600,13 @@ mod tests {
     fn a_policy_that_does_not_fit_the_rig_is_refused_with_the_mismatch() {
         let config = tiny_config();
         assert_eq!(check_fits(&config, &rig_with(&["birdseye"]), 0), Ok(()));
+        let aloha = PolicyConfig {
+            robot: Some("aloha".into()),
+            ..config.clone()
+        };
+        let error = check_fits(&aloha, &rig_with(&["birdseye"]), 0).unwrap_err();
+        assert_eq!(error, Mismatch::ForeignRobot("aloha".into()));
+        assert!(error.to_string().contains("not crease's arms"), "{error}");
         let error = check_fits(&config, &rig_with(&[]), 0).unwrap_err();
         assert!(matches!(error, Mismatch::MissingCamera { .. }), "{error}");
         assert!(error.to_string().contains("no cameras"), "{error}");

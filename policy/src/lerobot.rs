@@ -28,6 +28,9 @@ use crate::normalizer::{MinMaxNormalizer, Normalizers, PixelNormalizer};
 
 /// The format tag of a LeRobot checkpoint's [`CheckpointInfo`].
 pub const FORMAT: &str = "lerobot-diffusion";
+/// How a LeRobot checkpoint's preset begins (`lerobot-diffusion`): the window says where it
+/// came from by it.
+pub const PRESET_PREFIX: &str = "lerobot-";
 /// LeRobot's `eps` in its normaliser formulas.
 const EPS: f64 = 1e-8;
 const CONFIG: &str = "config.json";
@@ -187,7 +190,7 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
         other => bail!("noise_scheduler_type {other}"),
     };
     let policy = PolicyConfig {
-        preset: format!("lerobot-{}", config.kind),
+        preset: format!("{PRESET_PREFIX}{}", config.kind),
         observation,
         action_dim: width(action.1),
         n_obs_steps: config.n_obs_steps,
@@ -207,6 +210,8 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             inference_steps,
             clip_sample: config.clip_sample,
         },
+        // A LeRobot policy of another robot shows in its shapes, which the rig check refuses.
+        robot: None,
     };
     policy.validate()?;
     Ok(policy)
@@ -497,7 +502,9 @@ mod tests {
     /// A policy with the state (4) and an environment state (3) as LeRobot lays them out.
     fn low_dim_policy() -> (DiffusionPolicy, Vec<f64>, Vec<f64>) {
         tch::manual_seed(3);
-        let mut config = PolicyConfig::preset("lite-lowdim").unwrap().with_obs_dim(7);
+        let mut config = PolicyConfig::preset("lite-lowdim")
+            .unwrap()
+            .with_vectors(7, rig::ACTION_DIM);
         (config.action_dim, config.unet.down_dims) = (4, vec![16, 32]);
         config.unet.step_embed_dim = 8;
         let (min, max) = (

@@ -255,6 +255,35 @@ pub fn record_synthetic_episode(
     Ok(dataset.finish_episode(writer)?.id.0)
 }
 
+/// Records a `ticks`-tick trousers/pref_1 demonstration of a 14-joint robot crease does not
+/// drive (`aloha`, joints `joint_0` ... `joint_13`) into `dataset`: one 32x24 camera `cam0`,
+/// the state and action of tick k joint j being (k + j) / 100. Returns the episode's id.
+pub fn record_foreign_episode(dataset: &mut Dataset, ticks: u64) -> Result<String> {
+    let rig = synthetic_rig(1, 32, 24, 10.0, 10.0);
+    let task = rig::task::TaskKey::new("trousers", "pref_1");
+    let mut meta = EpisodeMeta::new(task, "tester", EpisodeSource::Demonstration, rig);
+    meta.preference = Some("pref_1".into());
+    let joints: Vec<String> = (0..14).map(|i| format!("joint_{i}")).collect();
+    meta.foreign_robot = Some(crate::ForeignRobot {
+        robot_type: "aloha".into(),
+        state_names: joints.clone(),
+        action_names: joints,
+    });
+    let options = WriterOptions {
+        block_when_full: true,
+        ..WriterOptions::default()
+    };
+    let mut writer = dataset.begin_episode(meta, options)?;
+    for tick in 0..ticks {
+        let t = tick * 100_000_000;
+        let joints: Vec<f64> = (0..14).map(|j| (tick + j) as f64 * 0.01).collect();
+        writer.record_robot_vectors(t, &joints, &joints)?;
+        let pixels = vec![(tick * 20 % 250) as u8; 32 * 24 * 3];
+        writer.record_frame(&CameraFrame::rgb("cam0", t, 32, 24, pixels))?;
+    }
+    Ok(dataset.finish_episode(writer)?.id.0)
+}
+
 /// A dataset at `root` of two [`record_synthetic_episode`]s for trousers/pref_1 (described as
 /// `description`): a 12-tick demonstration labelled win and a 20-tick rollout taken over at
 /// ticks 5 to 9, labelled lose from 1.2 s on. Returns their ids, in that order.

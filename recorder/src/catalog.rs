@@ -153,6 +153,9 @@ const MIGRATIONS: &[&str] = &[
     "UPDATE episodes SET task = garment || '/' || replace(task, '/', '_')
         WHERE NOT (instr(task, '/') > 1 AND instr(task, '/') < length(task)
             AND instr(substr(task, instr(task, '/') + 1), '/') = 0);",
+    // 9: a checkpoint can be of a robot crease does not drive (an imported dataset's own arm
+    // layout), by its robot type; NULL: crease's arms, as every checkpoint before.
+    "ALTER TABLE checkpoints ADD COLUMN robot TEXT;",
 ];
 
 /// The schema version this crease writes.

@@ -29,6 +29,9 @@ pub struct CheckpointEntry {
     pub step: i64,
     pub validation_loss: Option<f64>,
     pub validation_reward_margin: Option<f64>,
+    /// The robot crease does not drive that the policy learnt (its dataset's robot type);
+    /// `None`: crease's arms.
+    pub robot: Option<String>,
 }
 
 /// One episode, or one segment of a rollout, used by a checkpoint.
@@ -94,8 +97,8 @@ impl Catalog {
         let id = (|| {
             tx.execute(
                 "INSERT INTO checkpoints (path, method, garment, preference, preset, step,
-                     validation_loss, validation_reward_margin, registered_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                     validation_loss, validation_reward_margin, registered_at, robot)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
                 params![
                     record.path,
                     record.method,
@@ -106,6 +109,7 @@ impl Catalog {
                     record.validation_loss,
                     record.validation_reward_margin,
                     now(),
+                    record.robot,
                 ],
             )?;
             let id = tx.last_insert_rowid();
@@ -190,6 +194,7 @@ impl Catalog {
                         step: r.get("step")?,
                         validation_loss: r.get("validation_loss")?,
                         validation_reward_margin: r.get("validation_reward_margin")?,
+                        robot: r.get("robot")?,
                     },
                     registered_at: r.get("registered_at")?,
                     training_items: r.get("training_items")?,
@@ -295,6 +300,7 @@ mod tests {
             step,
             validation_loss: Some(0.01),
             validation_reward_margin: None,
+            robot: None,
         }
     }
 
@@ -367,6 +373,24 @@ mod tests {
         assert_eq!(best.evaluation.unwrap().score_mean, 0.8);
         // The first registration keeps its own data and score history.
         assert_eq!(catalog.checkpoint_data(first).unwrap(), data(&episode));
+    }
+
+    #[test]
+    fn a_checkpoint_of_another_robot_is_listed_with_its_robot() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, episode) = catalog_with_episode(dir.path());
+        let aloha = CheckpointEntry {
+            robot: Some("aloha".into()),
+            ..entry("/runs/aloha", 10)
+        };
+        catalog
+            .register_checkpoint(&aloha, &data(&episode))
+            .unwrap();
+        (catalog.register_checkpoint(&entry("/runs/own", 10), &data(&episode))).unwrap();
+        let robots: Vec<_> = (catalog.checkpoints().unwrap().into_iter())
+            .map(|row| row.checkpoint.robot)
+            .collect();
+        assert_eq!(robots, [Some("aloha".to_string()), None]);
     }
 
     #[test]

@@ -85,10 +85,12 @@ pub use checkpoints::{CheckpointEntry, CheckpointRow, DataRole, EvaluationRecord
 pub use dataset::{Dataset, RecoveryAction, RecoveryReport};
 pub use episode::{
     Compression, ControlSource, EpisodeId, EpisodeMeta, EpisodeSource, EpisodeSummary,
-    EpisodeWriter, LogLevel, Outcome, TakeoverSegment, WriterOptions, rfc3339, task_key,
+    EpisodeWriter, ForeignRobot, LogLevel, Outcome, TakeoverSegment, WriterOptions, rfc3339,
+    task_key,
 };
 pub use error::{RecorderError, Result};
 pub use reader::{
-    EpisodeReader, Landmarks, RgbImage, StoredFrame, TrainingEpisode, TrainingSample, TrainingStep,
+    EpisodeReader, Landmarks, RgbImage, RobotVectors, StoredFrame, TrainingEpisode, TrainingSample,
+    TrainingStep,
 };
 pub use recover::{FileCondition, Salvage, recover_file};

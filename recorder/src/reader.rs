@@ -10,10 +10,7 @@ use std::path::{Path, PathBuf};
 
 use foxglove::schemas::CompressedImage;
 use prost::Message as _;
-use rig::{
-    ACTION_DIM, ArmCommand, ArmState, EePose, PerArm, RigCommand, RigState, TakeoverEnd,
-    TakeoverStart,
-};
+use rig::{ArmCommand, ArmState, EePose, PerArm, RigCommand, RigState, TakeoverEnd, TakeoverStart};
 
 use crate::episode::{ControlSource, EpisodeMeta, TakeoverSegment};
 use crate::error::{RecorderError, Result, io_at};
@@ -29,6 +26,15 @@ pub struct RgbImage {
     pub width: u32,
     pub height: u32,
     pub data: Vec<u8>,
+}
+
+/// The numbers a robot crease does not drive recorded at one instant (see
+/// [`crate::ForeignRobot`] for their names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotVectors {
+    pub time_ns: u64,
+    pub state: Vec<f64>,
+    pub action: Vec<f64>,
 }
 
 /// A stored camera frame, still JPEG.
@@ -73,6 +79,7 @@ pub struct EpisodeReader {
     controls: Vec<(u64, ControlSource)>,
     takeovers: Vec<TakeoverSegment>,
     landmarks: Vec<(u64, Landmarks)>,
+    robot_vectors: Vec<RobotVectors>,
     logs: Vec<(u64, String)>,
     time_range: (u64, u64),
 }
@@ -127,6 +134,7 @@ impl EpisodeReader {
             controls: Vec::new(),
             takeovers: Vec::new(),
             landmarks: Vec::new(),
+            robot_vectors: Vec::new(),
             logs: Vec::new(),
             time_range: (u64::MAX, 0),
         };
@@ -150,6 +158,7 @@ impl EpisodeReader {
         }
         reader.controls.sort_by_key(|c| c.0);
         reader.landmarks.sort_by_key(|l| l.0);
+        reader.robot_vectors.sort_by_key(|v| v.time_ns);
         reader.logs.sort_by_key(|l| l.0);
         if reader.time_range.0 > reader.time_range.1 {
             reader.time_range = (0, 0);
@@ -243,6 +252,13 @@ impl EpisodeReader {
                 .map(|l| (l.name, [l.x, l.y, l.z]))
                 .collect();
             self.landmarks.push((t, points));
+        } else if topic == topic::ROBOT_VECTORS {
+            let m = proto::RobotVectors::decode(data).map_err(bad)?;
+            self.robot_vectors.push(RobotVectors {
+                time_ns: t,
+                state: m.state,
+                action: m.action,
+            });
         } else if topic == topic::LOG {
             let m = foxglove::schemas::Log::decode(data).map_err(bad)?;
             self.logs.push((t, m.message));
@@ -346,9 +362,38 @@ impl EpisodeReader {
         &self.landmarks
     }
 
+    /// The state and action of a robot crease does not drive, by time; empty for crease's rig.
+    pub fn robot_vectors(&self) -> &[RobotVectors] {
+        &self.robot_vectors
+    }
+
     /// Log messages, by time.
     pub fn logs(&self) -> &[(u64, String)] {
         &self.logs
+    }
+
+    /// The state and the action as numbers, by time: per arm x, y, z, yaw and gripper (left
+    /// first) on crease's rig; the recorded vectors of a robot crease does not drive.
+    fn vector_tracks(&self) -> (Track, Track) {
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        if self.meta.foreign_robot.is_some() {
+            let vectors = self.robot_vectors.iter();
+            return (
+                vectors
+                    .clone()
+                    .map(|v| (v.time_ns, f32s(&v.state)))
+                    .collect(),
+                vectors.map(|v| (v.time_ns, f32s(&v.action))).collect(),
+            );
+        }
+        (
+            (self.states.iter())
+                .map(|s| (s.time_ns, f32s(&s.to_vector())))
+                .collect(),
+            (self.commands.iter())
+                .map(|(t, c)| (*t, f32s(&c.to_vector())))
+                .collect(),
+        )
     }
 
     /// Steps at `policy_rate_hz` for training, over the whole episode or one `segment`
@@ -370,14 +415,15 @@ impl EpisodeReader {
         }
         let period = (1e9 / policy_rate_hz).round() as u64;
         let cameras = self.cameras();
+        let (states, actions) = self.vector_tracks();
         // The first time at which every camera has a frame and a state and a command exist.
         let ready = cameras
             .iter()
             .filter_map(|c| self.frames(c).first().map(|f| f.capture_ns))
-            .chain(self.states.first().map(|s| s.time_ns))
-            .chain(self.commands.first().map(|c| c.0))
+            .chain(states.first().map(|s| s.0))
+            .chain(actions.first().map(|c| c.0))
             .max();
-        let (Some(ready), Some(last_command)) = (ready, self.commands.last().map(|c| c.0)) else {
+        let (Some(ready), Some(last_command)) = (ready, actions.last().map(|c| c.0)) else {
             return Ok(TrainingEpisode {
                 cameras,
                 landmark_names: Vec::new(),
@@ -407,12 +453,13 @@ impl EpisodeReader {
             .unwrap_or_default();
         let mut steps = Vec::with_capacity(times.len());
         for time_ns in times {
-            let state = self
-                .state_at(time_ns)
-                .expect("a state exists from `ready` on");
-            let action = self
-                .command_at(time_ns)
-                .expect("a command exists from `ready` on");
+            let at = |track: &Track| {
+                let latest = latest(track, time_ns, |v| v.0);
+                latest
+                    .expect("a state and a command exist from `ready` on")
+                    .1
+                    .clone()
+            };
             let images = cameras
                 .iter()
                 .map(|c| {
@@ -426,8 +473,8 @@ impl EpisodeReader {
             steps.push(TrainingStep {
                 time_ns,
                 context: time_ns < start,
-                state: state.to_vector().map(|v| v as f32),
-                action: action.to_vector().map(|v| v as f32),
+                state: at(&states),
+                action: at(&actions),
                 images,
                 landmarks,
             });
@@ -456,10 +503,11 @@ pub struct TrainingStep {
     pub time_ns: u64,
     /// Observation context before the chosen segment: never the start of a sample.
     pub context: bool,
-    /// Measured state (per arm x, y, z, yaw, gripper; left first).
-    pub state: [f32; ACTION_DIM],
-    /// Commanded target at this step, same layout.
-    pub action: [f32; ACTION_DIM],
+    /// Measured state: per arm x, y, z, yaw, gripper, left first (`rig::ACTION_DIM` numbers);
+    /// a robot crease does not drive: its own recorded state.
+    pub state: Vec<f32>,
+    /// Commanded target at this step, in the state's layout.
+    pub action: Vec<f32>,
     /// One decoded image per camera.
     pub images: Vec<RgbImage>,
     /// Garment landmarks, when the episode recorded them.
@@ -473,7 +521,7 @@ pub struct TrainingSample<'a> {
     /// repeated where the episode starts later.
     pub observations: Vec<&'a TrainingStep>,
     /// `horizon` actions from the sample's step on; the last action is repeated past the end.
-    pub actions: Vec<[f32; ACTION_DIM]>,
+    pub actions: Vec<&'a [f32]>,
 }
 
 impl TrainingEpisode {
@@ -491,7 +539,7 @@ impl TrainingEpisode {
             .map(|k| &self.steps[(index + k + 1).saturating_sub(n_obs_steps)])
             .collect();
         let actions = (0..horizon)
-            .map(|k| self.steps[(index + k).min(last)].action)
+            .map(|k| self.steps[(index + k).min(last)].action.as_slice())
             .collect();
         TrainingSample {
             observations,
@@ -499,6 +547,9 @@ impl TrainingEpisode {
         }
     }
 }
+
+/// Numbers by time, in time order.
+type Track = Vec<(u64, Vec<f32>)>;
 
 /// The last item whose time is at or before `time_ns`.
 fn latest<T>(items: &[T], time_ns: u64, time: impl Fn(&T) -> u64) -> Option<&T> {
@@ -524,7 +575,9 @@ fn to_rgb(data: Vec<u8>, format: jpeg_decoder::PixelFormat) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::write_small_episode;
+    use crate::ForeignRobot;
+    use crate::episode::EpisodeWriter;
+    use crate::testing::{flat_frame, offline, small_meta, write_small_episode};
 
     #[test]
     fn training_steps_align_observations_causally_and_pad_the_ends() {
@@ -599,5 +652,40 @@ mod tests {
         );
         assert!(reader.command_at(0).is_some());
         assert_eq!(reader.time_range(), (0, 400_000_000));
+    }
+
+    #[test]
+    fn a_foreign_robots_numbers_are_its_training_state_and_action() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("aloha.mcap");
+        let names = |prefix: &str| (0..14).map(|i| format!("{prefix}{i}")).collect::<Vec<_>>();
+        let robot = ForeignRobot {
+            robot_type: "aloha".into(),
+            state_names: names("joint_"),
+            action_names: names("target_"),
+        };
+        let mut meta = small_meta();
+        meta.foreign_robot = Some(robot.clone());
+        let mut writer = EpisodeWriter::create(&path, meta, offline()).unwrap();
+        for tick in 0..5u64 {
+            let t = tick * 100_000_000;
+            let state: Vec<f64> = (0..14).map(|i| (tick * 100 + i) as f64).collect();
+            let action: Vec<f64> = state.iter().map(|v| -v).collect();
+            writer.record_robot_vectors(t, &state, &action).unwrap();
+            for camera in ["cam0", "cam1"] {
+                writer.record_frame(&flat_frame(camera, t, 90)).unwrap();
+            }
+        }
+        writer.finish().unwrap();
+
+        let reader = EpisodeReader::open(&path).unwrap();
+        assert_eq!(reader.meta().foreign_robot, Some(robot));
+        assert!(reader.states().is_empty(), "no arm poses");
+        let episode = reader.training_steps(10.0, None, 0).unwrap();
+        assert_eq!(episode.steps.len(), 5);
+        let step = &episode.steps[3];
+        let wanted: Vec<f32> = (300..314).map(|v| v as f32).collect();
+        assert_eq!(step.state, wanted);
+        assert_eq!(step.action, wanted.iter().map(|v| -v).collect::<Vec<_>>());
     }
 }

@@ -40,6 +40,8 @@ pub mod topic {
     pub const LOG: &str = "/log";
     /// `crease.Landmarks`: garment landmarks of simulated episodes.
     pub const LANDMARKS: &str = "/sim/landmarks";
+    /// `crease.RobotVectors`: state and action of a robot crease does not drive.
+    pub const ROBOT_VECTORS: &str = "/robot/vectors";
 }
 
 /// Names of MCAP metadata records in an episode file.
@@ -119,6 +121,7 @@ mod tests {
             "TeleopInput",
             "ActionChunk",
             "Landmarks",
+            "RobotVectors",
         ] {
             assert!(
                 names.contains(&wanted.to_string()),

@@ -53,6 +53,7 @@ pub fn register(
         step: training.step as i64,
         validation_loss: training.validation_loss,
         validation_reward_margin: training.validation_reward_margin,
+        robot: info.policy.robot.clone(),
     };
     catalog
         .register_checkpoint(&entry, data)

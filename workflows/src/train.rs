@@ -25,7 +25,10 @@ use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig, Precision};
-use recorder::{Catalog, DataRole, Dataset, EpisodeRow, EpisodeSource, LabelOutcome, TrainingData};
+use recorder::{
+    Catalog, DataRole, Dataset, EpisodeMeta, EpisodeRow, EpisodeSource, ForeignRobot, LabelOutcome,
+    TrainingData,
+};
 use rig::EpisodePart;
 use serde::Serialize;
 
@@ -181,6 +184,14 @@ pub fn train_dataset(
         Some(config) => config.clone(),
         None => fit_config(preset, &episodes)?,
     };
+    if let Some(episode) = episodes.iter().find(|e| e.robot != config.robot) {
+        bail!(
+            "episode {} is {} and the policy it would train {}",
+            episode.episode.id,
+            robot_name(episode.robot.as_deref()),
+            robot_name(config.robot.as_deref())
+        );
+    }
     // A config fitted now may have chosen the cameras: re-select the images in its order.
     for episode in &mut episodes {
         episode.order_cameras(&config)?;
@@ -372,6 +383,8 @@ fn role<'a>(list: &[&'a LoadedEpisode], outcome: Outcome) -> Vec<&'a Episode> {
 struct LoadedEpisode {
     episode: Episode,
     cameras: Vec<String>,
+    /// The robot type of a robot crease does not drive; `None`: crease's arms.
+    robot: Option<String>,
 }
 
 impl LoadedEpisode {
@@ -483,6 +496,36 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
     Ok(counts)
 }
 
+/// The robot of a run's first episode: one policy learns one robot's state and action.
+#[derive(Default)]
+struct OneRobot(Option<(String, Option<ForeignRobot>)>);
+
+impl OneRobot {
+    /// Fails when episode `id` is of another robot than the first episode checked.
+    fn check(&mut self, id: &str, meta: &EpisodeMeta) -> Result<()> {
+        let robot = &meta.foreign_robot;
+        match &self.0 {
+            None => self.0 = Some((id.to_string(), robot.clone())),
+            Some((first, kept)) if kept != robot => bail!(
+                "episode {id} is {} but episode {first} {}: one policy learns one robot's state \
+                 and action, so train them apart (with --episodes)",
+                robot_name(robot.as_ref().map(|r| r.robot_type.as_str())),
+                robot_name(kept.as_ref().map(|r| r.robot_type.as_str()))
+            ),
+            Some(_) => {}
+        }
+        Ok(())
+    }
+}
+
+/// Whose state and action an episode records or a policy learns, in an error.
+fn robot_name(robot: Option<&str>) -> String {
+    match robot {
+        None => "of crease's arms".into(),
+        Some(robot) => format!("of robot {robot}"),
+    }
+}
+
 /// Reads the request's winners and losers from the catalog, resampled to the policy rate;
 /// fails between two episodes once `stop` is set.
 fn load_episodes(
@@ -514,6 +557,7 @@ fn load_episodes(
     }
     let total = rows.len();
     let mut episodes = Vec::new();
+    let mut robot = OneRobot::default();
     for (done, (row, role)) in rows.into_iter().enumerate() {
         if stop.is_some_and(|stop| stop.load(Ordering::Relaxed)) {
             bail!("stopped while reading the data ({done} of {total} episodes), before any step");
@@ -523,6 +567,7 @@ fn load_episodes(
             continue;
         };
         let reader = dataset.open_episode(&row.id)?;
+        robot.check(&row.id, reader.meta())?;
         let own = row.preference.as_deref() == Some(pref);
         let recorded = EpisodeTimes {
             range: reader.time_range(),
@@ -595,6 +640,7 @@ fn load_episodes(
                     } else {
                         steps.cameras.clone()
                     },
+                    robot: (reader.meta().foreign_robot.as_ref()).map(|r| r.robot_type.clone()),
                 });
             }
         }
@@ -697,17 +743,17 @@ fn policy_segments(range: (u64, u64), takeovers: &[(u64, u64)]) -> Vec<(u64, u64
     segments
 }
 
-/// A preset adapted to the data: the recorded cameras (in recording order) and image size, or
-/// the low-dimensional observation length.
+/// A preset adapted to the data: the recorded cameras (in recording order) and image size, the
+/// state's and the action's lengths (another robot's are its own).
 fn fit_config(preset: PolicyConfig, episodes: &[LoadedEpisode]) -> Result<PolicyConfig> {
     let Some(first) = episodes.first() else {
         bail!("no episodes to train on");
     };
     let step = &first.episode.steps[0];
-    let mut config = match &preset.observation {
-        ObservationConfig::LowDim { .. } => preset.clone().with_obs_dim(step.state.len()),
-        ObservationConfig::Images { .. } => preset.clone().with_cameras(first.cameras.clone()),
-    };
+    let mut config = (preset.clone())
+        .with_vectors(step.state.len(), step.action.len())
+        .with_cameras(first.cameras.clone());
+    config.robot = first.robot.clone();
     if let (
         ObservationConfig::Images {
             image_size,
@@ -828,6 +874,51 @@ pub(crate) mod tests {
             losers: LoserParts::default(),
             clip_grad_norm: None,
             nearest_pairs: false,
+        }
+    }
+
+    /// A 12-tick demonstration of a 14-joint robot crease does not drive, labelled a win.
+    fn foreign_winner(dataset: &mut Dataset) -> String {
+        let id = recorder::bench::record_foreign_episode(dataset, 12).unwrap();
+        dataset
+            .catalog()
+            .label(&id, "pref_1", LabelOutcome::Win, "test")
+            .unwrap();
+        id
+    }
+
+    #[test]
+    fn a_foreign_robots_episodes_train_a_policy_of_its_own_shapes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut request = one_winner(dir.path());
+        let mut dataset = Dataset::open(&request.dataset).unwrap();
+        let foreign = [foreign_winner(&mut dataset), foreign_winner(&mut dataset)];
+        request.episodes = Some(foreign.to_vec());
+        train_dataset(&request, None, &mut Quiet).unwrap();
+        let config = checkpoint::read_info(&request.out.join(train::LAST))
+            .unwrap()
+            .policy;
+        assert_eq!((config.state_dim(), config.action_dim), (14, 14));
+        assert_eq!(config.cameras(), ["cam0"]);
+        assert_eq!(config.robot.as_deref(), Some("aloha"));
+        let fits = policy::executor::check_fits(
+            &config,
+            &recorder::bench::synthetic_rig(1, 32, 24, 10.0, 10.0),
+            0,
+        );
+        assert_eq!(
+            fits,
+            Err(policy::executor::Mismatch::ForeignRobot("aloha".into()))
+        );
+
+        // With crease's own arms in the same run, the shapes differ and the data says where.
+        let mut mixed = request.clone();
+        let own = dataset.catalog().episodes().unwrap()[0].id.clone();
+        mixed.episodes = Some(vec![foreign[0].clone(), own]);
+        mixed.out = dir.path().join("mixed");
+        let error = format!("{:#}", train_dataset(&mixed, None, &mut Quiet).unwrap_err());
+        for part in ["of crease's arms", "of robot aloha", "train them apart"] {
+            assert!(error.contains(part), "{error}");
         }
     }
 

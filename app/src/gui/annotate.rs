@@ -1003,6 +1003,15 @@ fn playback(tab: &mut AnnotateTab, ui: &mut egui::Ui, viewer: SocketAddr) {
             .map(|s| s.to_string())
             .unwrap_or_else(|| "-".into()),
     ));
+    if let Some(robot) = &reader.meta().foreign_robot {
+        ui.label(format!(
+            "Robot {} ({} state and {} action values), not crease's arms: its episodes are \
+             labelled and trained here, its policies deployed on that robot.",
+            robot.robot_type,
+            robot.state_names.len(),
+            robot.action_names.len()
+        ));
+    }
     // The frames at the scrubber's time, one per camera.
     let cameras = reader.cameras();
     let mut shown = Vec::new();

@@ -220,7 +220,7 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
             if ui.selectable_label(selected, short_name(&path)).clicked() {
                 app.operate.selected = Some(path);
             }
-            ui.label(format!("{} · step {}", entry.method, entry.step));
+            ui.label(method_label(entry));
             ui.label(format!(
                 "{} episodes{}",
                 row.training_items,
@@ -244,6 +244,18 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
         }
     });
     let running = app.snapshot.rollout.is_some();
+    let selected_robot = (entries.iter())
+        .find(|row| app.operate.selected.as_deref() == Some(Path::new(&row.checkpoint.path)))
+        .and_then(|row| row.checkpoint.robot.clone());
+    if let Some(robot) = &selected_robot {
+        ui.label(
+            RichText::new(format!(
+                "This policy learnt robot {robot}'s state and action, not crease's arms: label \
+                 and train its episodes here, deploy it on that robot."
+            ))
+            .color(Color32::LIGHT_RED),
+        );
+    }
     ui.horizontal(|ui| {
         ui.label("Inference in");
         for precision in policy::Precision::ALL {
@@ -256,7 +268,11 @@ pub(super) fn checkpoint_list(app: &mut CreaseApp, ui: &mut egui::Ui) {
         ui.label(RichText::new("(bf16, int8: faster for the paper preset)").weak());
     });
     ui.horizontal(|ui| {
-        let chosen = app.operate.selected.clone();
+        let chosen = app
+            .operate
+            .selected
+            .clone()
+            .filter(|_| selected_robot.is_none());
         if ui
             .add_enabled(
                 chosen.is_some() && !running && app.operate.loading.is_none(),
@@ -340,6 +356,19 @@ fn start_rollout(app: &mut CreaseApp, policy: Box<LivePolicy>) {
 }
 
 /// A checkpoint's run folder and name (`ddpm-pref_1-2/best`): what tells checkpoints apart.
+/// The method, step and origin of a listed checkpoint: `ddpm · step 1000`, with `· LeRobot` for
+/// one `lerobot-train` wrote and the robot of one that learnt a robot crease does not drive.
+pub(super) fn method_label(entry: &recorder::CheckpointEntry) -> String {
+    let mut label = format!("{} · step {}", entry.method, entry.step);
+    if entry.preset.starts_with(policy::lerobot::PRESET_PREFIX) {
+        label.push_str(" · LeRobot");
+    }
+    if let Some(robot) = &entry.robot {
+        label.push_str(&format!(" · robot {robot}"));
+    }
+    label
+}
+
 pub(super) fn short_name(path: &Path) -> String {
     let tail: Vec<_> = path.components().rev().take(2).collect();
     tail.into_iter()

@@ -268,6 +268,33 @@ fn a_loss_marked_from_the_playhead_is_shown_kept_in_the_history_and_undone() {
 }
 
 #[test]
+fn an_episode_of_another_robot_plays_back_and_is_labelled() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut dataset = recorder::Dataset::create_or_open(dir.path()).unwrap();
+    let id = recorder::bench::record_foreign_episode(&mut dataset, 20).unwrap();
+    let preference = recorder::Preference {
+        garment: "trousers".into(),
+        name: "pref_1".into(),
+        description: "legs first, then in half".into(),
+    };
+    dataset.catalog().upsert_preference(&preference).unwrap();
+    let mut harness = window(dir.path(), Tab::Annotate);
+    step_until(&mut harness, "the episode plays back", |app| {
+        app.annotate.is_playing_back()
+    });
+    let said = "Robot aloha (14 state and 14 action values), not crease's arms";
+    assert!(harness.query_by_label_contains(said).is_some());
+    harness.key_press(egui::Key::Y);
+    harness.step();
+    let labels = dataset.catalog().current_labels().unwrap();
+    let labelled: Vec<_> = labels
+        .iter()
+        .map(|l| (l.episode_id.as_str(), l.outcome))
+        .collect();
+    assert_eq!(labelled, [(id.as_str(), LabelOutcome::Win)]);
+}
+
+#[test]
 fn several_episodes_are_labelled_at_once_and_undone_in_one_step() {
     let dir = tempfile::tempdir().unwrap();
     let ids = record_demonstrations(dir.path(), 3);
@@ -460,8 +487,14 @@ fn the_estop_key_latches_through_discard_and_next_episode_until_cleared() {
 /// An untrained `lite` policy for the cameras of trousers/pref_1, saved as `DIR/best` and
 /// registered in `dataset`'s catalog as `crease train` registers it, so the Operate tab lists it.
 pub(crate) fn untrained_checkpoint(dir: &Path, dataset: &Path) {
+    untrained_checkpoint_of(dir, dataset, None);
+}
+
+/// [`untrained_checkpoint`], of `robot` (`None`: crease's arms).
+fn untrained_checkpoint_of(dir: &Path, dataset: &Path, robot: Option<&str>) {
     use policy::checkpoint::TrainingRecord;
-    let policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
+    let mut policy = super::service::tests::untrained_policy(&["birdseye", "right_wrist"]);
+    policy.config.robot = robot.map(str::to_string);
     let record = TrainingRecord {
         loss: 0.0,
         preference: Some("pref_1".into()),
@@ -512,6 +545,63 @@ fn a_policy_served_from_another_machine_rolls_out_from_the_operate_tab() {
     let running = harness.state().snapshot().rollout.clone().unwrap();
     assert_eq!(running.checkpoint, format!("untrained at {address}"));
     assert_eq!(running.error, None);
+}
+
+#[test]
+fn a_lerobot_checkpoint_is_listed_as_lerobots() {
+    let entry = |preset: &str| recorder::CheckpointEntry {
+        path: "/runs/best".into(),
+        method: "ddpm".into(),
+        garment: None,
+        preference: None,
+        preset: preset.into(),
+        step: 200,
+        validation_loss: None,
+        validation_reward_margin: None,
+        robot: None,
+    };
+    let lerobot = format!("{}diffusion", policy::lerobot::PRESET_PREFIX);
+    assert_eq!(
+        super::operate::method_label(&entry(&lerobot)),
+        "ddpm · step 200 · LeRobot"
+    );
+    assert_eq!(
+        super::operate::method_label(&entry("lite")),
+        "ddpm · step 200"
+    );
+}
+
+#[test]
+fn a_policy_of_another_robot_is_listed_but_offers_no_rollout() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoints = dir.path().join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).unwrap();
+    let dataset = dir.path().join("dataset");
+    untrained_checkpoint_of(&checkpoints, &dataset, Some("aloha"));
+    let mut harness = window_with(
+        GuiArgs {
+            dataset: Some(dataset.clone()),
+            checkpoints: Some(checkpoints.clone()),
+            ..GuiArgs::default()
+        },
+        Tab::Operate,
+    );
+    assert!(
+        harness
+            .query_by_label("ddpm · step 0 · robot aloha")
+            .is_some()
+    );
+    harness.get_by_label("checkpoints/best").click();
+    harness.step();
+    let said = "This policy learnt robot aloha's state and action, not crease's arms";
+    assert!(harness.query_by_label_contains(said).is_some());
+    harness.get_by_label("Start rollout").click();
+    run_for(&mut harness, 0.5);
+    assert!(
+        harness.state().snapshot().rollout.is_none(),
+        "nothing started"
+    );
+    assert!(!harness.state().operate.is_loading());
 }
 
 #[test]

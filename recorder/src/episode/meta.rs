@@ -101,6 +101,21 @@ pub struct EpisodeMeta {
     pub seed: Option<u64>,
     /// Wall-clock start time.
     pub started_at: SystemTime,
+    /// Set when the episode is of a robot crease does not drive (an imported dataset's own arm
+    /// layout): its state and action are then that robot's numbers, on the `/robot/vectors`
+    /// channel, instead of the arms' poses.
+    pub foreign_robot: Option<ForeignRobot>,
+}
+
+/// A robot crease does not drive: what its recorded numbers are.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ForeignRobot {
+    /// The robot's kind as its dataset names it (LeRobot's `robot_type`), e.g. `aloha`.
+    pub robot_type: String,
+    /// The name of each state value, in order.
+    pub state_names: Vec<String>,
+    /// The name of each action value, in order.
+    pub action_names: Vec<String>,
 }
 
 impl EpisodeMeta {
@@ -123,6 +138,7 @@ impl EpisodeMeta {
             calibration: serde_json::Value::Object(Default::default()),
             seed: None,
             started_at,
+            foreign_robot: None,
         }
     }
 
@@ -158,6 +174,10 @@ impl EpisodeMeta {
             "seed".into(),
             self.seed.map(|s| s.to_string()).unwrap_or_default(),
         );
+        if let Some(robot) = &self.foreign_robot {
+            let json = serde_json::to_string(robot).expect("a robot's names serialise");
+            m.insert("foreign_robot".into(), json);
+        }
         m
     }
 
@@ -195,6 +215,12 @@ impl EpisodeMeta {
             },
             started_at: humantime::parse_rfc3339(&get("start_time")?)
                 .map_err(|e| invalid("start_time", &e))?,
+            // Absent in every episode of crease's own rig.
+            foreign_robot: (m
+                .get("foreign_robot")
+                .map(|json| serde_json::from_str(json)))
+            .transpose()
+            .map_err(|e| invalid("foreign_robot", &e))?,
         })
     }
 }

@@ -25,7 +25,7 @@ use foxglove::schemas::{
 use prost::Message as _;
 use rig::{ArmSide, CameraMount, FramePixels, RigCommand, RigState, TakeoverEnd, TakeoverStart};
 
-pub use meta::{EpisodeId, EpisodeMeta, EpisodeSource, rfc3339, task_key};
+pub use meta::{EpisodeId, EpisodeMeta, EpisodeSource, ForeignRobot, rfc3339, task_key};
 pub use sink::Compression;
 
 use crate::error::{RecorderError, Result, io_at};
@@ -327,6 +327,28 @@ impl EpisodeWriter {
         Ok(())
     }
 
+    /// The state and action of a robot crease does not drive, as the numbers its dataset holds
+    /// (named by the episode's [`ForeignRobot`]).
+    pub fn record_robot_vectors(
+        &mut self,
+        time_ns: u64,
+        state: &[f64],
+        action: &[f64],
+    ) -> Result<()> {
+        self.check()?;
+        let message = proto::RobotVectors {
+            timestamp: Some(proto_timestamp(time_ns)),
+            state: state.to_vec(),
+            action: action.to_vec(),
+        };
+        self.send(
+            self.channels.robot_vectors,
+            time_ns,
+            message.encode_to_vec(),
+        );
+        Ok(())
+    }
+
     /// Who commanded the rig on the tick at `time_ns`.
     pub fn record_control(&mut self, time_ns: u64, source: ControlSource) -> Result<()> {
         self.check()?;
@@ -600,6 +622,7 @@ pub(crate) struct ChannelIds {
     pub action_chunk: u16,
     pub log: u16,
     pub landmarks: u16,
+    pub robot_vectors: u16,
 }
 
 impl ChannelIds {
@@ -647,6 +670,7 @@ impl ChannelIds {
             action_chunk: add(topic::ACTION_CHUNK, SchemaRecord::crease("ActionChunk"))?,
             log: add(topic::LOG, SchemaRecord::foxglove::<Log>())?,
             landmarks: add(topic::LANDMARKS, SchemaRecord::crease("Landmarks"))?,
+            robot_vectors: add(topic::ROBOT_VECTORS, SchemaRecord::crease("RobotVectors"))?,
         })
     }
 }
