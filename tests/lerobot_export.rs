@@ -527,6 +527,18 @@ fn a_lerobot_dataset_of_another_robot_imports_with_a_mapping_and_trains() {
                 "{key}, exactly"
             );
         }
+        // Its AV1 video (LeRobot's default codec) decodes to each frame's grey level.
+        for (frame, pixels) in ours["images"]["top"].as_object().unwrap() {
+            let level = theirs["levels"][frame.parse::<usize>().unwrap()]
+                .as_f64()
+                .unwrap();
+            let pixels = float32s(pixels);
+            let mean = pixels.iter().sum::<f32>() as f64 / pixels.len() as f64;
+            assert!(
+                (mean - level).abs() < 4.0,
+                "frame {frame}: {mean} for {level}"
+            );
+        }
     }
     let shown = ok(&["dataset", "show", into, &ids[0]]);
     assert!(shown.contains("aloha"), "{shown}");

@@ -77,7 +77,7 @@ pub enum DatasetCommand {
     /// per camera and file), which LeRobot's `LeRobotDataset(repo_id, root=OUT)` loads.
     Export(ExportArgs),
     /// Import a LeRobotDataset v3 folder: one episode per LeRobot episode (frames decoded from
-    /// its H.264 videos), with the labels of a crease export. Episodes already in the dataset
+    /// its H.264 or AV1 videos), with the labels of a crease export. Episodes already in the dataset
     /// are skipped, so an interrupted import run again finishes the rest.
     Import(ImportArgs),
     /// Check every episode file; salvage unfinished ones and report what was kept.

@@ -8,8 +8,8 @@
 //!   and, in a crease export, its `crease/` columns (id, task key, source, operator, start time,
 //!   label, lose-from mark);
 //! - `data/*/*.parquet`: state, action, landmarks and who had control, frame by frame;
-//! - `videos/<key>/*/*.mp4`: H.264, demuxed with `re_mp4` and decoded with OpenH264. AV1 (LeRobot's
-//!   default encoder) and HEVC are refused with what to do instead.
+//! - `videos/<key>/*/*.mp4`: demuxed with `re_mp4`; H.264 decoded with OpenH264, AV1 (LeRobot's
+//!   default encoder) with rav1d. HEVC is refused with what to do instead.
 //!
 //! # What an import writes
 //! One MCAP episode per LeRobot episode through crease's own [`recorder::EpisodeWriter`]: frame k
@@ -23,6 +23,10 @@
 //! A [`Mapping`] (a small TOML file) names which features are the cameras, the state, the action,
 //! the landmarks and the intervention flag; a key the dataset does not have is refused with the
 //! list of the keys it has.
+//!
+//! # Another robot
+//! A state and action not named as crease's arms are another robot's: imported as its own
+//! numbers ([`recorder::ForeignRobot`]), for labelling and training, never for driving.
 
 mod episodes;
 mod info;

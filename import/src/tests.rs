@@ -194,12 +194,12 @@ fn what_crease_cannot_import_is_refused_saying_why() {
     assert!(unknown.contains("unknown field `stat`"), "{unknown}");
 
     edit_info(&source, |info| {
-        info["features"]["observation.images.cam0"]["info"]["video.codec"] = "av1".into();
+        info["features"]["observation.images.cam0"]["info"]["video.codec"] = "hevc".into();
     });
-    let av1 = error(&source, None);
+    let hevc = error(&source, None);
     assert!(
-        av1.contains("camera cam0 (`observation.images.cam0`) is av1 video"),
-        "{av1}"
+        hevc.contains("camera cam0 (`observation.images.cam0`) is hevc video"),
+        "{hevc}"
     );
     edit_info(&source, |info| {
         info["features"]["observation.state"]["shape"] = serde_json::json!([14])
@@ -273,19 +273,37 @@ fn strip_crease_columns(path: &Path) {
 /// 32 frames.
 const X264_WITH_B_FRAMES: &[u8] = include_bytes!("../tests/fixtures/cam1-x264-bframes.mp4");
 
+/// The same 32 frames encoded by FFmpeg's libaom as AV1 (`ffmpeg -i cam1-x264-bframes.mp4
+/// -c:v libaom-av1 -cpu-used 8 -g 8 -crf 20 -pix_fmt yuv420p`): LeRobot's default codec.
+const AV1: &[u8] = include_bytes!("../tests/fixtures/cam1-av1.mp4");
+
 #[test]
 fn h264_with_b_frames_imports_each_frame_in_its_place() {
-    let dir = tempfile::tempdir().unwrap();
-    let source = dir.path().join("lerobot");
-    export(&recorded_dataset(dir.path()), &source);
-    let video = source.join("videos/observation.images.cam1/chunk-000/file-000.mp4");
-    std::fs::write(&video, X264_WITH_B_FRAMES).unwrap();
     let mp4 = re_mp4::Mp4::read_bytes(X264_WITH_B_FRAMES).unwrap();
     let samples = &mp4.tracks().values().next().unwrap().samples;
     let reordered = samples
         .iter()
         .any(|s| s.composition_timestamp != s.decode_timestamp);
     assert!(reordered, "the fixture shows frames out of decode order");
+    imports_cam1_as_recorded(X264_WITH_B_FRAMES, "h264");
+}
+
+#[test]
+fn av1_imports_each_frame_in_its_place() {
+    imports_cam1_as_recorded(AV1, "av1");
+}
+
+/// An export of [`recorded_dataset`] with `video` (of `codec`) as camera cam1 imports each
+/// frame at the level recorded at its tick.
+fn imports_cam1_as_recorded(video: &[u8], codec: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("lerobot");
+    export(&recorded_dataset(dir.path()), &source);
+    let path = source.join("videos/observation.images.cam1/chunk-000/file-000.mp4");
+    std::fs::write(&path, video).unwrap();
+    edit_info(&source, |info| {
+        info["features"]["observation.images.cam1"]["info"]["video.codec"] = codec.into();
+    });
 
     let imported = dir.path().join("imported");
     let summary = import(&source, &imported).unwrap();
