@@ -189,32 +189,12 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
 
     // The imported episodes train as recorded ones do.
     let checkpoint = dir.path().join("run");
-    let trained = crease(&[
-        "train",
-        "--dataset",
+    ok(&two_ddpm_steps(
         into,
-        "--method",
-        "ddpm",
-        "--pref",
-        "pref_1",
-        "--garment",
-        "trousers",
-        "--preset",
+        "trousers/pref_1",
         "lite-lowdim",
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--eval-every",
-        "2",
-        "--out",
-        checkpoint.to_str().unwrap(),
-    ]);
-    assert!(
-        trained.status.success(),
-        "{}",
-        String::from_utf8_lossy(&trained.stderr)
-    );
+        &checkpoint,
+    ));
     assert!(checkpoint.join("last/config.json").is_file());
 
     let refused = crease(&[
@@ -227,6 +207,39 @@ fn an_export_imports_back_as_the_same_labelled_episodes() {
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(!refused.status.success());
     assert!(stderr.contains("meta/info.json"), "{stderr}");
+}
+
+/// `crease train` arguments: two DDPM steps of `preset` on `dataset`'s episodes of `task`
+/// (GARMENT/PREFERENCE), into `out`.
+fn two_ddpm_steps<'a>(
+    dataset: &'a str,
+    task: &'a str,
+    preset: &'a str,
+    out: &'a Path,
+) -> Vec<&'a str> {
+    let (garment, pref) = task.split_once('/').expect("a task is GARMENT/PREFERENCE");
+    let out = out.to_str().unwrap();
+    vec![
+        "train",
+        "--dataset",
+        dataset,
+        "--method",
+        "ddpm",
+        "--pref",
+        pref,
+        "--garment",
+        garment,
+        "--preset",
+        preset,
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        out,
+    ]
 }
 
 /// The repository's folder.
@@ -545,27 +558,7 @@ fn a_lerobot_dataset_of_another_robot_imports_with_a_mapping_and_trains() {
 
     ok(&["dataset", "label", into, &ids[0], "--pref", "half", "--win"]);
     let run = dir.path().join("run");
-    let train = [
-        "train",
-        "--dataset",
-        into,
-        "--method",
-        "ddpm",
-        "--pref",
-        "half",
-        "--garment",
-        "towel",
-        "--preset",
-        "lite",
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--eval-every",
-        "2",
-        "--out",
-    ];
-    ok(&[&train[..], &[run.to_str().unwrap()]].concat());
+    ok(&two_ddpm_steps(into, "towel/half", "lite", &run));
     let config: Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("last/config.json")).unwrap())
             .unwrap();

@@ -212,6 +212,14 @@ pub fn synthetic_state(time_ns: u64) -> RigState {
     }
 }
 
+/// Writer options that never drop a frame: synthetic episodes record faster than real time.
+pub(crate) fn offline() -> WriterOptions {
+    WriterOptions {
+        block_when_full: true,
+        ..WriterOptions::default()
+    }
+}
+
 /// Records a synthetic trousers/pref_1 episode of `ticks` 10 Hz ticks into `dataset`: each tick
 /// the state of [`synthetic_state`], a hold command, a flat 32x24 image per camera (a level
 /// that changes every tick) and one landmark; `takeover` ticks are the operator's (a rollout
@@ -228,11 +236,7 @@ pub fn record_synthetic_episode(
     let mut meta = EpisodeMeta::new(task, "tester", source, rig);
     meta.preference = Some("pref_1".into());
     meta.seed = Some(7);
-    let options = WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    };
-    let mut writer = dataset.begin_episode(meta, options)?;
+    let mut writer = dataset.begin_episode(meta, offline())?;
     for tick in 0..ticks {
         let t = tick * 100_000_000;
         let state = synthetic_state(t);
@@ -269,11 +273,7 @@ pub fn record_foreign_episode(dataset: &mut Dataset, ticks: u64) -> Result<Strin
         state_names: joints.clone(),
         action_names: joints,
     });
-    let options = WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    };
-    let mut writer = dataset.begin_episode(meta, options)?;
+    let mut writer = dataset.begin_episode(meta, offline())?;
     for tick in 0..ticks {
         let t = tick * 100_000_000;
         let joints: Vec<f64> = (0..14).map(|j| (tick + j) as f64 * 0.01).collect();

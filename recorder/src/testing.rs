@@ -4,10 +4,9 @@ use std::path::Path;
 
 use rig::{CameraFrame, RigCommand};
 
+pub(crate) use crate::bench::offline;
 use crate::bench::{synthetic_rig, synthetic_state};
-use crate::episode::{
-    ControlSource, EpisodeMeta, EpisodeSource, EpisodeSummary, EpisodeWriter, WriterOptions,
-};
+use crate::episode::{ControlSource, EpisodeMeta, EpisodeSource, EpisodeSummary, EpisodeWriter};
 
 /// A two-camera 32x24 rig at 10 Hz.
 pub fn small_meta() -> EpisodeMeta {
@@ -20,14 +19,6 @@ pub fn small_meta() -> EpisodeMeta {
     meta.preference = Some("pref_1".into());
     meta.seed = Some(7);
     meta
-}
-
-/// Writer options that never drop: tests record faster than real time.
-pub fn offline() -> WriterOptions {
-    WriterOptions {
-        block_when_full: true,
-        ..WriterOptions::default()
-    }
 }
 
 /// A raw frame whose pixels all equal `value`.

@@ -571,21 +571,27 @@ fn a_lerobot_checkpoint_is_listed_as_lerobots() {
     );
 }
 
-#[test]
-fn a_policy_of_another_robot_is_listed_but_offers_no_rollout() {
-    let dir = tempfile::tempdir().unwrap();
-    let checkpoints = dir.path().join("checkpoints");
+/// The Operate tab of a dataset in `dir` whose `checkpoints/best` is an untrained policy of
+/// `robot` (`None`: crease's arms).
+fn operate_with_checkpoint(dir: &Path, robot: Option<&str>) -> Harness<'static, CreaseApp> {
+    let checkpoints = dir.join("checkpoints");
     std::fs::create_dir_all(&checkpoints).unwrap();
-    let dataset = dir.path().join("dataset");
-    untrained_checkpoint_of(&checkpoints, &dataset, Some("aloha"));
-    let mut harness = window_with(
+    let dataset = dir.join("dataset");
+    untrained_checkpoint_of(&checkpoints, &dataset, robot);
+    window_with(
         GuiArgs {
-            dataset: Some(dataset.clone()),
-            checkpoints: Some(checkpoints.clone()),
+            dataset: Some(dataset),
+            checkpoints: Some(checkpoints),
             ..GuiArgs::default()
         },
         Tab::Operate,
-    );
+    )
+}
+
+#[test]
+fn a_policy_of_another_robot_is_listed_but_offers_no_rollout() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut harness = operate_with_checkpoint(dir.path(), Some("aloha"));
     assert!(
         harness
             .query_by_label("ddpm · step 0 · robot aloha")
@@ -607,18 +613,8 @@ fn a_policy_of_another_robot_is_listed_but_offers_no_rollout() {
 #[test]
 fn a_rollout_with_a_keyboard_takeover_is_recorded_with_its_segment() {
     let dir = tempfile::tempdir().unwrap();
-    let checkpoints = dir.path().join("checkpoints");
-    std::fs::create_dir_all(&checkpoints).unwrap();
     let dataset = dir.path().join("dataset");
-    untrained_checkpoint(&checkpoints, &dataset);
-    let mut harness = window_with(
-        GuiArgs {
-            dataset: Some(dataset.clone()),
-            checkpoints: Some(checkpoints.clone()),
-            ..GuiArgs::default()
-        },
-        Tab::Operate,
-    );
+    let mut harness = operate_with_checkpoint(dir.path(), None);
     harness.get_by_label("checkpoints/best").click();
     harness.get_by_label("bf16").click();
     harness.step();
