@@ -362,11 +362,6 @@ impl EpisodeReader {
         &self.landmarks
     }
 
-    /// The state and action of a robot crease does not drive, by time; empty for crease's rig.
-    pub fn robot_vectors(&self) -> &[RobotVectors] {
-        &self.robot_vectors
-    }
-
     /// Log messages, by time.
     pub fn logs(&self) -> &[(u64, String)] {
         &self.logs

@@ -25,10 +25,7 @@ use policy::model::Network;
 use policy::train::{self, Progress, TrainData, TrainOptions, TrainSummary};
 use policy::trainer::Trainer;
 use policy::{DiffusionPolicy, Image, ObservationConfig, PolicyConfig, Precision};
-use recorder::{
-    Catalog, DataRole, Dataset, EpisodeMeta, EpisodeRow, EpisodeSource, ForeignRobot, LabelOutcome,
-    TrainingData,
-};
+use recorder::{Catalog, DataRole, Dataset, EpisodeRow, EpisodeSource, LabelOutcome, TrainingData};
 use rig::EpisodePart;
 use serde::Serialize;
 
@@ -184,9 +181,11 @@ pub fn train_dataset(
         Some(config) => config.clone(),
         None => fit_config(preset, &episodes)?,
     };
+    // One policy learns one robot's state and action (a fitted one, its first episode's).
     if let Some(episode) = episodes.iter().find(|e| e.robot != config.robot) {
         bail!(
-            "episode {} is {} and the policy it would train {}",
+            "episode {} is {} and the policy it would train {}: train another robot's \
+             episodes apart (with --episodes)",
             episode.episode.id,
             robot_name(episode.robot.as_deref()),
             robot_name(config.robot.as_deref())
@@ -496,28 +495,6 @@ pub fn data_counts(catalog: &Catalog, garment: Option<&str>, pref: &str) -> Resu
     Ok(counts)
 }
 
-/// The robot of a run's first episode: one policy learns one robot's state and action.
-#[derive(Default)]
-struct OneRobot(Option<(String, Option<ForeignRobot>)>);
-
-impl OneRobot {
-    /// Fails when episode `id` is of another robot than the first episode checked.
-    fn check(&mut self, id: &str, meta: &EpisodeMeta) -> Result<()> {
-        let robot = &meta.foreign_robot;
-        match &self.0 {
-            None => self.0 = Some((id.to_string(), robot.clone())),
-            Some((first, kept)) if kept != robot => bail!(
-                "episode {id} is {} but episode {first} {}: one policy learns one robot's state \
-                 and action, so train them apart (with --episodes)",
-                robot_name(robot.as_ref().map(|r| r.robot_type.as_str())),
-                robot_name(kept.as_ref().map(|r| r.robot_type.as_str()))
-            ),
-            Some(_) => {}
-        }
-        Ok(())
-    }
-}
-
 /// Whose state and action an episode records or a policy learns, in an error.
 fn robot_name(robot: Option<&str>) -> String {
     match robot {
@@ -557,7 +534,6 @@ fn load_episodes(
     }
     let total = rows.len();
     let mut episodes = Vec::new();
-    let mut robot = OneRobot::default();
     for (done, (row, role)) in rows.into_iter().enumerate() {
         if stop.is_some_and(|stop| stop.load(Ordering::Relaxed)) {
             bail!("stopped while reading the data ({done} of {total} episodes), before any step");
@@ -567,7 +543,6 @@ fn load_episodes(
             continue;
         };
         let reader = dataset.open_episode(&row.id)?;
-        robot.check(&row.id, reader.meta())?;
         let own = row.preference.as_deref() == Some(pref);
         let recorded = EpisodeTimes {
             range: reader.time_range(),
@@ -917,7 +892,7 @@ pub(crate) mod tests {
         mixed.episodes = Some(vec![foreign[0].clone(), own]);
         mixed.out = dir.path().join("mixed");
         let error = format!("{:#}", train_dataset(&mixed, None, &mut Quiet).unwrap_err());
-        for part in ["of crease's arms", "of robot aloha", "train them apart"] {
+        for part in ["of crease's arms", "of robot aloha", "episodes apart"] {
             assert!(error.contains(part), "{error}");
         }
     }
