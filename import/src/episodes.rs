@@ -286,20 +286,23 @@ fn meta(
 /// the range and the fastest motion the recording covers (LeRobot records neither); another
 /// robot's arms, which crease cannot know, as empty boxes that allow no motion.
 fn rig(layout: &Layout, rows: &EpisodeRows, info: &DatasetInfo) -> RigDescription {
-    let arm = |side: ArmSide| ArmDescription {
-        model: info.robot_type.clone().unwrap_or_else(|| "imported".into()),
-        base: [0.0; 3],
-        workspace: match layout.foreign_robot {
-            Some(_) => WorkspaceBox {
-                min: [0.0; 3],
-                max: [0.0; 3],
-            },
-            None => covered(rows, side),
-        },
-        limits: match layout.foreign_robot {
-            Some(_) => still(),
-            None => fastest(rows, side, info.fps as f64),
-        },
+    let arm = |side: ArmSide| {
+        let (workspace, limits) = match layout.foreign_robot {
+            Some(_) => (
+                WorkspaceBox {
+                    min: [0.0; 3],
+                    max: [0.0; 3],
+                },
+                still(),
+            ),
+            None => (covered(rows, side), fastest(rows, side, info.fps as f64)),
+        };
+        ArmDescription {
+            model: info.robot_type.clone().unwrap_or_else(|| "imported".into()),
+            base: [0.0; 3],
+            workspace,
+            limits,
+        }
     };
     let cameras = (layout.cameras.iter())
         .map(|camera| CameraDescription {

@@ -182,7 +182,7 @@ fn camera(info: &DatasetInfo, name: String, key: String) -> Result<CameraFeature
         )));
     }
     let codec = feature.info.get("video.codec").and_then(|c| c.as_str());
-    if let Some(codec) = codec.filter(|c| !matches!(*c, "h264" | "avc1" | "av1" | "libsvtav1")) {
+    if let Some(codec) = codec.filter(|c| !matches!(*c, "h264" | "avc1" | "av1")) {
         return Err(ImportError::Mapping(format!(
             "camera {name} (`{key}`) is {codec} video; crease decodes H.264 and AV1. Re-encode \
              the dataset's videos to either (LeRobot's vcodec=h264) and import that"

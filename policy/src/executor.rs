@@ -61,9 +61,7 @@ pub fn check_fits(
     rig: &RigDescription,
     landmarks: usize,
 ) -> Result<(), Mismatch> {
-    if let Some(robot) = &config.robot {
-        return Err(Mismatch::ForeignRobot(robot.clone()));
-    }
+    check_robot(config)?;
     if config.action_dim != ACTION_DIM {
         return Err(Mismatch::ActionDim {
             policy: config.action_dim,
@@ -108,6 +106,15 @@ pub fn check_fits(
         });
     }
     Ok(())
+}
+
+/// Whether `config` learnt crease's arms, the first thing [`check_fits`] asks: another robot's
+/// policy never drives them, whatever its shapes.
+pub fn check_robot(config: &PolicyConfig) -> Result<(), Mismatch> {
+    match &config.robot {
+        Some(robot) => Err(Mismatch::ForeignRobot(robot.clone())),
+        None => Ok(()),
+    }
 }
 
 /// Why no observation could be built this tick.

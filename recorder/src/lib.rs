@@ -90,7 +90,6 @@ pub use episode::{
 };
 pub use error::{RecorderError, Result};
 pub use reader::{
-    EpisodeReader, Landmarks, RgbImage, RobotVectors, StoredFrame, TrainingEpisode, TrainingSample,
-    TrainingStep,
+    EpisodeReader, Landmarks, RgbImage, StoredFrame, TrainingEpisode, TrainingSample, TrainingStep,
 };
 pub use recover::{FileCondition, Salvage, recover_file};

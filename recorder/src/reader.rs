@@ -31,10 +31,10 @@ pub struct RgbImage {
 /// The numbers a robot crease does not drive recorded at one instant (see
 /// [`crate::ForeignRobot`] for their names).
 #[derive(Debug, Clone, PartialEq)]
-pub struct RobotVectors {
-    pub time_ns: u64,
-    pub state: Vec<f64>,
-    pub action: Vec<f64>,
+struct RobotVectors {
+    time_ns: u64,
+    state: Vec<f64>,
+    action: Vec<f64>,
 }
 
 /// A stored camera frame, still JPEG.

@@ -156,14 +156,13 @@ pub fn load_for_sim(
     let task = library
         .task(garment, pref)
         .with_context(|| format!("task {garment}/{pref}"))?;
-    if let Some(robot) = &policy.config.robot {
-        // Before the shapes: they would only say how another robot's policy differs.
-        let mismatch = policy::executor::Mismatch::ForeignRobot(robot.clone());
-        bail!(
-            "{} cannot drive the simulated rig: {mismatch}",
+    // Before the shapes: they would only say how another robot's policy differs.
+    policy::executor::check_robot(&policy.config).with_context(|| {
+        format!(
+            "{} cannot drive the simulated rig",
             checkpoint_dir.display()
-        );
-    }
+        )
+    })?;
     let image_size = match &policy.config.observation {
         ObservationConfig::Images {
             image_size: [h, w], ..
