@@ -117,6 +117,17 @@ fn bench_prints_every_figure_as_json() {
         "{report}"
     );
     assert_eq!(report["ddim_steps"], 10);
+    let students = report["students"].as_array().unwrap();
+    let steps: Vec<_> = students
+        .iter()
+        .map(|s| s["steps"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [1, 2, 3], "{report}");
+    assert!(
+        students
+            .iter()
+            .all(|s| s["infer_ms_median"].as_f64().unwrap() > 0.0)
+    );
     assert_eq!(report["train_batch"], 4);
     assert!(
         report["device"].as_str().unwrap().starts_with("cpu")
@@ -355,5 +366,139 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
             &std::fs::read_to_string(best.join("config.json")).unwrap()
         )
         .unwrap()["policy"]
+    );
+}
+
+/// The config.json of checkpoint `dir`.
+fn checkpoint_info(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_trained_policy_distils_into_a_two_step_student_that_resumes_and_evaluates() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("data");
+    record(&dataset, "pref_1", 2, "0");
+    let data = dataset.to_str().unwrap();
+    let teacher = dir.path().join("teacher");
+    ok(&[
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--preset",
+        "lite",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        teacher.to_str().unwrap(),
+    ]);
+    let teacher_best = teacher.join("best");
+    let student = dir.path().join("student");
+    let distill = |teacher: &Path, more: &[&str]| {
+        let mut args = vec![
+            "distill",
+            "--dataset",
+            data,
+            "--teacher",
+            teacher.to_str().unwrap(),
+            "--pref",
+            "pref_1",
+            "--batch",
+            "4",
+            "--eval-every",
+            "2",
+            "--out",
+            student.to_str().unwrap(),
+        ];
+        args.extend(more);
+        crease(&args)
+    };
+    let output = distill(&teacher_best, &["--student-steps", "2", "--steps", "2"]);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let info = checkpoint_info(&student.join("last"));
+    assert_eq!(info["training"]["method"], "distill");
+    assert_eq!(info["policy"]["diffusion"]["distilled_steps"], 2);
+    let learnt_from = info["training"]["reference"].as_str().unwrap();
+    assert!(learnt_from.ends_with("teacher/best"), "{learnt_from}");
+    let teacher_policy = checkpoint_info(&teacher_best)["policy"].clone();
+    assert_eq!(info["policy"]["unet"], teacher_policy["unet"]);
+    assert_eq!(teacher_policy["diffusion"].get("distilled_steps"), None);
+
+    let output = distill(
+        &teacher_best,
+        &["--student-steps", "2", "--steps", "4", "--resume"],
+    );
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert_eq!(
+        checkpoint_info(&student.join("last"))["training"]["step"],
+        4
+    );
+    let listed = catalog_checkpoint(data, "student/best");
+    assert_eq!(listed["method"], "distill");
+    assert_eq!(listed["network_evaluations"], 2);
+    assert_eq!(
+        catalog_checkpoint(data, "teacher/best")["network_evaluations"],
+        10
+    );
+
+    let best = student.join("best");
+    let text = ok(&eval_args(
+        best.to_str().unwrap(),
+        &["--runs", "1", "--json"],
+    ));
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert!((0.0..=1.0).contains(&report["score_mean"].as_f64().unwrap()));
+
+    // A student is not distilled again, and a student takes at most its teacher's steps.
+    let output = distill(&best, &["--steps", "2"]);
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && error.contains("already a distilled student"),
+        "{error}"
+    );
+    let output = distill(&teacher_best, &["--student-steps", "11", "--steps", "2"]);
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && error.contains("distilled_steps"),
+        "{error}"
+    );
+    // Nor fine-tuned as a diffusion policy, which would unlearn its few-step sampler.
+    let output = crease(&[
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--init",
+        best.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--out",
+        dir.path().join("tuned").to_str().unwrap(),
+    ]);
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && error.contains("is a distilled student"),
+        "{error}"
     );
 }

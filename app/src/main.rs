@@ -44,6 +44,8 @@ enum Command {
     Sim(sim_cli::SimCommand),
     /// Train a policy with DDPM or a preference loss on a dataset's catalog.
     Train(train_cli::TrainArgs),
+    /// Distil a trained checkpoint into a student of 1 to 3 network evaluations per chunk.
+    Distill(train_cli::DistillArgs),
     /// Roll a checkpoint out in the simulated rig and report the paper's score.
     Eval(eval_cli::EvalArgs),
     /// Run the paper's experiment in the simulator from a plan file, resumably.
@@ -90,6 +92,7 @@ fn main() -> ExitCode {
         Some(Command::Gui(args)) => gui::run(args),
         Some(Command::Sim(command)) => sim_cli::run(command),
         Some(Command::Train(args)) => train_cli::run(args),
+        Some(Command::Distill(args)) => train_cli::distill(args),
         Some(Command::Eval(args)) => eval_cli::run(args),
         Some(Command::Experiment(args)) => experiment_cli::run(args),
         Some(Command::Policy(command)) => policy_cli::run(command),

@@ -55,6 +55,10 @@ pub struct BenchArgs {
     /// DDIM steps per chunk.
     #[arg(long, default_value_t = 10)]
     ddim_steps: usize,
+    /// Network evaluations per chunk of the distilled students timed beside DDIM (none: `--student-steps`
+    /// with no value).
+    #[arg(long, num_args = 0.., value_delimiter = ',', default_values_t = [1, 2, 3])]
+    student_steps: Vec<usize>,
     /// Torch CPU threads. Default: the number of cores.
     #[arg(long)]
     threads: Option<i32>,
@@ -126,10 +130,16 @@ fn run_bench(args: BenchArgs) -> Result<()> {
     let mut config = PolicyConfig::preset(&args.preset)?;
     config.diffusion.inference_steps = args.ddim_steps;
     config.validate()?;
+    for &steps in &args.student_steps {
+        let mut student = config.clone();
+        student.diffusion.distilled_steps = Some(steps);
+        student.validate()?;
+    }
     let options = BenchOptions {
         infer_iterations: args.iterations.max(1),
         train_steps: args.train_steps.max(1),
         train_batch: args.train_batch.max(2),
+        student_steps: args.student_steps.clone(),
     };
     if !args.json {
         eprintln!(
@@ -167,6 +177,15 @@ fn run_bench(args: BenchArgs) -> Result<()> {
         for (format, median, p95, diff) in reduced {
             println!(
                 "inference in {format}: {median:.1} ms median, {p95:.1} ms p95; chunk within {diff:.4} of f32"
+            );
+        }
+        for student in &report.students {
+            println!(
+                "distilled student of {} steps: {:.1} ms median f32, {:.1} ms bf16, {:.1} ms int8",
+                student.steps,
+                student.infer_ms_median,
+                student.infer_ms_median_bf16,
+                student.infer_ms_median_int8
             );
         }
         println!(

@@ -1,5 +1,5 @@
-//! `crease train`: the arguments of [`workflows::train`], a progress bar and a line per
-//! checkpoint.
+//! `crease train` and `crease distill`: the arguments of [`workflows::train`], a progress bar
+//! and a line per checkpoint.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -93,6 +93,85 @@ pub struct TrainArgs {
     pub nearest_pairs: bool,
 }
 
+/// `crease distill`: a student of a trained checkpoint (any method's) that samples a chunk in
+/// a few network evaluations, trained to reach the chunks the teacher's DDIM sampler reaches
+/// from the same noise, on the observations of the preference's winners.
+#[derive(Args, Clone, Debug)]
+pub struct DistillArgs {
+    /// Dataset directory (with its catalog).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The trained checkpoint to distil; the student starts from its weights.
+    #[arg(long)]
+    pub teacher: PathBuf,
+    /// The preference whose winners' observations the student learns on, e.g. pref_1.
+    #[arg(long)]
+    pub pref: String,
+    /// Only this garment's episodes.
+    #[arg(long)]
+    pub garment: Option<String>,
+    /// Network evaluations per chunk of the student (1 to the teacher's DDIM steps).
+    #[arg(long, default_value_t = 1)]
+    pub student_steps: usize,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 4000)]
+    pub steps: usize,
+    /// Batch size; each sample also runs the teacher's whole sampler.
+    #[arg(long, default_value_t = loss::BATCH_SIZE)]
+    pub batch: usize,
+    /// Learning rate.
+    #[arg(long, default_value_t = DISTILL_LEARNING_RATE)]
+    pub lr: f64,
+    /// Validate and checkpoint every this many steps.
+    #[arg(long, default_value_t = 500)]
+    pub eval_every: usize,
+    /// Output folder for the `best` and `last` checkpoints and checkpoints.json.
+    #[arg(long, default_value = "checkpoints-distilled")]
+    pub out: PathBuf,
+    /// Continue from OUT/last (weights, EMA, optimiser, data split).
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Number format of training: f32 or bf16 (the teacher samples in f32).
+    #[arg(long, default_value = "f32", value_parser = parse_training_precision)]
+    pub precision: Precision,
+}
+
+/// The learning rate of distillation.
+pub const DISTILL_LEARNING_RATE: f64 = 5e-4;
+
+impl DistillArgs {
+    /// The run these arguments ask for.
+    pub fn request(&self) -> TrainRequest {
+        TrainRequest {
+            dataset: self.dataset.clone(),
+            method: Method::Distill,
+            pref: self.pref.clone(),
+            garment: self.garment.clone(),
+            episodes: None,
+            reference: Some(self.teacher.clone()),
+            init: None,
+            preset: String::new(),
+            steps: self.steps,
+            batch: self.batch,
+            lr: Some(self.lr),
+            beta: None,
+            ddpm_weight: 0.0,
+            eval_every: self.eval_every,
+            keep_every: None,
+            out: self.out.clone(),
+            resume: self.resume,
+            seed: self.seed,
+            precision: self.precision,
+            losers: LoserParts::Whole,
+            clip_grad_norm: None,
+            nearest_pairs: false,
+            distilled_steps: Some(self.student_steps),
+        }
+    }
+}
+
 /// Parses `f32` or `bf16`; int8 is an inference format.
 fn parse_training_precision(text: &str) -> Result<Precision, String> {
     match Precision::parse(text).map_err(|e| e.to_string())? {
@@ -126,6 +205,7 @@ impl TrainArgs {
             precision: self.precision,
             clip_grad_norm: self.clip_grad_norm,
             nearest_pairs: self.nearest_pairs,
+            distilled_steps: None,
             losers: match self.whole_losers {
                 true => LoserParts::Whole,
                 false => LoserParts::Marked {
@@ -141,7 +221,7 @@ impl TrainArgs {
 struct TerminalObserver {
     bar: ProgressBar,
     decoding: Option<ProgressBar>,
-    preference: bool,
+    method: Method,
     eval_every: usize,
 }
 
@@ -171,16 +251,19 @@ impl TrainObserver for TerminalObserver {
         }
         bar.set_position(p.step as u64);
         let validation = p.validation.map_or("-".into(), |v| format!("{v:.4}"));
-        bar.set_message(if self.preference {
-            format!(
-                "{:.2} steps/s loss {:.4} margin {:+.4} acc {:.2} val margin {validation}",
-                p.steps_per_s, p.loss, p.reward_margin, p.implicit_accuracy
-            )
-        } else {
-            format!(
+        bar.set_message(match self.method {
+            Method::Ddpm => format!(
                 "{:.2} steps/s loss {:.4} val loss {validation}",
                 p.steps_per_s, p.loss
-            )
+            ),
+            Method::Distill => format!(
+                "{:.2} steps/s loss {:.4} val distance {validation}",
+                p.steps_per_s, p.loss
+            ),
+            _ => format!(
+                "{:.2} steps/s loss {:.4} margin {:+.4} acc {:.2} val margin {validation}",
+                p.steps_per_s, p.loss, p.reward_margin, p.implicit_accuracy
+            ),
         });
         // A line per checkpoint, so a log (or a terminal scrolled back) keeps the curve.
         if p.step.is_multiple_of(self.eval_every) || p.step == p.total {
@@ -196,8 +279,17 @@ impl TrainObserver for TerminalObserver {
 
 /// `crease train`: [`train_dataset`] with a progress bar, a line per checkpoint and a summary.
 pub fn run(args: TrainArgs) -> Result<()> {
+    run_request(&args.request())
+}
+
+/// `crease distill`: [`train_dataset`] of a student, shown as `crease train` shows a run.
+pub fn distill(args: DistillArgs) -> Result<()> {
+    run_request(&args.request())
+}
+
+fn run_request(request: &TrainRequest) -> Result<()> {
     let started = Instant::now();
-    let bar = ProgressBar::new(args.steps as u64);
+    let bar = ProgressBar::new(request.steps as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{bar:30} {pos}/{len} [{elapsed_precise} < {eta_precise}] {msg}",
@@ -208,14 +300,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let mut observer = TerminalObserver {
         bar,
         decoding: None,
-        preference: args.method.is_preference(),
-        eval_every: args.eval_every.max(1),
+        method: request.method,
+        eval_every: request.eval_every.max(1),
     };
-    let summary = train_dataset(&args.request(), None, &mut observer)?;
+    let summary = train_dataset(request, None, &mut observer)?;
     observer.bar.finish();
-    let selected_by = match args.method.is_preference() {
-        true => "held-out reward margin",
-        false => "held-out action error",
+    let selected_by = match request.method {
+        Method::Ddpm => "held-out action error",
+        Method::Distill => "held-out distance from the teacher's chunks",
+        _ => "held-out reward margin",
     };
     eprintln!(
         "trained {} steps in {:.0} s; best {} ({}), last {}",

@@ -1,6 +1,7 @@
 //! `crease policy bench`: parameter counts, inference latency of one action chunk at batch 1
-//! (observation encoding and DDIM included) in each number format, how far the reduced formats'
-//! chunks lie from the f32 one, and training throughput for DDPM and for RKO (which also runs
+//! (observation encoding and DDIM included) in each number format, the same for distilled
+//! students of a few network evaluations, how far the reduced formats' chunks lie from the f32
+//! one, and training throughput for DDPM and for RKO (which also runs
 //! the frozen reference) in f32 and in bf16 mixed precision, on synthetic data of the preset's
 //! shapes.
 
@@ -26,6 +27,8 @@ pub struct BenchOptions {
     pub train_steps: usize,
     /// Training batch size (the anchor's is 8).
     pub train_batch: usize,
+    /// Network evaluations per chunk of the distilled students timed beside DDIM.
+    pub student_steps: Vec<usize>,
 }
 
 impl Default for BenchOptions {
@@ -34,8 +37,20 @@ impl Default for BenchOptions {
             infer_iterations: 20,
             train_steps: 7,
             train_batch: 8,
+            student_steps: vec![1, 2, 3],
         }
     }
+}
+
+/// Chunk latency of a distilled student (`crease distill`) of the preset's shapes: the same
+/// network, evaluated `steps` times instead of DDIM's.
+#[derive(Debug, Clone, Serialize)]
+pub struct StudentLatency {
+    pub steps: usize,
+    pub infer_ms_median: f64,
+    pub infer_ms_p95: f64,
+    pub infer_ms_median_bf16: f64,
+    pub infer_ms_median_int8: f64,
 }
 
 /// The measured figures, printed as JSON by `crease policy bench --json`.
@@ -60,6 +75,8 @@ pub struct BenchReport {
     /// As `bf16_chunk_max_abs_diff`, for the int8 chunk.
     pub int8_chunk_max_abs_diff: f64,
     pub ddim_steps: usize,
+    /// Students of [`BenchOptions::student_steps`] evaluations.
+    pub students: Vec<StudentLatency>,
     pub train_batch: usize,
     pub train_samples_per_s: f64,
     pub train_samples_per_s_rko: f64,
@@ -78,6 +95,7 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
 
     let window = synthetic_window(config);
     let mut latency = Vec::new();
+    let mut student_latency = Vec::new();
     let mut chunks = Vec::new();
     let noise = crate::model::action_noise(config, 1, device);
     for precision in Precision::ALL {
@@ -89,13 +107,29 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         )?);
         let batch = policy.window_batch(&window)?;
         chunks.push(tch::no_grad(|| {
-            policy.denoise(
-                &batch,
-                noise.shallow_clone(),
-                config.diffusion.inference_steps,
-            )
+            policy.denoise(&batch, noise.shallow_clone())
         }));
+        for &steps in &options.student_steps {
+            policy.config.diffusion.distilled_steps = Some(steps);
+            let measured = Latency::measure(&policy, &window, options.infer_iterations);
+            policy.config.diffusion.distilled_steps = None;
+            student_latency.push(measured?);
+        }
     }
+    // Per precision, one latency per student: regroup per student.
+    let per_precision = options.student_steps.len();
+    let students = (options.student_steps.iter().enumerate())
+        .map(|(index, &steps)| {
+            let at = |precision: usize| &student_latency[precision * per_precision + index];
+            StudentLatency {
+                steps,
+                infer_ms_median: at(0).median_ms,
+                infer_ms_p95: at(0).p95_ms,
+                infer_ms_median_bf16: at(1).median_ms,
+                infer_ms_median_int8: at(2).median_ms,
+            }
+        })
+        .collect();
     let from_f32 = |chunk: &Tensor| f64::try_from((&chunks[0] - chunk).abs().max());
     let bf16_chunk_max_abs_diff = from_f32(&chunks[1])?;
     let int8_chunk_max_abs_diff = from_f32(&chunks[2])?;
@@ -124,6 +158,7 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         infer_ms_p95_int8: latency[2].p95_ms,
         int8_chunk_max_abs_diff,
         ddim_steps: config.diffusion.inference_steps,
+        students,
         train_batch: options.train_batch,
         train_samples_per_s,
         train_samples_per_s_rko,
@@ -305,6 +340,7 @@ mod tests {
             infer_iterations: 3,
             train_steps: 1,
             train_batch: 4,
+            student_steps: vec![1, 3],
         };
         let report = run(&tiny_config(), Device::Cpu, &options).unwrap();
         assert_eq!(
@@ -324,6 +360,11 @@ mod tests {
         assert!(report.train_samples_per_s > 0.0 && report.train_samples_per_s_rko > 0.0);
         assert!(report.train_samples_per_s_bf16 > 0.0 && report.train_samples_per_s_rko_bf16 > 0.0);
         assert_eq!(report.ddim_steps, 10);
+        let steps: Vec<usize> = report.students.iter().map(|s| s.steps).collect();
+        assert_eq!(steps, [1, 3]);
+        assert!(report.students.iter().all(|s| s.infer_ms_median > 0.0
+            && s.infer_ms_median_bf16 > 0.0
+            && s.infer_ms_median_int8 > 0.0));
     }
 
     #[test]

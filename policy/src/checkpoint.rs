@@ -51,11 +51,12 @@ pub struct TrainingRecord {
     pub training_episodes: Vec<crate::data::DataId>,
     /// The data held out for validation.
     pub validation_episodes: Vec<crate::data::DataId>,
-    /// The frozen reference checkpoint of a preference method.
+    /// The frozen reference checkpoint of a preference method, or a distilled student's teacher.
     pub reference: Option<String>,
     /// The checkpoint training started from (`--init`).
     pub init: Option<String>,
-    /// Held-out DDPM loss of the EMA weights (DDPM), when measured.
+    /// Held-out loss of the EMA weights (DDPM's; a distilled student's distance from its
+    /// teacher's chunks), when measured.
     pub validation_loss: Option<f64>,
     /// Held-out win-lose implicit reward margin of the EMA weights (preference methods).
     pub validation_reward_margin: Option<f64>,

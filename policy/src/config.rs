@@ -107,6 +107,83 @@ pub struct DiffusionConfig {
     pub inference_steps: usize,
     /// Clip the predicted x0 into [-1, 1].
     pub clip_sample: bool,
+    /// A distilled student's network evaluations per chunk (`crease distill`): it samples at
+    /// that many of its teacher's DDIM timesteps ([`DiffusionConfig::sampling_timesteps`]);
+    /// `None`: a diffusion policy sampling with `inference_steps` DDIM steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distilled_steps: Option<usize>,
+    /// What the network predicts; checkpoints written before it was kept predict the noise.
+    #[serde(default, skip_serializing_if = "Prediction::is_epsilon")]
+    pub prediction: Prediction,
+}
+
+/// What the denoising network outputs, as diffusers' `prediction_type` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Prediction {
+    /// The noise in its input (DDPM's training target).
+    #[default]
+    Epsilon,
+    /// The clean action chunk. A distilled student predicts it: from nearly pure noise, the
+    /// chunk implied by a noise prediction is that prediction's error magnified by
+    /// 1 / sqrt(abar) (7 at timestep 90), which slowed distillation (Salimans and Ho 2022
+    /// found the same; docs/performance.md has the measurement).
+    Sample,
+}
+
+impl Prediction {
+    fn is_epsilon(&self) -> bool {
+        *self == Prediction::Epsilon
+    }
+}
+
+impl DiffusionConfig {
+    /// The sampler of a student of `steps` network evaluations distilled from this one.
+    pub fn student(&self, steps: usize) -> DiffusionConfig {
+        DiffusionConfig {
+            distilled_steps: Some(steps),
+            prediction: Prediction::Sample,
+            ..self.clone()
+        }
+    }
+
+    /// The DDIM sampler of the diffusion policy a student learnt from (itself, if it is not a
+    /// student).
+    pub fn teacher(&self) -> DiffusionConfig {
+        DiffusionConfig {
+            distilled_steps: None,
+            prediction: Prediction::Epsilon,
+            ..self.clone()
+        }
+    }
+
+    /// The DDIM timesteps of `inference_steps` steps (diffusers' `leading` spacing):
+    /// T - T/n, ..., 0 in strides of T/n. A student's teacher sampled at these.
+    pub fn ddim_timesteps(&self) -> Vec<usize> {
+        let stride = self.train_steps / self.inference_steps;
+        (0..self.inference_steps)
+            .rev()
+            .map(|i| i * stride)
+            .collect()
+    }
+
+    /// The timesteps inference evaluates the network at, from the noisiest: the DDIM ones, or
+    /// for a student of k steps k of them, evenly spread from the first (10 DDIM steps: 90;
+    /// 90, 40; 90, 60, 20), since a student starts from the noise its teacher started from.
+    pub fn sampling_timesteps(&self) -> Vec<usize> {
+        let teacher = self.ddim_timesteps();
+        match self.distilled_steps {
+            None => teacher,
+            Some(k) => (0..k)
+                .map(|i| teacher[(i * teacher.len() + k / 2) / k])
+                .collect(),
+        }
+    }
+
+    /// Network evaluations per chunk.
+    pub fn network_evaluations(&self) -> usize {
+        self.distilled_steps.unwrap_or(self.inference_steps)
+    }
 }
 
 /// Names of the presets, for help texts and errors.
@@ -149,6 +226,8 @@ impl PolicyConfig {
             train_steps: 100,
             inference_steps: 10,
             clip_sample: true,
+            distilled_steps: None,
+            prediction: Prediction::Epsilon,
         };
         let (observation, unet) = match name {
             "paper" => (
@@ -335,6 +414,17 @@ impl PolicyConfig {
                 ),
             ));
         }
+        if let Some(k) = self.diffusion.distilled_steps
+            && !(1..=self.diffusion.inference_steps).contains(&k)
+        {
+            return Err(invalid(
+                "diffusion.distilled_steps",
+                format!(
+                    "{k} must be 1 to the teacher's {} DDIM steps",
+                    self.diffusion.inference_steps
+                ),
+            ));
+        }
         if let ObservationConfig::Images {
             cameras,
             image_size,
@@ -395,6 +485,29 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn a_student_samples_at_evenly_spread_teacher_timesteps_from_the_first() {
+        let diffusion = PolicyConfig::preset("lite").unwrap().diffusion;
+        assert_eq!(
+            diffusion.ddim_timesteps(),
+            vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+        );
+        assert_eq!(diffusion.sampling_timesteps(), diffusion.ddim_timesteps());
+        let student = |k| {
+            let student = diffusion.student(k);
+            assert_eq!(student.teacher(), diffusion);
+            (student.sampling_timesteps(), student.network_evaluations())
+        };
+        assert_eq!(student(1), (vec![90], 1));
+        assert_eq!(student(2), (vec![90, 40], 2));
+        assert_eq!(student(3), (vec![90, 60, 20], 3));
+        assert_eq!(student(10).0, vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
+        let mut config = PolicyConfig::preset("lite").unwrap();
+        config.diffusion.distilled_steps = Some(0);
+        let error = config.validate().unwrap_err().to_string();
+        assert!(error.contains("distilled_steps"), "{error}");
     }
 
     #[test]

@@ -178,8 +178,7 @@ impl DiffusionPolicy {
         noise: Tensor,
     ) -> Result<Vec<Vec<f64>>> {
         let batch = self.window_batch(window)?;
-        let steps = self.config.diffusion.inference_steps;
-        let chunk = tch::no_grad(|| self.denoise(&batch, noise.to_device(self.device()), steps));
+        let chunk = tch::no_grad(|| self.denoise(&batch, noise.to_device(self.device())));
         let start = self.config.n_obs_steps as i64 - 1;
         let executed = chunk
             .get(0)
@@ -215,28 +214,23 @@ impl DiffusionPolicy {
         self.ema.precision()
     }
 
-    /// A normalised action chunk (B, H, Da) for a batch of windows with the EMA weights.
-    pub fn sample_chunk(&self, batch: &ObservationBatch, steps: usize) -> Tensor {
+    /// A normalised action chunk (B, H, Da) for a batch of windows with the EMA weights, at
+    /// the configuration's sampling timesteps (DDIM's, or a distilled student's).
+    pub fn sample_chunk(&self, batch: &ObservationBatch) -> Tensor {
         let noise = action_noise(&self.config, batch.batch_size(), self.device());
-        self.denoise(batch, noise, steps)
+        self.denoise(batch, noise)
     }
 
     /// The chunk [`DiffusionPolicy::sample_chunk`] samples, from given starting noise (B, H, Da):
     /// the same noise gives the same chunk, whatever else draws from torch's generator.
-    pub fn denoise(&self, batch: &ObservationBatch, noise: Tensor, steps: usize) -> Tensor {
+    pub fn denoise(&self, batch: &ObservationBatch, noise: Tensor) -> Tensor {
         let model = &self.ema.model;
         let prepared = model
             .encoder
             .prepare(batch, false)
             .to_kind(self.inference_precision().kind());
         let cond = model.encoder.encode(&prepared);
-        model.sample(
-            &cond,
-            noise,
-            &self.schedule,
-            steps,
-            self.config.diffusion.clip_sample,
-        )
+        model.sample(&cond, noise, &self.schedule, &self.config.diffusion)
     }
 }
 
@@ -365,7 +359,7 @@ pub(crate) mod tests {
     ) -> impl Fn(&DiffusionPolicy) -> Tensor + use<> {
         let batch = policy.window_batch(&tiny_window(&policy.config)).unwrap();
         let noise = action_noise(&policy.config, 1, Device::Cpu);
-        move |policy| tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone(), 10))
+        move |policy| tch::no_grad(|| policy.denoise(&batch, noise.shallow_clone()))
     }
 
     #[test]

@@ -209,6 +209,8 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             train_steps: config.num_train_timesteps,
             inference_steps,
             clip_sample: config.clip_sample,
+            distilled_steps: None,
+            prediction: crate::config::Prediction::Epsilon,
         },
         // A LeRobot policy of another robot shows in its shapes, which the rig check refuses.
         robot: None,

@@ -1,5 +1,5 @@
 //! The training losses, exactly per `shared/reference/preference-losses.md`: DDPM (MSE),
-//! Diffusion-DPO, -RPO, -KTO, RKO and RKO-noRW.
+//! Diffusion-DPO, -RPO, -KTO, RKO and RKO-noRW; and distillation into a few-step student.
 //!
 //! Notation per sample b: m_b is the trained policy's denoising error (mean over H x Da of
 //! (eps - eps_theta)^2), r_b the frozen reference's on the same noisy input, and the implicit
@@ -33,10 +33,13 @@ pub enum Method {
     Kto,
     Rko,
     RkoNoRw,
+    /// A student of a few network evaluations learns its teacher's DDIM chunks
+    /// (`crate::trainer`'s distillation loss); `crease distill` runs it, not `--method`.
+    Distill,
 }
 
 impl Method {
-    /// Every method, in the order of the paper.
+    /// Every method `crease train` and the Retrain tab offer, in the order of the paper.
     pub const ALL: [Method; 6] = [
         Method::Ddpm,
         Method::Dpo,
@@ -55,6 +58,7 @@ impl Method {
             Method::Kto => "kto",
             Method::Rko => "rko",
             Method::RkoNoRw => "rko-norw",
+            Method::Distill => "distill",
         }
     }
 
@@ -70,10 +74,10 @@ impl Method {
             })
     }
 
-    /// The paper's beta (0 for DDPM, which has none).
+    /// The paper's beta (0 for DDPM and distillation, which have none).
     pub fn default_beta(self) -> f64 {
         match self {
-            Method::Ddpm => 0.0,
+            Method::Ddpm | Method::Distill => 0.0,
             Method::Dpo => BETA_DPO,
             Method::Rpo => BETA_RPO,
             Method::Kto => BETA_KTO,
@@ -83,7 +87,13 @@ impl Method {
 
     /// Whether the method is a preference loss (needs a frozen reference and win/lose data).
     pub fn is_preference(self) -> bool {
-        self != Method::Ddpm
+        !matches!(self, Method::Ddpm | Method::Distill)
+    }
+
+    /// Whether training runs a frozen second network beside the policy: a preference method's
+    /// reference, or the teacher a student distils.
+    pub fn needs_frozen_network(self) -> bool {
+        self.is_preference() || self == Method::Distill
     }
 
     /// Whether batches hold winner-loser pairs sharing t and eps (DPO, RPO) rather than
@@ -243,7 +253,7 @@ pub fn preference_loss(method: Method, beta: f64, tau: f64, terms: &PreferenceTe
         similarity_weights(&pick(f, &winners), &pick(f, &losers), tau)
     };
     let loss = match method {
-        Method::Ddpm => panic!("DDPM is not a preference loss"),
+        Method::Ddpm | Method::Distill => panic!("{method} is not a preference loss"),
         Method::Dpo => dpo_loss(&m_w, &m_l, &r_w, &r_l, beta),
         Method::Rpo => rpo_loss(&m_w, &m_l, &r_w, &r_l, &omega(), beta),
         Method::Kto => kto_loss(&terms.m, &terms.r, &terms.q, beta),

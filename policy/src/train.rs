@@ -1,7 +1,8 @@
 //! The training loop shared by every method: batches, learning-rate schedule, held-out
 //! validation, checkpoint selection (for DDPM the held-out action error of sampled chunks, for
-//! preference methods the win-lose implicit reward margin) and `last`/`best` checkpoints that
-//! `--resume` continues from.
+//! preference methods the win-lose implicit reward margin, for a distilled student its
+//! held-out distance from the teacher's chunks) and `last`/`best` checkpoints that `--resume`
+//! continues from.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -117,7 +118,7 @@ pub fn train(
     let method = trainer.method;
     match (method.is_preference(), data) {
         (true, TrainData::Demonstrations { .. }) => bail!("{method} needs winners and losers"),
-        (false, TrainData::Preference { .. }) => bail!("ddpm trains on demonstrations"),
+        (false, TrainData::Preference { .. }) => bail!("{method} trains on demonstrations"),
         _ => {}
     }
     for set in sets(data) {
@@ -232,9 +233,9 @@ pub fn train(
             record.loss = stats.loss;
             record.validation_action_mse = latest_action_mse;
             record.validation_preference = held_out.as_ref().and_then(|h| h.preference);
-            match method {
-                Method::Ddpm => record.validation_loss = metric,
-                _ => record.validation_reward_margin = metric,
+            match method.is_preference() {
+                true => record.validation_reward_margin = metric,
+                false => record.validation_loss = metric,
             }
             checkpoint::save(&last, &trainer.policy, &record, Some(&trainer.optimizer))?;
             if keep {
@@ -310,6 +311,7 @@ fn read_best_metric(best: &Path, method: Method) -> Option<f64> {
     let info = checkpoint::read_info(best).ok()?;
     match method {
         Method::Ddpm => info.training.validation_action_mse,
+        Method::Distill => info.training.validation_loss,
         _ => info.training.validation_reward_margin,
     }
 }
@@ -352,7 +354,7 @@ fn validation_batch(
 
 /// What one held-out evaluation measured, with the EMA weights.
 struct HeldOut {
-    /// Validation loss (DDPM) or win-lose reward margin.
+    /// Validation loss (DDPM, distillation) or win-lose reward margin.
     metric: f64,
     /// Action error of DDIM chunks against the demonstrations (the winners).
     action_mse: f64,
@@ -363,7 +365,8 @@ impl HeldOut {
     /// What checkpoint selection compares. DDPM: the action error of sampled chunks, since its
     /// held-out loss kept early checkpoints that folded worse than later ones of lower action
     /// error (docs/experiments.md, the sleeves screen). Preference methods: the reward margin,
-    /// the paper's rule, under the guard on the winners' action error.
+    /// the paper's rule, under the guard on the winners' action error. A student: its distance
+    /// from the teacher's chunks, what it is trained to close.
     fn selection(&self, method: Method) -> f64 {
         match method {
             Method::Ddpm => self.action_mse,
@@ -375,9 +378,9 @@ impl HeldOut {
     fn write_into(&self, record: &mut TrainingRecord, method: Method) {
         record.validation_action_mse = Some(self.action_mse);
         record.validation_preference = self.preference;
-        match method {
-            Method::Ddpm => record.validation_loss = Some(self.metric),
-            _ => record.validation_reward_margin = Some(self.metric),
+        match method.is_preference() {
+            true => record.validation_reward_margin = Some(self.metric),
+            false => record.validation_loss = Some(self.metric),
         }
     }
 }
@@ -440,8 +443,7 @@ fn held_out_measures(
 /// batch's actions, in normalised units (Chi et al.'s `train_action_mse_error`).
 fn sampled_action_errors(trainer: &Trainer, batch: &TrainBatch) -> Tensor {
     let policy = &trainer.policy;
-    let steps = policy.config.diffusion.inference_steps;
-    let chunk = tch::no_grad(|| policy.sample_chunk(&batch.observations, steps));
+    let chunk = tch::no_grad(|| policy.sample_chunk(&batch.observations));
     (chunk - &batch.actions)
         .square()
         .mean_dim(&[1i64, 2][..], false, Kind::Float)

@@ -2,10 +2,15 @@
 //! frozen reference for preference losses) on the same crops, noise and timesteps, take the
 //! loss, update the weights and their EMA. Steps compute in f32 or, with f32 weights, in
 //! bfloat16 (mixed precision); the losses always take f32 predictions.
+//!
+//! Distillation runs the frozen teacher's DDIM sampler from a batch's noise instead and trains
+//! the student to reach the teacher's chunk from the teacher's own path in one network
+//! evaluation per student timestep ([`Trainer::distillation_loss`]).
 
 use anyhow::{Result, bail};
 use tch::{Device, Kind, Tensor};
 
+use crate::config::Prediction;
 use crate::diffusion_policy::DiffusionPolicy;
 use crate::loss::{self, LossOutput, Method, PreferenceTerms};
 use crate::model::{DiffusionModel, Network, ObservationBatch, Precision, PreparedObservation};
@@ -58,7 +63,8 @@ pub struct StepStats {
     pub implicit_accuracy: f64,
 }
 
-/// The policy being trained, its optimiser (which also keeps the EMA), and the frozen reference.
+/// The policy being trained, its optimiser (which also keeps the EMA), and the frozen reference
+/// (a student's teacher, for distillation).
 #[derive(Debug)]
 pub struct Trainer {
     pub policy: DiffusionPolicy,
@@ -78,7 +84,8 @@ pub struct Trainer {
 
 impl Trainer {
     /// A trainer for `method`. Preference methods need the frozen reference, which the policy
-    /// is expected to have been initialised from.
+    /// is expected to have been initialised from; distillation needs the teacher, and a policy
+    /// configured as its student (`diffusion.distilled_steps`).
     pub fn new(
         policy: DiffusionPolicy,
         reference: Option<Network>,
@@ -86,6 +93,19 @@ impl Trainer {
     ) -> Result<Self> {
         if method.is_preference() && reference.is_none() {
             bail!("{method} needs a frozen reference policy to stay near");
+        }
+        if method == Method::Distill {
+            if reference.is_none() {
+                bail!("distillation needs the teacher to learn from");
+            }
+            if policy.config.diffusion.distilled_steps.is_none() {
+                bail!("distillation trains a student: set diffusion.distilled_steps");
+            }
+            if policy.config.diffusion.prediction != Prediction::Sample {
+                bail!("a student predicts the clean chunk (diffusion.prediction `sample`)");
+            }
+        } else if policy.config.diffusion.distilled_steps.is_some() {
+            bail!("{method} would unlearn a distilled student's few-step sampler");
         }
         if policy.inference_precision() != Precision::F32 {
             bail!(
@@ -156,10 +176,11 @@ impl Trainer {
         } else {
             Kind::Float
         };
-        let prepared = model
-            .encoder
-            .prepare(&batch.observations, train)
-            .to_kind(kind);
+        let prepared = model.encoder.prepare(&batch.observations, train);
+        if self.method == Method::Distill {
+            return Ok(self.distillation_loss(model, &prepared, eps, kind));
+        }
+        let prepared = prepared.to_kind(kind);
         let noisy = self
             .policy
             .schedule
@@ -199,6 +220,58 @@ impl Trainer {
             loss: output.loss + winners_ddpm_loss(&terms) * self.ddpm_weight,
             ..output
         })
+    }
+
+    /// Distillation, with `noise` (B, H, Da) the batch's starting noise: the teacher samples
+    /// its DDIM path from it (f32, as it runs deployed); at each student timestep the student
+    /// sees the teacher's sample there and predicts the chunk the teacher ended at. The loss is
+    /// the squared error of that (unclipped) prediction, mean over timesteps, samples and
+    /// elements. Learning the end of the teacher's own path, rather than a bootstrapped target
+    /// as consistency distillation does, costs the teacher's whole sampler per step, but needs
+    /// no target network and copies the chunks the teacher deploys.
+    fn distillation_loss(
+        &self,
+        model: &DiffusionModel,
+        prepared: &PreparedObservation,
+        noise: &Tensor,
+        kind: Kind,
+    ) -> LossOutput {
+        let teacher = &self.reference.as_ref().expect("checked in new").model;
+        let (schedule, diffusion) = (&self.policy.schedule, &self.policy.config.diffusion);
+        let teacher_sampler = diffusion.teacher();
+        let teacher_timesteps = teacher_sampler.sampling_timesteps();
+        let mut path = tch::no_grad(|| {
+            let cond = teacher.encoder.encode(prepared);
+            teacher.trajectory(&cond, noise.shallow_clone(), schedule, &teacher_sampler)
+        });
+        let chunk = path.pop().expect("a trajectory ends in its chunk");
+        let student_timesteps = diffusion.sampling_timesteps();
+        let points: Vec<Tensor> = student_timesteps
+            .iter()
+            .map(|t| {
+                let index = teacher_timesteps.iter().position(|s| s == t);
+                path[index.expect("a student's timesteps are its teacher's")].shallow_clone()
+            })
+            .collect();
+        let (b, k) = (noise.size()[0], student_timesteps.len() as i64);
+        let t: Vec<i64> = student_timesteps
+            .iter()
+            .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
+            .collect();
+        let t = Tensor::from_slice(&t).to_device(noise.device());
+        let x = Tensor::cat(&points, 0);
+        let cond = model.encoder.encode(&prepared.to_kind(kind)).repeat([k, 1]);
+        let predicted = model
+            .unet
+            .forward(&x.to_kind(kind), &t, &cond)
+            .to_kind(Kind::Float);
+        LossOutput {
+            loss: (predicted - chunk.repeat([k, 1, 1]))
+                .square()
+                .mean(Kind::Float),
+            reward_margin: 0.0,
+            implicit_accuracy: 0.0,
+        }
     }
 
     /// Implicit rewards r - m (B,) of `model` against the reference on a batch with given noise,
@@ -406,6 +479,91 @@ mod tests {
             ema_loss < before,
             "{precision}: EMA follows the weights: {ema_loss} vs {before}"
         );
+    }
+
+    /// A teacher of random weights, and its student of `steps` initialised from it.
+    fn distillation_trainer(steps: usize) -> Trainer {
+        tch::manual_seed(13);
+        let teacher = tiny_policy();
+        let mut config = teacher.config.clone();
+        config.diffusion = config.diffusion.student(steps);
+        let mut student =
+            DiffusionPolicy::new(config, teacher.normalizers.clone(), Device::Cpu).unwrap();
+        student.network.vs.copy(&teacher.ema.vs).unwrap();
+        student.ema.vs.copy(&teacher.ema.vs).unwrap();
+        let frozen = Network::copy_of(&teacher.config, &teacher.ema).unwrap();
+        Trainer::new(student, Some(frozen), Method::Distill).unwrap()
+    }
+
+    /// The distillation loss of `trainer`'s trained weights on `batch` from `noise`.
+    fn distillation_loss(trainer: &Trainer, batch: &TrainBatch, noise: &Tensor) -> f64 {
+        let t = Tensor::zeros([noise.size()[0]], (Kind::Int64, Device::Cpu));
+        let model = &trainer.policy.network.model;
+        let output = tch::no_grad(|| trainer.loss(model, batch, &t, noise, false)).unwrap();
+        f64::try_from(output.loss).unwrap()
+    }
+
+    #[test]
+    fn a_students_loss_is_its_chunks_error_against_the_end_of_the_teachers_path() {
+        let trainer = distillation_trainer(2);
+        let batch = fixed_batch();
+        let noise = batch.actions.randn_like();
+        let schedule = &trainer.policy.schedule;
+        let teacher = &trainer.reference.as_ref().unwrap().model;
+        let expected = tch::no_grad(|| {
+            let cond = teacher
+                .encoder
+                .encode(&teacher.encoder.prepare(&batch.observations, false));
+            let sampler = trainer.policy.config.diffusion.teacher();
+            let path = teacher.trajectory(&cond, noise.shallow_clone(), schedule, &sampler);
+            let chunk = &path[10];
+            // The student starts with its teacher's weights: at each of its timesteps (90 and
+            // 40, points 0 and 5 of the teacher's path) its output is read as the chunk.
+            let errors: Vec<f64> = [(90, 0), (40, 5)]
+                .into_iter()
+                .map(|(t, point)| {
+                    let t = Tensor::from_slice(&[t as i64]).repeat([8]);
+                    let output = teacher.unet.forward(&path[point], &t, &cond);
+                    f64::try_from((output - chunk).square().mean(Kind::Float)).unwrap()
+                })
+                .collect();
+            (errors[0] + errors[1]) / 2.0
+        });
+        let loss = distillation_loss(&trainer, &batch, &noise);
+        assert!(
+            (loss - expected).abs() < 1e-4 * expected,
+            "{loss} vs {expected}"
+        );
+    }
+
+    #[test]
+    fn distillation_steps_bring_a_students_chunk_towards_the_teachers() {
+        let mut trainer = distillation_trainer(1);
+        let batch = fixed_batch();
+        let noise = batch.actions.randn_like();
+        let before = distillation_loss(&trainer, &batch, &noise);
+        let t = Tensor::zeros([8], (Kind::Int64, Device::Cpu));
+        for _ in 0..100 {
+            let model = &trainer.policy.network.model;
+            let output = trainer.loss(model, &batch, &t, &noise, true).unwrap();
+            trainer.optimizer.backward_step(&output.loss, 1e-3);
+        }
+        let after = distillation_loss(&trainer, &batch, &noise);
+        assert!(after < 0.5 * before, "loss {before} -> {after}");
+    }
+
+    #[test]
+    fn distillation_refuses_to_run_without_a_teacher_or_a_student() {
+        let error = Trainer::new(tiny_policy(), None, Method::Distill)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("teacher"), "{error}");
+        let teacher = tiny_policy();
+        let frozen = Network::copy_of(&teacher.config, &teacher.ema).unwrap();
+        let error = Trainer::new(teacher, Some(frozen), Method::Distill)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("distilled_steps"), "{error}");
     }
 
     #[test]

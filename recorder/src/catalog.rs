@@ -156,6 +156,9 @@ const MIGRATIONS: &[&str] = &[
     // 9: a checkpoint can be of a robot crease does not drive (an imported dataset's own arm
     // layout), by its robot type; NULL: crease's arms, as every checkpoint before.
     "ALTER TABLE checkpoints ADD COLUMN robot TEXT;",
+    // 10: the network evaluations a checkpoint takes per action chunk (a distilled student's 1
+    // to 3, a diffusion policy's DDIM steps); NULL: registered before it was kept.
+    "ALTER TABLE checkpoints ADD COLUMN network_evaluations INTEGER;",
 ];
 
 /// The schema version this crease writes.

@@ -32,6 +32,9 @@ pub struct CheckpointEntry {
     /// The robot crease does not drive that the policy learnt (its dataset's robot type);
     /// `None`: crease's arms.
     pub robot: Option<String>,
+    /// Network evaluations per action chunk: a distilled student's few, a diffusion policy's
+    /// DDIM steps; `None`: registered before the catalog kept them.
+    pub network_evaluations: Option<i64>,
 }
 
 /// One episode, or one segment of a rollout, used by a checkpoint.
@@ -97,8 +100,9 @@ impl Catalog {
         let id = (|| {
             tx.execute(
                 "INSERT INTO checkpoints (path, method, garment, preference, preset, step,
-                     validation_loss, validation_reward_margin, registered_at, robot)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
+                     validation_loss, validation_reward_margin, registered_at, robot,
+                     network_evaluations)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
                 params![
                     record.path,
                     record.method,
@@ -110,6 +114,7 @@ impl Catalog {
                     record.validation_reward_margin,
                     now(),
                     record.robot,
+                    record.network_evaluations,
                 ],
             )?;
             let id = tx.last_insert_rowid();
@@ -195,6 +200,7 @@ impl Catalog {
                         validation_loss: r.get("validation_loss")?,
                         validation_reward_margin: r.get("validation_reward_margin")?,
                         robot: r.get("robot")?,
+                        network_evaluations: r.get("network_evaluations")?,
                     },
                     registered_at: r.get("registered_at")?,
                     training_items: r.get("training_items")?,
@@ -301,6 +307,7 @@ mod tests {
             validation_loss: Some(0.01),
             validation_reward_margin: None,
             robot: None,
+            network_evaluations: Some(10),
         }
     }
 
@@ -391,6 +398,26 @@ mod tests {
             .map(|row| row.checkpoint.robot)
             .collect();
         assert_eq!(robots, [Some("aloha".to_string()), None]);
+    }
+
+    #[test]
+    fn a_distilled_student_is_listed_with_its_network_evaluations() {
+        let dir = tempfile::tempdir().unwrap();
+        let (catalog, episode) = catalog_with_episode(dir.path());
+        let student = CheckpointEntry {
+            method: "distill".into(),
+            network_evaluations: Some(1),
+            ..entry("/runs/student", 10)
+        };
+        (catalog.register_checkpoint(&student, &data(&episode))).unwrap();
+        (catalog.register_checkpoint(&entry("/runs/teacher", 10), &data(&episode))).unwrap();
+        let listed: Vec<_> = (catalog.checkpoints().unwrap().into_iter())
+            .map(|row| (row.checkpoint.method, row.checkpoint.network_evaluations))
+            .collect();
+        assert_eq!(
+            listed,
+            [("distill".into(), Some(1)), ("ddpm".into(), Some(10))]
+        );
     }
 
     #[test]

@@ -54,6 +54,7 @@ pub fn register(
         validation_loss: training.validation_loss,
         validation_reward_margin: training.validation_reward_margin,
         robot: info.policy.robot.clone(),
+        network_evaluations: Some(info.policy.diffusion.network_evaluations() as i64),
     };
     catalog
         .register_checkpoint(&entry, data)

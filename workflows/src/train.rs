@@ -77,6 +77,9 @@ pub struct TrainRequest {
     /// DPO and RPO: pair each winner with the loser nearest to it in state (of
     /// [`NEAREST_OF`] random ones) rather than a random loser.
     pub nearest_pairs: bool,
+    /// Distillation: the student's network evaluations per chunk (1 to the teacher's DDIM
+    /// steps); `reference` is the teacher, which the student starts from.
+    pub distilled_steps: Option<usize>,
 }
 
 /// How many random losers a winner's nearest pair is chosen from: a batch's worth.
@@ -150,6 +153,13 @@ pub fn train_dataset(
             request.method
         );
     }
+    match (request.method, request.distilled_steps, &request.reference) {
+        (Method::Distill, None, _) => bail!("distillation needs the student's step count"),
+        (Method::Distill, _, None) => bail!("distillation needs the teacher checkpoint"),
+        (Method::Distill, Some(_), Some(_)) => {}
+        (method, Some(_), _) => bail!("a student's step count is for distillation, not {method}"),
+        (_, None, _) => {}
+    }
     if !request.method.is_preference() && request.ddpm_weight != 0.0 {
         bail!("a DDPM weight adds a DDPM term to a preference loss; DDPM has no other");
     }
@@ -161,25 +171,44 @@ pub fn train_dataset(
     if !request.ddpm_weight.is_finite() {
         bail!("a DDPM weight of {} is not a number", request.ddpm_weight);
     }
-    let base_config = match &start_from {
-        Some(dir) => Some(checkpoint::read_info(dir)?.policy),
-        None => None,
+    let base_config = match (&start_from, request.distilled_steps) {
+        (Some(dir), Some(steps)) if resume_info.is_none() => Some(student_config(dir, steps)?),
+        (Some(dir), _) => Some(checkpoint::read_info(dir)?.policy),
+        (None, _) => None,
     };
+    if let Some(config) = &base_config
+        && config.diffusion.distilled_steps.is_some()
+        && request.method != Method::Distill
+    {
+        bail!(
+            "{} is a distilled student: {} would unlearn its few-step sampler; train its \
+             teacher and distil that again",
+            start_from
+                .as_ref()
+                .expect("a configuration comes from a checkpoint")
+                .display(),
+            request.method
+        );
+    }
 
     let dataset = Dataset::open(&request.dataset)
         .with_context(|| format!("opening dataset {}", request.dataset.display()))?;
-    let preset = PolicyConfig::preset(&request.preset)?;
+    // A run that starts from a checkpoint has its configuration; only a fresh one a preset.
+    let read_as = match &base_config {
+        Some(config) => config.clone(),
+        None => PolicyConfig::preset(&request.preset)?,
+    };
     let mut episodes = load_episodes(
         &dataset,
         request,
-        base_config.as_ref().unwrap_or(&preset),
+        &read_as,
         base_config.is_none(),
         stop.as_deref(),
         observer,
     )?;
-    let config = match &base_config {
-        Some(config) => config.clone(),
-        None => fit_config(preset, &episodes)?,
+    let config = match base_config {
+        Some(config) => config,
+        None => fit_config(read_as, &episodes)?,
     };
     // One policy learns one robot's state and action (a fitted one, its first episode's).
     if let Some(episode) = episodes.iter().find(|e| e.robot != config.robot) {
@@ -252,6 +281,8 @@ pub fn train_dataset(
     if start_from.is_some() && resume_info.is_none() && request.init.is_none() {
         // Initialised from the reference: its EMA is the policy the reference stands for.
         policy.network.vs.copy(&policy.ema.vs)?;
+        // A student starts as its teacher with the student's sampler.
+        policy.config = config.clone();
     }
     let normalizers = policy.normalizers.clone();
     let set = |list: &[&Episode]| EpisodeSet::new(list, &config, &normalizers);
@@ -279,9 +310,11 @@ pub fn train_dataset(
     ));
 
     let reference = match &request.reference {
-        Some(dir) if request.method.is_preference() => {
+        Some(dir) if request.method.needs_frozen_network() => {
             let (reference, _) = checkpoint::load(dir, device)?;
-            if reference.config != config {
+            let mut teacher_of = config.clone();
+            teacher_of.diffusion = teacher_of.diffusion.teacher();
+            if reference.config != teacher_of {
                 bail!(
                     "{}: the reference's configuration differs from the policy's",
                     dir.display()
@@ -368,6 +401,22 @@ pub fn train_dataset(
         register(dir, dataset.catalog(), request.garment.as_deref())?;
     }
     Ok(summary)
+}
+
+/// The configuration of a student of the teacher at `dir` taking `steps` network evaluations.
+fn student_config(dir: &std::path::Path, steps: usize) -> Result<PolicyConfig> {
+    let mut config = checkpoint::read_info(dir)?.policy;
+    if let Some(k) = config.diffusion.distilled_steps {
+        bail!(
+            "{} is already a distilled student ({k} steps): distil its teacher",
+            dir.display()
+        );
+    }
+    config.diffusion = config.diffusion.student(steps);
+    config
+        .validate()
+        .with_context(|| format!("a student of {}", dir.display()))?;
+    Ok(config)
 }
 
 /// The episodes of `list` with this outcome.
@@ -849,6 +898,7 @@ pub(crate) mod tests {
             losers: LoserParts::default(),
             clip_grad_norm: None,
             nearest_pairs: false,
+            distilled_steps: None,
         }
     }
 

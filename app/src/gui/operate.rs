@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use eframe::egui::{self, Color32, RichText};
 use policy::DiffusionPolicy;
+use policy::loss::Method;
 use recorder::EpisodeSource;
 
 use super::app::{CreaseApp, control_badge};
@@ -360,6 +361,15 @@ fn start_rollout(app: &mut CreaseApp, policy: Box<LivePolicy>) {
 /// one `lerobot-train` wrote and the robot of one that learnt a robot crease does not drive.
 pub(super) fn method_label(entry: &recorder::CheckpointEntry) -> String {
     let mut label = format!("{} · step {}", entry.method, entry.step);
+    match (
+        entry.method == Method::Distill.name(),
+        entry.network_evaluations,
+    ) {
+        (true, Some(1)) => label.push_str(" · 1 step a chunk"),
+        (true, Some(k)) => label.push_str(&format!(" · {k} steps a chunk")),
+        (false, Some(k)) => label.push_str(&format!(" · {k} DDIM steps")),
+        (_, None) => {}
+    }
     if entry.preset.starts_with(policy::lerobot::PRESET_PREFIX) {
         label.push_str(" · LeRobot");
     }

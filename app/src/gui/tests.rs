@@ -547,11 +547,15 @@ fn a_policy_served_from_another_machine_rolls_out_from_the_operate_tab() {
     assert_eq!(running.error, None);
 }
 
-#[test]
-fn a_lerobot_checkpoint_is_listed_as_lerobots() {
-    let entry = |preset: &str| recorder::CheckpointEntry {
+/// A catalog row at step 200 of `method` on `preset`.
+fn catalog_row(
+    method: &str,
+    preset: &str,
+    network_evaluations: Option<i64>,
+) -> recorder::CheckpointEntry {
+    recorder::CheckpointEntry {
         path: "/runs/best".into(),
-        method: "ddpm".into(),
+        method: method.into(),
         garment: None,
         preference: None,
         preset: preset.into(),
@@ -559,7 +563,13 @@ fn a_lerobot_checkpoint_is_listed_as_lerobots() {
         validation_loss: None,
         validation_reward_margin: None,
         robot: None,
-    };
+        network_evaluations,
+    }
+}
+
+#[test]
+fn a_lerobot_checkpoint_is_listed_as_lerobots() {
+    let entry = |preset: &str| catalog_row("ddpm", preset, None);
     let lerobot = format!("{}diffusion", policy::lerobot::PRESET_PREFIX);
     assert_eq!(
         super::operate::method_label(&entry(&lerobot)),
@@ -568,6 +578,20 @@ fn a_lerobot_checkpoint_is_listed_as_lerobots() {
     assert_eq!(
         super::operate::method_label(&entry("lite")),
         "ddpm · step 200"
+    );
+}
+
+#[test]
+fn a_checkpoint_is_listed_with_its_network_evaluations_per_chunk() {
+    let label = |method, steps| super::operate::method_label(&catalog_row(method, "lite", steps));
+    assert_eq!(label("ddpm", Some(10)), "ddpm · step 200 · 10 DDIM steps");
+    assert_eq!(
+        label("distill", Some(1)),
+        "distill · step 200 · 1 step a chunk"
+    );
+    assert_eq!(
+        label("distill", Some(3)),
+        "distill · step 200 · 3 steps a chunk"
     );
 }
 

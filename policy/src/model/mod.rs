@@ -13,7 +13,7 @@ pub use encoder::{ObservationBatch, ObservationEncoder, PreparedObservation};
 pub use schedule::NoiseSchedule;
 pub use unet::{ConditionalUnet1D, Conditioning};
 
-use crate::config::PolicyConfig;
+use crate::config::{DiffusionConfig, PolicyConfig};
 
 /// The number format a network computes in. Training is f32; inference can run in bfloat16,
 /// which halves the weight bytes each denoising step reads (the U-Net at batch 1 is bound by
@@ -93,40 +93,55 @@ impl DiffusionModel {
         }
     }
 
-    /// Denoises from Gaussian noise with DDIM: the observation condition is computed once,
-    /// the FiLM parameters of all steps in one batch, then one U-Net pass per step. The U-Net
-    /// runs in the condition's number format, the DDIM update in f32.
-    /// Returns normalised action sequences (B, H, Da).
+    /// Denoises from Gaussian noise with DDIM at the sampler's timesteps
+    /// ([`DiffusionConfig::sampling_timesteps`]: DDIM's, or a distilled student's few): the
+    /// observation condition is computed once, the FiLM parameters of all steps in one batch,
+    /// then one U-Net pass per step. The U-Net runs in the condition's number format, the DDIM
+    /// update in f32. Returns normalised action sequences (B, H, Da).
     pub fn sample(
         &self,
         global_cond: &Tensor,
         noise: Tensor,
         schedule: &NoiseSchedule,
-        steps: usize,
-        clip: bool,
+        sampler: &DiffusionConfig,
     ) -> Tensor {
-        let b = global_cond.size()[0];
-        let timesteps = schedule.ddim_timesteps(steps);
-        let stride = schedule.train_steps() / steps;
+        let mut path = self.trajectory(global_cond, noise, schedule, sampler);
+        path.pop().expect("a trajectory ends in its chunk")
+    }
+
+    /// [`DiffusionModel::sample`]'s whole path: the sample before each step (the noise first),
+    /// then the chunk, `timesteps.len() + 1` tensors (B, H, Da) in f32. A distilled student
+    /// learns from its teacher's.
+    pub fn trajectory(
+        &self,
+        global_cond: &Tensor,
+        noise: Tensor,
+        schedule: &NoiseSchedule,
+        sampler: &DiffusionConfig,
+    ) -> Vec<Tensor> {
+        let timesteps = sampler.sampling_timesteps();
+        let (b, steps) = (global_cond.size()[0], timesteps.len() as i64);
         let t: Vec<i64> = timesteps
             .iter()
             .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
             .collect();
         let t = Tensor::from_slice(&t).to_device(global_cond.device());
-        let cond = global_cond.repeat([steps as i64, 1]);
-        let conditioning = self.unet.condition(&t, &cond);
-        let mut x = noise;
+        let conditioning = self.unet.condition(&t, &global_cond.repeat([steps, 1]));
+        let mut path = vec![noise];
         for (index, &t) in timesteps.iter().enumerate() {
-            let eps = self
+            let x = path.last().expect("starts with the noise");
+            let output = self
                 .unet
                 .forward_conditioned(
                     &x.to_kind(global_cond.kind()),
                     &conditioning.rows(index as i64 * b, b),
                 )
                 .to_kind(Kind::Float);
-            x = schedule.ddim_step(&x, &eps, t, stride, clip);
+            let prev = timesteps.get(index + 1).copied();
+            let (prediction, clip) = (sampler.prediction, sampler.clip_sample);
+            path.push(schedule.ddim_step(x, &output, prediction, t, prev, clip));
         }
-        x
+        path
     }
 }
 

@@ -1,7 +1,10 @@
-//! The DDPM noise schedule (squaredcos_cap_v2, epsilon prediction) and the DDIM sampler, as in
-//! diffusers' `DDPMScheduler`/`DDIMScheduler` with `set_alpha_to_one` and `leading` spacing.
+//! The DDPM noise schedule (squaredcos_cap_v2) and the DDIM sampler for epsilon or sample
+//! prediction, as in diffusers' `DDPMScheduler`/`DDIMScheduler` with `set_alpha_to_one` and
+//! `leading` spacing.
 
 use tch::{Kind, Tensor};
+
+use crate::config::Prediction;
 
 /// Cumulative signal levels abar(t) of the training schedule, in f64.
 #[derive(Debug, Clone)]
@@ -53,30 +56,31 @@ impl NoiseSchedule {
         x0 * abar.sqrt() + noise * (abar.ones_like() - &abar).sqrt()
     }
 
-    /// The DDIM timesteps for `steps` inference steps: 100 - 100/n, ..., 0 in strides of 100/n.
-    pub fn ddim_timesteps(&self, steps: usize) -> Vec<usize> {
-        let stride = self.train_steps() / steps;
-        (0..steps).rev().map(|i| i * stride).collect()
-    }
-
-    /// One deterministic DDIM step (eta 0) from `x_t` with predicted noise `eps` at timestep
-    /// `t`, to the previous timestep `t - stride` (abar = 1 before step 0). The predicted x0 is
-    /// clipped into [-1, 1] when `clip` is set; the noise direction keeps the raw prediction.
+    /// One deterministic DDIM step (eta 0) from `x_t` with the network's `output` at timestep
+    /// `t` (the noise or the clean sample, as `prediction` says), to timestep `prev` (`None`:
+    /// the clean end, abar = 1). The predicted x0 is clipped into [-1, 1] when `clip` is set;
+    /// the noise direction keeps the raw prediction.
     pub fn ddim_step(
         &self,
         x_t: &Tensor,
-        eps: &Tensor,
+        output: &Tensor,
+        prediction: Prediction,
         t: usize,
-        stride: usize,
+        prev: Option<usize>,
         clip: bool,
     ) -> Tensor {
         let abar_t = self.alphas_cumprod[t];
-        let abar_prev = if t >= stride {
-            self.alphas_cumprod[t - stride]
-        } else {
-            1.0
+        let abar_prev = prev.map_or(1.0, |prev| self.alphas_cumprod[prev]);
+        let (x0, eps) = match prediction {
+            Prediction::Epsilon => (
+                (x_t - output * (1.0 - abar_t).sqrt()) / abar_t.sqrt(),
+                output.shallow_clone(),
+            ),
+            Prediction::Sample => (
+                output.shallow_clone(),
+                (x_t - output * abar_t.sqrt()) / (1.0 - abar_t).sqrt(),
+            ),
         };
-        let x0 = (x_t - eps * (1.0 - abar_t).sqrt()) / abar_t.sqrt();
         let x0 = if clip { x0.clamp(-1.0, 1.0) } else { x0 };
         x0 * abar_prev.sqrt() + eps * (1.0 - abar_prev).sqrt()
     }
@@ -105,27 +109,21 @@ mod tests {
     }
 
     #[test]
-    fn ddim_timesteps_stride_down_to_zero() {
-        let schedule = NoiseSchedule::squaredcos_cap_v2(100);
-        assert_eq!(
-            schedule.ddim_timesteps(10),
-            vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
-        );
-    }
-
-    #[test]
     fn a_ddim_step_with_the_true_noise_recovers_the_clean_sample_at_the_last_step() {
         let schedule = NoiseSchedule::squaredcos_cap_v2(100);
         let x0 = Tensor::from_slice(&[0.5f32, -0.25, 0.9]).view([1, 3]);
         let eps = Tensor::from_slice(&[1.0f32, -2.0, 0.3]).view([1, 3]);
         let t = Tensor::from_slice(&[10i64]);
         let x_t = schedule.add_noise(&x0, &eps, &t);
-        let back = schedule.ddim_step(&x_t, &eps, 10, 10, true);
+        let back = schedule.ddim_step(&x_t, &eps, Prediction::Epsilon, 10, Some(0), true);
         let expected = &x0 * schedule.alpha_cumprod(0).sqrt()
             + &eps * (1.0 - schedule.alpha_cumprod(0)).sqrt();
-        assert!(f64::try_from((back - expected).abs().max()).unwrap() < 1e-5);
+        assert!(f64::try_from((back - &expected).abs().max()).unwrap() < 1e-5);
         let x_0 = schedule.add_noise(&x0, &eps, &Tensor::from_slice(&[0i64]));
-        let last = schedule.ddim_step(&x_0, &eps, 0, 10, true);
+        let last = schedule.ddim_step(&x_0, &eps, Prediction::Epsilon, 0, None, true);
         assert!(f64::try_from((last - &x0).abs().max()).unwrap() < 1e-5);
+        // Predicting the clean sample instead of the noise takes the same step.
+        let from_sample = schedule.ddim_step(&x_t, &x0, Prediction::Sample, 10, Some(0), true);
+        assert!(f64::try_from((from_sample - expected).abs().max()).unwrap() < 1e-5);
     }
 }

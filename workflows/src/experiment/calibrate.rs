@@ -106,6 +106,7 @@ fn measure(
                 losers: crate::train::LoserParts::Whole,
                 clip_grad_norm: None,
                 nearest_pairs: false,
+                distilled_steps: None,
             };
             let mut rate = StepRate {
                 observer,

@@ -195,6 +195,7 @@ impl TrainStage {
             losers: self.tuning.losers,
             clip_grad_norm: self.tuning.clip_grad_norm,
             nearest_pairs: self.tuning.nearest_pairs,
+            distilled_steps: None,
         }
     }
 }

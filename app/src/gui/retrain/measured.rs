@@ -51,5 +51,9 @@ pub fn line(method: Method) -> &'static str {
             "Below DDPM: KTO's loss (RKO without its similarity weights), the same 0.06 as KTO \
              in the `cpu` run (DDPM 0.55 there)."
         }
+        Method::Distill => {
+            "Not a way to learn a preference: it makes a trained policy fast (a student of one \
+             to three network evaluations per chunk, `crease distill`)."
+        }
     }
 }

@@ -516,6 +516,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         losers: train::LoserParts::default(),
         clip_grad_norm: None,
         nearest_pairs: false,
+        distilled_steps: None,
     };
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
