@@ -119,9 +119,9 @@ pub struct DistillArgs {
     /// Batch size; each sample also runs the teacher's whole sampler.
     #[arg(long, default_value_t = loss::BATCH_SIZE)]
     pub batch: usize,
-    /// Learning rate.
-    #[arg(long, default_value_t = DISTILL_LEARNING_RATE)]
-    pub lr: f64,
+    /// Learning rate. Default: 5e-4.
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 500)]
     pub eval_every: usize,
@@ -138,9 +138,6 @@ pub struct DistillArgs {
     pub precision: Precision,
 }
 
-/// The learning rate of distillation.
-pub const DISTILL_LEARNING_RATE: f64 = 5e-4;
-
 impl DistillArgs {
     /// The run these arguments ask for.
     pub fn request(&self) -> TrainRequest {
@@ -155,7 +152,7 @@ impl DistillArgs {
             preset: String::new(),
             steps: self.steps,
             batch: self.batch,
-            lr: Some(self.lr),
+            lr: self.lr,
             beta: None,
             ddpm_weight: 0.0,
             eval_every: self.eval_every,

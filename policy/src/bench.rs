@@ -216,7 +216,8 @@ pub fn training_step_seconds(
 ) -> Result<f64> {
     tch::manual_seed(0);
     let policy = DiffusionPolicy::new(config.clone(), synthetic_normalizers(config), device)?;
-    let reference = match method.is_preference() {
+    // A preference method's reference, or a student's teacher (of the same shapes).
+    let reference = match method.needs_frozen_network() {
         true => Some(Network::copy_of(config, &policy.network)?),
         false => None,
     };

@@ -20,6 +20,10 @@ pub const BETA_RKO: f64 = 12.0;
 pub const TAU: f64 = 0.15;
 /// Paper learning rate for every model.
 pub const LEARNING_RATE: f64 = 3e-5;
+/// Distillation's learning rate: a student's output changes meaning from its teacher's noise
+/// to the chunk, and at 5e-4 a trousers student's held-out distance from its teacher fell to
+/// 0.044 in 400 steps, against 0.063 at 1e-4.
+pub const DISTILL_LEARNING_RATE: f64 = 5e-4;
 /// Paper batch size.
 pub const BATCH_SIZE: usize = 64;
 

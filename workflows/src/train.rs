@@ -53,7 +53,8 @@ pub struct TrainRequest {
     /// Optimiser steps.
     pub steps: usize,
     pub batch: usize,
-    /// Learning rate. `None`: 1e-4 from scratch (Chi et al.), 3e-5 when fine-tuning (paper).
+    /// Learning rate. `None`: 1e-4 from scratch (Chi et al.), 3e-5 when fine-tuning (paper),
+    /// 5e-4 distilling ([`loss::DISTILL_LEARNING_RATE`]).
     pub lr: Option<f64>,
     /// Loss temperature beta. `None`: the paper's for the method.
     pub beta: Option<f64>,
@@ -349,10 +350,10 @@ pub fn train_dataset(
     let options = TrainOptions {
         steps: request.steps,
         batch_size: request.batch,
-        learning_rate: request.lr.unwrap_or(if fine_tuning {
-            loss::LEARNING_RATE
-        } else {
-            1e-4
+        learning_rate: request.lr.unwrap_or(match request.method {
+            Method::Distill => loss::DISTILL_LEARNING_RATE,
+            _ if fine_tuning => loss::LEARNING_RATE,
+            _ => 1e-4,
         }),
         warmup_steps: if fine_tuning {
             0

@@ -9,6 +9,8 @@ use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use recorder::{Catalog, EpisodeReader, EpisodeSource, EpisodeStatus, LabelChange, LabelOutcome};
 
+use policy::loss::Method;
+
 use super::settings::Tab;
 use super::{CreaseApp, GuiArgs};
 
@@ -209,6 +211,11 @@ fn record_stop_and_label_a_demonstration_of_the_scripted_expert() {
 /// Records `episodes` scripted trousers/pref_1 demonstrations (16x16 cameras) into a dataset
 /// at `dir`; their ids.
 fn record_demonstrations(dir: &Path, episodes: u64) -> Vec<String> {
+    record_demonstrations_at(dir, episodes, 16)
+}
+
+/// [`record_demonstrations`] with cameras of `image_size` pixels a side.
+fn record_demonstrations_at(dir: &Path, episodes: u64, image_size: u32) -> Vec<String> {
     let mut dataset = recorder::Dataset::create_or_open(dir).unwrap();
     let request = workflows::record::RecordRequest {
         task: sim::TaskLibrary::load_default()
@@ -217,7 +224,7 @@ fn record_demonstrations(dir: &Path, episodes: u64) -> Vec<String> {
             .unwrap(),
         first_seed: 0,
         episodes,
-        options: sim::SimOptions::with_image_size(16),
+        options: sim::SimOptions::with_image_size(image_size),
     };
     let recorded =
         workflows::record::record_expert_episodes(&mut dataset, &request, &mut |_| {}).unwrap();
@@ -593,6 +600,44 @@ fn a_checkpoint_is_listed_with_its_network_evaluations_per_chunk() {
         label("distill", Some(3)),
         "distill · step 200 · 3 steps a chunk"
     );
+}
+
+#[test]
+fn the_retrain_tab_distils_the_picked_checkpoint_into_a_student_the_operate_tab_lists() {
+    let dir = tempfile::tempdir().unwrap();
+    record_demonstrations_at(&dir.path().join("dataset"), 1, 96);
+    let mut harness = operate_with_checkpoint(dir.path(), None);
+    let teacher = dir.path().join("checkpoints/best");
+    harness.get_by_label("checkpoints/best").click();
+    harness.step();
+    let tab = &mut harness.state_mut().retrain;
+    (tab.method, tab.steps, tab.batch, tab.student_steps) = (Method::Distill, 2, 4, 2);
+    harness.get_by_label("Retrain  (operator)").click();
+    harness.step();
+    assert!(harness.query_by_label("Student steps").is_some());
+    // A new policy has nothing to distil.
+    harness.get_by_label("Start training").click();
+    harness.step();
+    let error = harness.state().retrain.error.clone().unwrap_or_default();
+    assert!(error.contains("distill makes a fast student"), "{error}");
+    harness.get_by_label("the checkpoint picked below").click();
+    harness.step();
+    wait_for_label(&mut harness, "Takes about", 300);
+    harness.get_by_label("Start training").click();
+    let best = wait_for_training(&mut harness);
+    let info = policy::checkpoint::read_info(&best).unwrap();
+    assert_eq!(info.training.method, Method::Distill);
+    assert_eq!(info.policy.diffusion.distilled_steps, Some(2));
+    let taught_by = info.training.reference.map(std::path::PathBuf::from);
+    assert_eq!(taught_by, Some(teacher));
+    harness.get_by_label("Operate  (operator)").click();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let student = "distill · step 2 · 2 steps a chunk";
+    // The run's `best` and `last`, once the list has refreshed.
+    while harness.query_all_by_label(student).count() < 2 {
+        assert!(Instant::now() < deadline, "the student is not listed");
+        run_for(&mut harness, 0.2);
+    }
 }
 
 /// The Operate tab of a dataset in `dir` whose `checkpoints/best` is an untrained policy of

@@ -25,6 +25,8 @@ pub enum ModelSource {
 pub struct StepTimeKey {
     pub model: ModelSource,
     pub method: Method,
+    /// Distillation: the student's network evaluations per chunk.
+    pub student_steps: Option<usize>,
     pub batch: usize,
     pub precision: Precision,
 }
@@ -102,10 +104,13 @@ impl Drop for Probe {
 }
 
 fn measure(key: &StepTimeKey) -> anyhow::Result<f64> {
-    let config = match &key.model {
+    let mut config = match &key.model {
         ModelSource::Preset(name) => PolicyConfig::preset(name)?,
         ModelSource::Checkpoint(dir) => policy::checkpoint::read_info(dir)?.policy,
     };
+    if let Some(steps) = key.student_steps {
+        config.diffusion = config.diffusion.student(steps);
+    }
     policy::bench::training_step_seconds(
         &config,
         policy::device::select_device(),
@@ -139,6 +144,7 @@ mod tests {
         let mut key = StepTimeKey {
             model: ModelSource::Preset("lite-lowdim".into()),
             method: Method::Ddpm,
+            student_steps: None,
             batch: 2,
             precision: Precision::F32,
         };
@@ -158,6 +164,10 @@ mod tests {
         key.method = Method::Rko;
         assert_eq!(probe.seconds(&key), None, "a new choice is measured anew");
         assert!(wait(&mut probe, &key) > 0.0);
+        // A student's step also runs its teacher's sampler.
+        key.method = Method::Distill;
+        key.student_steps = Some(2);
+        assert!(wait(&mut probe, &key) > 0.0);
     }
 
     #[test]
@@ -166,6 +176,7 @@ mod tests {
         let key = StepTimeKey {
             model: ModelSource::Checkpoint("/nonexistent/checkpoint".into()),
             method: Method::Ddpm,
+            student_steps: None,
             batch: 2,
             precision: Precision::F32,
         };

@@ -77,6 +77,8 @@ pub struct RetrainTab {
     pub reference_from: ReferenceFrom,
     /// The frozen reference's checkpoint folder, when it is not the start checkpoint.
     pub reference: String,
+    /// Distillation: the student's network evaluations per chunk.
+    pub student_steps: usize,
     counts: Option<(CountsKey, Instant, Result<DataCounts, String>)>,
     /// The dataset's catalog, kept open between refreshes of the counts.
     catalog: Option<(PathBuf, Catalog)>,
@@ -104,6 +106,7 @@ impl Default for RetrainTab {
             start_from: StartFrom::Scratch,
             reference_from: ReferenceFrom::Start,
             reference: String::new(),
+            student_steps: 1,
             counts: None,
             catalog: None,
             job: None,
@@ -329,7 +332,7 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             egui::ComboBox::from_id_salt("retrain_method")
                 .selected_text(app.retrain.method.name())
                 .show_ui(ui, |ui| {
-                    for method in Method::ALL {
+                    for method in Method::ALL.into_iter().chain([Method::Distill]) {
                         ui.selectable_value(&mut app.retrain.method, method, method.name());
                     }
                 });
@@ -367,6 +370,14 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
             if app.retrain.method.is_preference() {
                 ui.label("Reference");
                 reference_choice(&mut app.retrain, ui);
+                ui.end_row();
+            }
+            if app.retrain.method == Method::Distill {
+                ui.label("Student steps");
+                ui.horizontal(|ui| {
+                    ui.add(egui::DragValue::new(&mut app.retrain.student_steps).range(1..=3));
+                    ui.label(RichText::new("network evaluations per chunk; the teacher is the checkpoint it starts from").weak());
+                });
                 ui.end_row();
             }
             ui.label("Steps");
@@ -493,6 +504,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         }
     };
     let out = next_run_folder(Path::new(&app.operate.folder), tab.method, &preference);
+    let distilling = tab.method == Method::Distill;
     let request = TrainRequest {
         dataset: app.settings.dataset.clone(),
         method: tab.method,
@@ -500,7 +512,8 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         garment: Some(garment),
         episodes: None,
         reference,
-        init: init.clone(),
+        // A student starts from its teacher, which is the reference.
+        init: init.clone().filter(|_| !distilling),
         preset: tab.preset.clone(),
         steps: tab.steps,
         batch: tab.batch,
@@ -516,7 +529,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         losers: train::LoserParts::default(),
         clip_grad_norm: None,
         nearest_pairs: false,
-        distilled_steps: None,
+        distilled_steps: distilling.then_some(tab.student_steps),
     };
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
@@ -651,6 +664,16 @@ fn reference_choice(tab: &mut RetrainTab, ui: &mut egui::Ui) {
 /// or what to choose first.
 fn frozen_reference(tab: &RetrainTab, init: Option<&Path>) -> Result<Option<PathBuf>, String> {
     let method = tab.method.name();
+    if tab.method == Method::Distill {
+        return match init {
+            Some(teacher) => Ok(Some(teacher.to_path_buf())),
+            None => Err(
+                "distill makes a fast student of a trained policy, its teacher: start \
+                 from the deployed policy or a picked checkpoint."
+                    .into(),
+            ),
+        };
+    }
     if !tab.method.is_preference() {
         return Ok(None);
     }
@@ -680,6 +703,7 @@ fn estimate_line(app: &mut CreaseApp, ui: &mut egui::Ui) {
             None => ModelSource::Preset(tab.preset.clone()),
         },
         method: tab.method,
+        student_steps: (tab.method == Method::Distill).then_some(tab.student_steps),
         batch: tab.batch,
         precision: tab.precision,
     };
