@@ -186,6 +186,29 @@ fn record(dataset: &Path, pref: &str, episodes: u32, seed: &str) {
     crate::common::record_sim(dataset, "trousers", pref, episodes, &["--seed", seed]);
 }
 
+/// `crease train` of a `lite` DDPM policy on `data`'s pref_1 for `steps` at batch 4, into `out`.
+fn lite_ddpm_args<'a>(data: &'a str, out: &'a str, steps: &'a str) -> Vec<&'a str> {
+    vec![
+        "train",
+        "--dataset",
+        data,
+        "--method",
+        "ddpm",
+        "--pref",
+        "pref_1",
+        "--steps",
+        steps,
+        "--preset",
+        "lite",
+        "--batch",
+        "4",
+        "--eval-every",
+        "2",
+        "--out",
+        out,
+    ]
+}
+
 #[test]
 fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let dir = tempfile::tempdir().unwrap();
@@ -195,29 +218,7 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     let out = dir.path().join("ref");
     let out_s = out.to_str().unwrap();
     let data = dataset.to_str().unwrap();
-    let common = [
-        "--preset",
-        "lite",
-        "--batch",
-        "4",
-        "--eval-every",
-        "2",
-        "--out",
-        out_s,
-    ];
-    let mut args = vec![
-        "train",
-        "--dataset",
-        data,
-        "--method",
-        "ddpm",
-        "--pref",
-        "pref_1",
-        "--steps",
-        "2",
-    ];
-    args.extend(common);
-    ok(&args);
+    ok(&lite_ddpm_args(data, out_s, "2"));
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("last/config.json")).unwrap())
             .unwrap();
@@ -232,19 +233,8 @@ fn train_resume_eval_and_fine_tune_with_a_preference_loss() {
     );
 
     // Resume continues to the new target from the saved step.
-    let mut args = vec![
-        "train",
-        "--dataset",
-        data,
-        "--method",
-        "ddpm",
-        "--pref",
-        "pref_1",
-        "--steps",
-        "4",
-        "--resume",
-    ];
-    args.extend(common);
+    let mut args = lite_ddpm_args(data, out_s, "4");
+    args.push("--resume");
     ok(&args);
     let info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("last/config.json")).unwrap())
@@ -381,25 +371,7 @@ fn a_trained_policy_distils_into_a_two_step_student_that_resumes_and_evaluates()
     record(&dataset, "pref_1", 2, "0");
     let data = dataset.to_str().unwrap();
     let teacher = dir.path().join("teacher");
-    ok(&[
-        "train",
-        "--dataset",
-        data,
-        "--method",
-        "ddpm",
-        "--pref",
-        "pref_1",
-        "--preset",
-        "lite",
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--eval-every",
-        "2",
-        "--out",
-        teacher.to_str().unwrap(),
-    ]);
+    ok(&lite_ddpm_args(data, teacher.to_str().unwrap(), "2"));
     let teacher_best = teacher.join("best");
     let student = dir.path().join("student");
     let distill = |teacher: &Path, more: &[&str]| {
@@ -479,23 +451,10 @@ fn a_trained_policy_distils_into_a_two_step_student_that_resumes_and_evaluates()
         "{error}"
     );
     // Nor fine-tuned as a diffusion policy, which would unlearn its few-step sampler.
-    let output = crease(&[
-        "train",
-        "--dataset",
-        data,
-        "--method",
-        "ddpm",
-        "--pref",
-        "pref_1",
-        "--init",
-        best.to_str().unwrap(),
-        "--steps",
-        "2",
-        "--batch",
-        "4",
-        "--out",
-        dir.path().join("tuned").to_str().unwrap(),
-    ]);
+    let tuned = dir.path().join("tuned");
+    let mut args = lite_ddpm_args(data, tuned.to_str().unwrap(), "2");
+    args.extend(["--init", best.to_str().unwrap()]);
+    let output = crease(&args);
     let error = String::from_utf8_lossy(&output.stderr);
     assert!(
         !output.status.success() && error.contains("is a distilled student"),

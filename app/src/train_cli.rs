@@ -62,15 +62,8 @@ pub struct TrainArgs {
     /// Output folder for the `best` and `last` checkpoints and checkpoints.json.
     #[arg(long, default_value = "checkpoints")]
     pub out: PathBuf,
-    /// Continue from OUT/last (weights, EMA, optimiser, data split).
-    #[arg(long)]
-    pub resume: bool,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Number format of training: f32, or bf16 (mixed precision: bf16 activations over the
-    /// f32 weights; faster for the paper preset on CPUs with bf16 units).
-    #[arg(long, default_value = "f32", value_parser = parse_training_precision)]
-    pub precision: Precision,
+    #[command(flatten)]
+    pub run: RunArgs,
     /// Train only on these episodes (ids, as `crease dataset ls` prints them); default: every
     /// episode with a role for the preference.
     #[arg(long, num_args = 1..)]
@@ -128,12 +121,21 @@ pub struct DistillArgs {
     /// Output folder for the `best` and `last` checkpoints and checkpoints.json.
     #[arg(long, default_value = "checkpoints-distilled")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// How any run goes, whatever it trains.
+#[derive(Args, Clone, Debug)]
+pub struct RunArgs {
     /// Continue from OUT/last (weights, EMA, optimiser, data split).
     #[arg(long)]
     pub resume: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Number format of training: f32 or bf16 (the teacher samples in f32).
+    /// Number format of training: f32, or bf16 (mixed precision: bf16 activations over the
+    /// f32 weights; faster for the paper preset on CPUs with bf16 units). A student's teacher
+    /// samples in f32 either way.
     #[arg(long, default_value = "f32", value_parser = parse_training_precision)]
     pub precision: Precision,
 }
@@ -158,9 +160,9 @@ impl DistillArgs {
             eval_every: self.eval_every,
             keep_every: None,
             out: self.out.clone(),
-            resume: self.resume,
-            seed: self.seed,
-            precision: self.precision,
+            resume: self.run.resume,
+            seed: self.run.seed,
+            precision: self.run.precision,
             losers: LoserParts::Whole,
             clip_grad_norm: None,
             nearest_pairs: false,
@@ -197,9 +199,9 @@ impl TrainArgs {
             eval_every: self.eval_every,
             keep_every: self.keep_every,
             out: self.out.clone(),
-            resume: self.resume,
-            seed: self.seed,
-            precision: self.precision,
+            resume: self.run.resume,
+            seed: self.run.seed,
+            precision: self.run.precision,
             clip_grad_norm: self.clip_grad_norm,
             nearest_pairs: self.nearest_pairs,
             distilled_steps: None,

@@ -13,7 +13,9 @@ use tch::{Device, Kind, Tensor};
 use crate::config::Prediction;
 use crate::diffusion_policy::DiffusionPolicy;
 use crate::loss::{self, LossOutput, Method, PreferenceTerms};
-use crate::model::{DiffusionModel, Network, ObservationBatch, Precision, PreparedObservation};
+use crate::model::{
+    DiffusionModel, Network, ObservationBatch, Precision, PreparedObservation, timesteps_per_sample,
+};
 use crate::optim::AdamW;
 
 /// A training batch: observation windows, normalised action sequences and, for preference
@@ -254,11 +256,7 @@ impl Trainer {
             })
             .collect();
         let (b, k) = (noise.size()[0], student_timesteps.len() as i64);
-        let t: Vec<i64> = student_timesteps
-            .iter()
-            .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
-            .collect();
-        let t = Tensor::from_slice(&t).to_device(noise.device());
+        let t = timesteps_per_sample(&student_timesteps, b, noise.device());
         let x = Tensor::cat(&points, 0);
         let cond = model.encoder.encode(&prepared.to_kind(kind)).repeat([k, 1]);
         let predicted = model

@@ -121,11 +121,7 @@ impl DiffusionModel {
     ) -> Vec<Tensor> {
         let timesteps = sampler.sampling_timesteps();
         let (b, steps) = (global_cond.size()[0], timesteps.len() as i64);
-        let t: Vec<i64> = timesteps
-            .iter()
-            .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
-            .collect();
-        let t = Tensor::from_slice(&t).to_device(global_cond.device());
+        let t = timesteps_per_sample(&timesteps, b, global_cond.device());
         let conditioning = self.unet.condition(&t, &global_cond.repeat([steps, 1]));
         let mut path = vec![noise];
         for (index, &t) in timesteps.iter().enumerate() {
@@ -205,6 +201,16 @@ impl Network {
             .map(|(_, t)| t.numel() as i64)
             .sum()
     }
+}
+
+/// Each of `timesteps` repeated for a batch of `b`, step by step: (steps x b,) int64, the rows
+/// of a batch evaluated at every step at once.
+pub fn timesteps_per_sample(timesteps: &[usize], b: i64, device: Device) -> Tensor {
+    let t: Vec<i64> = timesteps
+        .iter()
+        .flat_map(|&t| std::iter::repeat_n(t as i64, b as usize))
+        .collect();
+    Tensor::from_slice(&t).to_device(device)
 }
 
 /// Standard normal noise of the action-sequence shape.
