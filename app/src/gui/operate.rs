@@ -356,9 +356,9 @@ fn start_rollout(app: &mut CreaseApp, policy: Box<LivePolicy>) {
     });
 }
 
-/// A checkpoint's run folder and name (`ddpm-pref_1-2/best`): what tells checkpoints apart.
-/// The method, step and origin of a listed checkpoint: `ddpm · step 1000`, with `· LeRobot` for
-/// one `lerobot-train` wrote and the robot of one that learnt a robot crease does not drive.
+/// The method, step, network evaluations per chunk and origin of a listed checkpoint:
+/// `ddpm · step 1000 · 10 DDIM steps`, `distill · step 2000 · 1 step a chunk`, with `· LeRobot`
+/// for one `lerobot-train` wrote and the robot of one that learnt a robot crease does not drive.
 pub(super) fn method_label(entry: &recorder::CheckpointEntry) -> String {
     let mut label = format!("{} · step {}", entry.method, entry.step);
     match (
@@ -379,6 +379,7 @@ pub(super) fn method_label(entry: &recorder::CheckpointEntry) -> String {
     label
 }
 
+/// A checkpoint's run folder and name (`ddpm-pref_1-2/best`): what tells checkpoints apart.
 pub(super) fn short_name(path: &Path) -> String {
     let tail: Vec<_> = path.components().rev().take(2).collect();
     tail.into_iter()

@@ -663,7 +663,7 @@ fn a_policy_of_another_robot_is_listed_but_offers_no_rollout() {
     let mut harness = operate_with_checkpoint(dir.path(), Some("aloha"));
     assert!(
         harness
-            .query_by_label("ddpm · step 0 · robot aloha")
+            .query_by_label("ddpm · step 0 · 10 DDIM steps · robot aloha")
             .is_some()
     );
     harness.get_by_label("checkpoints/best").click();
