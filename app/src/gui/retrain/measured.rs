@@ -12,7 +12,8 @@ pub const MEASURED_ON: &str = "Measured in the simulator on trousers: winners fo
     20 evaluation runs per policy; the `cpu` run: 60 winners, 10 runs. The same screen on the \
     tshirt kept the order (DDPM 0.48, KTO after DDPM 0.40, RKO with a DDPM term 0.34, KTO at \
     beta 50 0.26). On the sleeves, three training seeds pooled, KTO after DDPM folded 45 of 60 \
-    and DDPM trained as many more steps 48 of 60; on the trousers 32 and 31 of 60. The \
+    and DDPM trained as many more steps 48 of 60; on the trousers 32 and 31 of 60; on the \
+    tshirt 9 (the guard kept its start in every seed) and 20 of 60. The \
     improvement loop on the trousers, three seeds, 3 rounds of 10 taken-over rollouts: DDPM \
     0.21, 0.37, 0.41, 0.43 by round, KTO 0.23, 0.23, 0.23, 0.18. Score: the step-wise fold \
     score, 0 to 1. \
@@ -27,8 +28,8 @@ pub fn line(method: Method) -> &'static str {
         }
         Method::Kto => {
             "No better than DDPM given as many steps: after a DDPM run it folded 45 of 60 on \
-             the sleeves (DDPM trained as long 48) and 32 of 60 on the trousers (DDPM 31), \
-             three seeds each; in the improvement loop it stayed at 0.23 while DDPM rose to \
+             the sleeves (DDPM trained as long 48), 32 of 60 on the trousers (DDPM 31) and 9 \
+             of 60 on the tshirt (DDPM 20), three seeds each; in the improvement loop it stayed at 0.23 while DDPM rose to \
              0.43; from the reference 0.33 at beta 50 with marked losers, 0.22 at the paper's \
              beta 12."
         }
