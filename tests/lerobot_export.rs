@@ -409,18 +409,47 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
     assert_eq!(rows[0]["step"], 3, "{listed}");
 
     // It drives the simulated rig.
-    let evaluated = ok(&[
-        "eval",
-        "--checkpoint",
-        checkpoint.to_str().unwrap(),
-        "--garment",
-        "trousers",
+    let drives = |checkpoint: &str| {
+        let evaluated = ok(&[
+            "eval",
+            "--checkpoint",
+            checkpoint,
+            "--garment",
+            "trousers",
+            "--pref",
+            "pref_1",
+            "--runs",
+            "1",
+        ]);
+        assert!(evaluated.contains("over 1 runs"), "{evaluated}");
+    };
+    drives(checkpoint.to_str().unwrap());
+
+    // It teaches a one-step student as crease's own policies do, and the student drives too.
+    let student = dir.path().join("student");
+    let teacher = checkpoint.to_str().unwrap();
+    ok(&[
+        "distill",
+        "--dataset",
+        data,
+        "--teacher",
+        teacher,
         "--pref",
         "pref_1",
-        "--runs",
-        "1",
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--eval-every",
+        "2",
+        "--out",
+        student.to_str().unwrap(),
     ]);
-    assert!(evaluated.contains("over 1 runs"), "{evaluated}");
+    let best = student.join("best");
+    let info = policy::checkpoint::read_info(&best).unwrap();
+    assert_eq!(info.policy.diffusion.distilled_steps, Some(1));
+    assert_eq!(info.training.reference.as_deref(), Some(teacher));
+    drives(best.to_str().unwrap());
 }
 
 /// What crease's own reader gives for each episode at 10 Hz: states, actions and, for the
