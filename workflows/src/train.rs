@@ -607,6 +607,10 @@ fn load_episodes(
             outcome,
         } in training_parts(&recorded, own, role, request.losers)
         {
+            // DDPM and distillation learn from winners alone: a loser is not even decoded.
+            if outcome == Outcome::Lose && !request.method.is_preference() {
+                continue;
+            }
             let context = if segment.is_some() {
                 config.n_obs_steps - 1
             } else {
@@ -946,6 +950,34 @@ pub(crate) mod tests {
         for part in ["of crease's arms", "of robot aloha", "episodes apart"] {
             assert!(error.contains(part), "{error}");
         }
+    }
+
+    #[test]
+    fn a_ddpm_run_reads_and_records_the_winners_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let request = one_winner(dir.path());
+        let mut dataset = Dataset::open(&request.dataset).unwrap();
+        let task = sim::TaskLibrary::load_default().unwrap();
+        let record = crate::record::RecordRequest {
+            task: task.task("trousers", "pref_2").unwrap(),
+            first_seed: 1,
+            episodes: 1,
+            options: sim::SimOptions::with_image_size(16),
+        };
+        let loser = crate::record::record_expert_episodes(&mut dataset, &record, &mut |_| {})
+            .unwrap()
+            .remove(0);
+        let catalog = dataset.catalog();
+        (catalog.label(&loser.id, "pref_1", LabelOutcome::Lose, "test")).unwrap();
+        let summary = train_dataset(&request, None, &mut Quiet).unwrap();
+        let learnt: Vec<String> = (checkpoint::read_info(&summary.last).unwrap())
+            .training
+            .training_episodes
+            .into_iter()
+            .map(|id| id.episode)
+            .collect();
+        assert_eq!(learnt.len(), 1, "{learnt:?}");
+        assert_ne!(learnt[0], loser.id);
     }
 
     #[test]
