@@ -410,17 +410,7 @@ fn lerobot_policy_acts_in_crease_as_in_lerobot() {
 
     // It drives the simulated rig.
     let drives = |checkpoint: &str| {
-        let evaluated = ok(&[
-            "eval",
-            "--checkpoint",
-            checkpoint,
-            "--garment",
-            "trousers",
-            "--pref",
-            "pref_1",
-            "--runs",
-            "1",
-        ]);
+        let evaluated = ok(&crate::common::eval_args(checkpoint, &["--runs", "1"]));
         assert!(evaluated.contains("over 1 runs"), "{evaluated}");
     };
     drives(checkpoint.to_str().unwrap());

@@ -4,6 +4,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use crate::common::eval_args;
+
 fn crease(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_crease"))
         .args(args)
@@ -20,21 +22,6 @@ fn ok(args: &[&str]) -> String {
         String::from_utf8_lossy(&output.stderr)
     );
     String::from_utf8(output.stdout).expect("UTF-8 output")
-}
-
-/// `crease eval` of `checkpoint` on trousers/pref_1, then `extra`.
-fn eval_args<'a>(checkpoint: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut args = vec![
-        "eval",
-        "--checkpoint",
-        checkpoint,
-        "--garment",
-        "trousers",
-        "--pref",
-        "pref_1",
-    ];
-    args.extend(extra);
-    args
 }
 
 /// The row `crease dataset checkpoints` lists for the checkpoint folder named `name`.

@@ -143,3 +143,18 @@ pub fn crease_json(args: &[&std::ffi::OsStr]) -> (bool, serde_json::Value) {
         .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
     (out.status.success(), json)
 }
+
+/// `crease eval` of `checkpoint` on trousers/pref_1, then `extra`.
+pub fn eval_args<'a>(checkpoint: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "eval",
+        "--checkpoint",
+        checkpoint,
+        "--garment",
+        "trousers",
+        "--pref",
+        "pref_1",
+    ];
+    args.extend(extra);
+    args
+}
