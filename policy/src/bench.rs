@@ -95,7 +95,9 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
 
     let window = synthetic_window(config);
     let mut latency = Vec::new();
-    let mut student_latency = Vec::new();
+    // Per student, its latency in each format.
+    let mut student_latency: Vec<Vec<Latency>> =
+        options.student_steps.iter().map(|_| Vec::new()).collect();
     let mut chunks = Vec::new();
     let noise = crate::model::action_noise(config, 1, device);
     for precision in Precision::ALL {
@@ -109,25 +111,20 @@ pub fn run(config: &PolicyConfig, device: Device, options: &BenchOptions) -> Res
         chunks.push(tch::no_grad(|| {
             policy.denoise(&batch, noise.shallow_clone())
         }));
-        for &steps in &options.student_steps {
-            policy.config.diffusion.distilled_steps = Some(steps);
+        for (&steps, latencies) in options.student_steps.iter().zip(&mut student_latency) {
+            policy.config.diffusion = config.diffusion.student(steps);
             let measured = Latency::measure(&policy, &window, options.infer_iterations);
-            policy.config.diffusion.distilled_steps = None;
-            student_latency.push(measured?);
+            policy.config.diffusion = config.diffusion.clone();
+            latencies.push(measured?);
         }
     }
-    // Per precision, one latency per student: regroup per student.
-    let per_precision = options.student_steps.len();
-    let students = (options.student_steps.iter().enumerate())
-        .map(|(index, &steps)| {
-            let at = |precision: usize| &student_latency[precision * per_precision + index];
-            StudentLatency {
-                steps,
-                infer_ms_median: at(0).median_ms,
-                infer_ms_p95: at(0).p95_ms,
-                infer_ms_median_bf16: at(1).median_ms,
-                infer_ms_median_int8: at(2).median_ms,
-            }
+    let students = (options.student_steps.iter().zip(&student_latency))
+        .map(|(&steps, latency)| StudentLatency {
+            steps,
+            infer_ms_median: latency[0].median_ms,
+            infer_ms_p95: latency[0].p95_ms,
+            infer_ms_median_bf16: latency[1].median_ms,
+            infer_ms_median_int8: latency[2].median_ms,
         })
         .collect();
     let from_f32 = |chunk: &Tensor| f64::try_from((&chunks[0] - chunk).abs().max());

@@ -53,8 +53,10 @@ pub fn line(method: Method) -> &'static str {
              in the `cpu` run (DDPM 0.55 there)."
         }
         Method::Distill => {
-            "Not a way to learn a preference: it makes a trained policy fast (a student of one \
-             to three network evaluations per chunk, `crease distill`)."
+            "Not a way to learn a preference: it makes the start checkpoint fast. A one-step \
+             student of the paper preset took 0.15 to 0.17 of LeRobot's chunk time; two \
+             lite-lowdim students scored within 0.06 of their teachers, a lite image student \
+             0.16 below after 1000 steps."
         }
     }
 }
