@@ -126,9 +126,10 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     .unwrap();
     assert!(marks["output"].as_u64().unwrap() >= 2, "{marks}");
     let with_variant = dir.path().join("with-variant.toml");
-    // The third starts from the second's DDPM run and holds it as its reference.
+    // The second's DDPM run is also guided away from a model of the losers; the third starts
+    // from that run unguided and holds it as its reference.
     let variants = "[[variants]]\nname = \"marked\"\nmethods = [\"kto\"]\nwinners = [1]\n\
-        [[variants]]\nname = \"sft\"\nmethods = [\"ddpm\"]\nwinners = [1]\n\
+        [[variants]]\nname = \"sft\"\nmethods = [\"ddpm\"]\nwinners = [1]\nguidance = [1.5]\n\
         [[variants]]\nname = \"after-sft\"\nmethods = [\"kto\"]\nwinners = [1]\nafter = \"sft\"\n\
         score_every = 2\nscore_runs = 1\n";
     let plan = std::fs::read_to_string(PLAN).unwrap();
@@ -147,6 +148,9 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
             "eval-pref_1-pref_1-kto-marked-n1",
             "pref_1-ddpm-sft-n1",
             "eval-pref_1-pref_1-ddpm-sft-n1",
+            "pref_1-ddpm-sft-losers-n1",
+            "pref_1-ddpm-sft-guided-1.5-n1",
+            "eval-pref_1-pref_1-ddpm-sft-guided-1.5-n1",
             after_sft,
             // Its score curve: the weights it started from and those kept at steps 2 and 4, one
             // run each.
@@ -170,6 +174,17 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
         Some(sft),
         "{after}"
     );
+    let guided = out.join("dataset/checkpoints/pref_1-ddpm-sft-guided-1.5-n1/config.json");
+    let guided: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(guided).unwrap()).unwrap();
+    assert_eq!(guided["policy"]["diffusion"]["loser_guidance"], 1.5);
+    let losers = training_of("pref_1-ddpm-sft-losers-n1");
+    let learnt = |training: &serde_json::Value| training["training_episodes"].to_string();
+    assert_ne!(
+        learnt(&losers),
+        learnt(&training_of("pref_1-ddpm-sft-n1")),
+        "the losers' model learns from the losers"
+    );
     let marked = training_of("pref_1-kto-marked-n1");
     assert!(
         marked["reference"]
@@ -179,7 +194,9 @@ fn a_smoke_experiment_runs_every_stage_and_resumes_without_redoing_them() {
     );
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
-        report.contains("| pref_1 | marked | kto | 1 | 1 |"),
+        report.contains("| pref_1 | marked | kto | 1 | 1 |")
+            && report
+                .contains("| pref_1 | sft | ddpm, guided away from the losers at 1.5 | 1 | 1 |"),
         "{report}"
     );
     assert!(report.contains("![score-steps-pref_1.png]"), "{report}");

@@ -20,6 +20,24 @@ pub enum PolicyCommand {
     /// Measure inference latency (one chunk, batch 1, observation encoding included) and
     /// training throughput (DDPM, and RKO with its frozen reference).
     Bench(BenchArgs),
+    /// Write a checkpoint that samples a policy guided away from a model of its preference's
+    /// losers: each DDIM step predicts (1 + weight) x the policy's output minus weight x the
+    /// losers model's. Fit that model with `crease train --method ddpm --fit-losers` from the
+    /// policy's start.
+    Guide {
+        /// The policy to guide.
+        #[arg(long)]
+        policy: std::path::PathBuf,
+        /// The model of the same preference's losers, from the same start.
+        #[arg(long)]
+        losers: std::path::PathBuf,
+        /// Guidance weight (0: the policy alone).
+        #[arg(long, default_value_t = 1.0)]
+        weight: f64,
+        /// Folder of the guided checkpoint.
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Serve a checkpoint over TCP to `crease rollout --policy HOST:PORT` on the machine at the
     /// rig (this one, e.g., has the GPU). Runs until stopped.
     Serve {
@@ -73,6 +91,17 @@ pub fn run(command: PolicyCommand) -> Result<()> {
             listen,
             precision,
         } => serve(&checkpoint, listen, precision),
+        PolicyCommand::Guide {
+            policy,
+            losers,
+            weight,
+            out,
+        } => workflows::guide::guide(&workflows::guide::GuideRequest {
+            policy,
+            losers,
+            weight,
+            out,
+        }),
     }
 }
 

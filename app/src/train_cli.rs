@@ -8,6 +8,7 @@ use anyhow::Result;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use policy::Precision;
+use policy::data::Outcome;
 use policy::loss::{self, Method};
 use policy::train::Progress;
 use workflows::train::{LoserParts, TrainObserver, TrainRequest, train_dataset};
@@ -84,6 +85,11 @@ pub struct TrainArgs {
     /// worth of random ones), as Diffusion-DPO's pairs share a prompt; default: random pairs.
     #[arg(long)]
     pub nearest_pairs: bool,
+    /// DDPM only: fit the preference's losers (their marked parts, as --whole-losers and
+    /// --loser-window say) instead of its winners: the model of the losers that
+    /// `crease policy guide` steers a policy away from.
+    #[arg(long)]
+    pub fit_losers: bool,
 }
 
 /// `crease distill`: a student of a trained checkpoint (any method's) that samples a chunk in
@@ -167,6 +173,7 @@ impl DistillArgs {
             clip_grad_norm: None,
             nearest_pairs: false,
             distilled_steps: Some(self.student_steps),
+            fit: Outcome::Win,
         }
     }
 }
@@ -205,6 +212,10 @@ impl TrainArgs {
             clip_grad_norm: self.clip_grad_norm,
             nearest_pairs: self.nearest_pairs,
             distilled_steps: None,
+            fit: match self.fit_losers {
+                true => Outcome::Lose,
+                false => Outcome::Win,
+            },
             losers: match self.whole_losers {
                 true => LoserParts::Whole,
                 false => LoserParts::Marked {

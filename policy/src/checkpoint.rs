@@ -1,6 +1,7 @@
 //! Checkpoints: a folder with `config.json` (policy configuration, normalisers, what the
 //! weights were trained on and how), `model.safetensors` and `ema.safetensors` (PyTorch dotted
-//! names), and `optimizer.safetensors` for `--resume`. Written into a temporary folder and
+//! names), `losers.safetensors` for a policy guided away from the losers (its model of them),
+//! and `optimizer.safetensors` for `--resume`. Written into a temporary folder and
 //! renamed into place, so a reader never sees half a checkpoint.
 
 use std::collections::HashMap;
@@ -24,6 +25,7 @@ const CONFIG: &str = "config.json";
 const MODEL: &str = "model.safetensors";
 const EMA: &str = "ema.safetensors";
 const OPTIMIZER: &str = "optimizer.safetensors";
+const LOSERS: &str = "losers.safetensors";
 
 /// The JSON half of a checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -158,6 +160,9 @@ pub fn save(
     std::fs::write(staging.join(CONFIG), serde_json::to_string_pretty(&info)?)?;
     write_weights(&policy.network.vs, &staging.join(MODEL))?;
     write_weights(&policy.ema.vs, &staging.join(EMA))?;
+    if let Some(losers) = &policy.losers {
+        write_weights(&losers.vs, &staging.join(LOSERS))?;
+    }
     if let Some(optimizer) = optimizer {
         Tensor::write_safetensors(&optimizer.state(), staging.join(OPTIMIZER))?;
     }
@@ -213,6 +218,9 @@ pub fn load(dir: &Path, device: Device) -> Result<(DiffusionPolicy, CheckpointIn
         .with_context(|| format!("{}", dir.join(CONFIG).display()))?;
     load_weights(&mut policy.network.vs, &dir.join(MODEL))?;
     load_weights(&mut policy.ema.vs, &dir.join(EMA))?;
+    if let Some(losers) = &mut policy.losers {
+        load_weights(&mut losers.vs, &dir.join(LOSERS))?;
+    }
     Ok((policy, info))
 }
 

@@ -115,6 +115,11 @@ pub struct DiffusionConfig {
     /// What the network predicts; checkpoints written before it was kept predict the noise.
     #[serde(default, skip_serializing_if = "Prediction::is_epsilon")]
     pub prediction: Prediction,
+    /// Guidance away from the losers (`crease policy guide`): each step predicts `1 + w`
+    /// times the policy's output minus `w` times that of a model fitted to the losers, which
+    /// the checkpoint carries. `None`: the policy alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loser_guidance: Option<f64>,
 }
 
 /// What the denoising network outputs, as diffusers' `prediction_type` names it.
@@ -180,9 +185,10 @@ impl DiffusionConfig {
         }
     }
 
-    /// Network evaluations per chunk.
+    /// Network evaluations per chunk (both networks' at each step of a guided policy).
     pub fn network_evaluations(&self) -> usize {
-        self.distilled_steps.unwrap_or(self.inference_steps)
+        let networks = if self.loser_guidance.is_some() { 2 } else { 1 };
+        networks * self.distilled_steps.unwrap_or(self.inference_steps)
     }
 }
 
@@ -228,6 +234,7 @@ impl PolicyConfig {
             clip_sample: true,
             distilled_steps: None,
             prediction: Prediction::Epsilon,
+            loser_guidance: None,
         };
         let (observation, unet) = match name {
             "paper" => (
@@ -423,6 +430,14 @@ impl PolicyConfig {
                     "{k} must be 1 to the teacher's {} DDIM steps",
                     self.diffusion.inference_steps
                 ),
+            ));
+        }
+        if let Some(weight) = self.diffusion.loser_guidance
+            && !(weight.is_finite() && weight >= 0.0)
+        {
+            return Err(invalid(
+                "diffusion.loser_guidance",
+                format!("{weight} is not a weight of 0 or more"),
             ));
         }
         if let ObservationConfig::Images {

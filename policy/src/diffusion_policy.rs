@@ -5,7 +5,10 @@ use anyhow::{Context, Result, bail};
 use tch::{Device, Kind, Tensor};
 
 use crate::config::{ObservationConfig, PolicyConfig};
-use crate::model::{Network, NoiseSchedule, ObservationBatch, Precision, action_noise};
+use crate::model::{
+    DiffusionModel, Network, NoiseSchedule, ObservationBatch, Precision, SamplerTerm, action_noise,
+    mixed_trajectory,
+};
 use crate::normalizer::Normalizers;
 
 /// One observation step as the policy reads it.
@@ -43,6 +46,12 @@ pub struct DiffusionPolicy {
     pub network: Network,
     /// The exponential moving average of `network`, used for inference.
     pub ema: Network,
+    /// A guided policy's model of the losers (EMA weights of a policy fitted to them from the
+    /// same start), which sampling steers away from at `config.diffusion.loser_guidance`.
+    /// Classifier-free guidance's extrapolation with the losers as the negative: where winners
+    /// and losers act alike the two outputs agree and each step is the policy's own; where
+    /// they part, the step moves further from what the losers did.
+    pub losers: Option<Network>,
 }
 
 impl DiffusionPolicy {
@@ -72,12 +81,16 @@ impl DiffusionPolicy {
         let mut network = Network::new(&config, device);
         network.model.encoder.normalize_pixels(&normalizers.images);
         let ema = Network::copy_of(&config, &network)?;
+        let losers = (config.diffusion.loser_guidance.is_some())
+            .then(|| Network::copy_of(&config, &network))
+            .transpose()?;
         Ok(DiffusionPolicy {
             schedule: NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps),
             config,
             normalizers,
             network,
             ema,
+            losers,
         })
     }
 
@@ -198,15 +211,14 @@ impl DiffusionPolicy {
     /// convolution weights). The trained weights stay as they are; a policy kept for training
     /// should not be prepared, since the EMA update mixes the two.
     pub fn prepare_for_inference(&mut self, precision: Precision) {
-        self.ema.vs.set_kind(precision.kind());
         let on_cpu = self.device() == Device::Cpu;
-        if on_cpu {
-            self.ema.use_channels_last();
+        for network in std::iter::once(&mut self.ema).chain(&mut self.losers) {
+            network.vs.set_kind(precision.kind());
+            if on_cpu {
+                network.use_channels_last();
+            }
+            (network.model.unet).use_int8_weights(on_cpu && precision == Precision::Int8);
         }
-        self.ema
-            .model
-            .unet
-            .use_int8_weights(on_cpu && precision == Precision::Int8);
     }
 
     /// The number format inference runs in.
@@ -224,13 +236,32 @@ impl DiffusionPolicy {
     /// The chunk [`DiffusionPolicy::sample_chunk`] samples, from given starting noise (B, H, Da):
     /// the same noise gives the same chunk, whatever else draws from torch's generator.
     pub fn denoise(&self, batch: &ObservationBatch, noise: Tensor) -> Tensor {
+        let kind = self.inference_precision().kind();
+        let condition = |model: &DiffusionModel| {
+            let prepared = model.encoder.prepare(batch, false).to_kind(kind);
+            model.encoder.encode(&prepared)
+        };
         let model = &self.ema.model;
-        let prepared = model
-            .encoder
-            .prepare(batch, false)
-            .to_kind(self.inference_precision().kind());
-        let cond = model.encoder.encode(&prepared);
-        model.sample(&cond, noise, &self.schedule, &self.config.diffusion)
+        let cond = condition(model);
+        let (Some(losers), Some(weight)) = (&self.losers, self.config.diffusion.loser_guidance)
+        else {
+            return model.sample(&cond, noise, &self.schedule, &self.config.diffusion);
+        };
+        let losers_cond = condition(&losers.model);
+        let terms = [
+            SamplerTerm {
+                model,
+                global_cond: &cond,
+                weight: 1.0 + weight,
+            },
+            SamplerTerm {
+                model: &losers.model,
+                global_cond: &losers_cond,
+                weight: -weight,
+            },
+        ];
+        let mut path = mixed_trajectory(&terms, noise, &self.schedule, &self.config.diffusion);
+        path.pop().expect("a trajectory ends in its chunk")
     }
 }
 
@@ -414,6 +445,28 @@ pub(crate) mod tests {
         );
         let diff = f64::try_from((sample(&policy) - before).abs().max()).unwrap();
         assert!(diff < 1e-5, "{diff}");
+    }
+
+    #[test]
+    fn loser_guidance_moves_the_chunk_only_where_the_losers_model_differs() {
+        let mut policy = tiny_policy();
+        let sample = fixed_noise_sampler(&policy);
+        let unguided = sample(&policy);
+        let guide = |policy: &mut DiffusionPolicy, losers: &Network, weight: f64| {
+            policy.config.diffusion.loser_guidance = Some(weight);
+            policy.losers = Some(Network::copy_of(&policy.config, losers).unwrap());
+        };
+        let largest_move = |chunk: Tensor| f64::try_from((chunk - &unguided).abs().max()).unwrap();
+        // A losers' model equal to the policy: (1 + w) x - w x, whatever the weight.
+        let same = Network::copy_of(&policy.config, &policy.ema).unwrap();
+        guide(&mut policy, &same, 2.0);
+        assert!(largest_move(sample(&policy)) < 1e-5);
+        // Another model at weight 0 leaves the policy's chunk; at weight 1 it moves it.
+        let other = Network::new(&policy.config, Device::Cpu);
+        guide(&mut policy, &other, 0.0);
+        assert!(largest_move(sample(&policy)) < 1e-5);
+        guide(&mut policy, &other, 1.0);
+        assert!(largest_move(sample(&policy)) > 1e-3);
     }
 
     #[test]

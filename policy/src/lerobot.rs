@@ -211,6 +211,7 @@ fn policy_config(config: &LeRobotConfig, dataset: Option<&Path>) -> Result<Polic
             clip_sample: config.clip_sample,
             distilled_steps: None,
             prediction: crate::config::Prediction::Epsilon,
+            loser_guidance: None,
         },
         // A LeRobot policy of another robot shows in its shapes, which the rig check refuses.
         robot: None,

@@ -15,6 +15,7 @@
 //! - [`live_session`]: the one live session: a rig in real time, whoever drives it, recording,
 //!   takeover and the episode's end (the window, `crease teleop`, `crease rollout` on real arms).
 //! - [`train`]: training on a dataset's catalog, with progress through a [`train::TrainObserver`].
+//! - [`guide`]: a policy and a model of its losers as one checkpoint guided away from them.
 //! - [`evaluate`]: a checkpoint scored over seeded runs in the simulator.
 //! - [`ab_test`]: the paper's Bayesian A/B test of two policies' success rates.
 //! - [`experiment`]: the paper's protocol end to end, resumably (`crease experiment`).
@@ -30,6 +31,7 @@ pub mod episode_meta;
 pub mod episode_sink;
 pub mod evaluate;
 pub mod experiment;
+pub mod guide;
 pub mod live_policy;
 pub mod live_session;
 pub mod panics;

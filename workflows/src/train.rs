@@ -81,6 +81,9 @@ pub struct TrainRequest {
     /// Distillation: the student's network evaluations per chunk (1 to the teacher's DDIM
     /// steps); `reference` is the teacher, which the student starts from.
     pub distilled_steps: Option<usize>,
+    /// The side DDPM fits: the winners, or the losers for a model of them that a guided
+    /// policy steers away from (`crease policy guide`).
+    pub fit: Outcome,
 }
 
 /// How many random losers a winner's nearest pair is chosen from: a batch's worth.
@@ -148,6 +151,12 @@ pub fn train_dataset(
         (None, None, Some(reference)) => Some(reference.clone()),
         (None, None, None) => None,
     };
+    if request.fit == Outcome::Lose && request.method != Method::Ddpm {
+        bail!(
+            "only DDPM fits the losers (a model of them to guide away from), not {}",
+            request.method
+        );
+    }
     if request.method.is_preference() && request.reference.is_none() {
         bail!(
             "{} is a preference method: it needs a reference checkpoint to stay near",
@@ -189,6 +198,16 @@ pub fn train_dataset(
                 .expect("a configuration comes from a checkpoint")
                 .display(),
             request.method
+        );
+    }
+
+    if let (Some(config), Some(dir)) = (&base_config, &start_from)
+        && config.diffusion.loser_guidance.is_some()
+    {
+        bail!(
+            "{} is a policy guided away from the losers: train the policy it guides and \
+             guide that again (`crease policy guide`)",
+            dir.display()
         );
     }
 
@@ -251,14 +270,14 @@ pub fn train_dataset(
             .map(|e| e.episode.steps.iter().filter(|s| !s.context).count())
             .sum::<usize>()
     ));
-    if winners.is_empty() {
+    if winners.is_empty() && request.fit == Outcome::Win {
         bail!(
             "{}: no winning demonstrations for {}",
             request.dataset.display(),
             request.pref
         );
     }
-    if request.method.is_preference() && losers.is_empty() {
+    if (request.method.is_preference() || request.fit == Outcome::Lose) && losers.is_empty() {
         bail!(
             "{}: no losing demonstrations for {} (label some with `crease dataset label --lose`)",
             request.dataset.display(),
@@ -298,11 +317,13 @@ pub fn train_dataset(
             },
         }
     } else {
+        let (fitted, held_out) = match request.fit {
+            Outcome::Win => (&winners, &val_winners),
+            Outcome::Lose => (&losers, &val_losers),
+        };
         TrainData::Demonstrations {
-            train: set(&winners)?,
-            validation: (!val_winners.is_empty())
-                .then(|| set(&val_winners))
-                .transpose()?,
+            train: set(fitted)?,
+            validation: (!held_out.is_empty()).then(|| set(held_out)).transpose()?,
         }
     };
     observer.phase(&format!(
@@ -607,8 +628,8 @@ fn load_episodes(
             outcome,
         } in training_parts(&recorded, own, role, request.losers)
         {
-            // DDPM and distillation learn from winners alone: a loser is not even decoded.
-            if outcome == Outcome::Lose && !request.method.is_preference() {
+            // DDPM and distillation learn from one side alone: the other is not even decoded.
+            if outcome != request.fit && !request.method.is_preference() {
                 continue;
             }
             let context = if segment.is_some() {
@@ -904,6 +925,7 @@ pub(crate) mod tests {
             clip_grad_norm: None,
             nearest_pairs: false,
             distilled_steps: None,
+            fit: Outcome::Win,
         }
     }
 
@@ -952,10 +974,10 @@ pub(crate) mod tests {
         }
     }
 
-    #[test]
-    fn a_ddpm_run_reads_and_records_the_winners_alone() {
-        let dir = tempfile::tempdir().unwrap();
-        let request = one_winner(dir.path());
+    /// [`one_winner`]'s request, with a pref_2 demonstration labelled a loser for pref_1 beside
+    /// the winner; returns the loser's id too.
+    pub(crate) fn a_winner_and_a_loser(dir: &std::path::Path) -> (TrainRequest, String) {
+        let request = one_winner(dir);
         let mut dataset = Dataset::open(&request.dataset).unwrap();
         let task = sim::TaskLibrary::load_default().unwrap();
         let record = crate::record::RecordRequest {
@@ -969,15 +991,42 @@ pub(crate) mod tests {
             .remove(0);
         let catalog = dataset.catalog();
         (catalog.label(&loser.id, "pref_1", LabelOutcome::Lose, "test")).unwrap();
-        let summary = train_dataset(&request, None, &mut Quiet).unwrap();
-        let learnt: Vec<String> = (checkpoint::read_info(&summary.last).unwrap())
+        (request, loser.id)
+    }
+
+    /// The episodes a run's last checkpoint learnt from.
+    fn learnt_from(request: &TrainRequest) -> Vec<String> {
+        let summary = train_dataset(request, None, &mut Quiet).unwrap();
+        (checkpoint::read_info(&summary.last)
+            .unwrap()
             .training
-            .training_episodes
+            .training_episodes)
             .into_iter()
             .map(|id| id.episode)
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn a_ddpm_run_reads_and_records_the_winners_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let (request, loser) = a_winner_and_a_loser(dir.path());
+        let learnt = learnt_from(&request);
         assert_eq!(learnt.len(), 1, "{learnt:?}");
-        assert_ne!(learnt[0], loser.id);
+        assert_ne!(learnt[0], loser);
+    }
+
+    #[test]
+    fn a_losers_model_fits_the_losers_alone_and_only_ddpm_fits_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut request, loser) = a_winner_and_a_loser(dir.path());
+        request.fit = Outcome::Lose;
+        assert_eq!(learnt_from(&request), [loser]);
+        request.method = Method::Kto;
+        let error = train_dataset(&request, None, &mut Quiet).unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            "only DDPM fits the losers (a model of them to guide away from), not kto"
+        );
     }
 
     #[test]

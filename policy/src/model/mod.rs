@@ -119,26 +119,67 @@ impl DiffusionModel {
         schedule: &NoiseSchedule,
         sampler: &DiffusionConfig,
     ) -> Vec<Tensor> {
-        let timesteps = sampler.sampling_timesteps();
-        let (b, steps) = (global_cond.size()[0], timesteps.len() as i64);
-        let t = timesteps_per_sample(&timesteps, b, global_cond.device());
-        let conditioning = self.unet.condition(&t, &global_cond.repeat([steps, 1]));
-        let mut path = vec![noise];
-        for (index, &t) in timesteps.iter().enumerate() {
-            let x = path.last().expect("starts with the noise");
-            let output = self
-                .unet
-                .forward_conditioned(
-                    &x.to_kind(global_cond.kind()),
-                    &conditioning.rows(index as i64 * b, b),
-                )
-                .to_kind(Kind::Float);
-            let prev = timesteps.get(index + 1).copied();
-            let (prediction, clip) = (sampler.prediction, sampler.clip_sample);
-            path.push(schedule.ddim_step(x, &output, prediction, t, prev, clip));
-        }
-        path
+        let term = SamplerTerm {
+            model: self,
+            global_cond,
+            weight: 1.0,
+        };
+        mixed_trajectory(&[term], noise, schedule, sampler)
     }
+}
+
+/// One network's share of a sampler's prediction: guidance mixes several networks' outputs
+/// at every step, each with its own observation condition.
+pub struct SamplerTerm<'a> {
+    pub model: &'a DiffusionModel,
+    /// The observation condition this network's encoder made (B, cond).
+    pub global_cond: &'a Tensor,
+    /// Its weight in the step's prediction; the weights of a sampler's terms sum to 1.
+    pub weight: f64,
+}
+
+/// [`DiffusionModel::trajectory`] with each step's prediction the weighted sum of `terms`'
+/// outputs at the same point.
+pub fn mixed_trajectory(
+    terms: &[SamplerTerm],
+    noise: Tensor,
+    schedule: &NoiseSchedule,
+    sampler: &DiffusionConfig,
+) -> Vec<Tensor> {
+    let timesteps = sampler.sampling_timesteps();
+    let first = terms.first().expect("a sampler has a network");
+    let (b, steps) = (first.global_cond.size()[0], timesteps.len() as i64);
+    let t = timesteps_per_sample(&timesteps, b, first.global_cond.device());
+    let conditionings: Vec<Conditioning> = terms
+        .iter()
+        .map(|term| (term.model.unet).condition(&t, &term.global_cond.repeat([steps, 1])))
+        .collect();
+    let mut path = vec![noise];
+    for (index, &t) in timesteps.iter().enumerate() {
+        let x = path.last().expect("starts with the noise");
+        let output = terms
+            .iter()
+            .zip(&conditionings)
+            .map(|(term, conditioning)| {
+                let output = (term.model.unet)
+                    .forward_conditioned(
+                        &x.to_kind(term.global_cond.kind()),
+                        &conditioning.rows(index as i64 * b, b),
+                    )
+                    .to_kind(Kind::Float);
+                if term.weight == 1.0 {
+                    output
+                } else {
+                    output * term.weight
+                }
+            })
+            .reduce(|sum, output| sum + output)
+            .expect("a sampler has a network");
+        let prev = timesteps.get(index + 1).copied();
+        let (prediction, clip) = (sampler.prediction, sampler.clip_sample);
+        path.push(schedule.ddim_step(x, &output, prediction, t, prev, clip));
+    }
+    path
 }
 
 /// A network with its own variable store (the trained weights, their EMA, or a frozen

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use policy::Precision;
+use policy::data::Outcome;
 use policy::loss::Method;
 use policy::train::{LAST, Progress};
 use recorder::LabelOutcome;
@@ -107,6 +108,7 @@ fn measure(
                 clip_grad_norm: None,
                 nearest_pairs: false,
                 distilled_steps: None,
+                fit: Outcome::Win,
             };
             let mut rate = StepRate {
                 observer,

@@ -38,6 +38,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result, bail};
 use policy::Precision;
+use policy::data::Outcome;
 use policy::loss::Method;
 use recorder::Dataset;
 use serde::{Deserialize, Serialize};
@@ -51,6 +52,7 @@ pub use stages::{ExperimentObserver, Stages};
 pub use training::{HeldOut, TrainedPolicy};
 
 use crate::evaluate::{EvalPlan, FIRST_SEED, Report, evaluate};
+use crate::guide::GuideRequest;
 use training::{TrainStage, Tuning};
 
 /// The checkpoints' folder, relative to the experiment folder.
@@ -106,6 +108,9 @@ pub struct VariantRun {
     pub evaluated: Evaluated,
     /// The simulator score of the weights kept during training, if the variant asked for it.
     pub curve: Vec<CurvePoint>,
+    /// A DDPM run guided away from the losers at this weight; `None`: the run as trained.
+    #[serde(default)]
+    pub guidance: Option<f64>,
 }
 
 /// The weights of one training step, scored in the simulator beside their held-out measures.
@@ -344,8 +349,13 @@ impl VariantStart<'_> {
             return self.reference;
         };
         let run = self.earlier.iter().find(|run| {
-            (&run.variant, run.method, run.winners, run.seed)
-                == (after, Method::Ddpm, winners, seed)
+            (
+                &run.variant,
+                run.method,
+                run.winners,
+                run.seed,
+                run.guidance,
+            ) == (after, Method::Ddpm, winners, seed, None)
         });
         &run.expect("checked plan: the earlier variant trains DDPM at these winners and seeds")
             .evaluated
@@ -375,13 +385,7 @@ fn run_variant(
             for &seed in &variant.seeds {
                 let reference = start.of(variant, winners, seed);
                 let mut stage = method_stage(plan, roles, method, reference, &demos, losers);
-                stage.name = format!("{}-{}", stage.name, variant.name);
-                if let Some(n) = winners {
-                    stage.name = format!("{}-n{n}", stage.name);
-                }
-                if seed != 0 {
-                    stage.name = format!("{}-s{seed}", stage.name);
-                }
+                stage.name = run_name(&format!("{}-{}", stage.name, variant.name), winners, seed);
                 (stage.steps, stage.lr) = (variant.steps, variant.lr);
                 stage.tuning = Tuning {
                     beta: variant.beta,
@@ -391,6 +395,7 @@ fn run_variant(
                     clip_grad_norm: variant.clip_grad_norm,
                     nearest_pairs: variant.nearest_pairs,
                     keep_every: variant.score_curve.map(|curve| curve.every),
+                    fit: Outcome::Win,
                 };
                 let trained = stage.run(plan, context, observer)?;
                 let curve = match variant.score_curve {
@@ -411,11 +416,113 @@ fn run_variant(
                     seed,
                     evaluated: evaluate_stage(plan, trained, &roles.winners, context, observer)?,
                     curve,
+                    guidance: None,
                 });
+                if method == Method::Ddpm && !variant.guidance.is_empty() {
+                    let trained = runs[runs.len() - 1].evaluated.policy.clone();
+                    let run = GuidedRun {
+                        variant,
+                        stage: &stage,
+                        trained: &trained,
+                        winners,
+                        seed,
+                    };
+                    runs.extend(guided_runs(plan, roles, run, losers, context, observer)?);
+                }
             }
         }
     }
     Ok(runs)
+}
+
+/// A variant run's stage name: `base`, then `-nN` for a winners count and `-sS` for a seed
+/// other than 0.
+fn run_name(base: &str, winners: Option<usize>, seed: u64) -> String {
+    let mut name = base.to_string();
+    if let Some(n) = winners {
+        name = format!("{name}-n{n}");
+    }
+    if seed != 0 {
+        name = format!("{name}-s{seed}");
+    }
+    name
+}
+
+/// A variant's DDPM run that is also scored guided away from the losers.
+struct GuidedRun<'a> {
+    variant: &'a Variant,
+    /// The run's training stage, which the losers' model copies but for its data.
+    stage: &'a TrainStage,
+    trained: &'a TrainedPolicy,
+    winners: Option<usize>,
+    seed: u64,
+}
+
+/// A model of the losers trained as the DDPM run was (same start, steps, learning rate and
+/// seed: where winners and losers agree the two models then agree too), and the run guided
+/// away from it at each of the variant's weights, each evaluated.
+fn guided_runs(
+    plan: &CheckedPlan,
+    roles: &Roles,
+    run: GuidedRun<'_>,
+    losers: &[String],
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<Vec<VariantRun>> {
+    let (variant, winners, seed) = (run.variant, run.winners, run.seed);
+    let base = format!("{}-{}-{}", roles.winners, Method::Ddpm.name(), variant.name);
+    let losers_model = TrainStage {
+        name: run_name(&format!("{base}-losers"), winners, seed),
+        episodes: losers.to_vec(),
+        tuning: Tuning {
+            fit: Outcome::Lose,
+            keep_every: None,
+            ..run.stage.tuning
+        },
+        ..run.stage.clone()
+    }
+    .run(plan, context, observer)?;
+    let mut runs = Vec::new();
+    for &weight in &variant.guidance {
+        let name = run_name(&format!("{base}-guided-{weight}"), winners, seed);
+        let guided = guide_stage(&name, run.trained, &losers_model, weight, context, observer)?;
+        runs.push(VariantRun {
+            variant: variant.name.clone(),
+            method: Method::Ddpm,
+            winners,
+            seed,
+            evaluated: evaluate_stage(plan, guided, &roles.winners, context, observer)?,
+            curve: Vec::new(),
+            guidance: Some(weight),
+        });
+    }
+    Ok(runs)
+}
+
+/// `policy` guided away from `losers` at `weight`, written as the checkpoint of the stage
+/// `name`; its held-out measures are the policy's, since guidance changes only sampling.
+fn guide_stage(
+    name: &str,
+    policy: &TrainedPolicy,
+    losers: &TrainedPolicy,
+    weight: f64,
+    context: &Context,
+    observer: &mut dyn ExperimentObserver,
+) -> Result<TrainedPolicy> {
+    context.stages.once(name, observer, |_| {
+        let checkpoint = PathBuf::from(CHECKPOINTS).join(name);
+        crate::guide::guide(&GuideRequest {
+            policy: context.out.join(&policy.checkpoint),
+            losers: context.out.join(&losers.checkpoint),
+            weight,
+            out: context.out.join(&checkpoint),
+        })?;
+        Ok(TrainedPolicy {
+            name: name.to_string(),
+            checkpoint,
+            ..policy.clone()
+        })
+    })
 }
 
 /// The sweep's methods trained and evaluated with the first N winning demonstrations (no

@@ -75,6 +75,11 @@ pub struct VariantPlan {
     pub score_every: Option<usize>,
     /// Simulator runs per point of that curve; default [`CURVE_RUNS`].
     pub score_runs: Option<u64>,
+    /// Guidance weights: each DDPM run also gets a model of the losers, fitted from the same
+    /// start with the same settings, and is scored guided away from it at each weight
+    /// (`crease policy guide`); default: none.
+    #[serde(default)]
+    pub guidance: Vec<f64>,
 }
 
 /// Simulator runs per point of a score-against-steps curve: a fifth of a full evaluation's
@@ -108,6 +113,9 @@ pub struct Variant {
     /// The earlier variant whose DDPM runs this one starts from and is anchored to.
     pub after: Option<String>,
     pub score_curve: Option<ScoreCurve>,
+    /// Loser-guidance weights its DDPM runs are also scored at.
+    #[serde(default)]
+    pub guidance: Vec<f64>,
 }
 
 /// The sweep over the number of winning demonstrations.
@@ -423,6 +431,12 @@ impl VariantPlan {
         if seeds.is_empty() || winners.is_empty() || winners.contains(&Some(0)) {
             bail!("{at}: seeds and winners need at least one entry, and winners no 0");
         }
+        if !self.guidance.is_empty() && !methods.contains(&Method::Ddpm) {
+            bail!("{at}.guidance: guides the variant's DDPM runs; add ddpm to its methods");
+        }
+        if let Some(weight) = (self.guidance.iter()).find(|w| !(w.is_finite() && **w > 0.0)) {
+            bail!("{at}.guidance: {weight} is not a positive weight");
+        }
         let steps = self.steps.unwrap_or(settings.method_steps);
         let score_curve = match (self.score_every, self.score_runs) {
             (None, None) => None,
@@ -454,6 +468,7 @@ impl VariantPlan {
             nearest_pairs: self.nearest_pairs,
             after: self.after.clone(),
             score_curve,
+            guidance: self.guidance.clone(),
         })
     }
 }
@@ -811,6 +826,14 @@ mod tests {
         assert!(
             variant("name = \"x\"\nmethods = [\"kto\"]\nscore_runs = 3")
                 .contains("variants.x.score_runs: set score_every too")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"kto\"]\nguidance = [1.0]")
+                .contains("variants.x.guidance: guides the variant's DDPM runs")
+        );
+        assert!(
+            variant("name = \"x\"\nmethods = [\"ddpm\"]\nguidance = [1.0, -0.5]")
+                .contains("variants.x.guidance: -0.5 is not a positive weight")
         );
     }
 }

@@ -11,7 +11,7 @@ use policy::loss::Method;
 use super::calibrate::duration;
 use super::improvement_loop::LoopRun;
 use super::stages::write_json;
-use super::{Evaluated, LoopResults, Results, TargetResults};
+use super::{Evaluated, LoopResults, Results, TargetResults, VariantRun};
 use crate::ab_test::{SuccessCount, probability_better};
 use crate::evaluate::{SUCCESS_SCORE, mean_std};
 use crate::train::LoserParts;
@@ -262,8 +262,16 @@ fn sweep_table(md: &mut String, targets: &[TargetResults]) {
     md.push('\n');
 }
 
-/// The variants: a row per variant, method and winners count, its seeds pooled; P(> DDPM)
-/// against every DDPM run on as many winners (the variants', else the main run or the sweep's).
+/// A row of the variants table: variant, method, winners count, guidance weight.
+type VariantKey<'a> = (&'a str, Method, Option<usize>, Option<f64>);
+
+fn variant_key(run: &VariantRun) -> VariantKey<'_> {
+    (run.variant.as_str(), run.method, run.winners, run.guidance)
+}
+
+/// The variants: a row per variant, method, winners count and guidance weight, its seeds
+/// pooled; P(> DDPM) against every unguided DDPM run on as many winners (the variants', else
+/// the main run or the sweep's).
 fn variants_table(md: &mut String, targets: &[TargetResults]) {
     if targets.iter().all(|t| t.variants.is_empty()) {
         return;
@@ -276,16 +284,15 @@ fn variants_table(md: &mut String, targets: &[TargetResults]) {
          |---|---|---|---|---|---|---|---|"
     );
     for t in targets {
-        let mut groups: Vec<(&str, Method, Option<usize>)> = Vec::new();
+        let mut groups: Vec<VariantKey> = Vec::new();
         for run in &t.variants {
-            let key = (run.variant.as_str(), run.method, run.winners);
-            if !groups.contains(&key) {
-                groups.push(key);
+            if !groups.contains(&variant_key(run)) {
+                groups.push(variant_key(run));
             }
         }
-        for (variant, method, winners) in groups {
+        for (variant, method, winners, guidance) in groups {
             let runs: Vec<_> = (t.variants.iter())
-                .filter(|r| (r.variant.as_str(), r.method, r.winners) == (variant, method, winners))
+                .filter(|r| variant_key(r) == (variant, method, winners, guidance))
                 .collect();
             let scores: Vec<f64> = (runs.iter())
                 .flat_map(|r| r.evaluated.evaluation.runs.iter().map(|run| run.score))
@@ -293,16 +300,19 @@ fn variants_table(md: &mut String, targets: &[TargetResults]) {
             let (mean, std) = mean_std(&scores);
             let pooled = SuccessCount::of_scores(&scores, SUCCESS_SCORE);
             let p = ddpm_scores(t, winners)
-                .filter(|_| method != Method::Ddpm)
+                .filter(|_| method != Method::Ddpm || guidance.is_some())
                 .map(|ddpm| SuccessCount::of_scores(&ddpm, SUCCESS_SCORE))
                 .map_or("-".into(), |ddpm| {
                     format!("{:.2}", probability_better(pooled, ddpm))
                 });
             let _ = writeln!(
                 md,
-                "| {} | {variant} | {} | {} | {} | {mean:.2} +- {std:.2} | {:.2} | {p} |",
+                "| {} | {variant} | {}{} | {} | {} | {mean:.2} +- {std:.2} | {:.2} | {p} |",
                 t.roles.winners,
                 method.name(),
+                guidance.map_or(String::new(), |w| format!(
+                    ", guided away from the losers at {w}"
+                )),
                 winners.map_or("main".into(), |n| n.to_string()),
                 runs.len(),
                 pooled.successes as f64 / pooled.runs.max(1) as f64,
@@ -312,8 +322,8 @@ fn variants_table(md: &mut String, targets: &[TargetResults]) {
     md.push('\n');
 }
 
-/// Every DDPM evaluation run on `winners` winning demonstrations (`None`: the main runs'):
-/// the variants' if any, else the main DDPM run's or the sweep's point.
+/// Every unguided DDPM evaluation run on `winners` winning demonstrations (`None`: the main
+/// runs'): the variants' if any, else the main DDPM run's or the sweep's point.
 fn ddpm_scores(t: &TargetResults, winners: Option<usize>) -> Option<Vec<f64>> {
     let scores = |e: &Evaluated| {
         e.evaluation
@@ -323,7 +333,7 @@ fn ddpm_scores(t: &TargetResults, winners: Option<usize>) -> Option<Vec<f64>> {
             .collect::<Vec<_>>()
     };
     let variants: Vec<f64> = (t.variants.iter())
-        .filter(|r| r.method == Method::Ddpm && r.winners == winners)
+        .filter(|r| r.method == Method::Ddpm && r.winners == winners && r.guidance.is_none())
         .flat_map(|r| scores(&r.evaluated))
         .collect();
     if !variants.is_empty() {

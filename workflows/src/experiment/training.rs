@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use policy::Precision;
 use policy::checkpoint::{self, TrainingRecord};
+use policy::data::Outcome;
 use policy::loss::Method;
 use policy::train::{BEST, LAST, Progress};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,8 @@ pub struct Tuning {
     pub nearest_pairs: bool,
     /// Keep the weights every this many steps, for a score-against-steps curve.
     pub keep_every: Option<usize>,
+    /// The side a DDPM run fits: the winners, or the losers for a guided policy.
+    pub fit: Outcome,
 }
 
 impl Default for Tuning {
@@ -58,6 +61,7 @@ impl Default for Tuning {
             clip_grad_norm: None,
             nearest_pairs: false,
             keep_every: None,
+            fit: Outcome::Win,
         }
     }
 }
@@ -196,6 +200,7 @@ impl TrainStage {
             clip_grad_norm: self.tuning.clip_grad_norm,
             nearest_pairs: self.tuning.nearest_pairs,
             distilled_steps: None,
+            fit: self.tuning.fit,
         }
     }
 }

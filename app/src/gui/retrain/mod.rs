@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use eframe::egui::{self, Color32, RichText};
 use egui_plot::{Legend, Line, Plot, PlotPoints};
 use policy::Precision;
+use policy::data::Outcome;
 use policy::loss::Method;
 use policy::train::Progress;
 use recorder::Catalog;
@@ -530,6 +531,7 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         clip_grad_norm: None,
         nearest_pairs: false,
         distilled_steps: distilling.then_some(tab.student_steps),
+        fit: Outcome::Win,
     };
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
