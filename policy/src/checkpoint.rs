@@ -80,6 +80,10 @@ pub struct TrainingRecord {
     /// were f32.
     #[serde(default)]
     pub precision: Precision,
+    /// The side a DDPM run fitted. A model of the losers (`crease train --fit-losers`) is a part
+    /// of a guided policy, not a policy to deploy; records written before it fitted winners.
+    #[serde(default, skip_serializing_if = "crate::data::Outcome::is_win")]
+    pub fitted: crate::data::Outcome,
 }
 
 impl TrainingRecord {
@@ -101,6 +105,7 @@ impl TrainingRecord {
             validation_preference: None,
             starting_action_mse: None,
             precision: Precision::F32,
+            fitted: crate::data::Outcome::Win,
         }
     }
 }

@@ -16,10 +16,19 @@ use crate::normalizer::{MinMaxNormalizer, Normalizers};
 use crate::trainer::TrainBatch;
 
 /// Whether an episode is a winner or a loser for the preference being trained.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Outcome {
+    #[default]
     Win,
     Lose,
+}
+
+impl Outcome {
+    /// Whether this is [`Outcome::Win`] (serde's test for the default).
+    pub fn is_win(&self) -> bool {
+        *self == Outcome::Win
+    }
 }
 
 /// What one training episode is: a recorded episode, or one segment of a rollout: a takeover

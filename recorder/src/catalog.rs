@@ -159,6 +159,9 @@ const MIGRATIONS: &[&str] = &[
     // 10: the network evaluations a checkpoint takes per action chunk (a distilled student's 1
     // to 3, a diffusion policy's DDIM steps); NULL: registered before it was kept.
     "ALTER TABLE checkpoints ADD COLUMN network_evaluations INTEGER;",
+    // 11: the weight a policy guided away from its preference's losers samples at (`crease
+    // policy guide`); NULL: unguided, as every checkpoint before.
+    "ALTER TABLE checkpoints ADD COLUMN loser_guidance REAL;",
 ];
 
 /// The schema version this crease writes.

@@ -33,8 +33,11 @@ pub struct CheckpointEntry {
     /// `None`: crease's arms.
     pub robot: Option<String>,
     /// Network evaluations per action chunk: a distilled student's few, a diffusion policy's
-    /// DDIM steps; `None`: registered before the catalog kept them.
+    /// DDIM steps (both networks' of a guided policy); `None`: registered before the catalog
+    /// kept them.
     pub network_evaluations: Option<i64>,
+    /// The weight of a policy guided away from its preference's losers; `None`: unguided.
+    pub loser_guidance: Option<f64>,
 }
 
 /// One episode, or one segment of a rollout, used by a checkpoint.
@@ -101,8 +104,8 @@ impl Catalog {
             tx.execute(
                 "INSERT INTO checkpoints (path, method, garment, preference, preset, step,
                      validation_loss, validation_reward_margin, registered_at, robot,
-                     network_evaluations)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
+                     network_evaluations, loser_guidance)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
                 params![
                     record.path,
                     record.method,
@@ -115,6 +118,7 @@ impl Catalog {
                     now(),
                     record.robot,
                     record.network_evaluations,
+                    record.loser_guidance,
                 ],
             )?;
             let id = tx.last_insert_rowid();
@@ -201,6 +205,7 @@ impl Catalog {
                         validation_reward_margin: r.get("validation_reward_margin")?,
                         robot: r.get("robot")?,
                         network_evaluations: r.get("network_evaluations")?,
+                        loser_guidance: r.get("loser_guidance")?,
                     },
                     registered_at: r.get("registered_at")?,
                     training_items: r.get("training_items")?,
@@ -308,6 +313,7 @@ mod tests {
             validation_reward_margin: None,
             robot: None,
             network_evaluations: Some(10),
+            loser_guidance: None,
         }
     }
 
@@ -401,7 +407,7 @@ mod tests {
     }
 
     #[test]
-    fn a_distilled_student_is_listed_with_its_network_evaluations() {
+    fn students_and_guided_policies_are_listed_with_how_they_sample() {
         let dir = tempfile::tempdir().unwrap();
         let (catalog, episode) = catalog_with_episode(dir.path());
         let student = CheckpointEntry {
@@ -409,14 +415,27 @@ mod tests {
             network_evaluations: Some(1),
             ..entry("/runs/student", 10)
         };
-        (catalog.register_checkpoint(&student, &data(&episode))).unwrap();
-        (catalog.register_checkpoint(&entry("/runs/teacher", 10), &data(&episode))).unwrap();
+        let guided = CheckpointEntry {
+            network_evaluations: Some(20),
+            loser_guidance: Some(1.5),
+            ..entry("/runs/guided", 10)
+        };
+        for listed in [&student, &entry("/runs/teacher", 10), &guided] {
+            (catalog.register_checkpoint(listed, &data(&episode))).unwrap();
+        }
         let listed: Vec<_> = (catalog.checkpoints().unwrap().into_iter())
-            .map(|row| (row.checkpoint.method, row.checkpoint.network_evaluations))
+            .map(|row| {
+                let c = row.checkpoint;
+                (c.method, c.network_evaluations, c.loser_guidance)
+            })
             .collect();
         assert_eq!(
             listed,
-            [("distill".into(), Some(1)), ("ddpm".into(), Some(10))]
+            [
+                ("distill".into(), Some(1), None),
+                ("ddpm".into(), Some(10), None),
+                ("ddpm".into(), Some(20), Some(1.5))
+            ]
         );
     }
 

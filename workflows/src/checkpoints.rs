@@ -55,6 +55,7 @@ pub fn register(
         validation_reward_margin: training.validation_reward_margin,
         robot: info.policy.robot.clone(),
         network_evaluations: Some(info.policy.diffusion.network_evaluations() as i64),
+        loser_guidance: info.policy.diffusion.loser_guidance,
     };
     catalog
         .register_checkpoint(&entry, data)

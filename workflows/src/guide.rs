@@ -3,11 +3,18 @@
 //! checkpoint that samples with both ([`policy::DiffusionPolicy::losers`]).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail};
 use policy::checkpoint;
+use policy::data::Outcome;
+use policy::loss::Method;
 use policy::tch::Device;
+use policy::train::TrainSummary;
 use recorder::Catalog;
+
+use crate::train::{TrainObserver, TrainRequest, train_dataset};
 
 /// What `crease policy guide` composes.
 #[derive(Debug, Clone)]
@@ -20,6 +27,72 @@ pub struct GuideRequest {
     pub weight: f64,
     /// The guided checkpoint's folder.
     pub out: PathBuf,
+}
+
+/// The folders [`train_guided`] writes inside its run folder, beside the policy's checkpoints.
+pub const LOSERS_FOLDER: &str = "losers";
+pub const GUIDED_FOLDER: &str = "guided";
+
+/// What [`train_guided`] made.
+#[derive(Debug, Clone)]
+pub enum GuidedRun {
+    /// A stop ended this run (the losers' model's or the policy's) before the guided
+    /// checkpoint was written.
+    Stopped(TrainSummary),
+    /// The policy's run on the winners and the guided checkpoint made from it.
+    Done {
+        policy: TrainSummary,
+        guided: PathBuf,
+    },
+}
+
+/// A guided policy in one go, as the Retrain tab trains it: a model of the losers (first, so
+/// that missing losers are said before hours of training), then `request`'s DDPM policy of the
+/// winners from the same start with the same settings, then the policy guided away from the
+/// losers' model at `weight` in `OUT/guided`, listed in the catalog. Both start from
+/// `request.init`: its weights are where winners and losers agree, and its normalisers the
+/// two models' common units.
+pub fn train_guided(
+    request: &TrainRequest,
+    weight: f64,
+    stop: Option<Arc<AtomicBool>>,
+    observer: &mut dyn TrainObserver,
+) -> Result<GuidedRun> {
+    if request.method != Method::Ddpm || request.fit != Outcome::Win {
+        bail!(
+            "guidance steers a DDPM policy of the winners, not a {} run",
+            request.method
+        );
+    }
+    if request.init.is_none() {
+        bail!(
+            "a guided policy fine-tunes a checkpoint (the reference, or the deployed policy): \
+             both models start from its weights and normalisers"
+        );
+    }
+    let losers = TrainRequest {
+        fit: Outcome::Lose,
+        out: request.out.join(LOSERS_FOLDER),
+        ..request.clone()
+    };
+    observer.phase("1 of 2: a model of the losers");
+    let losers = train_dataset(&losers, stop.clone(), observer)?;
+    if losers.stopped {
+        return Ok(GuidedRun::Stopped(losers));
+    }
+    observer.phase("2 of 2: the policy, from the same start");
+    let policy = train_dataset(request, stop, observer)?;
+    if policy.stopped {
+        return Ok(GuidedRun::Stopped(policy));
+    }
+    let guided = request.out.join(GUIDED_FOLDER);
+    guide(&GuideRequest {
+        policy: policy.best.clone(),
+        losers: losers.best,
+        weight,
+        out: guided.clone(),
+    })?;
+    Ok(GuidedRun::Done { policy, guided })
 }
 
 /// Writes the guided checkpoint and, when the policy's dataset is at hand, lists it in that
@@ -47,6 +120,14 @@ pub fn guide(request: &GuideRequest) -> Result<()> {
              policy's start (`crease train --fit-losers --init START`)",
             request.losers.display(),
             request.policy.display()
+        );
+    }
+    if info.training.fitted != Outcome::Win || losers_info.training.fitted != Outcome::Lose {
+        bail!(
+            "{} must be a policy of the winners and {} a model of the losers (`crease train \
+             --fit-losers`)",
+            request.policy.display(),
+            request.losers.display()
         );
     }
     if losers_info.training.preference != info.training.preference {
@@ -94,28 +175,31 @@ fn list_beside(policy: &Path, guided: &Path, dataset: Option<&str>) -> Result<()
 mod tests {
     use super::*;
     use crate::train::tests::{Quiet, a_winner_and_a_loser};
-    use crate::train::train_dataset;
-    use policy::data::Outcome;
-    use policy::train::LAST;
+    use policy::train::{BEST, LAST};
 
     #[test]
     fn a_guided_checkpoint_samples_with_both_models_and_is_listed_beside_its_policy() {
         let dir = tempfile::tempdir().unwrap();
-        let (winners, _) = a_winner_and_a_loser(dir.path());
-        train_dataset(&winners, None, &mut Quiet).unwrap();
-        let mut losers = winners.clone();
-        losers.fit = Outcome::Lose;
-        losers.init = Some(winners.out.join(LAST));
-        losers.out = dir.path().join("losers");
-        train_dataset(&losers, None, &mut Quiet).unwrap();
-
-        let request = GuideRequest {
-            policy: winners.out.join(LAST),
-            losers: losers.out.join(LAST),
-            weight: 1.5,
-            out: dir.path().join("guided"),
+        let (mut winners, _) = a_winner_and_a_loser(dir.path());
+        let error = train_guided(&winners, 1.5, None, &mut Quiet).unwrap_err();
+        assert!(
+            error.to_string().contains("fine-tunes a checkpoint"),
+            "{error}"
+        );
+        let start = train_dataset(&winners, None, &mut Quiet).unwrap().last;
+        (winners.init, winners.out) = (Some(start), dir.path().join("guided-run"));
+        let GuidedRun::Done { policy, guided } =
+            train_guided(&winners, 1.5, None, &mut Quiet).unwrap()
+        else {
+            panic!("nothing stopped it");
         };
-        guide(&request).unwrap();
+        assert_eq!(guided, winners.out.join(GUIDED_FOLDER));
+        let request = GuideRequest {
+            policy: policy.best,
+            losers: winners.out.join(LOSERS_FOLDER).join(BEST),
+            weight: 1.5,
+            out: guided,
+        };
         let (guided, _) = checkpoint::load(&request.out, Device::Cpu).unwrap();
         assert_eq!(guided.config.diffusion.loser_guidance, Some(1.5));
         assert_eq!(guided.config.diffusion.network_evaluations(), 20);
@@ -129,11 +213,29 @@ mod tests {
             .unwrap()
             .display()
             .to_string();
-        let row = (catalog.catalog().checkpoints().unwrap().into_iter())
+        let rows = catalog.catalog().checkpoints().unwrap();
+        let row = (rows.iter())
             .find(|r| r.checkpoint.path == listed)
             .expect("listed in the catalog");
         assert_eq!(row.checkpoint.network_evaluations, Some(20));
+        assert_eq!(row.checkpoint.loser_guidance, Some(1.5));
         assert_eq!(row.training_items, 1);
+        // The start and the policy's best and last beside it; the losers' model is not a
+        // policy to deploy.
+        assert_eq!(rows.len(), 5, "{rows:?}");
+
+        // The two the wrong way round are refused.
+        let swapped = GuideRequest {
+            policy: request.losers.clone(),
+            losers: request.policy.clone(),
+            out: dir.path().join("swapped"),
+            ..request.clone()
+        };
+        let error = guide(&swapped).unwrap_err().to_string();
+        assert!(
+            error.contains("losers/best must be a policy of the winners"),
+            "{error}"
+        );
 
         // Guided once is enough, and its training goes through the policy it guides.
         let again = GuideRequest {

@@ -407,6 +407,7 @@ pub fn train_dataset(
         reference: request.reference.as_ref().map(|p| p.display().to_string()),
         init: request.init.as_ref().map(|p| p.display().to_string()),
         precision: request.precision,
+        fitted: request.fit,
         ..TrainingRecord::before_training(request.method)
     };
 
@@ -418,6 +419,13 @@ pub fn train_dataset(
             "no checkpoint sampled the held-out winners as well as the starting policy: the run \
              only unlearnt the losers, so `best` is the policy it started from",
         );
+    }
+    if request.fit == Outcome::Lose {
+        observer.phase(
+            "a model of the losers is not listed among the policies: `crease policy guide` \
+             makes one from it",
+        );
+        return Ok(summary);
     }
     for dir in [&summary.last, &summary.best] {
         register(dir, dataset.catalog(), request.garment.as_deref())?;
@@ -1021,6 +1029,9 @@ pub(crate) mod tests {
         let (mut request, loser) = a_winner_and_a_loser(dir.path());
         request.fit = Outcome::Lose;
         assert_eq!(learnt_from(&request), [loser]);
+        // It is a part of a guided policy, not a policy: the window does not offer it.
+        let catalog = Dataset::open(&request.dataset).unwrap();
+        assert!(catalog.catalog().checkpoints().unwrap().is_empty());
         request.method = Method::Kto;
         let error = train_dataset(&request, None, &mut Quiet).unwrap_err();
         assert_eq!(

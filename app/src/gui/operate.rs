@@ -357,18 +357,25 @@ fn start_rollout(app: &mut CreaseApp, policy: Box<LivePolicy>) {
 }
 
 /// The method, step, network evaluations per chunk and origin of a listed checkpoint:
-/// `ddpm · step 1000 · 10 DDIM steps`, `distill · step 2000 · 1 step a chunk`, with `· LeRobot`
-/// for one `lerobot-train` wrote and the robot of one that learnt a robot crease does not drive.
+/// `ddpm · step 1000 · 10 DDIM steps`, `distill · step 2000 · 1 step a chunk`,
+/// `ddpm · step 2000 · 10 DDIM steps of 2 networks · guided away from the losers at 1`, with
+/// `· LeRobot` for one `lerobot-train` wrote and the robot of one that learnt a robot crease
+/// does not drive.
 pub(super) fn method_label(entry: &recorder::CheckpointEntry) -> String {
     let mut label = format!("{} · step {}", entry.method, entry.step);
     match (
         entry.method == Method::Distill.name(),
         entry.network_evaluations,
+        entry.loser_guidance,
     ) {
-        (true, Some(1)) => label.push_str(" · 1 step a chunk"),
-        (true, Some(k)) => label.push_str(&format!(" · {k} steps a chunk")),
-        (false, Some(k)) => label.push_str(&format!(" · {k} DDIM steps")),
-        (_, None) => {}
+        (true, Some(1), _) => label.push_str(" · 1 step a chunk"),
+        (true, Some(k), _) => label.push_str(&format!(" · {k} steps a chunk")),
+        (false, Some(k), None) => label.push_str(&format!(" · {k} DDIM steps")),
+        (false, Some(k), Some(weight)) => label.push_str(&format!(
+            " · {} DDIM steps of 2 networks · guided away from the losers at {weight}",
+            k / 2
+        )),
+        (_, None, _) => {}
     }
     if entry.preset.starts_with(policy::lerobot::PRESET_PREFIX) {
         label.push_str(" · LeRobot");

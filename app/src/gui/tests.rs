@@ -571,6 +571,7 @@ fn catalog_row(
         validation_reward_margin: None,
         robot: None,
         network_evaluations,
+        loser_guidance: None,
     }
 }
 
@@ -599,6 +600,14 @@ fn a_checkpoint_is_listed_with_its_network_evaluations_per_chunk() {
     assert_eq!(
         label("distill", Some(3)),
         "distill · step 200 · 3 steps a chunk"
+    );
+    let guided = recorder::CheckpointEntry {
+        loser_guidance: Some(1.5),
+        ..catalog_row("ddpm", "lite", Some(20))
+    };
+    assert_eq!(
+        super::operate::method_label(&guided),
+        "ddpm · step 200 · 10 DDIM steps of 2 networks · guided away from the losers at 1.5"
     );
 }
 
@@ -636,6 +645,43 @@ fn the_retrain_tab_distils_the_picked_checkpoint_into_a_student_the_operate_tab_
     // The run's `best` and `last`, once the list has refreshed.
     while harness.query_all_by_label(student).count() < 2 {
         assert!(Instant::now() < deadline, "the student is not listed");
+        run_for(&mut harness, 0.2);
+    }
+}
+
+#[test]
+fn the_retrain_tab_guides_a_ddpm_run_away_from_the_losers_and_the_operate_tab_lists_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = dir.path().join("dataset");
+    let recorded = record_demonstrations_at(&dataset, 2, 96);
+    let catalog = Catalog::open(dataset.join(recorder::dataset::CATALOG_FILE)).unwrap();
+    (catalog.label(&recorded[1], "pref_1", LabelOutcome::Lose, "test")).unwrap();
+    let mut harness = operate_with_checkpoint(dir.path(), None);
+    harness.get_by_label("checkpoints/best").click();
+    harness.step();
+    let tab = &mut harness.state_mut().retrain;
+    (tab.steps, tab.batch) = (2, 4);
+    harness.get_by_label("Retrain  (operator)").click();
+    harness.step();
+    harness
+        .get_by_label("guide away from a model of the losers")
+        .click();
+    harness.step();
+    assert_eq!(harness.state().retrain.guidance, Some(1.0));
+    assert!(harness.query_by_label_contains("ddpm, guided: ").is_some());
+    harness.get_by_label("the checkpoint picked below").click();
+    harness.step();
+    wait_for_label(&mut harness, "Takes about", 300);
+    harness.get_by_label("Start training").click();
+    let guided = wait_for_training(&mut harness);
+    assert!(guided.ends_with("guided"), "{}", guided.display());
+    let info = policy::checkpoint::read_info(&guided).unwrap();
+    assert_eq!(info.policy.diffusion.loser_guidance, Some(1.0));
+    harness.get_by_label("Operate  (operator)").click();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let label = "ddpm · step 2 · 10 DDIM steps of 2 networks · guided away from the losers at 1";
+    while harness.query_by_label(label).is_none() {
+        assert!(Instant::now() < deadline, "the guided policy is not listed");
         run_for(&mut harness, 0.2);
     }
 }

@@ -19,6 +19,9 @@ pub const MEASURED_ON: &str = "Measured in the simulator on trousers: winners fo
     score, 0 to 1. \
     docs/experiments.md has every setting and the command.";
 
+/// What DDPM guided away from a model of the losers did in the measured comparison.
+pub const GUIDED: &str = "Not measured yet beside DDPM alone.";
+
 /// The method's result in that comparison, in one line.
 pub fn line(method: Method) -> &'static str {
     match method {

@@ -21,7 +21,7 @@ use egui_plot::{Legend, Line, Plot, PlotPoints};
 use policy::Precision;
 use policy::data::Outcome;
 use policy::loss::Method;
-use policy::train::Progress;
+use policy::train::{Progress, TrainSummary};
 use recorder::Catalog;
 use rig::task::TaskKey;
 
@@ -30,6 +30,7 @@ use super::operate::{self, Purpose};
 use super::record;
 use drivers::RigChoice;
 use workflows::evaluate::{self, EvalPlan};
+use workflows::guide::{self, GuidedRun};
 use workflows::train::{self, DataCounts, TrainObserver, TrainRequest};
 
 use compare::{Baseline, SideBySide};
@@ -43,6 +44,9 @@ const COUNTS_REFRESH: Duration = Duration::from_secs(2);
 
 /// Simulator runs per evaluation from the tab.
 const EVAL_RUNS: u64 = 5;
+
+/// The guidance weight a ticked "guide away from the losers" starts at.
+const DEFAULT_GUIDANCE: f64 = 1.0;
 
 /// Which frozen reference a preference method holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -80,6 +84,9 @@ pub struct RetrainTab {
     pub reference: String,
     /// Distillation: the student's network evaluations per chunk.
     pub student_steps: usize,
+    /// DDPM: also train a model of the losers and guide the policy away from it at this
+    /// weight (`None`: the policy alone).
+    pub guidance: Option<f64>,
     counts: Option<(CountsKey, Instant, Result<DataCounts, String>)>,
     /// The dataset's catalog, kept open between refreshes of the counts.
     catalog: Option<(PathBuf, Catalog)>,
@@ -108,6 +115,7 @@ impl Default for RetrainTab {
             reference_from: ReferenceFrom::Start,
             reference: String::new(),
             student_steps: 1,
+            guidance: None,
             counts: None,
             catalog: None,
             job: None,
@@ -122,6 +130,11 @@ impl Default for RetrainTab {
 }
 
 impl RetrainTab {
+    /// The guidance weight a run of the chosen method uses: only DDPM is guided.
+    fn guidance_weight(&self) -> Option<f64> {
+        self.guidance.filter(|_| self.method == Method::Ddpm)
+    }
+
     /// Stops what can stop because the window is closing: training after its current step
     /// (it writes `last` and registers its checkpoints, which a run killed with the process
     /// would not) and evaluations before their next run.
@@ -373,6 +386,11 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
                 reference_choice(&mut app.retrain, ui);
                 ui.end_row();
             }
+            if app.retrain.method == Method::Ddpm {
+                ui.label("Losers");
+                guidance_choice(&mut app.retrain, ui);
+                ui.end_row();
+            }
             if app.retrain.method == Method::Distill {
                 ui.label("Student steps");
                 ui.horizontal(|ui| {
@@ -398,7 +416,11 @@ fn run_panel(app: &mut CreaseApp, ui: &mut egui::Ui) {
         });
     });
     let method = app.retrain.method;
-    ui.label(RichText::new(format!("{}: {}", method.name(), measured::line(method))).weak())
+    let line = match app.retrain.guidance_weight() {
+        Some(_) => format!("{}, guided: {}", method.name(), measured::GUIDED),
+        None => format!("{}: {}", method.name(), measured::line(method)),
+    };
+    ui.label(RichText::new(line).weak())
         .on_hover_text(measured::MEASURED_ON);
     data_counts(app, ui, &garment, &preference);
     if !running {
@@ -470,7 +492,9 @@ fn data_counts(app: &mut CreaseApp, ui: &mut egui::Ui, garment: &str, preference
                 "losing: {} episodes · other episodes of the garment: {}",
                 c.losing, c.other
             ));
-            if app.retrain.method.is_preference() && c.losing == 0 {
+            let reads_losers =
+                app.retrain.method.is_preference() || app.retrain.guidance_weight().is_some();
+            if reads_losers && c.losing == 0 {
                 ui.label(
                     RichText::new("No losing episodes yet: label some in the Annotate tab.")
                         .color(Color32::YELLOW),
@@ -533,26 +557,84 @@ fn start_training(app: &mut CreaseApp, garment: String, preference: String) {
         distilled_steps: distilling.then_some(tab.student_steps),
         fit: Outcome::Win,
     };
+    let guidance = tab.guidance_weight();
     app.retrain.started_from = init;
     app.retrain.side_by_side = None;
     app.retrain.job = Some(Job::spawn(move |stop, shared| {
         let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
-        let result = train::train_dataset(&request, Some(stop), &mut JobObserver(shared));
+        let observer = &mut JobObserver(shared);
+        let result = match guidance {
+            None => train::train_dataset(&request, Some(stop), observer).map(trained),
+            Some(weight) => guide::train_guided(&request, weight, Some(stop), observer).map(guided),
+        };
         let mut state = lock();
         state.outcome = Some(match result {
-            Ok(summary) => {
-                state.best = Some(summary.best.clone());
-                Ok(format!(
-                    "{} at step {}: best {}",
-                    if summary.stopped { "stopped" } else { "done" },
-                    summary.steps,
-                    summary.best.display()
-                ))
+            Ok((line, best)) => {
+                state.best = best;
+                Ok(line)
             }
             Err(error) => Err(format!("training failed: {error:#}")),
         });
     }));
     app.operate.refresh();
+}
+
+/// A finished run's outcome line and the checkpoint it offers to deploy.
+fn trained(summary: TrainSummary) -> (String, Option<PathBuf>) {
+    let line = format!(
+        "{} at step {}: best {}",
+        if summary.stopped { "stopped" } else { "done" },
+        summary.steps,
+        summary.best.display()
+    );
+    (line, Some(summary.best))
+}
+
+/// A guided run's outcome line and the guided checkpoint, if it was written; a stopped run
+/// offers nothing to deploy (the losers' model is not a policy).
+fn guided(run: GuidedRun) -> (String, Option<PathBuf>) {
+    match run {
+        GuidedRun::Stopped(summary) => (
+            format!(
+                "stopped at step {} of {}: no guided policy was written",
+                summary.steps,
+                summary.last.display()
+            ),
+            None,
+        ),
+        GuidedRun::Done { policy, guided } => (
+            format!(
+                "done at step {}: guided {} (the policy alone: {})",
+                policy.steps,
+                guided.display(),
+                policy.best.display()
+            ),
+            Some(guided),
+        ),
+    }
+}
+
+/// Whether a DDPM run is also guided away from a model of the losers, and at which weight.
+fn guidance_choice(tab: &mut RetrainTab, ui: &mut egui::Ui) {
+    ui.horizontal(|ui| {
+        let mut guided = tab.guidance.is_some();
+        ui.checkbox(&mut guided, "guide away from a model of the losers")
+            .on_hover_text(
+                "Also trains DDPM on the losing episodes from the same start, then samples with \
+                 both: each step predicts (1 + weight) times the policy's noise minus weight \
+                 times the losers' model's. Twice the training, twice the network evaluations \
+                 per chunk.",
+            );
+        tab.guidance = match (guided, tab.guidance) {
+            (true, Some(weight)) => Some(weight),
+            (true, None) => Some(DEFAULT_GUIDANCE),
+            (false, _) => None,
+        };
+        if let Some(weight) = &mut tab.guidance {
+            ui.label("weight");
+            ui.add(egui::DragValue::new(weight).range(0.1..=5.0).speed(0.1));
+        }
+    });
 }
 
 /// The progress bar with ETA, the phase lines and the outcome with what to do next.
@@ -711,7 +793,13 @@ fn estimate_line(app: &mut CreaseApp, ui: &mut egui::Ui) {
     };
     match tab.step_time.seconds(&key) {
         Some(Ok(seconds)) => {
-            ui.label(estimate::describe(tab.steps, seconds))
+            // A guided run trains two models of as many steps.
+            let runs = if tab.guidance_weight().is_some() {
+                2
+            } else {
+                1
+            };
+            ui.label(estimate::describe(runs * tab.steps, seconds))
                 .on_hover_text(estimate::HOW_MEASURED);
         }
         Some(Err(error)) => {
