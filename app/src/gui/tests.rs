@@ -667,7 +667,7 @@ fn the_retrain_tab_guides_a_ddpm_run_away_from_the_losers_and_the_operate_tab_li
         .get_by_label("guide away from a model of the losers")
         .click();
     harness.step();
-    assert_eq!(harness.state().retrain.guidance, Some(1.0));
+    assert_eq!(harness.state().retrain.guidance, Some(0.5));
     assert!(harness.query_by_label_contains("ddpm, guided: ").is_some());
     harness.get_by_label("the checkpoint picked below").click();
     harness.step();
@@ -676,10 +676,10 @@ fn the_retrain_tab_guides_a_ddpm_run_away_from_the_losers_and_the_operate_tab_li
     let guided = wait_for_training(&mut harness);
     assert!(guided.ends_with("guided"), "{}", guided.display());
     let info = policy::checkpoint::read_info(&guided).unwrap();
-    assert_eq!(info.policy.diffusion.loser_guidance, Some(1.0));
+    assert_eq!(info.policy.diffusion.loser_guidance, Some(0.5));
     harness.get_by_label("Operate  (operator)").click();
     let deadline = Instant::now() + Duration::from_secs(30);
-    let label = "ddpm · step 2 · 10 DDIM steps of 2 networks · guided away from the losers at 1";
+    let label = "ddpm · step 2 · 10 DDIM steps of 2 networks · guided away from the losers at 0.5";
     while harness.query_by_label(label).is_none() {
         assert!(Instant::now() < deadline, "the guided policy is not listed");
         run_for(&mut harness, 0.2);

@@ -45,8 +45,9 @@ const COUNTS_REFRESH: Duration = Duration::from_secs(2);
 /// Simulator runs per evaluation from the tab.
 const EVAL_RUNS: u64 = 5;
 
-/// The guidance weight a ticked "guide away from the losers" starts at.
-const DEFAULT_GUIDANCE: f64 = 1.0;
+/// The guidance weight a ticked "guide away from the losers" starts at: the largest measured
+/// that did not make the policy worse (docs/experiments.md, loser guidance).
+const DEFAULT_GUIDANCE: f64 = 0.5;
 
 /// Which frozen reference a preference method holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
