@@ -663,14 +663,20 @@ fn the_retrain_tab_guides_a_ddpm_run_away_from_the_losers_and_the_operate_tab_li
     (tab.steps, tab.batch) = (2, 4);
     harness.get_by_label("Retrain  (operator)").click();
     harness.step();
+    // A new policy has no start for both models to share.
+    assert!(
+        harness
+            .query_by_label("guide away from a model of the losers")
+            .is_none()
+    );
+    harness.get_by_label("the checkpoint picked below").click();
+    harness.step();
     harness
         .get_by_label("guide away from a model of the losers")
         .click();
     harness.step();
     assert_eq!(harness.state().retrain.guidance, Some(0.5));
     assert!(harness.query_by_label_contains("ddpm, guided: ").is_some());
-    harness.get_by_label("the checkpoint picked below").click();
-    harness.step();
     wait_for_label(&mut harness, "Takes about", 300);
     harness.get_by_label("Start training").click();
     let guided = wait_for_training(&mut harness);

@@ -131,9 +131,11 @@ impl Default for RetrainTab {
 }
 
 impl RetrainTab {
-    /// The guidance weight a run of the chosen method uses: only DDPM is guided.
+    /// The guidance weight a run of the tab's choices uses: only DDPM that fine-tunes a
+    /// checkpoint is guided (both models start from its weights).
     fn guidance_weight(&self) -> Option<f64> {
-        self.guidance.filter(|_| self.method == Method::Ddpm)
+        let guidable = self.method == Method::Ddpm && self.start_from != StartFrom::Scratch;
+        self.guidance.filter(|_| guidable)
     }
 
     /// Stops what can stop because the window is closing: training after its current step
@@ -617,6 +619,10 @@ fn guided(run: GuidedRun) -> (String, Option<PathBuf>) {
 
 /// Whether a DDPM run is also guided away from a model of the losers, and at which weight.
 fn guidance_choice(tab: &mut RetrainTab, ui: &mut egui::Ui) {
+    if tab.start_from == StartFrom::Scratch {
+        ui.label(RichText::new("guidance fine-tunes a checkpoint: start from one to guide").weak());
+        return;
+    }
     ui.horizontal(|ui| {
         let mut guided = tab.guidance.is_some();
         ui.checkbox(&mut guided, "guide away from a model of the losers")
