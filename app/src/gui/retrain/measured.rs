@@ -20,9 +20,10 @@ pub const MEASURED_ON: &str = "Measured in the simulator on trousers: winners fo
     docs/experiments.md has every setting and the command.";
 
 /// What DDPM guided away from a model of the losers did in the measured comparison.
-pub const GUIDED: &str = "Level with DDPM alone at weights up to 0.5, worse from 1: on the \
-    trousers (two training seeds, 40 simulator runs each) weight 0.5 folded 38 of 80 against \
-    DDPM's 34, weight 1 8 of 40 against 12, weight 2 5 of 40.";
+pub const GUIDED: &str = "Not shown better than DDPM alone at weights up to 0.5, worse from 1: \
+    on the trousers (three training seeds, 40 simulator runs each) weight 0.5 folded 56 of 120 \
+    against DDPM's 48 (ahead on the seeds it was picked on, behind on 20 others), weight 1 16 \
+    of 60 against 19, weight 2 10 of 60.";
 
 /// The method's result in that comparison, in one line.
 pub fn line(method: Method) -> &'static str {
