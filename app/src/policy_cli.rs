@@ -32,7 +32,7 @@ pub enum PolicyCommand {
         #[arg(long)]
         losers: std::path::PathBuf,
         /// Guidance weight (0: the policy alone).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = workflows::guide::DEFAULT_WEIGHT)]
         weight: f64,
         /// Folder of the guided checkpoint.
         #[arg(long)]

@@ -29,6 +29,10 @@ pub struct GuideRequest {
     pub out: PathBuf,
 }
 
+/// The weight a guided policy is made at unless told otherwise: the largest measured that did
+/// not make the policy worse (docs/experiments.md, loser guidance on the trousers).
+pub const DEFAULT_WEIGHT: f64 = 0.5;
+
 /// The folders [`train_guided`] writes inside its run folder, beside the policy's checkpoints.
 pub const LOSERS_FOLDER: &str = "losers";
 pub const GUIDED_FOLDER: &str = "guided";

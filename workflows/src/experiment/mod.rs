@@ -419,8 +419,8 @@ fn run_variant(
                     guidance: None,
                 });
                 if method == Method::Ddpm && !variant.guidance.is_empty() {
-                    let trained = runs[runs.len() - 1].evaluated.policy.clone();
-                    let run = GuidedRun {
+                    let trained = runs.last().expect("just pushed").evaluated.policy.clone();
+                    let run = RunToGuide {
                         variant,
                         stage: &stage,
                         trained: &trained,
@@ -449,7 +449,7 @@ fn run_name(base: &str, winners: Option<usize>, seed: u64) -> String {
 }
 
 /// A variant's DDPM run that is also scored guided away from the losers.
-struct GuidedRun<'a> {
+struct RunToGuide<'a> {
     variant: &'a Variant,
     /// The run's training stage, which the losers' model copies but for its data.
     stage: &'a TrainStage,
@@ -464,7 +464,7 @@ struct GuidedRun<'a> {
 fn guided_runs(
     plan: &CheckedPlan,
     roles: &Roles,
-    run: GuidedRun<'_>,
+    run: RunToGuide<'_>,
     losers: &[String],
     context: &Context,
     observer: &mut dyn ExperimentObserver,

@@ -45,10 +45,6 @@ const COUNTS_REFRESH: Duration = Duration::from_secs(2);
 /// Simulator runs per evaluation from the tab.
 const EVAL_RUNS: u64 = 5;
 
-/// The guidance weight a ticked "guide away from the losers" starts at: the largest measured
-/// that did not make the policy worse (docs/experiments.md, loser guidance).
-const DEFAULT_GUIDANCE: f64 = 0.5;
-
 /// Which frozen reference a preference method holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReferenceFrom {
@@ -634,7 +630,7 @@ fn guidance_choice(tab: &mut RetrainTab, ui: &mut egui::Ui) {
             );
         tab.guidance = match (guided, tab.guidance) {
             (true, Some(weight)) => Some(weight),
-            (true, None) => Some(DEFAULT_GUIDANCE),
+            (true, None) => Some(guide::DEFAULT_WEIGHT),
             (false, _) => None,
         };
         if let Some(weight) = &mut tab.guidance {
